@@ -1,0 +1,3 @@
+//! The mathematics of calibration: plain library code with no I/O.
+
+pub mod model;

@@ -1,0 +1,7 @@
+//! Files and wire formats: CSV, calibration and network files, serial lines and frames.
+
+pub mod atomic;
+pub mod calibration_file;
+pub mod csv;
+pub mod references;
+pub mod toml_error;

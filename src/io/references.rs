@@ -1,0 +1,244 @@
+//! References TOML (DESIGN §2): one `[[reference]]` per detected motion, in order.
+//!
+//! ```toml
+//! [[reference]]
+//! kind = "slide"     # slide | pose | ignore
+//! axis = "x"         # x y z -x -y -z, or [ux, uy, uz]
+//! distance = 0.2503  # metres, signed, along axis
+//!
+//! [[reference]]
+//! kind = "pose"
+//! up = "+y"          # the rest after this motion has this face up
+//! ```
+
+use std::path::Path;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// What the operator says of one motion.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reference {
+    /// A slide along the unit `direction` (fixture frame) by `distance` metres.
+    Slide {
+        direction: Vector3<f64>,
+        distance: f64,
+    },
+    /// A turn; the rest after it has the face `up` (unit vector) pointing up.
+    Pose { up: Vector3<f64> },
+    /// Neither: the motion gives no equation.
+    Ignore,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReferencesError {
+    #[error("{path}: cannot read: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Parse(String),
+}
+
+/// A direction as written in a file: a named axis or a 3-vector.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(untagged)]
+enum DirectionText {
+    Named(String),
+    Vector([f64; 3]),
+}
+
+/// Parses `x`, `+x`, `-y`, `z`, ... into a unit vector.
+pub fn parse_axis(name: &str) -> Result<Vector3<f64>, String> {
+    let name = name.trim();
+    let (sign, axis) = match name.strip_prefix('-') {
+        Some(rest) => (-1.0, rest),
+        None => (1.0, name.strip_prefix('+').unwrap_or(name)),
+    };
+    let index = match axis {
+        "x" | "X" => 0,
+        "y" | "Y" => 1,
+        "z" | "Z" => 2,
+        _ => {
+            return Err(format!(
+                "`{name}` is not an axis (x, y, z, -x, -y, -z, or [ux, uy, uz])"
+            ))
+        }
+    };
+    let mut v = Vector3::zeros();
+    v[index] = sign;
+    Ok(v)
+}
+
+impl DirectionText {
+    fn unit(&self) -> Result<Vector3<f64>, String> {
+        match self {
+            DirectionText::Named(name) => parse_axis(name),
+            DirectionText::Vector(v) => {
+                let v = Vector3::from(*v);
+                let norm = v.norm();
+                if !norm.is_finite() || norm < 1e-9 {
+                    return Err(format!("direction {:?} has no length", v.as_slice()));
+                }
+                Ok(v / norm)
+            }
+        }
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawReference {
+    kind: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    axis: Option<DirectionText>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    distance: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    up: Option<DirectionText>,
+}
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawFile {
+    #[serde(default)]
+    reference: Vec<toml::Spanned<RawReference>>,
+}
+
+impl RawReference {
+    fn resolve(&self) -> Result<Reference, String> {
+        match self.kind.as_str() {
+            "slide" => {
+                let axis = self.axis.as_ref().ok_or("a slide needs `axis`")?;
+                let distance = self.distance.ok_or("a slide needs `distance`")?;
+                if !distance.is_finite() {
+                    return Err("`distance` must be a finite number of metres".into());
+                }
+                Ok(Reference::Slide {
+                    direction: axis.unit()?,
+                    distance,
+                })
+            }
+            "pose" => {
+                let up = self.up.as_ref().ok_or("a pose needs `up`")?;
+                Ok(Reference::Pose { up: up.unit()? })
+            }
+            "ignore" => Ok(Reference::Ignore),
+            other => Err(format!(
+                "`kind = \"{other}\"`: expected slide, pose or ignore"
+            )),
+        }
+    }
+}
+
+/// Parses references from `text`; `origin` names the file in error messages.
+pub fn parse(origin: &Path, text: &str) -> Result<Vec<Reference>, ReferencesError> {
+    let raw: RawFile = toml::from_str(text).map_err(|e| {
+        ReferencesError::Parse(crate::io::toml_error::one_line(origin, text, &e))
+    })?;
+    raw.reference
+        .iter()
+        .map(|r| {
+            r.get_ref().resolve().map_err(|m| {
+                let line = crate::io::toml_error::line_of(text, r.span().start);
+                ReferencesError::Parse(format!("{}:{line}: {m}", origin.display()))
+            })
+        })
+        .collect()
+}
+
+/// Reads a references file.
+pub fn load(path: &Path) -> Result<Vec<Reference>, ReferencesError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ReferencesError::Read {
+        path: path.display().to_string(),
+        source,
+    })?;
+    parse(path, &text)
+}
+
+fn direction_text(v: &Vector3<f64>) -> DirectionText {
+    for (i, name) in ["x", "y", "z"].iter().enumerate() {
+        let mut unit = Vector3::zeros();
+        unit[i] = 1.0;
+        if (v - unit).norm() < 1e-12 {
+            return DirectionText::Named(format!("+{name}"));
+        }
+        if (v + unit).norm() < 1e-12 {
+            return DirectionText::Named(format!("-{name}"));
+        }
+    }
+    DirectionText::Vector([v.x, v.y, v.z])
+}
+
+/// Formats references as a references TOML file.
+pub fn to_toml(references: &[Reference]) -> String {
+    let raw: Vec<RawReference> = references
+        .iter()
+        .map(|r| match r {
+            Reference::Slide {
+                direction,
+                distance,
+            } => RawReference {
+                kind: "slide".into(),
+                axis: Some(direction_text(direction)),
+                distance: Some(*distance),
+                up: None,
+            },
+            Reference::Pose { up } => RawReference {
+                kind: "pose".into(),
+                axis: None,
+                distance: None,
+                up: Some(direction_text(up)),
+            },
+            Reference::Ignore => RawReference {
+                kind: "ignore".into(),
+                axis: None,
+                distance: None,
+                up: None,
+            },
+        })
+        .collect();
+    #[derive(Serialize)]
+    struct Out<'a> {
+        reference: &'a [RawReference],
+    }
+    toml::to_string(&Out { reference: &raw }).expect("references always serialise")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip() {
+        let refs = vec![
+            Reference::Slide {
+                direction: Vector3::new(0.0, -1.0, 0.0),
+                distance: 0.25,
+            },
+            Reference::Pose {
+                up: Vector3::new(0.0, 0.0, 1.0),
+            },
+            Reference::Ignore,
+            Reference::Slide {
+                direction: Vector3::new(0.6, 0.8, 0.0),
+                distance: -0.1,
+            },
+        ];
+        let text = to_toml(&refs);
+        assert_eq!(parse(Path::new("r.toml"), &text).unwrap(), refs);
+    }
+
+    #[test]
+    fn errors_name_file_and_line() {
+        let text = "[[reference]]\nkind = \"slide\"\naxis = \"x\"\ndistance = 0.2\n\n[[reference]]\nkind = \"slide\"\naxis = \"w\"\ndistance = 0.1\n";
+        let err = parse(Path::new("r.toml"), text).unwrap_err().to_string();
+        assert!(err.starts_with("r.toml:6:"), "{err}");
+        assert!(err.contains("`w` is not an axis"), "{err}");
+        let err = parse(Path::new("r.toml"), "[[reference]]\nkind = \"slide\"\nspeed = 3\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("r.toml:3:") && err.contains("speed"), "{err}");
+    }
+}
