@@ -94,14 +94,14 @@ impl CalibrationFile {
             column: e.column(),
             message: e.to_string(),
         })?;
-        let finite = |values: &mut dyn Iterator<Item = &f64>| values.all(|v| v.is_finite());
-        if !finite(&mut file.t.iter().flatten()) {
+        let finite = |values: &[f64]| values.iter().all(|v| v.is_finite());
+        if !finite(file.t.as_flattened()) {
             return Err(CalibrationFileError::NotFinite { path, key: "T" });
         }
-        if !finite(&mut file.s.iter().flatten()) {
+        if !finite(file.s.as_flattened()) {
             return Err(CalibrationFileError::NotFinite { path, key: "S" });
         }
-        if !finite(&mut file.b.iter()) {
+        if !finite(&file.b) {
             return Err(CalibrationFileError::NotFinite { path, key: "b" });
         }
         if !(file.g.is_finite() && file.g > 0.0) {
