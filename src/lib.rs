@@ -1,4 +1,11 @@
 //! calflow: online calibration of MEMS accelerometers as a streaming dataflow pipeline.
 
-pub mod calib;
+// TEMPORARY while calib/mod.rs is being written: only the shared model.
+pub mod calib {
+    pub mod model;
+}
+pub mod commands;
 pub mod io;
+pub mod pipeline;
+pub mod runtime;
+pub mod stages;

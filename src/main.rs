@@ -1,1 +1,44 @@
-fn main() {}
+//! The command line, nothing else: each subcommand's body lives in `calflow::commands`.
+
+use clap::{Parser, Subcommand};
+
+use calflow::commands;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "calflow",
+    version,
+    about = "Online calibration of MEMS accelerometers"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run a pipeline (default: the one named in config.toml).
+    Run(commands::run::RunArgs),
+    /// Show running pipelines: stages (pid, state, restarts), streams and rates.
+    List(commands::list::ListArgs),
+    /// Print a running stream.
+    Tap(commands::tap::TapArgs),
+    /// Run one stage of a pipeline (started by `calflow run`, not by hand).
+    #[command(hide = true)]
+    Stage(commands::stage::StageArgs),
+}
+
+fn main() {
+    commands::init_logging();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Run(args) => commands::run::run(args),
+        Command::List(args) => commands::list::run(args),
+        Command::Tap(args) => commands::tap::run(args),
+        Command::Stage(args) => commands::stage::run(args),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

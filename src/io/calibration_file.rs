@@ -143,7 +143,9 @@ mod tests {
         model.b = Vector3::new(0.1, -0.2, 0.3);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("cal.json");
-        CalibrationFile::from_model(&model, 9.81).save(&path).unwrap();
+        CalibrationFile::from_model(&model, 9.81)
+            .save(&path)
+            .unwrap();
         let back = CalibrationFile::load(&path).unwrap();
         assert_eq!(back.model(), model);
         assert_eq!(back.g, 9.81);

@@ -56,9 +56,7 @@ impl Units {
         match self {
             Units::MetresPerSecond2 => raw,
             Units::G => raw.map(|v| v * crate::calib::model::STANDARD_GRAVITY),
-            Units::Counts { scale, offset } => {
-                [0, 1, 2].map(|i| (raw[i] - offset[i]) / scale[i])
-            }
+            Units::Counts { scale, offset } => [0, 1, 2].map(|i| (raw[i] - offset[i]) / scale[i]),
         }
     }
 }
@@ -92,7 +90,9 @@ impl Default for Columns {
 impl Columns {
     /// Reads a header line; `None` if the line is data (its first field is a number).
     pub fn from_header(line: &str) -> Option<Result<Self, String>> {
-        let names: Vec<String> = fields(line).map(|f| f.trim().to_ascii_lowercase()).collect();
+        let names: Vec<String> = fields(line)
+            .map(|f| f.trim().to_ascii_lowercase())
+            .collect();
         if names.is_empty() || names[0].parse::<f64>().is_ok() {
             return None;
         }
@@ -260,7 +260,9 @@ pub fn write_samples(path: &Path, readings: &[Reading]) -> Result<(), CsvError> 
     write_rows(
         path,
         "t,ax,ay,az",
-        readings.iter().map(|r| format_row(r.t, &[r.a.x, r.a.y, r.a.z])),
+        readings
+            .iter()
+            .map(|r| format_row(r.t, &[r.a.x, r.a.y, r.a.z])),
     )
 }
 

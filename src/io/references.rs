@@ -134,9 +134,8 @@ impl RawReference {
 
 /// Parses references from `text`; `origin` names the file in error messages.
 pub fn parse(origin: &Path, text: &str) -> Result<Vec<Reference>, ReferencesError> {
-    let raw: RawFile = toml::from_str(text).map_err(|e| {
-        ReferencesError::Parse(crate::io::toml_error::one_line(origin, text, &e))
-    })?;
+    let raw: RawFile = toml::from_str(text)
+        .map_err(|e| ReferencesError::Parse(crate::io::toml_error::one_line(origin, text, &e)))?;
     raw.reference
         .iter()
         .map(|r| {
@@ -236,9 +235,15 @@ mod tests {
         let err = parse(Path::new("r.toml"), text).unwrap_err().to_string();
         assert!(err.starts_with("r.toml:6:"), "{err}");
         assert!(err.contains("`w` is not an axis"), "{err}");
-        let err = parse(Path::new("r.toml"), "[[reference]]\nkind = \"slide\"\nspeed = 3\n")
-            .unwrap_err()
-            .to_string();
-        assert!(err.starts_with("r.toml:3:") && err.contains("speed"), "{err}");
+        let err = parse(
+            Path::new("r.toml"),
+            "[[reference]]\nkind = \"slide\"\nspeed = 3\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.starts_with("r.toml:3:") && err.contains("speed"),
+            "{err}"
+        );
     }
 }

@@ -11,7 +11,11 @@ pub fn line_of(text: &str, offset: usize) -> usize {
 pub fn one_line(path: &Path, text: &str, error: &toml::de::Error) -> String {
     let message = error.message().trim().replace('\n', " ");
     match error.span() {
-        Some(span) => format!("{}:{}: {message}", path.display(), line_of(text, span.start)),
+        Some(span) => format!(
+            "{}:{}: {message}",
+            path.display(),
+            line_of(text, span.start)
+        ),
         None => format!("{}: {message}", path.display()),
     }
 }

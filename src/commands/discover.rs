@@ -1,0 +1,138 @@
+//! Finding running pipelines and their streams in iceoryx2's service list.
+
+use iceoryx2::prelude::*;
+
+use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
+
+use crate::runtime::records::{CalibrationRecord, Record, Sample};
+use crate::runtime::status::{LauncherStatus, StageStats, LAUNCHER, STATS_PORT, STATUS_PORT};
+
+/// A public stream of a running pipeline.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stream {
+    pub pipeline: String,
+    pub stage: String,
+    pub port: String,
+    pub service: String,
+    pub type_name: String,
+}
+
+impl Stream {
+    /// Writers and readers now connected, or `None` if the stream is gone or of a type
+    /// calflow does not know.
+    pub fn connections(&self, node: &Node<ipc::Service>) -> Option<(usize, usize)> {
+        fn count<T: Record>(node: &Node<ipc::Service>, service: &str) -> Option<(usize, usize)> {
+            let name = ServiceName::new(service).ok()?;
+            let s = node
+                .service_builder(&name)
+                .publish_subscribe::<[T]>()
+                .open()
+                .ok()?;
+            let d = s.dynamic_config();
+            Some((d.number_of_publishers(), d.number_of_subscribers()))
+        }
+        match self.type_name.as_str() {
+            Sample::TYPE_NAME => count::<Sample>(node, &self.service),
+            CalibrationRecord::TYPE_NAME => count::<CalibrationRecord>(node, &self.service),
+            StageStats::TYPE_NAME => count::<StageStats>(node, &self.service),
+            LauncherStatus::TYPE_NAME => count::<LauncherStatus>(node, &self.service),
+            _ => None,
+        }
+    }
+}
+
+/// Every calflow public stream (not the lossless edges, not the bookkeeping services).
+pub fn streams() -> anyhow::Result<Vec<Stream>> {
+    let mut out = Vec::new();
+    ipc::Service::list(iceoryx2::config::Config::global_config(), |service| {
+        let config = &service.static_details;
+        let StaticPattern::PublishSubscribe(pubsub) = config.messaging_pattern() else {
+            return CallbackProgression::Continue;
+        };
+        let name = config.name().to_string();
+        let parts: Vec<&str> = name.split('/').collect();
+        if let ["calflow", pipeline, stage, port] = parts[..] {
+            out.push(Stream {
+                pipeline: pipeline.to_string(),
+                stage: stage.to_string(),
+                port: port.to_string(),
+                service: name.clone(),
+                type_name: pubsub
+                    .message_type_details()
+                    .payload
+                    .type_name()
+                    .to_string(),
+            });
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow::anyhow!("cannot list iceoryx2 services: {e:?}"))?;
+    out.sort_by(|a, b| a.service.cmp(&b.service));
+    Ok(out)
+}
+
+/// Whether a stream is bookkeeping (stage counters, launcher status) rather than data.
+pub fn is_bookkeeping(stream: &Stream) -> bool {
+    stream.stage == LAUNCHER || stream.port == STATS_PORT
+}
+
+/// Names of the pipelines whose launcher is alive.
+pub fn running_pipelines(node: &Node<ipc::Service>, streams: &[Stream]) -> Vec<String> {
+    streams
+        .iter()
+        .filter(|s| s.stage == LAUNCHER && s.port == STATUS_PORT)
+        .filter(|s| s.connections(node).is_some_and(|(writers, _)| writers > 0))
+        .map(|s| s.pipeline.clone())
+        .collect()
+}
+
+/// The pipeline a command means: the one given, or the only one running.
+pub fn choose_pipeline(
+    node: &Node<ipc::Service>,
+    given: Option<&str>,
+    streams: &[Stream],
+) -> anyhow::Result<String> {
+    let running = running_pipelines(node, streams);
+    match given {
+        Some(name) if running.iter().any(|r| r == name) => Ok(name.to_string()),
+        Some(name) => anyhow::bail!(
+            "pipeline `{name}` is not running (running: {})",
+            if running.is_empty() {
+                "none".into()
+            } else {
+                running.join(", ")
+            }
+        ),
+        None => match running.as_slice() {
+            [one] => Ok(one.clone()),
+            [] => anyhow::bail!("no pipeline is running (start one with `calflow run`)"),
+            many => anyhow::bail!(
+                "several pipelines are running ({}); name one with --pipeline",
+                many.join(", ")
+            ),
+        },
+    }
+}
+
+/// A short-lived node for a command-line tool.
+pub fn tool_node(tool: &str) -> anyhow::Result<Node<ipc::Service>> {
+    let name = NodeName::new(&format!("calflow/_{tool}/{}", std::process::id()))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    NodeBuilder::new()
+        .name(&name)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("cannot create an iceoryx2 node: {e:?}"))
+}
+
+/// The launcher status of a running pipeline.
+pub fn launcher_status(
+    node: &Node<ipc::Service>,
+    pipeline: &str,
+) -> anyhow::Result<Option<LauncherStatus>> {
+    let service = crate::runtime::port::public_name(pipeline, LAUNCHER, STATUS_PORT);
+    Ok(crate::runtime::status::latest::<LauncherStatus>(
+        node,
+        &service,
+        std::time::Duration::from_millis(1500),
+    )?)
+}

@@ -1,0 +1,50 @@
+//! The bodies of the subcommands. Each file is one command; `main.rs` only parses arguments.
+
+pub mod discover;
+pub mod list;
+
+pub mod run;
+pub mod stage;
+pub mod tap;
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// Logs go to stderr through `tracing`; `RUST_LOG` sets the level (default `info`).
+pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .try_init();
+    // iceoryx2 logs through its own logger; keep it to errors (it warns that it runs
+    // without a config file, which is how calflow uses it).
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+}
+
+/// The project defaults in `config.toml`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProjectConfig {
+    /// The pipeline `calflow run` starts when none is named.
+    pub pipeline: Option<PathBuf>,
+}
+
+impl ProjectConfig {
+    /// Reads `config.toml` from the current directory, if there is one.
+    pub fn load() -> anyhow::Result<(Self, PathBuf)> {
+        let path = Path::new("config.toml");
+        if !path.exists() {
+            return Ok((Self::default(), PathBuf::from(".")));
+        }
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+        let config: Self = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!(crate::io::toml_error::one_line(path, &text, &e)))?;
+        Ok((config, PathBuf::from(".")))
+    }
+}

@@ -1,0 +1,658 @@
+//! Pipeline files: parse, apply `--set`, validate against the stage kinds, order the graph.
+//!
+//! ```toml
+//! name = "demo"                     # optional; the file's stem otherwise
+//!
+//! [supervisor]                      # optional
+//! restart_backoff_ms = 200
+//!
+//! [stages.source]
+//! kind = "sim"
+//! seed = 7
+//!
+//! [stages.correct]
+//! kind = "correct"
+//! inputs = { samples = "source", calibration = "rls" }   # or `input = "source"`
+//! ```
+//!
+//! Every error is one line naming the file, the line and the key (or the `--set` at fault).
+
+mod overrides;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use toml::Spanned;
+
+use crate::io::toml_error::{line_of, one_line};
+use crate::runtime::records::Record as _;
+use crate::runtime::stage::StageSpec;
+use crate::stages::{self, ValueType};
+
+pub use overrides::Override;
+
+/// How the launcher supervises stages.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Supervisor {
+    /// First wait before restarting a crashed stage; doubles with each crash in a row.
+    #[serde(default = "defaults::backoff")]
+    pub restart_backoff_ms: u64,
+    #[serde(default = "defaults::backoff_max")]
+    pub restart_backoff_max_ms: u64,
+    /// Crashes after which a stage is given up (and the run fails).
+    #[serde(default = "defaults::max_restarts")]
+    pub max_restarts: u32,
+    /// How long a stage may take to create its ports.
+    #[serde(default = "defaults::ready_timeout")]
+    pub ready_timeout_ms: u64,
+    /// How long stages get to flush after SIGINT/SIGTERM before they are killed.
+    #[serde(default = "defaults::grace")]
+    pub shutdown_grace_ms: u64,
+}
+
+mod defaults {
+    pub fn backoff() -> u64 {
+        200
+    }
+    pub fn backoff_max() -> u64 {
+        5_000
+    }
+    pub fn max_restarts() -> u32 {
+        10
+    }
+    pub fn ready_timeout() -> u64 {
+        10_000
+    }
+    pub fn grace() -> u64 {
+        5_000
+    }
+}
+
+impl Default for Supervisor {
+    fn default() -> Self {
+        toml::from_str("").expect("supervisor defaults")
+    }
+}
+
+/// A validated stage: its spec (what its process receives) and the executable of a
+/// `command` stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stage {
+    pub spec: StageSpec,
+    /// `Some` for `command` stages: the program and its arguments.
+    pub command: Option<(PathBuf, Vec<String>)>,
+    /// Output ports and their record types.
+    pub outputs: Vec<(String, String)>,
+}
+
+/// A validated pipeline, stages in start order (every stage after those it reads from).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pipeline {
+    pub name: String,
+    pub path: PathBuf,
+    pub supervisor: Supervisor,
+    pub stages: Vec<Stage>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("{path}: cannot read: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    /// One line: `FILE:LINE: message` or `--set ...: message`.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+type Value = Spanned<toml::Value>;
+type StageTable = BTreeMap<Spanned<String>, Value>;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPipeline {
+    name: Option<Spanned<String>>,
+    supervisor: Option<Spanned<toml::Table>>,
+    #[serde(default)]
+    stages: BTreeMap<Spanned<String>, Spanned<StageTable>>,
+}
+
+/// Where an error points: a line of the file, or a `--set` from the command line.
+#[derive(Debug, Clone)]
+enum Origin {
+    Line(usize),
+    Set(String),
+}
+
+struct Locator<'a> {
+    path: &'a Path,
+    text: &'a str,
+}
+
+impl Locator<'_> {
+    fn at(&self, origin: &Origin, message: impl std::fmt::Display) -> PipelineError {
+        PipelineError::Invalid(match origin {
+            Origin::Line(line) => format!("{}:{line}: {message}", self.path.display()),
+            Origin::Set(set) => format!("--set {set}: {message}"),
+        })
+    }
+
+    fn line<T>(&self, spanned: &Spanned<T>) -> Origin {
+        Origin::Line(line_of(self.text, spanned.span().start))
+    }
+}
+
+/// A stage table being validated: key → (value, where it came from).
+type Keys = BTreeMap<String, (toml::Value, Origin)>;
+
+impl Pipeline {
+    /// Reads, overrides and validates a pipeline file.
+    pub fn load(path: &Path, overrides: &[Override]) -> Result<Self, PipelineError> {
+        let text = std::fs::read_to_string(path).map_err(|source| PipelineError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(path, &text, overrides)
+    }
+
+    pub fn parse(path: &Path, text: &str, overrides: &[Override]) -> Result<Self, PipelineError> {
+        let loc = Locator { path, text };
+        let raw: RawPipeline =
+            toml::from_str(text).map_err(|e| PipelineError::Invalid(one_line(path, text, &e)))?;
+
+        let name = match &raw.name {
+            Some(n) => {
+                check_name(n.get_ref()).map_err(|m| loc.at(&loc.line(n), format!("name: {m}")))?;
+                n.get_ref().clone()
+            }
+            None => {
+                let stem = path
+                    .file_stem()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .to_string();
+                check_name(&stem).map_err(|m| {
+                    PipelineError::Invalid(format!(
+                        "{}: the file name gives the pipeline name `{stem}`: {m}; set `name`",
+                        path.display()
+                    ))
+                })?;
+                stem
+            }
+        };
+        let supervisor = match &raw.supervisor {
+            Some(table) => table
+                .get_ref()
+                .clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| {
+                    loc.at(&loc.line(table), format!("[supervisor]: {}", e.message()))
+                })?,
+            None => Supervisor::default(),
+        };
+
+        // Stage name → (kind, keys, line of its table), with overrides applied.
+        let mut tables: BTreeMap<String, (Keys, usize)> = BTreeMap::new();
+        for (stage_name, table) in &raw.stages {
+            let origin = loc.line(stage_name);
+            check_name(stage_name.get_ref())
+                .map_err(|m| loc.at(&origin, format!("stage `{}`: {m}", stage_name.get_ref())))?;
+            let keys = table
+                .get_ref()
+                .iter()
+                .map(|(k, v)| (k.get_ref().clone(), (v.get_ref().clone(), loc.line(k))))
+                .collect();
+            tables.insert(
+                stage_name.get_ref().clone(),
+                (keys, stage_name.span().start),
+            );
+        }
+        for o in overrides {
+            let origin = Origin::Set(o.text.clone());
+            let (keys, _) = tables.get_mut(&o.stage).ok_or_else(|| {
+                loc.at(&origin, format!("the pipeline has no stage `{}`", o.stage))
+            })?;
+            overrides::apply(keys, o).map_err(|m| loc.at(&origin, m))?;
+        }
+        if tables.is_empty() {
+            return Err(PipelineError::Invalid(format!(
+                "{}: the pipeline has no stages (add a [stages.NAME] table)",
+                path.display()
+            )));
+        }
+
+        let mut stages = Vec::new();
+        for (stage_name, (keys, _)) in &tables {
+            stages.push(validate_stage(&loc, &name, stage_name, keys.clone())?);
+        }
+        check_wiring(&loc, &tables, &stages)?;
+        let order = start_order(&loc, &tables, &stages)?;
+        let mut by_name: BTreeMap<String, Stage> = stages
+            .into_iter()
+            .map(|s| (s.spec.name.clone(), s))
+            .collect();
+        let stages = order
+            .into_iter()
+            .filter_map(|n| by_name.remove(&n))
+            .collect();
+        Ok(Pipeline {
+            name,
+            path: path.to_path_buf(),
+            supervisor,
+            stages,
+        })
+    }
+
+    /// Runs the pipeline under another name (its streams become `calflow/NAME/...`).
+    pub fn rename(&mut self, name: &str) -> Result<(), PipelineError> {
+        check_name(name).map_err(|m| PipelineError::Invalid(format!("--name: {m}")))?;
+        self.name = name.to_string();
+        for stage in &mut self.stages {
+            stage.spec.pipeline = name.to_string();
+        }
+        Ok(())
+    }
+
+    pub fn stage(&self, name: &str) -> Option<&Stage> {
+        self.stages.iter().find(|s| s.spec.name == name)
+    }
+}
+
+/// Pipeline and stage names become parts of iceoryx2 service names.
+fn check_name(name: &str) -> Result<(), String> {
+    let ok = !name.is_empty()
+        && name.len() <= 32
+        && !name.starts_with('_')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "`{name}` must be 1 to 32 letters, digits, `_` or `-`, not starting with `_`"
+        ))
+    }
+}
+
+fn take_string(
+    loc: &Locator,
+    stage: &str,
+    keys: &mut Keys,
+    key: &str,
+) -> Result<Option<(String, Origin)>, PipelineError> {
+    match keys.remove(key) {
+        None => Ok(None),
+        Some((toml::Value::String(s), origin)) => Ok(Some((s, origin))),
+        Some((other, origin)) => Err(loc.at(
+            &origin,
+            format!(
+                "stage `{stage}`: `{key}` must be a string, not {}",
+                ValueType::of(&other).label()
+            ),
+        )),
+    }
+}
+
+/// Checks one stage's kind and keys, fills in defaults, and resolves its inputs.
+fn validate_stage(
+    loc: &Locator,
+    pipeline: &str,
+    name: &str,
+    mut keys: Keys,
+) -> Result<Stage, PipelineError> {
+    let table_origin = keys
+        .values()
+        .map(|(_, o)| o.clone())
+        .next()
+        .unwrap_or(Origin::Line(1));
+    let (kind_name, kind_origin) = take_string(loc, name, &mut keys, "kind")?
+        .ok_or_else(|| loc.at(&table_origin, format!("stage `{name}` has no `kind`")))?;
+    let kind = stages::kind(&kind_name).ok_or_else(|| {
+        let known: Vec<_> = stages::kinds().iter().map(|k| k.kind).collect();
+        loc.at(
+            &kind_origin,
+            format!(
+                "stage `{name}`: unknown kind `{kind_name}` (known: {})",
+                known.join(", ")
+            ),
+        )
+    })?;
+
+    let inputs = take_inputs(loc, name, &mut keys)?;
+    let is_command = kind.run.is_none();
+    let (command, outputs) = if is_command {
+        command_parts(loc, name, &mut keys, &table_origin)?
+    } else {
+        let outputs = kind
+            .outputs
+            .iter()
+            .map(|p| (p.name.to_string(), p.record.to_string()))
+            .collect();
+        (None, outputs)
+    };
+
+    // A command stage's remaining keys belong to the user's program; it checks them itself.
+    let mut config = toml::Table::new();
+    for (key, (value, origin)) in keys {
+        if is_command {
+            config.insert(key, value);
+            continue;
+        }
+        let spec = kind.key(&key).ok_or_else(|| {
+            let known: Vec<_> = kind.keys.iter().map(|k| k.name).collect();
+            loc.at(
+                &origin,
+                format!(
+                    "stage `{name}` ({kind_name}): unknown key `{key}` (known: {})",
+                    if known.is_empty() {
+                        "none".to_string()
+                    } else {
+                        known.join(", ")
+                    }
+                ),
+            )
+        })?;
+        let expected = spec.default.value_type();
+        let found = ValueType::of(&value);
+        if !expected.accepts(found) {
+            return Err(loc.at(
+                &origin,
+                format!(
+                    "stage `{name}`: `{key}` must be {}, not {}",
+                    expected.label(),
+                    found.label()
+                ),
+            ));
+        }
+        let value = match (expected, value) {
+            (ValueType::Float, toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+            (_, v) => v,
+        };
+        config.insert(key, value);
+    }
+    if !is_command {
+        for spec in kind.keys {
+            if config.contains_key(spec.name) {
+                continue;
+            }
+            match (spec.default.value(), spec.default) {
+                (Some(v), _) => {
+                    config.insert(spec.name.to_string(), v);
+                }
+                (None, stages::KeyDefault::Required(t)) => {
+                    return Err(loc.at(
+                        &table_origin,
+                        format!(
+                            "stage `{name}` ({kind_name}) needs `{}` ({})",
+                            spec.name,
+                            t.label()
+                        ),
+                    ))
+                }
+                (None, _) => {}
+            }
+        }
+    }
+
+    Ok(Stage {
+        spec: StageSpec {
+            pipeline: pipeline.to_string(),
+            name: name.to_string(),
+            kind: kind_name,
+            inputs: inputs.into_iter().map(|(k, (v, _))| (k, v)).collect(),
+            config,
+        },
+        command,
+        outputs,
+    })
+}
+
+/// `input = "stage[/port]"` (the input `samples`) or `inputs = { port = "stage[/port]" }`.
+fn take_inputs(
+    loc: &Locator,
+    stage: &str,
+    keys: &mut Keys,
+) -> Result<BTreeMap<String, (String, Origin)>, PipelineError> {
+    let mut inputs = BTreeMap::new();
+    if let Some((producer, origin)) = take_string(loc, stage, keys, "input")? {
+        inputs.insert("samples".to_string(), (producer, origin));
+    }
+    match keys.remove("inputs") {
+        None => {}
+        Some((toml::Value::Table(table), origin)) => {
+            for (port, producer) in table {
+                let producer = match producer {
+                    toml::Value::String(s) => s,
+                    other => {
+                        return Err(loc.at(
+                            &origin,
+                            format!(
+                                "stage `{stage}`: inputs.{port} must be a string \"stage/port\", not {}",
+                                ValueType::of(&other).label()
+                            ),
+                        ))
+                    }
+                };
+                if inputs
+                    .insert(port.clone(), (producer, origin.clone()))
+                    .is_some()
+                {
+                    return Err(loc.at(
+                        &origin,
+                        format!("stage `{stage}`: input `{port}` is wired twice"),
+                    ));
+                }
+            }
+        }
+        Some((other, origin)) => {
+            return Err(loc.at(
+                &origin,
+                format!(
+                    "stage `{stage}`: `inputs` must be a table {{ port = \"stage/port\" }}, not {}",
+                    ValueType::of(&other).label()
+                ),
+            ))
+        }
+    }
+    // Normalise `stage` to `stage/samples`, keeping where each came from for later checks.
+    Ok(inputs
+        .into_iter()
+        .map(|(port, (producer, origin))| {
+            let producer = if producer.contains('/') {
+                producer
+            } else {
+                format!("{producer}/samples")
+            };
+            (port, (producer, origin))
+        })
+        .collect())
+}
+
+/// A command stage's `executable`, `args` and declared `outputs` (all of Sample records).
+#[allow(clippy::type_complexity)]
+fn command_parts(
+    loc: &Locator,
+    stage: &str,
+    keys: &mut Keys,
+    table_origin: &Origin,
+) -> Result<(Option<(PathBuf, Vec<String>)>, Vec<(String, String)>), PipelineError> {
+    let (executable, exe_origin) =
+        take_string(loc, stage, keys, "executable")?.ok_or_else(|| {
+            loc.at(
+                table_origin,
+                format!("stage `{stage}` (command) needs `executable`"),
+            )
+        })?;
+    let strings = |key: &str, keys: &mut Keys| -> Result<Option<Vec<String>>, PipelineError> {
+        match keys.remove(key) {
+            None => Ok(None),
+            Some((toml::Value::Array(items), origin)) => items
+                .into_iter()
+                .map(|v| match v {
+                    toml::Value::String(s) => Ok(s),
+                    _ => Err(loc.at(
+                        &origin,
+                        format!("stage `{stage}`: `{key}` must be an array of strings"),
+                    )),
+                })
+                .collect::<Result<Vec<_>, _>>()
+                .map(Some),
+            Some((_, origin)) => Err(loc.at(
+                &origin,
+                format!("stage `{stage}`: `{key}` must be an array of strings"),
+            )),
+        }
+    };
+    let args = strings("args", keys)?.unwrap_or_default();
+    let outputs = strings("outputs", keys)?.unwrap_or_else(|| vec!["samples".into()]);
+    for port in &outputs {
+        check_name(port)
+            .map_err(|m| loc.at(table_origin, format!("stage `{stage}`: output {m}")))?;
+    }
+    let path = PathBuf::from(&executable);
+    let resolved = if path.is_relative() && executable.contains('/') {
+        // Relative to the pipeline file, so a pipeline can ship with its own programs.
+        loc.path.parent().unwrap_or(Path::new(".")).join(&path)
+    } else {
+        path
+    };
+    if resolved.components().count() > 1 && !resolved.is_file() {
+        return Err(loc.at(
+            &exe_origin,
+            format!(
+                "stage `{stage}`: executable `{}` does not exist",
+                resolved.display()
+            ),
+        ));
+    }
+    let record = crate::runtime::records::Sample::TYPE_NAME.to_string();
+    Ok((
+        Some((resolved, args)),
+        outputs.into_iter().map(|p| (p, record.clone())).collect(),
+    ))
+}
+
+/// Every input names an existing output of the same record type; required inputs are wired.
+fn check_wiring(
+    loc: &Locator,
+    tables: &BTreeMap<String, (Keys, usize)>,
+    stages: &[Stage],
+) -> Result<(), PipelineError> {
+    let origin_of = |stage: &str| -> Origin {
+        let keys = &tables[stage].0;
+        keys.get("inputs")
+            .or_else(|| keys.get("input"))
+            .map(|(_, o)| o.clone())
+            .unwrap_or_else(|| Origin::Line(line_of(loc.text, tables[stage].1)))
+    };
+    let outputs: BTreeMap<String, &str> = stages
+        .iter()
+        .flat_map(|s| {
+            s.outputs
+                .iter()
+                .map(move |(port, record)| (format!("{}/{port}", s.spec.name), record.as_str()))
+        })
+        .collect();
+    for stage in stages {
+        let kind = stages::kind(&stage.spec.kind).expect("validated kind");
+        let is_command = kind.run.is_none();
+        for (port, producer) in &stage.spec.inputs {
+            let origin = origin_of(&stage.spec.name);
+            let expected = match kind.inputs.iter().find(|p| p.name == port) {
+                Some(p) => p.record,
+                None if is_command => crate::runtime::records::Sample::TYPE_NAME,
+                None => {
+                    let known: Vec<_> = kind.inputs.iter().map(|p| p.name).collect();
+                    return Err(loc.at(
+                        &origin,
+                        format!(
+                            "stage `{}` ({}): no input port `{port}` (known: {})",
+                            stage.spec.name,
+                            kind.kind,
+                            if known.is_empty() {
+                                "none, it is a source".into()
+                            } else {
+                                known.join(", ")
+                            }
+                        ),
+                    ));
+                }
+            };
+            let found = outputs.get(producer).ok_or_else(|| {
+                loc.at(
+                    &origin,
+                    format!(
+                        "stage `{}`: input `{port}` reads `{producer}`, which no stage produces",
+                        stage.spec.name
+                    ),
+                )
+            })?;
+            if *found != expected {
+                return Err(loc.at(
+                    &origin,
+                    format!(
+                        "stage `{}`: input `{port}` takes {expected} records but `{producer}` produces {found}",
+                        stage.spec.name
+                    ),
+                ));
+            }
+        }
+        for port in kind.inputs.iter().filter(|p| p.required) {
+            if !stage.spec.inputs.contains_key(port.name) {
+                let origin = Origin::Line(line_of(loc.text, tables[&stage.spec.name].1));
+                return Err(loc.at(
+                    &origin,
+                    format!(
+                        "stage `{}` ({}): input `{}` is not wired (add `inputs.{} = \"stage/port\"`)",
+                        stage.spec.name, kind.kind, port.name, port.name
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Topological order (Kahn), ties broken by position in the file; a cycle is an error.
+fn start_order(
+    loc: &Locator,
+    tables: &BTreeMap<String, (Keys, usize)>,
+    stages: &[Stage],
+) -> Result<Vec<String>, PipelineError> {
+    let upstream: BTreeMap<&str, BTreeSet<&str>> = stages
+        .iter()
+        .map(|s| {
+            let producers = s
+                .spec
+                .inputs
+                .values()
+                .map(|p| p.split('/').next().unwrap_or(p))
+                .collect();
+            (s.spec.name.as_str(), producers)
+        })
+        .collect();
+    let mut placed: Vec<String> = Vec::new();
+    let mut left: Vec<&str> = upstream.keys().copied().collect();
+    left.sort_by_key(|n| tables[*n].1);
+    while !left.is_empty() {
+        let next = left
+            .iter()
+            .position(|n| upstream[n].iter().all(|u| placed.iter().any(|p| p == u)));
+        match next {
+            Some(i) => placed.push(left.remove(i).to_string()),
+            None => {
+                let first = left[0];
+                let origin = Origin::Line(line_of(loc.text, tables[first].1));
+                return Err(loc.at(
+                    &origin,
+                    format!("stages {} read from each other in a cycle", left.join(", ")),
+                ));
+            }
+        }
+    }
+    Ok(placed)
+}

@@ -1,0 +1,527 @@
+//! `calflow run`: starts every stage of a pipeline as its own process, supervises them, and
+//! shuts them down.
+//!
+//! - Stages start consumers first, each waited for until it says it is ready (its ports
+//!   exist), so no producer sends before its readers are subscribed.
+//! - A stage that exits 0 has finished (its input ended). One that crashes is restarted after
+//!   a back-off that doubles with each crash in a row, up to `max_restarts`.
+//! - SIGINT/SIGTERM are forwarded as SIGTERM; stages flush and exit; after the grace period
+//!   any left are killed.
+//! - Each stage gets `PR_SET_PDEATHSIG`, so killing the launcher never leaves an orphan.
+
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError};
+use iceoryx2::node::NodeView;
+use iceoryx2::prelude::*;
+use signal_hook::consts::{SIGCHLD, SIGINT, SIGTERM};
+
+use super::port::{Output, PortError};
+use super::stage::{READY_FD_ENV, SPEC_ENV, STATS_PERIOD as STATUS_PERIOD};
+use super::status::{
+    fixed_text, LauncherStatus, StageState, StageStatus, LAUNCHER, MAX_STAGES, STATUS_PORT,
+};
+use crate::pipeline::{Pipeline, Stage};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("pipeline `{0}` has {1} stages; at most {MAX_STAGES} are supported")]
+    TooManyStages(String, usize),
+    #[error("pipeline `{0}` is already running (see `calflow list`)")]
+    AlreadyRunning(String),
+    #[error("cannot set up the launcher: {0}")]
+    Setup(String),
+    #[error(transparent)]
+    Port(#[from] PortError),
+    #[error("stage `{stage}` did not start: {reason}")]
+    Start { stage: String, reason: String },
+    #[error("stage `{stage}` failed {crashes} times in a row (last: {last}); giving up")]
+    GaveUp {
+        stage: String,
+        crashes: u32,
+        last: String,
+    },
+    #[error("stopped; stages that did not exit cleanly: {0}")]
+    UncleanShutdown(String),
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunEnd {
+    /// Every stage finished: a finite source ended and everything drained.
+    Drained,
+    /// SIGINT/SIGTERM, and every stage exited cleanly.
+    Stopped,
+}
+
+/// What the launcher keeps per stage.
+struct Supervised {
+    stage: Stage,
+    child: Option<Child>,
+    state: StageState,
+    restarts: u32,
+    crashes_in_a_row: u32,
+    last_exit: i32,
+    restart_at: Option<Instant>,
+}
+
+/// Options of a run besides the pipeline file.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The calflow executable, started in stage mode for built-in stages.
+    pub executable: PathBuf,
+    /// Called about every second with the launcher's status (the CLI prints a summary).
+    pub status_every: Duration,
+}
+
+pub struct Launcher {
+    pipeline: Pipeline,
+    options: RunOptions,
+    node: Node<ipc::Service>,
+    status: Output<LauncherStatus>,
+    stages: Vec<Supervised>,
+    signals: Receiver<i32>,
+}
+
+fn describe(status: ExitStatus) -> (String, i32) {
+    match (status.code(), status.signal()) {
+        (Some(code), _) => (format!("exit status {code}"), code),
+        (None, Some(sig)) => (format!("killed by signal {sig}"), -sig),
+        _ => ("unknown exit".into(), -1),
+    }
+}
+
+/// Removes what crashed calflow processes (or any iceoryx2 process) left in shared memory.
+pub fn clean_stale_resources() {
+    let config = iceoryx2::config::Config::global_config();
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(dead) = state {
+            let name = dead
+                .details()
+                .as_ref()
+                .map(|d| d.name().to_string())
+                .unwrap_or_default();
+            match dead.try_remove_stale_resources() {
+                Ok(()) => tracing::info!(node = %name, "removed stale resources of a dead process"),
+                Err(e) => tracing::warn!(node = %name, "cannot remove stale resources: {e:?}"),
+            }
+        }
+        CallbackProgression::Continue
+    });
+}
+
+impl Launcher {
+    pub fn new(pipeline: Pipeline, options: RunOptions) -> Result<Self, RunError> {
+        if pipeline.stages.len() > MAX_STAGES {
+            return Err(RunError::TooManyStages(
+                pipeline.name.clone(),
+                pipeline.stages.len(),
+            ));
+        }
+        clean_stale_resources();
+        let signals = forward_signals()?;
+        let node = NodeBuilder::new()
+            .name(
+                &NodeName::new(&format!("calflow/{}/{LAUNCHER}", pipeline.name))
+                    .map_err(|e| RunError::Setup(format!("{e:?}")))?,
+            )
+            // The launcher handles signals itself (signal-hook), to forward them.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| RunError::Setup(format!("cannot create iceoryx2 node: {e:?}")))?;
+        let status_service = super::port::public_name(&pipeline.name, LAUNCHER, STATUS_PORT);
+        if super::status::has_writer::<LauncherStatus>(&node, &status_service) {
+            return Err(RunError::AlreadyRunning(pipeline.name.clone()));
+        }
+        let status = Output::open(&node, &pipeline.name, LAUNCHER, STATUS_PORT)?;
+        let stages = pipeline
+            .stages
+            .iter()
+            .map(|stage| Supervised {
+                stage: stage.clone(),
+                child: None,
+                state: StageState::Starting,
+                restarts: 0,
+                crashes_in_a_row: 0,
+                last_exit: 0,
+                restart_at: None,
+            })
+            .collect();
+        Ok(Self {
+            pipeline,
+            options,
+            node,
+            status,
+            stages,
+            signals,
+        })
+    }
+
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    pub fn pipeline(&self) -> &Pipeline {
+        &self.pipeline
+    }
+
+    /// Starts the stages and supervises them until the pipeline drains or is stopped.
+    /// `on_status` is called about every `status_every` while it runs.
+    pub fn run(&mut self, mut on_status: impl FnMut(&LauncherStatus)) -> Result<RunEnd, RunError> {
+        // Consumers first: stages are in start order (producers first), so go backwards.
+        for index in (0..self.stages.len()).rev() {
+            if let Err(e) = self.start(index) {
+                self.shutdown();
+                return Err(e);
+            }
+        }
+        tracing::info!(
+            pipeline = %self.pipeline.name,
+            stages = self.stages.len(),
+            "all stages running"
+        );
+        let mut next_publish = Instant::now();
+        let mut next_report = Instant::now();
+        loop {
+            if let Some(end) = self.reap()? {
+                self.publish_status();
+                return Ok(end);
+            }
+            self.restart_due()?;
+            let now = Instant::now();
+            if now >= next_publish {
+                // Published every period: a reader that joins late gets the stream's history
+                // only with the next publication.
+                let status = self.publish_status();
+                next_publish = now + STATUS_PERIOD;
+                if now >= next_report {
+                    on_status(&status);
+                    next_report = now + self.options.status_every;
+                }
+            }
+            let wake = self
+                .stages
+                .iter()
+                .filter_map(|s| s.restart_at)
+                .chain([next_publish])
+                .min()
+                .unwrap_or(next_publish);
+            match self
+                .signals
+                .recv_timeout(wake.saturating_duration_since(Instant::now()))
+            {
+                Ok(SIGCHLD) | Err(RecvTimeoutError::Timeout) => {}
+                Ok(signal) => {
+                    tracing::info!(signal, "stopping the pipeline");
+                    return self.stop();
+                }
+                Err(RecvTimeoutError::Disconnected) => return self.stop(),
+            }
+        }
+    }
+
+    fn publish_status(&mut self) -> LauncherStatus {
+        let mut status = LauncherStatus::default();
+        status.stage_count = self.stages.len() as u32;
+        for (slot, s) in status.stages.iter_mut().zip(&self.stages) {
+            *slot = StageStatus {
+                name: fixed_text(&s.stage.spec.name),
+                kind: fixed_text(&s.stage.spec.kind),
+                pid: s.child.as_ref().map(|c| c.id()).unwrap_or(0),
+                state: s.state as u32,
+                restarts: s.restarts,
+                last_exit: s.last_exit,
+            };
+        }
+        status.stamp();
+        let _ = self.status.send(&mut [status]);
+        status
+    }
+
+    fn command_for(&self, stage: &Stage) -> Command {
+        let mut cmd = match &stage.command {
+            Some((program, args)) => {
+                let mut cmd = Command::new(program);
+                cmd.args(args);
+                cmd
+            }
+            None => {
+                let mut cmd = Command::new(&self.options.executable);
+                cmd.arg("stage").arg(&stage.spec.name);
+                cmd
+            }
+        };
+        cmd.env(
+            SPEC_ENV,
+            serde_json::to_string(&stage.spec).expect("stage specs serialise"),
+        );
+        cmd
+    }
+
+    /// Spawns stage `index` and waits until it is ready.
+    fn start(&mut self, index: usize) -> Result<(), RunError> {
+        let stage = self.stages[index].stage.clone();
+        let start_error = |reason: String| RunError::Start {
+            stage: stage.spec.name.clone(),
+            reason,
+        };
+        let mut cmd = self.command_for(&stage);
+        let (read_fd, write_fd) = ready_pipe().map_err(|e| start_error(e.to_string()))?;
+        cmd.env(READY_FD_ENV, write_fd.to_string());
+        let parent = std::process::id() as i32;
+        // SAFETY: only async-signal-safe calls between fork and exec.
+        unsafe {
+            cmd.pre_exec(move || {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if libc::getppid() != parent {
+                    libc::_exit(1);
+                }
+                // Let the ready fd survive exec.
+                libc::fcntl(write_fd, libc::F_SETFD, 0);
+                Ok(())
+            });
+        }
+        let spawned = cmd.spawn();
+        // SAFETY: our copy of the write end; the child has its own.
+        unsafe { libc::close(write_fd) };
+        let child = match spawned {
+            Ok(child) => child,
+            Err(e) => {
+                unsafe { libc::close(read_fd) };
+                let program = cmd.get_program().to_string_lossy().to_string();
+                return Err(start_error(format!("cannot run `{program}`: {e}")));
+            }
+        };
+        let pid = child.id();
+        let supervised = &mut self.stages[index];
+        supervised.child = Some(child);
+        supervised.state = StageState::Starting;
+        let timeout = Duration::from_millis(self.pipeline.supervisor.ready_timeout_ms);
+        let ready = wait_ready(read_fd, timeout);
+        unsafe { libc::close(read_fd) };
+        match ready {
+            Ready::Yes => {
+                supervised.state = StageState::Running;
+                tracing::info!(stage = %stage.spec.name, pid, "stage ready");
+                Ok(())
+            }
+            Ready::Exited => {
+                // It may have exited 0 at once (nothing to do) or crashed; `reap` decides.
+                supervised.state = StageState::Running;
+                Ok(())
+            }
+            Ready::TimedOut => Err(start_error(format!(
+                "not ready after {} ms (pid {pid})",
+                timeout.as_millis()
+            ))),
+        }
+    }
+
+    /// Collects exited stages; returns the end of the run once every stage has finished.
+    fn reap(&mut self) -> Result<Option<RunEnd>, RunError> {
+        let supervisor = self.pipeline.supervisor.clone();
+        for s in &mut self.stages {
+            let Some(child) = s.child.as_mut() else {
+                continue;
+            };
+            let Ok(Some(status)) = child.try_wait() else {
+                continue;
+            };
+            s.child = None;
+            let (text, code) = describe(status);
+            s.last_exit = code;
+            if status.success() {
+                s.state = StageState::Finished;
+                tracing::info!(stage = %s.stage.spec.name, "stage finished");
+                continue;
+            }
+            s.crashes_in_a_row += 1;
+            if s.crashes_in_a_row > supervisor.max_restarts {
+                s.state = StageState::Failed;
+                let err = RunError::GaveUp {
+                    stage: s.stage.spec.name.clone(),
+                    crashes: s.crashes_in_a_row,
+                    last: text,
+                };
+                tracing::error!("{err}");
+                self.shutdown();
+                return Err(err);
+            }
+            let backoff = supervisor
+                .restart_backoff_ms
+                .saturating_mul(1 << (s.crashes_in_a_row - 1).min(16))
+                .min(supervisor.restart_backoff_max_ms);
+            tracing::warn!(
+                stage = %s.stage.spec.name,
+                "stage crashed ({text}); restarting in {backoff} ms"
+            );
+            s.state = StageState::Restarting;
+            s.restart_at = Some(Instant::now() + Duration::from_millis(backoff));
+        }
+        let all_finished = self.stages.iter().all(|s| s.state == StageState::Finished);
+        Ok(all_finished.then_some(RunEnd::Drained))
+    }
+
+    fn restart_due(&mut self) -> Result<(), RunError> {
+        let now = Instant::now();
+        for index in 0..self.stages.len() {
+            if self.stages[index].restart_at.is_some_and(|t| t <= now) {
+                self.stages[index].restart_at = None;
+                self.stages[index].restarts += 1;
+                if let Err(e) = self.start(index) {
+                    tracing::warn!("{e}");
+                    // Counts as another crash in a row; `reap` schedules the next try.
+                    self.stages[index].crashes_in_a_row += 1;
+                    self.stages[index].state = StageState::Restarting;
+                    self.stages[index].restart_at = Some(
+                        Instant::now()
+                            + Duration::from_millis(
+                                self.pipeline.supervisor.restart_backoff_max_ms,
+                            ),
+                    );
+                    if self.stages[index].crashes_in_a_row > self.pipeline.supervisor.max_restarts {
+                        self.shutdown();
+                        return Err(e);
+                    }
+                }
+            }
+        }
+        // A stage that stays up for a while is healthy again.
+        for s in &mut self.stages {
+            if s.state == StageState::Running && s.restart_at.is_none() {
+                s.crashes_in_a_row = s.crashes_in_a_row.min(s.restarts);
+            }
+        }
+        Ok(())
+    }
+
+    /// SIGTERM to every stage, wait for them to flush, kill what is left.
+    fn shutdown(&mut self) -> Vec<String> {
+        for s in &mut self.stages {
+            s.restart_at = None;
+            if let Some(child) = &s.child {
+                s.state = StageState::Stopping;
+                unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+            }
+        }
+        let deadline =
+            Instant::now() + Duration::from_millis(self.pipeline.supervisor.shutdown_grace_ms);
+        let mut unclean = Vec::new();
+        for s in &mut self.stages {
+            let Some(mut child) = s.child.take() else {
+                continue;
+            };
+            let status = loop {
+                match child.try_wait() {
+                    Ok(Some(status)) => break Some(status),
+                    Ok(None) if Instant::now() < deadline => {
+                        let _ = self.signals.recv_timeout(Duration::from_millis(20));
+                    }
+                    _ => break None,
+                }
+            };
+            match status {
+                Some(status) if status.success() => s.state = StageState::Finished,
+                Some(status) => {
+                    s.state = StageState::Failed;
+                    unclean.push(format!("{} ({})", s.stage.spec.name, describe(status).0));
+                }
+                None => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    s.state = StageState::Failed;
+                    unclean.push(format!(
+                        "{} (killed after the grace period)",
+                        s.stage.spec.name
+                    ));
+                }
+            }
+        }
+        unclean
+    }
+
+    fn stop(&mut self) -> Result<RunEnd, RunError> {
+        let unclean = self.shutdown();
+        self.publish_status();
+        if unclean.is_empty() {
+            Ok(RunEnd::Stopped)
+        } else {
+            Err(RunError::UncleanShutdown(unclean.join(", ")))
+        }
+    }
+}
+
+impl Drop for Launcher {
+    fn drop(&mut self) {
+        if self.stages.iter().any(|s| s.child.is_some()) {
+            self.shutdown();
+        }
+    }
+}
+
+/// Delivers SIGINT, SIGTERM and SIGCHLD to the supervisor loop as channel messages.
+fn forward_signals() -> Result<Receiver<i32>, RunError> {
+    let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGCHLD])
+        .map_err(|e| RunError::Setup(format!("cannot handle signals: {e}")))?;
+    let (tx, rx) = crossbeam_channel::unbounded();
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            for signal in signals.forever() {
+                if tx.send(signal).is_err() {
+                    break;
+                }
+            }
+        })
+        .map_err(|e| RunError::Setup(format!("cannot start the signal thread: {e}")))?;
+    Ok(rx)
+}
+
+fn ready_pipe() -> std::io::Result<(i32, i32)> {
+    let mut fds = [0; 2];
+    // SAFETY: fds has room for the two descriptors.
+    if unsafe { libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok((fds[0], fds[1]))
+}
+
+enum Ready {
+    Yes,
+    Exited,
+    TimedOut,
+}
+
+/// Waits for the stage's one byte on the ready pipe; EOF means it exited first.
+fn wait_ready(fd: i32, timeout: Duration) -> Ready {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ready::TimedOut;
+        }
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd.
+        let n = unsafe { libc::poll(&mut pfd, 1, left.as_millis().min(i32::MAX as u128) as i32) };
+        if n < 0 {
+            if std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
+                continue;
+            }
+            return Ready::Exited;
+        }
+        if n == 0 {
+            return Ready::TimedOut;
+        }
+        let mut byte = 0u8;
+        // SAFETY: reading one byte into a local.
+        let read = unsafe { libc::read(fd, (&mut byte as *mut u8).cast(), 1) };
+        return if read == 1 { Ready::Yes } else { Ready::Exited };
+    }
+}

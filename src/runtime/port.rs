@@ -1,0 +1,450 @@
+//! Typed ports over iceoryx2 publish-subscribe, each paired with an event service so that a
+//! reader blocks instead of polling.
+//!
+//! Every output port is two services:
+//!
+//! - `calflow/<pipeline>/<stage>/<port>/lossless` feeds the pipeline's own stages. Safe
+//!   overflow is off and the publisher retries until delivered, so the calibration path loses
+//!   no sample: a full buffer holds the producer back instead of dropping data.
+//! - `calflow/<pipeline>/<stage>/<port>` is the public stream for taps, Python and `iox2`. Safe
+//!   overflow is on: a slow or stalled reader loses its own oldest batches and never slows the
+//!   pipeline. History 1, so a reader that joins late sees the latest batch at once (useful for
+//!   the calibration stream, which changes rarely).
+//!
+//! Sizes are set on purpose rather than left at iceoryx2's defaults (buffer 2, 2 publishers,
+//! 8 subscribers, 20 nodes); see [`Qos`].
+
+use std::cell::Cell;
+use std::marker::PhantomData;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use super::records::Record;
+
+/// Event ids on a port's event service.
+pub mod event {
+    /// New data was sent.
+    pub const DATA: usize = 0;
+    /// The writer has sent its last record: the stream has ended.
+    pub const END_OF_STREAM: usize = 1;
+    /// Largest id in use (sizes the event service).
+    pub const MAX: usize = 3;
+}
+
+/// Quality-of-service settings of calflow's services, one place for all of them so that every
+/// process opens a service with identical settings.
+pub struct Qos;
+
+impl Qos {
+    /// Batches a pipeline subscriber can hold before its producer waits. At 256 records a
+    /// batch this is 16k samples: about 16 s at 1 kHz of slack for a busy consumer.
+    pub const LOSSLESS_BUFFER: usize = 64;
+    /// Batches a tap holds before it starts losing its own oldest ones.
+    pub const TAP_BUFFER: usize = 256;
+    /// Largest batch a port sends, records.
+    pub const MAX_BATCH: usize = 1024;
+    /// Two publishers: a restarted stage's new port may appear before the dead one is cleaned.
+    pub const MAX_PUBLISHERS: usize = 2;
+    /// Fan-out of one output port to pipeline stages.
+    pub const MAX_PIPELINE_SUBSCRIBERS: usize = 8;
+    /// Concurrent taps (CLI, Python, recorders) on one public stream.
+    pub const MAX_TAPS: usize = 16;
+    /// Nodes that may open one service: its stages, their restarts, taps, `calflow list`.
+    pub const MAX_NODES: usize = 40;
+}
+
+/// Service name of an output port's public stream.
+pub fn public_name(pipeline: &str, stage: &str, port: &str) -> String {
+    format!("calflow/{pipeline}/{stage}/{port}")
+}
+
+/// Service name of an output port's lossless pipeline edge.
+pub fn lossless_name(pipeline: &str, stage: &str, port: &str) -> String {
+    format!("{}/lossless", public_name(pipeline, stage, port))
+}
+
+/// Why a port could not be opened. The message names the service.
+#[derive(Debug, thiserror::Error)]
+pub enum PortError {
+    #[error("`{0}` is not a valid iceoryx2 service name")]
+    Name(String),
+    #[error("cannot open stream `{service}`: {detail}")]
+    Open { service: String, detail: String },
+}
+
+fn service_name(name: &str) -> Result<ServiceName, PortError> {
+    ServiceName::new(name).map_err(|_| PortError::Name(name.to_string()))
+}
+
+fn open_error(service: &str) -> impl Fn(&dyn core::fmt::Debug) -> PortError + '_ {
+    move |e| PortError::Open {
+        service: service.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// Whether a service is the lossless pipeline edge or the public tap stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flavour {
+    Lossless,
+    Public,
+}
+
+/// Whether opening a port may create its service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Presence {
+    /// Writers, and pipeline readers that start before their writer.
+    OpenOrCreate,
+    /// Taps: a stream that does not exist is an error, not a new empty service.
+    MustExist,
+}
+
+/// Opens (or creates) the data service of a stream with calflow's settings.
+fn data_service<T: Record>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    flavour: Flavour,
+    presence: Presence,
+) -> Result<PubSubFactory<ipc::Service, [T], ()>, PortError> {
+    let err = open_error(name);
+    let builder = node
+        .service_builder(&service_name(name)?)
+        .publish_subscribe::<[T]>()
+        .max_publishers(Qos::MAX_PUBLISHERS)
+        .max_nodes(Qos::MAX_NODES);
+    let builder = match flavour {
+        Flavour::Lossless => builder
+            .enable_safe_overflow(false)
+            .history_size(0)
+            .subscriber_max_buffer_size(Qos::LOSSLESS_BUFFER)
+            .max_subscribers(Qos::MAX_PIPELINE_SUBSCRIBERS),
+        Flavour::Public => builder
+            .enable_safe_overflow(true)
+            .history_size(1)
+            .subscriber_max_buffer_size(Qos::TAP_BUFFER)
+            .max_subscribers(Qos::MAX_TAPS),
+    };
+    match presence {
+        Presence::OpenOrCreate => builder.open_or_create().map_err(|e| err(&e)),
+        Presence::MustExist => builder.open().map_err(|e| err(&e)),
+    }
+}
+
+/// Opens (or creates) the event service paired with a stream.
+fn event_service(
+    node: &Node<ipc::Service>,
+    name: &str,
+    presence: Presence,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, PortError> {
+    let err = open_error(name);
+    let builder = node
+        .service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(Qos::MAX_PUBLISHERS)
+        .max_listeners(Qos::MAX_TAPS)
+        .max_nodes(Qos::MAX_NODES)
+        .event_id_max_value(event::MAX);
+    match presence {
+        Presence::OpenOrCreate => builder.open_or_create().map_err(|e| err(&e)),
+        Presence::MustExist => builder.open().map_err(|e| err(&e)),
+    }
+}
+
+/// Counters of one port, shown by `calflow list`.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct PortCounters {
+    /// Records sent or received.
+    pub records: u64,
+    /// Batches sent or received.
+    pub batches: u64,
+    /// Gaps seen in the sequence numbers (inputs only).
+    pub gaps: u64,
+    /// Records missing in those gaps (inputs only).
+    pub lost: u64,
+}
+
+/// One half of a stream (the lossless or the public one): publisher plus notifier.
+struct Writer<T: Record> {
+    service: PubSubFactory<ipc::Service, [T], ()>,
+    publisher: Publisher<ipc::Service, [T], ()>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl<T: Record> Writer<T> {
+    fn open(node: &Node<ipc::Service>, name: &str, flavour: Flavour) -> Result<Self, PortError> {
+        let err = open_error(name);
+        let service = data_service::<T>(node, name, flavour, Presence::OpenOrCreate)?;
+        let backpressure = match flavour {
+            Flavour::Lossless => BackpressureStrategy::RetryUntilDelivered,
+            Flavour::Public => BackpressureStrategy::DiscardData,
+        };
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(Qos::MAX_BATCH)
+            .backpressure_strategy(backpressure)
+            .create()
+            .map_err(|e| err(&e))?;
+        let notifier = event_service(node, name, Presence::OpenOrCreate)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(&e))?;
+        Ok(Self {
+            service,
+            publisher,
+            notifier,
+        })
+    }
+
+    fn has_readers(&self) -> bool {
+        self.service.dynamic_config().number_of_subscribers() > 0
+    }
+
+    fn send(&self, records: &[T]) -> Result<(), String> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(records.len())
+            .map_err(|e| format!("{e:?}"))?;
+        let sample = sample.write_from_slice(records);
+        sample.send().map_err(|e| format!("{e:?}"))?;
+        self.notifier
+            .notify_with_custom_event_id(EventId::new(event::DATA))
+            .map_err(|e| format!("{e:?}"))?;
+        Ok(())
+    }
+
+    fn end(&self) {
+        // Best effort: a reader that has gone needs no end marker.
+        let _ = self
+            .notifier
+            .notify_with_custom_event_id(EventId::new(event::END_OF_STREAM));
+    }
+}
+
+/// An output port: numbers each record and sends it on the lossless edge and, when anyone
+/// listens, on the public stream.
+pub struct Output<T: Record> {
+    name: String,
+    lossless: Writer<T>,
+    public: Writer<T>,
+    next_seq: u64,
+    counters: PortCounters,
+}
+
+impl<T: Record> Output<T> {
+    pub fn open(
+        node: &Node<ipc::Service>,
+        pipeline: &str,
+        stage: &str,
+        port: &str,
+    ) -> Result<Self, PortError> {
+        Ok(Self {
+            name: format!("{stage}/{port}"),
+            lossless: Writer::open(
+                node,
+                &lossless_name(pipeline, stage, port),
+                Flavour::Lossless,
+            )?,
+            public: Writer::open(node, &public_name(pipeline, stage, port), Flavour::Public)?,
+            next_seq: 0,
+            counters: PortCounters::default(),
+        })
+    }
+
+    /// Continues numbering after `seq` (a restarted stage resuming its stream).
+    pub fn resume_after(&mut self, seq: u64) {
+        self.next_seq = seq + 1;
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub fn counters(&self) -> PortCounters {
+        self.counters
+    }
+
+    /// Sends `records` (split into batches of at most [`Qos::MAX_BATCH`]), assigning their
+    /// sequence numbers.
+    pub fn send(&mut self, records: &mut [T]) -> Result<(), SendError> {
+        for chunk in records.chunks_mut(Qos::MAX_BATCH) {
+            for record in chunk.iter_mut() {
+                record.set_seq(self.next_seq);
+                self.next_seq += 1;
+            }
+            self.lossless.send(chunk).map_err(|detail| SendError {
+                port: self.name.clone(),
+                detail,
+            })?;
+            // The public copy costs a loan and a copy; skip it while nobody taps.
+            if self.public.has_readers() {
+                self.public.send(chunk).map_err(|detail| SendError {
+                    port: self.name.clone(),
+                    detail,
+                })?;
+            }
+            self.counters.records += chunk.len() as u64;
+            self.counters.batches += 1;
+        }
+        Ok(())
+    }
+
+    /// Tells every reader that the stream has ended.
+    pub fn end(&self) {
+        self.lossless.end();
+        self.public.end();
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("cannot send on `{port}`: {detail}")]
+pub struct SendError {
+    pub port: String,
+    pub detail: String,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("cannot receive on `{port}`: {detail}")]
+pub struct ReceiveError {
+    pub port: String,
+    pub detail: String,
+}
+
+/// An input port: a subscriber with its listener, checking sequence numbers for gaps.
+///
+/// Methods take `&self` so that a WaitSet can hold the listener while the stage receives.
+pub struct Input<T: Record> {
+    name: String,
+    subscriber: Subscriber<ipc::Service, [T], ()>,
+    listener: Listener<ipc::Service>,
+    next_seq: Cell<Option<u64>>,
+    ended: Cell<bool>,
+    counters: Cell<PortCounters>,
+    _record: PhantomData<T>,
+}
+
+impl<T: Record> Input<T> {
+    /// Subscribes to `service` (a lossless name for pipeline edges, a public one for taps),
+    /// creating it if its writer has not started yet.
+    pub fn open(
+        node: &Node<ipc::Service>,
+        service: &str,
+        flavour: Flavour,
+    ) -> Result<Self, PortError> {
+        Self::open_with(node, service, flavour, Presence::OpenOrCreate)
+    }
+
+    /// Subscribes to a stream that must already exist (a tap on a running pipeline).
+    pub fn open_existing(
+        node: &Node<ipc::Service>,
+        service: &str,
+        flavour: Flavour,
+    ) -> Result<Self, PortError> {
+        Self::open_with(node, service, flavour, Presence::MustExist)
+    }
+
+    fn open_with(
+        node: &Node<ipc::Service>,
+        service: &str,
+        flavour: Flavour,
+        presence: Presence,
+    ) -> Result<Self, PortError> {
+        let err = open_error(service);
+        let data = data_service::<T>(node, service, flavour, presence)?;
+        let buffer = match flavour {
+            Flavour::Lossless => Qos::LOSSLESS_BUFFER,
+            Flavour::Public => Qos::TAP_BUFFER,
+        };
+        let subscriber = data
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| err(&e))?;
+        let listener = event_service(node, service, presence)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(&e))?;
+        Ok(Self {
+            name: service.to_string(),
+            subscriber,
+            listener,
+            next_seq: Cell::new(None),
+            ended: Cell::new(false),
+            counters: Cell::new(PortCounters::default()),
+            _record: PhantomData,
+        })
+    }
+
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Whether the writer has said the stream ended (and everything before was received).
+    pub fn ended(&self) -> bool {
+        self.ended.get()
+    }
+
+    pub fn counters(&self) -> PortCounters {
+        self.counters.get()
+    }
+
+    /// Takes the pending notifications, then hands every waiting batch to `batch` with the
+    /// number of records lost just before it (0 when the sequence is unbroken).
+    pub fn drain(&self, mut batch: impl FnMut(&[T], u64)) -> Result<usize, ReceiveError> {
+        let mut end_seen = false;
+        self.listener
+            .try_wait(|activation| end_seen |= activation.id.as_value() == event::END_OF_STREAM)
+            .map_err(|e| self.receive_error(e))?;
+        let mut received = 0;
+        // Data sent before the end marker is already in our buffer, so draining after seeing
+        // the marker loses nothing.
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| self.receive_error(e))?
+        {
+            let records: &[T] = sample.payload();
+            let lost = self.track(records);
+            received += records.len();
+            batch(records, lost);
+        }
+        if end_seen {
+            self.ended.set(true);
+        }
+        Ok(received)
+    }
+
+    fn track(&self, records: &[T]) -> u64 {
+        let mut counters = self.counters.get();
+        let mut lost = 0;
+        if let (Some(first), Some(last)) = (records.first(), records.last()) {
+            if let Some(expected) = self.next_seq.get() {
+                if first.seq() > expected {
+                    lost = first.seq() - expected;
+                    counters.gaps += 1;
+                    counters.lost += lost;
+                }
+            }
+            self.next_seq.set(Some(last.seq() + 1));
+        }
+        counters.records += records.len() as u64;
+        counters.batches += 1;
+        self.counters.set(counters);
+        lost
+    }
+
+    fn receive_error(&self, e: impl core::fmt::Debug) -> ReceiveError {
+        ReceiveError {
+            port: self.name.clone(),
+            detail: format!("{e:?}"),
+        }
+    }
+}

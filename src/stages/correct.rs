@@ -1,0 +1,112 @@
+//! `kind = "correct"`: applies a calibration to a stream: a file given in `calibration`, then
+//! whatever the estimator publishes on the `calibration` input as it improves.
+
+use serde::Deserialize;
+
+use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use crate::calib::model::Model;
+use crate::io::calibration_file::CalibrationFile;
+use crate::runtime::records::{flags, CalibrationRecord, Record, Sample};
+use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+
+pub const SPEC: KindSpec = KindSpec {
+    kind: "correct",
+    summary: "applies the latest calibration to a stream of samples",
+    inputs: &[
+        PortSpec {
+            name: "samples",
+            record: Sample::TYPE_NAME,
+            required: true,
+            help: "raw samples",
+        },
+        PortSpec {
+            name: "calibration",
+            record: CalibrationRecord::TYPE_NAME,
+            required: false,
+            help: "calibrations from an estimator; each replaces the one in use",
+        },
+    ],
+    outputs: &[PortSpec {
+        name: "samples",
+        record: Sample::TYPE_NAME,
+        required: false,
+        help: "corrected samples (flag CORRECTED once a calibration is in use)",
+    }],
+    keys: &[KeySpec {
+        name: "calibration",
+        default: KeyDefault::Optional(ValueType::String),
+        help: "a calibration JSON to start with (identity if absent)",
+    }],
+    run: Some(run),
+};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Config {
+    calibration: Option<String>,
+}
+
+/// Corrects samples in place with `model`.
+pub fn correct_batch(model: &Model, batch: &mut [Sample]) {
+    for s in batch {
+        let a = model.apply(&nalgebra::Vector3::from(s.a()));
+        s.set_a([a.x, a.y, a.z]);
+        s.flags |= flags::CORRECTED;
+    }
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
+    let config: Config = ctx.config()?;
+    let mut model: Option<Model> = match &config.calibration {
+        Some(path) => Some(CalibrationFile::load(std::path::Path::new(path))?.model()),
+        None => None,
+    };
+    let samples = ctx.input::<Sample>("samples")?;
+    let calibrations = match ctx.has_input("calibration") {
+        true => Some(ctx.input::<CalibrationRecord>("calibration")?),
+        false => None,
+    };
+    let mut output = ctx.output::<Sample>("samples")?;
+    ctx.ready();
+    let mut listeners = vec![samples.listener()];
+    listeners.extend(calibrations.as_ref().map(|c| c.listener()));
+    let mut buffer = Vec::new();
+    ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
+        if let Some(calibrations) = &calibrations {
+            calibrations.drain(|batch, _| {
+                if let Some(latest) = batch.last() {
+                    model = Some(latest.model());
+                }
+            })?;
+        }
+        let mut failure = None;
+        samples.drain(|batch, lost| {
+            buffer.clear();
+            buffer.extend_from_slice(batch);
+            if let Some(model) = &model {
+                correct_batch(model, &mut buffer);
+            }
+            if lost > 0 {
+                buffer[0].flags |= flags::GAP;
+            }
+            if let Err(e) = output.send(&mut buffer) {
+                failure = Some(e);
+            }
+        })?;
+        if let Some(e) = failure {
+            return Err(e.into());
+        }
+        if wake == Wake::Tick {
+            let mut inputs = vec![samples.counters()];
+            inputs.extend(calibrations.as_ref().map(|c| c.counters()));
+            ctx.publish_stats(&inputs, &[output.counters()], 0);
+        }
+        Ok(if samples.ended() {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        })
+    })?;
+    output.end();
+    Ok(())
+}

@@ -1,0 +1,76 @@
+//! `kind = "replay"`: a sample CSV at its recorded rate (times `speed`), or as fast as
+//! possible, optionally looping. Without `loop`, the end of the file ends the pipeline.
+
+use serde::Deserialize;
+
+use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use crate::io::csv::{read_samples, Units};
+use crate::runtime::records::{Record, Sample};
+use crate::runtime::stage::StageContext;
+
+pub const SPEC: KindSpec = KindSpec {
+    kind: "replay",
+    summary: "replays a sample CSV file (t,ax,ay,az) at its recorded rate",
+    inputs: &[],
+    outputs: &[PortSpec {
+        name: "samples",
+        record: Sample::TYPE_NAME,
+        required: false,
+        help: "the file's samples",
+    }],
+    keys: &[
+        KeySpec {
+            name: "path",
+            default: KeyDefault::Required(ValueType::String),
+            help: "the CSV file (relative to the working directory)",
+        },
+        KeySpec {
+            name: "speed",
+            default: KeyDefault::Float(1.0),
+            help: "1 real time, 20 twenty times faster, 0 as fast as possible",
+        },
+        KeySpec {
+            name: "loop",
+            default: KeyDefault::Bool(false),
+            help: "start again at the end of the file (the run then never ends by itself)",
+        },
+        KeySpec {
+            name: "batch",
+            default: KeyDefault::Integer(256),
+            help: "most samples per published batch",
+        },
+    ],
+    run: Some(run),
+};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Config {
+    path: String,
+    speed: f64,
+    #[serde(rename = "loop")]
+    repeat: bool,
+    batch: i64,
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
+    let config: Config = ctx.config()?;
+    let batch = super::source::check_pacing(ctx, config.speed, config.batch)?;
+    let readings = read_samples(std::path::Path::new(&config.path), Units::MetresPerSecond2)?;
+    let samples: Vec<Sample> = readings
+        .iter()
+        .map(|r| Sample::new(r.t, [r.a.x, r.a.y, r.a.z]))
+        .collect();
+    let span = samples.last().map(|s| s.t).unwrap_or(0.0) - samples[0].t;
+    // One mean sample period between the end of one pass and the start of the next.
+    let period = span / (samples.len().max(2) - 1) as f64;
+    let passes = if config.repeat { u64::MAX } else { 1 };
+    let stream = (0..passes).flat_map(move |pass| {
+        let offset = pass as f64 * (span + period);
+        samples.clone().into_iter().map(move |mut s| {
+            s.t += offset;
+            s
+        })
+    });
+    super::source::run_source(ctx, stream, config.speed, batch, || 0)
+}
