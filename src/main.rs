@@ -29,7 +29,7 @@ enum Command {
 }
 
 fn main() {
-    commands::init_logging();
+    calflow::runtime::init_logging();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Run(args) => commands::run::run(args),

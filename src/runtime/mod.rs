@@ -6,3 +6,18 @@ pub mod port;
 pub mod records;
 pub mod stage;
 pub mod status;
+
+/// Logs go to stderr through `tracing`; `RUST_LOG` sets the level (default `info`).
+pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .try_init();
+    // iceoryx2 logs through its own logger; keep it to errors (it warns that it runs
+    // without a config file, which is how calflow uses it).
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+}

@@ -1,8 +1,11 @@
 //! The stage kinds. Each file is one kind: its [`KindSpec`] (ports and keys, used to validate
 //! pipeline files and to write the reference in `docs/pipeline.md`) and its loop.
 
+pub mod command;
 pub mod correct;
+pub mod record;
 pub mod replay;
+pub mod serial;
 pub mod source;
 
 use crate::runtime::stage::StageContext;
@@ -119,7 +122,13 @@ impl KindSpec {
 
 /// Every kind a pipeline file may name.
 pub fn kinds() -> &'static [&'static KindSpec] {
-    &[&replay::SPEC, &correct::SPEC]
+    &[
+        &replay::SPEC,
+        &serial::SPEC,
+        &correct::SPEC,
+        &record::SPEC,
+        &command::SPEC,
+    ]
 }
 
 pub fn kind(name: &str) -> Option<&'static KindSpec> {
