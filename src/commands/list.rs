@@ -75,7 +75,8 @@ pub fn render(only: Option<&str>) -> anyhow::Result<String> {
             );
         }
         let _ = writeln!(out, "  streams");
-        for s in streams
+        // Listed after the status, so that streams of stages that just started are there.
+        for s in discover::streams()?
             .iter()
             .filter(|s: &&Stream| s.pipeline == pipeline && !discover::is_bookkeeping(s))
         {

@@ -1,0 +1,239 @@
+//! Helpers shared by the integration tests: unique pipeline names, running the real binary,
+//! and checking that nothing is left behind.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+
+pub const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
+
+/// A pipeline name no other test (or test run) uses, so tests run in parallel.
+pub fn unique_name(tag: &str) -> String {
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let tag: String = tag.chars().take(12).collect();
+    format!("{tag}_{}_{n}", std::process::id())
+}
+
+/// The examples cargo built beside the binary (cargo test builds them).
+pub fn example(name: &str) -> PathBuf {
+    let bin = Path::new(CALFLOW);
+    bin.parent()
+        .expect("target dir")
+        .join("examples")
+        .join(name)
+}
+
+/// `calflow ARGS` run to completion in `dir`.
+pub fn calflow(dir: &Path, args: &[&str]) -> Output {
+    Command::new(CALFLOW)
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("run calflow")
+}
+
+/// A `calflow run` in the background; killed (and waited for) when dropped.
+pub struct Running {
+    pub child: Child,
+    pub name: String,
+}
+
+impl Running {
+    pub fn start(dir: &Path, pipeline: &Path, name: &str, extra: &[&str]) -> Self {
+        let mut args: Vec<String> = vec![
+            "run".into(),
+            pipeline.display().to_string(),
+            "--name".into(),
+            name.into(),
+            "--status-every".into(),
+            "0".into(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let child = Command::new(CALFLOW)
+            .args(&args)
+            .current_dir(dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start calflow run");
+        Self {
+            child,
+            name: name.to_string(),
+        }
+    }
+
+    pub fn pid(&self) -> i32 {
+        self.child.id() as i32
+    }
+
+    pub fn signal(&self, signal: i32) {
+        unsafe { libc::kill(self.pid(), signal) };
+    }
+
+    /// Waits for the launcher to exit; `None` on timeout.
+    pub fn wait_timeout(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return Some(status);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+
+    /// Everything the launcher wrote on stderr (after it has exited).
+    pub fn stderr(&mut self) -> String {
+        let mut text = String::new();
+        if let Some(mut err) = self.child.stderr.take() {
+            use std::io::Read;
+            let _ = err.read_to_string(&mut text);
+        }
+        text
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            self.signal(libc::SIGTERM);
+            if self.wait_timeout(Duration::from_secs(8)).is_none() {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+            }
+        }
+    }
+}
+
+/// Polls `condition` until it holds or `timeout` passes.
+pub fn eventually(timeout: Duration, mut condition: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if condition() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(25));
+    }
+    condition()
+}
+
+/// iceoryx2 services of a pipeline that still exist.
+pub fn services_of(pipeline: &str) -> Vec<String> {
+    let prefix = format!("calflow/{pipeline}/");
+    let mut names = Vec::new();
+    let _ = ipc::Service::list(iceoryx2::config::Config::global_config(), |s| {
+        let name = s.static_details.name().to_string();
+        if name.starts_with(&prefix) {
+            names.push(name);
+        }
+        CallbackProgression::Continue
+    });
+    names
+}
+
+/// iceoryx2 nodes of a pipeline, alive or dead.
+pub fn nodes_of(pipeline: &str) -> Vec<String> {
+    let prefix = format!("calflow/{pipeline}/");
+    let mut names = Vec::new();
+    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+        let details = match &state {
+            NodeState::Alive(v) => v.details().clone(),
+            NodeState::Dead(v) => v.details().clone(),
+            _ => None,
+        };
+        if let Some(d) = details {
+            let name = d.name().to_string();
+            if name.starts_with(&prefix) {
+                names.push(name);
+            }
+        }
+        CallbackProgression::Continue
+    });
+    names
+}
+
+use iceoryx2::node::NodeView;
+
+/// Asserts that a pipeline left no shared memory behind (services or nodes).
+pub fn assert_clean(pipeline: &str) {
+    assert!(
+        eventually(Duration::from_secs(5), || services_of(pipeline).is_empty()
+            && nodes_of(pipeline).is_empty()),
+        "pipeline {pipeline} left iceoryx2 resources behind: services {:?}, nodes {:?}",
+        services_of(pipeline),
+        nodes_of(pipeline)
+    );
+}
+
+/// Whether a process exists (and is not a zombie).
+pub fn alive(pid: i32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => !stat
+            .rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
+        Err(_) => false,
+    }
+}
+
+/// Pids of the processes whose parent is `pid`.
+pub fn children_of(pid: i32) -> Vec<i32> {
+    let mut out = Vec::new();
+    if let Ok(entries) = std::fs::read_dir("/proc") {
+        for entry in entries.flatten() {
+            let Ok(child) = entry.file_name().to_string_lossy().parse::<i32>() else {
+                continue;
+            };
+            if let Ok(stat) = std::fs::read_to_string(format!("/proc/{child}/stat")) {
+                let fields: Vec<&str> = stat
+                    .rsplit(')')
+                    .next()
+                    .unwrap_or("")
+                    .split_whitespace()
+                    .collect();
+                if fields.get(1).and_then(|p| p.parse::<i32>().ok()) == Some(pid) {
+                    out.push(child);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Writes a sample CSV: `n` samples at `rate` Hz of `f(t)`.
+pub fn write_csv(path: &Path, n: usize, rate: f64, f: impl Fn(f64) -> [f64; 3]) {
+    let mut text = String::from("t,ax,ay,az\n");
+    for i in 0..n {
+        let t = i as f64 / rate;
+        let a = f(t);
+        text.push_str(&format!("{t:.6},{:.9},{:.9},{:.9}\n", a[0], a[1], a[2]));
+    }
+    std::fs::write(path, text).expect("write csv");
+}
+
+/// Reads a recording (`t,ax,ay,az,temp,seq,flags`) as rows of numbers.
+pub fn read_recording(path: &Path) -> Vec<Vec<f64>> {
+    std::fs::read_to_string(path)
+        .expect("read recording")
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse::<f64>().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect()
+}
+
+pub fn input_signal(t: f64) -> [f64; 3] {
+    [
+        0.5 * (3.0 * t).sin(),
+        0.2 * (5.0 * t).cos(),
+        9.81 + 0.05 * t,
+    ]
+}

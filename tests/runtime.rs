@@ -1,0 +1,331 @@
+//! The runtime end to end: real stage processes over real iceoryx2 shared memory, started by
+//! the real binary.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+
+/// T = 2·I, b = (1, 0, -1): easy to check by hand.
+const CALIBRATION: &str = r#"{"T": [[2,0,0],[0,2,0],[0,0,2]], "S": [[0,0,0],[0,0,0],[0,0,0]], "b": [1, 0, -1], "g": 9.80665}"#;
+
+fn corrected(a: [f64; 3]) -> [f64; 3] {
+    [2.0 * a[0] + 1.0, 2.0 * a[1], 2.0 * a[2] - 1.0]
+}
+
+/// replay → correct → lowpass (a user's command stage) → record, run as fast as possible:
+/// the run drains and exits 0, every sample arrives in order, corrected and filtered exactly.
+#[test]
+fn a_finite_run_drains_through_a_custom_stage_and_exits_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 5000;
+    write_csv(&dir.path().join("in.csv"), n, 200.0, input_signal);
+    std::fs::write(dir.path().join("cal.json"), CALIBRATION).unwrap();
+    let lowpass = example("lowpass");
+    assert!(
+        lowpass.exists(),
+        "cargo test builds the examples: {lowpass:?}"
+    );
+    let pipeline = dir.path().join("p.toml");
+    std::fs::write(
+        &pipeline,
+        format!(
+            r#"
+[stages.source]
+kind = "replay"
+path = "in.csv"
+speed = 0
+batch = 100
+
+[stages.correct]
+kind = "correct"
+input = "source"
+calibration = "cal.json"
+
+[stages.smooth]
+kind = "command"
+executable = "{}"
+input = "correct"
+alpha = 0.25
+
+[stages.sink]
+kind = "record"
+input = "smooth"
+path = "out.csv"
+"#,
+            lowpass.display()
+        ),
+    )
+    .unwrap();
+    let name = unique_name("drain");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("run ends by itself");
+    let log = run.stderr();
+    assert!(status.success(), "calflow run failed: {log}");
+
+    let rows = read_recording(&dir.path().join("out.csv"));
+    assert_eq!(rows.len(), n, "every sample arrives");
+    let mut y: Option<[f64; 3]> = None;
+    for (i, row) in rows.iter().enumerate() {
+        let t = i as f64 / 200.0;
+        assert!(
+            (row[0] - t).abs() < 1e-6,
+            "in order: row {i} has t={}",
+            row[0]
+        );
+        assert_eq!(
+            row[5] as usize, i,
+            "sequence numbers count up without a gap"
+        );
+        let x = corrected(input_signal(t));
+        let next = match y {
+            Some(y) => [0, 1, 2].map(|k| y[k] + 0.25 * (x[k] - y[k])),
+            None => x,
+        };
+        for k in 0..3 {
+            assert!(
+                (row[1 + k] - next[k]).abs() < 1e-6,
+                "row {i} axis {k}: {} vs {}",
+                row[1 + k],
+                next[k]
+            );
+        }
+        y = Some(next);
+    }
+    assert_clean(&name);
+}
+
+fn slow_pipeline(dir: &std::path::Path) -> std::path::PathBuf {
+    write_csv(&dir.join("in.csv"), 400, 200.0, input_signal);
+    std::fs::write(dir.join("cal.json"), CALIBRATION).unwrap();
+    let pipeline = dir.join("p.toml");
+    std::fs::write(
+        &pipeline,
+        r#"
+[stages.source]
+kind = "replay"
+path = "in.csv"
+speed = 1
+loop = true
+batch = 1
+
+[stages.correct]
+kind = "correct"
+input = "source"
+calibration = "cal.json"
+"#,
+    )
+    .unwrap();
+    pipeline
+}
+
+fn wait_running(dir: &std::path::Path, name: &str) -> String {
+    let mut listing = String::new();
+    let ok = eventually(Duration::from_secs(10), || {
+        let out = calflow(dir, &["list", "--pipeline", name]);
+        listing = String::from_utf8_lossy(&out.stdout).into_owned();
+        listing.contains("correct") && listing.matches("running").count() >= 2
+    });
+    assert!(ok, "pipeline {name} never ran: {listing}");
+    listing
+}
+
+/// `calflow tap` prints the corrected stream; `calflow list` shows stages and streams;
+/// Ctrl-C (SIGINT) stops everything cleanly, exit 0, nothing left behind.
+#[test]
+fn tap_list_and_a_clean_ctrl_c() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = slow_pipeline(dir.path());
+    let name = unique_name("tap");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    let listing = wait_running(dir.path(), &name);
+    for expected in [
+        format!("pipeline {name}"),
+        format!("calflow/{name}/correct/samples"),
+        format!("calflow/{name}/source/samples"),
+        "replay".to_string(),
+    ] {
+        assert!(
+            listing.contains(&expected),
+            "`{expected}` missing from:\n{listing}"
+        );
+    }
+
+    let out = calflow(
+        dir.path(),
+        &[
+            "tap",
+            "correct",
+            "--count",
+            "20",
+            "--pipeline",
+            &name,
+            "--timeout",
+            "10",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("seq,t,ax,ay,az,temp,flags,segment"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| {
+            l.split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    assert_eq!(rows.len(), 20);
+    for row in &rows {
+        // The replay loops every 2 s; the file's time is t mod 2.
+        let t_in_file = row[1] % 2.0;
+        let expected = corrected(input_signal(t_in_file));
+        for k in 0..3 {
+            assert!(
+                (row[2 + k] - expected[k]).abs() < 1e-6,
+                "tap row {row:?} axis {k}"
+            );
+        }
+        assert_eq!(row[6] as u32 & 4, 4, "flagged CORRECTED");
+    }
+
+    let stages: Vec<i32> = children_of(run.pid());
+    assert_eq!(stages.len(), 2, "one process per stage");
+    run.signal(libc::SIGINT);
+    let status = run
+        .wait_timeout(Duration::from_secs(10))
+        .expect("stops on SIGINT");
+    assert!(status.success(), "clean stop exits 0: {}", run.stderr());
+    for pid in stages {
+        assert!(
+            eventually(Duration::from_secs(2), || !alive(pid)),
+            "stage {pid} outlived the launcher"
+        );
+    }
+    assert_clean(&name);
+}
+
+/// A stage killed with SIGKILL is restarted by the supervisor and the stream carries on.
+#[test]
+fn a_crashed_stage_is_restarted() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = slow_pipeline(dir.path());
+    let name = unique_name("crash");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &["--set", "source.speed=5"]);
+    wait_running(dir.path(), &name);
+    let correct_pid = children_of(run.pid())
+        .into_iter()
+        .find(|pid| {
+            std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
+                .is_ok_and(|c| c.contains("correct"))
+        })
+        .expect("the correct stage runs");
+    unsafe { libc::kill(correct_pid, libc::SIGKILL) };
+    let mut listing = String::new();
+    let restarted = eventually(Duration::from_secs(10), || {
+        let out = calflow(dir.path(), &["list", "--pipeline", &name]);
+        listing = String::from_utf8_lossy(&out.stdout).into_owned();
+        listing.lines().any(|l| {
+            l.trim_start().starts_with("correct")
+                && l.contains("running")
+                && l.split_whitespace().nth(4) == Some("1")
+        })
+    });
+    assert!(restarted, "correct was not restarted:\n{listing}");
+    let out = calflow(
+        dir.path(),
+        &[
+            "tap",
+            "correct",
+            "--count",
+            "5",
+            "--pipeline",
+            &name,
+            "--timeout",
+            "10",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "the restarted stage publishes: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    run.signal(libc::SIGTERM);
+    let status = run
+        .wait_timeout(Duration::from_secs(10))
+        .expect("stops on SIGTERM");
+    let log = run.stderr();
+    assert!(status.success(), "{log}");
+    assert!(
+        log.contains("killed by signal 9"),
+        "the crash is logged with its exit status:\n{log}"
+    );
+    assert_clean(&name);
+}
+
+/// SIGKILL to the launcher: its stages die with it, and the next run of the same pipeline
+/// starts cleanly over whatever the dead processes left in shared memory.
+#[test]
+fn killing_the_launcher_leaves_no_orphans() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = slow_pipeline(dir.path());
+    let name = unique_name("orphan");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    wait_running(dir.path(), &name);
+    let stages = children_of(run.pid());
+    assert_eq!(stages.len(), 2);
+    run.signal(libc::SIGKILL);
+    run.wait_timeout(Duration::from_secs(5)).expect("killed");
+    for pid in &stages {
+        assert!(
+            eventually(Duration::from_secs(5), || !alive(*pid)),
+            "stage {pid} was orphaned"
+        );
+    }
+    drop(run);
+
+    let mut again = Running::start(dir.path(), &pipeline, &name, &[]);
+    wait_running(dir.path(), &name);
+    again.signal(libc::SIGINT);
+    let status = again.wait_timeout(Duration::from_secs(10)).expect("stops");
+    assert!(status.success(), "{}", again.stderr());
+    assert_clean(&name);
+}
+
+/// A mistake in a pipeline file is one line naming the file, the line and the key.
+#[test]
+fn a_bad_pipeline_is_one_clear_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = dir.path().join("bad.toml");
+    std::fs::write(
+        &pipeline,
+        "[stages.source]\nkind = \"replay\"\npath = \"in.csv\"\nsped = 3\n",
+    )
+    .unwrap();
+    let out = calflow(dir.path(), &["run", pipeline.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "one line: {err}");
+    assert!(
+        lines[0].contains("bad.toml:4:") && lines[0].contains("`sped`"),
+        "{err}"
+    );
+
+    let out = calflow(
+        dir.path(),
+        &["run", pipeline.to_str().unwrap(), "--set", "nosuch.speed=2"],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--set nosuch.speed=2") && err.contains("no stage `nosuch`"),
+        "{err}"
+    );
+}
