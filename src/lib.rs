@@ -8,4 +8,5 @@ pub mod commands;
 pub mod io;
 pub mod pipeline;
 pub mod runtime;
+pub mod sim;
 pub mod stages;

@@ -23,6 +23,8 @@ enum Command {
     List(commands::list::ListArgs),
     /// Print a running stream.
     Tap(commands::tap::TapArgs),
+    /// Simulate an experiment: rail slides and tumble, or the two-axis table.
+    Sim(commands::sim::SimArgs),
     /// Run one stage of a pipeline (started by `calflow run`, not by hand).
     #[command(hide = true)]
     Stage(commands::stage::StageArgs),
@@ -35,6 +37,7 @@ fn main() {
         Command::Run(args) => commands::run::run(args),
         Command::List(args) => commands::list::run(args),
         Command::Tap(args) => commands::tap::run(args),
+        Command::Sim(args) => commands::sim::run(args),
         Command::Stage(args) => commands::stage::run(args),
     };
     if let Err(e) = result {

@@ -4,6 +4,7 @@ pub mod discover;
 pub mod list;
 
 pub mod run;
+pub mod sim;
 pub mod stage;
 pub mod tap;
 

@@ -6,6 +6,7 @@ pub mod correct;
 pub mod record;
 pub mod replay;
 pub mod serial;
+pub mod sim;
 pub mod source;
 
 use crate::runtime::stage::StageContext;
@@ -125,6 +126,7 @@ pub fn kinds() -> &'static [&'static KindSpec] {
     &[
         &replay::SPEC,
         &serial::SPEC,
+        &sim::SPEC,
         &correct::SPEC,
         &record::SPEC,
         &command::SPEC,

@@ -61,16 +61,8 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         .iter()
         .map(|r| Sample::new(r.t, [r.a.x, r.a.y, r.a.z]))
         .collect();
-    let span = samples.last().map(|s| s.t).unwrap_or(0.0) - samples[0].t;
     // One mean sample period between the end of one pass and the start of the next.
-    let period = span / (samples.len().max(2) - 1) as f64;
-    let passes = if config.repeat { u64::MAX } else { 1 };
-    let stream = (0..passes).flat_map(move |pass| {
-        let offset = pass as f64 * (span + period);
-        samples.clone().into_iter().map(move |mut s| {
-            s.t += offset;
-            s
-        })
-    });
+    let period = (samples[samples.len() - 1].t - samples[0].t) / (samples.len().max(2) - 1) as f64;
+    let stream = super::source::passes(samples, period, config.repeat);
     super::source::run_source(ctx, stream, config.speed, batch, || 0)
 }

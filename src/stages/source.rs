@@ -33,6 +33,23 @@ impl Pacer {
     }
 }
 
+/// The samples once, or for ever (`repeat`), each pass shifted in time to follow the last
+/// one `period` seconds after its final sample.
+pub fn passes(samples: Vec<Sample>, period: f64, repeat: bool) -> impl Iterator<Item = Sample> {
+    let span = match (samples.first(), samples.last()) {
+        (Some(first), Some(last)) => last.t - first.t,
+        _ => 0.0,
+    };
+    let count = if repeat { u64::MAX } else { 1 };
+    (0..count).flat_map(move |pass| {
+        let offset = pass as f64 * (span + period);
+        samples.clone().into_iter().map(move |mut s| {
+            s.t += offset;
+            s
+        })
+    })
+}
+
 /// Checks a source's `speed` and `batch` keys.
 pub fn check_pacing(ctx: &StageContext, speed: f64, batch: i64) -> anyhow::Result<usize> {
     if !(speed.is_finite() && speed >= 0.0) {

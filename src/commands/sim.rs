@@ -1,0 +1,233 @@
+//! `calflow sim rail|table-train|table-verify --seed N --out FILE.csv [--truth FILE.json]
+//! [--refs FILE.toml]`: writes a simulated run, the truth it was made from and, for the rail,
+//! the references a perfect operator would write.
+
+use std::path::PathBuf;
+
+use anyhow::{anyhow, bail};
+
+use crate::calib::model::STANDARD_GRAVITY;
+use crate::io::{atomic, csv, references};
+use crate::sim::{self, Axis, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
+
+/// The experiment to simulate.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimScenario {
+    /// Slides along the fixture's rails, then a six-face tumble.
+    Rail,
+    /// 24 constant-acceleration experiments on the two-axis table.
+    TableTrain,
+    /// A periodically varying acceleration on the two-axis table.
+    TableVerify,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SimArgs {
+    #[arg(value_enum)]
+    pub scenario: SimScenario,
+    /// Selects the sensor (its true calibration), the motion and the noise.
+    #[arg(long)]
+    pub seed: u64,
+    /// The samples: t,ax,ay,az (table runs add ref_ax,ref_ay,ref_az).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write the true calibration, the settings and the motion times (calibration JSON).
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Also write the references of every motion (references TOML; rail only).
+    #[arg(long)]
+    pub refs: Option<PathBuf>,
+    /// Sample rate, Hz [default: 200 for the rail, 100 for the table].
+    #[arg(long)]
+    pub rate: Option<f64>,
+    /// Sensor white noise, standard deviation in m/s^2.
+    #[arg(long, default_value_t = SensorConfig::default().noise_std)]
+    pub noise: f64,
+    /// Quantisation step of the readings, m/s^2 (0 for none).
+    #[arg(long, default_value_t = SensorConfig::default().quantisation)]
+    pub quantisation: f64,
+    /// Gravity, m/s^2.
+    #[arg(long, default_value_t = STANDARD_GRAVITY)]
+    pub gravity: f64,
+    /// Rail only: leave out the six-face tumble.
+    #[arg(long)]
+    pub no_tumble: bool,
+    /// Rail only: the rails to slide along, comma separated [default: x,y,z].
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub rails: Option<Vec<Axis>>,
+    /// Rail only: slides on each rail, alternately forwards and back [default: 4].
+    #[arg(long)]
+    pub slides: Option<usize>,
+}
+
+pub fn run(args: &SimArgs) -> anyhow::Result<()> {
+    let sensor = SensorConfig {
+        noise_std: args.noise,
+        quantisation: args.quantisation,
+        ..SensorConfig::default()
+    };
+    let invalid = |e: sim::ConfigError| anyhow!("calflow sim: {e}");
+    let (truth, samples): (Truth, usize) = match args.scenario {
+        SimScenario::Rail => {
+            let defaults = RailConfig::default();
+            let config = RailConfig {
+                seed: args.seed,
+                rate: args.rate.unwrap_or(defaults.rate),
+                gravity: args.gravity,
+                sensor,
+                rails: args.rails.clone().unwrap_or(defaults.rails.clone()),
+                slides_per_rail: args.slides.unwrap_or(defaults.slides_per_rail),
+                tumble: !args.no_tumble,
+                ..defaults
+            };
+            let scenario = sim::rail(&config).map_err(invalid)?;
+            csv::write_samples(&args.out, &scenario.readings)?;
+            if let Some(path) = &args.refs {
+                let text = references::to_toml(&scenario.references);
+                atomic::write(path, text.as_bytes())
+                    .map_err(|e| anyhow!("{}: cannot write: {e}", path.display()))?;
+            }
+            (scenario.truth, scenario.readings.len())
+        }
+        SimScenario::TableTrain | SimScenario::TableVerify => {
+            refuse_rail_options(args)?;
+            let defaults = TableConfig::default();
+            let config = TableConfig {
+                seed: args.seed,
+                rate: args.rate.unwrap_or(defaults.rate),
+                gravity: args.gravity,
+                sensor,
+                ..defaults
+            };
+            let run = if args.scenario == SimScenario::TableTrain {
+                TableRun::Train
+            } else {
+                TableRun::Verify
+            };
+            let scenario = sim::table(&config, run).map_err(invalid)?;
+            csv::write_table(&args.out, &scenario.rows)?;
+            (scenario.truth, scenario.rows.len())
+        }
+    };
+    if let Some(path) = &args.truth {
+        truth.save(path)?;
+    }
+    eprintln!(
+        "wrote {samples} samples ({:.1} s at {} Hz) to {}",
+        samples as f64 / truth.rate,
+        truth.rate,
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// A table run has no motions to reference (each row carries its reference) and no rails.
+fn refuse_rail_options(args: &SimArgs) -> anyhow::Result<()> {
+    let given = [
+        ("--refs", args.refs.is_some()),
+        ("--no-tumble", args.no_tumble),
+        ("--rails", args.rails.is_some()),
+        ("--slides", args.slides.is_some()),
+    ];
+    if let Some((flag, _)) = given.iter().find(|(_, given)| *given) {
+        bail!(
+            "calflow sim: {flag} applies to the rail only; a table run has no rail motions \
+             (every row of its CSV carries its reference)"
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        sim: SimArgs,
+    }
+
+    fn args(line: &str) -> SimArgs {
+        Cli::try_parse_from(std::iter::once("sim").chain(line.split_whitespace()))
+            .unwrap()
+            .sim
+    }
+
+    #[test]
+    fn rail_writes_samples_truth_and_references() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().display();
+        run(&args(&format!(
+            "rail --seed 4 --out {d}/r.csv --truth {d}/t.json --refs {d}/r.toml --no-tumble --rails x,z --slides 2"
+        )))
+        .unwrap();
+        let readings = csv::read_samples(&dir.path().join("r.csv"), csv::Units::default()).unwrap();
+        let refs = references::load(&dir.path().join("r.toml")).unwrap();
+        let truth = Truth::load(&dir.path().join("t.json")).unwrap();
+        assert_eq!(refs.len(), 4, "two slides on each of two rails, no tumble");
+        assert_eq!(truth.motions.len(), 4);
+        assert_eq!(truth.seed, 4);
+        assert_eq!(truth.rate, 200.0);
+        // the file holds what the library generated, to the CSV's 9 decimals
+        let scenario = sim::rail(&RailConfig {
+            seed: 4,
+            rails: vec![Axis::X, Axis::Z],
+            slides_per_rail: 2,
+            tumble: false,
+            ..RailConfig::default()
+        })
+        .unwrap();
+        assert_eq!(readings.len(), scenario.readings.len());
+        for (file, generated) in readings.iter().zip(&scenario.readings) {
+            assert!((file.a - generated.a).norm() < 1e-8);
+        }
+        assert_eq!(refs, scenario.references);
+        // serde_json reads floats back to within an ulp or so, not always bit for bit
+        let model = scenario.truth.model;
+        assert!((truth.model.t - model.t).norm() < 1e-12);
+        assert!((truth.model.s - model.s).norm() < 1e-15);
+        assert!((truth.model.b - model.b).norm() < 1e-12);
+        for (file, generated) in truth.motions.iter().zip(&scenario.truth.motions) {
+            assert_eq!(file.kind, generated.kind);
+            assert!((file.t0 - generated.t0).abs() + (file.t1 - generated.t1).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn table_runs_write_references_per_row_and_refuse_rail_options() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().display();
+        run(&args(&format!(
+            "table-verify --seed 4 --out {d}/v.csv --rate 50"
+        )))
+        .unwrap();
+        let rows = csv::read_table(&dir.path().join("v.csv")).unwrap();
+        assert_eq!(rows.len(), 3000, "60 s at 50 Hz");
+
+        let err = run(&args(&format!(
+            "table-train --seed 4 --out {d}/t.csv --refs {d}/t.toml"
+        )))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.starts_with("calflow sim: --refs applies to the rail only"),
+            "{err}"
+        );
+        assert!(
+            !dir.path().join("t.csv").exists(),
+            "nothing written on refusal"
+        );
+
+        let err = run(&args(&format!(
+            "rail --seed 1 --out {d}/r.csv --noise=-0.1"
+        )))
+        .unwrap_err()
+        .to_string();
+        assert_eq!(
+            err,
+            "calflow sim: sensor noise standard deviation must be finite and >= 0, got -0.1"
+        );
+    }
+}

@@ -1,0 +1,170 @@
+//! `kind = "sim"`: the built-in simulator as a source: the rail experiment (slides and a
+//! six-face tumble) or a two-axis-table run, from a sensor whose true calibration is known.
+
+use serde::Deserialize;
+
+use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use crate::calib::model::STANDARD_GRAVITY;
+use crate::io::references;
+use crate::runtime::records::{Record, Sample};
+use crate::runtime::stage::StageContext;
+use crate::sim::{self, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
+
+pub const SPEC: KindSpec = KindSpec {
+    kind: "sim",
+    summary: "simulates a sensor on the rail or the two-axis table, with a known truth",
+    inputs: &[],
+    outputs: &[PortSpec {
+        name: "samples",
+        record: Sample::TYPE_NAME,
+        required: false,
+        help: "the simulated sensor's readings",
+    }],
+    keys: &[
+        KeySpec {
+            name: "scenario",
+            default: KeyDefault::Str("rail"),
+            help: "rail, table-train or table-verify",
+        },
+        KeySpec {
+            name: "seed",
+            default: KeyDefault::Integer(1),
+            help: "selects the sensor's true calibration, the motion and the noise",
+        },
+        KeySpec {
+            name: "speed",
+            default: KeyDefault::Float(1.0),
+            help: "1 real time, 20 twenty times faster, 0 as fast as possible",
+        },
+        KeySpec {
+            name: "rate",
+            default: KeyDefault::Float(200.0),
+            help: "sample rate, Hz",
+        },
+        KeySpec {
+            name: "noise",
+            default: KeyDefault::Float(0.02),
+            help: "white noise of the sensor, m/s^2 (standard deviation)",
+        },
+        KeySpec {
+            name: "tumble",
+            default: KeyDefault::Bool(true),
+            help: "rail: end with the six-face tumble",
+        },
+        KeySpec {
+            name: "loop",
+            default: KeyDefault::Bool(false),
+            help: "repeat the run for ever (continuous calibration); the run then never ends by itself",
+        },
+        KeySpec {
+            name: "batch",
+            default: KeyDefault::Integer(256),
+            help: "most samples per published batch",
+        },
+        KeySpec {
+            name: "truth",
+            default: KeyDefault::Optional(ValueType::String),
+            help: "write the true calibration and motion times here (calibration JSON)",
+        },
+        KeySpec {
+            name: "references",
+            default: KeyDefault::Optional(ValueType::String),
+            help: "rail: write the references of every motion here (references TOML)",
+        },
+    ],
+    run: Some(run),
+};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Config {
+    scenario: String,
+    seed: i64,
+    speed: f64,
+    rate: f64,
+    noise: f64,
+    tumble: bool,
+    #[serde(rename = "loop")]
+    repeat: bool,
+    batch: i64,
+    truth: Option<String>,
+    references: Option<String>,
+}
+
+/// The readings and truth of the configured run.
+fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)> {
+    let seed = u64::try_from(config.seed)
+        .map_err(|_| anyhow::anyhow!("stage `{stage}`: `seed` must not be negative"))?;
+    let sensor = SensorConfig {
+        noise_std: config.noise,
+        ..SensorConfig::default()
+    };
+    let invalid = |e: sim::ConfigError| anyhow::anyhow!("stage `{stage}`: {e}");
+    let table_run = match config.scenario.as_str() {
+        "rail" => None,
+        "table-train" => Some(TableRun::Train),
+        "table-verify" => Some(TableRun::Verify),
+        other => anyhow::bail!(
+            "stage `{stage}`: `scenario = \"{other}\"`: expected rail, table-train or table-verify"
+        ),
+    };
+    match table_run {
+        None => {
+            let scenario = sim::rail(&RailConfig {
+                seed,
+                rate: config.rate,
+                gravity: STANDARD_GRAVITY,
+                sensor,
+                tumble: config.tumble,
+                ..RailConfig::default()
+            })
+            .map_err(invalid)?;
+            if let Some(path) = &config.references {
+                crate::io::atomic::write(
+                    std::path::Path::new(path),
+                    references::to_toml(&scenario.references).as_bytes(),
+                )
+                .map_err(|e| anyhow::anyhow!("{path}: cannot write: {e}"))?;
+            }
+            let samples = scenario
+                .readings
+                .iter()
+                .map(|r| Sample::new(r.t, [r.a.x, r.a.y, r.a.z]))
+                .collect();
+            Ok((samples, scenario.truth))
+        }
+        Some(run) => {
+            if config.references.is_some() {
+                anyhow::bail!("stage `{stage}`: `references` applies to the rail scenario only");
+            }
+            let scenario = sim::table(
+                &TableConfig {
+                    seed,
+                    rate: config.rate,
+                    gravity: STANDARD_GRAVITY,
+                    sensor,
+                    ..TableConfig::default()
+                },
+                run,
+            )
+            .map_err(invalid)?;
+            let samples = scenario
+                .rows
+                .iter()
+                .map(|r| Sample::new(r.t, r.a))
+                .collect();
+            Ok((samples, scenario.truth))
+        }
+    }
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
+    let config: Config = ctx.config()?;
+    let batch = super::source::check_pacing(ctx, config.speed, config.batch)?;
+    let (samples, truth) = generate(&config, ctx.name())?;
+    if let Some(path) = &config.truth {
+        truth.save(std::path::Path::new(path))?;
+    }
+    let stream = super::source::passes(samples, 1.0 / config.rate, config.repeat);
+    super::source::run_source(ctx, stream, config.speed, batch, || 0)
+}
