@@ -11,8 +11,9 @@ use calflow::commands;
     about = "Online calibration of MEMS accelerometers"
 )]
 struct Cli {
+    /// Without a command, `calflow` runs the default pipeline (`calflow run`).
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -23,6 +24,8 @@ enum Command {
     List(commands::list::ListArgs),
     /// Print a running stream.
     Tap(commands::tap::TapArgs),
+    /// Calibrate from a recording, without processes.
+    Calibrate(commands::calibrate::CalibrateArgs),
     /// Simulate an experiment: rail slides and tumble, or the two-axis table.
     Sim(commands::sim::SimArgs),
     /// Run one stage of a pipeline (started by `calflow run`, not by hand).
@@ -33,11 +36,13 @@ enum Command {
 fn main() {
     calflow::runtime::init_logging();
     let cli = Cli::parse();
-    let result = match &cli.command {
+    let default_run = Command::Run(commands::run::RunArgs::default());
+    let result = match cli.command.as_ref().unwrap_or(&default_run) {
         Command::Run(args) => commands::run::run(args),
         Command::List(args) => commands::list::run(args),
         Command::Tap(args) => commands::tap::run(args),
         Command::Sim(args) => commands::sim::run(args),
+        Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Stage(args) => commands::stage::run(args),
     };
     if let Err(e) = result {

@@ -1,5 +1,6 @@
 //! The bodies of the subcommands. Each file is one command; `main.rs` only parses arguments.
 
+pub mod calibrate;
 pub mod discover;
 pub mod list;
 
@@ -18,19 +19,21 @@ use serde::Deserialize;
 pub struct ProjectConfig {
     /// The pipeline `calflow run` starts when none is named.
     pub pipeline: Option<PathBuf>,
+    /// The stream `calflow run` summarises as it flows (`STAGE` or `STAGE/PORT`).
+    pub show: Option<String>,
 }
 
 impl ProjectConfig {
     /// Reads `config.toml` from the current directory, if there is one.
-    pub fn load() -> anyhow::Result<(Self, PathBuf)> {
+    pub fn load() -> anyhow::Result<Self> {
         let path = Path::new("config.toml");
         if !path.exists() {
-            return Ok((Self::default(), PathBuf::from(".")));
+            return Ok(Self::default());
         }
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
         let config: Self = toml::from_str(&text)
             .map_err(|e| anyhow::anyhow!(crate::io::toml_error::one_line(path, &text, &e)))?;
-        Ok((config, PathBuf::from(".")))
+        Ok(config)
     }
 }

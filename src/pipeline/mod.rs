@@ -115,7 +115,7 @@ type StageTable = BTreeMap<Spanned<String>, Value>;
 #[serde(deny_unknown_fields)]
 struct RawPipeline {
     name: Option<Spanned<String>>,
-    supervisor: Option<Spanned<toml::Table>>,
+    supervisor: Option<StageTable>,
     #[serde(default)]
     stages: BTreeMap<Spanned<String>, Spanned<StageTable>>,
 }
@@ -184,13 +184,7 @@ impl Pipeline {
             }
         };
         let supervisor = match &raw.supervisor {
-            Some(table) => table
-                .get_ref()
-                .clone()
-                .try_into()
-                .map_err(|e: toml::de::Error| {
-                    loc.at(&loc.line(table), format!("[supervisor]: {}", e.message()))
-                })?,
+            Some(table) => parse_supervisor(&loc, table)?,
             None => Supervisor::default(),
         };
 
@@ -225,8 +219,15 @@ impl Pipeline {
         }
 
         let mut stages = Vec::new();
-        for (stage_name, (keys, _)) in &tables {
-            stages.push(validate_stage(&loc, &name, stage_name, keys.clone())?);
+        for (stage_name, (keys, start)) in &tables {
+            let header = Origin::Line(line_of(text, *start));
+            stages.push(validate_stage(
+                &loc,
+                &name,
+                stage_name,
+                header,
+                keys.clone(),
+            )?);
         }
         check_wiring(&loc, &tables, &stages)?;
         let order = start_order(&loc, &tables, &stages)?;
@@ -259,6 +260,24 @@ impl Pipeline {
     pub fn stage(&self, name: &str) -> Option<&Stage> {
         self.stages.iter().find(|s| s.spec.name == name)
     }
+}
+
+/// `[supervisor]`, each key checked on its own so an error names its line.
+fn parse_supervisor(loc: &Locator, table: &StageTable) -> Result<Supervisor, PipelineError> {
+    let mut plain = toml::Table::new();
+    for (key, value) in table {
+        let one: toml::Table = [(key.get_ref().clone(), value.get_ref().clone())]
+            .into_iter()
+            .collect();
+        // Deserialising the key alone finds an unknown key or a wrong type at its own line.
+        toml::Value::Table(one)
+            .try_into::<Supervisor>()
+            .map_err(|e| loc.at(&loc.line(key), format!("[supervisor]: {}", e.message())))?;
+        plain.insert(key.get_ref().clone(), value.get_ref().clone());
+    }
+    Ok(toml::Value::Table(plain)
+        .try_into()
+        .expect("every key was checked on its own"))
 }
 
 /// Pipeline and stage names become parts of iceoryx2 service names.
@@ -302,13 +321,9 @@ fn validate_stage(
     loc: &Locator,
     pipeline: &str,
     name: &str,
+    table_origin: Origin,
     mut keys: Keys,
 ) -> Result<Stage, PipelineError> {
-    let table_origin = keys
-        .values()
-        .map(|(_, o)| o.clone())
-        .next()
-        .unwrap_or(Origin::Line(1));
     let (kind_name, kind_origin) = take_string(loc, name, &mut keys, "kind")?
         .ok_or_else(|| loc.at(&table_origin, format!("stage `{name}` has no `kind`")))?;
     let kind = stages::kind(&kind_name).ok_or_else(|| {
@@ -322,7 +337,9 @@ fn validate_stage(
         )
     })?;
 
-    let inputs = take_inputs(loc, name, &mut keys)?;
+    // `input = "..."` wires the kind's first input port (`samples` for a command stage).
+    let first_port = kind.inputs.first().map_or("samples", |p| p.name);
+    let inputs = take_inputs(loc, name, first_port, &mut keys)?;
     let is_command = kind.run.is_none();
     let (command, outputs) = if is_command {
         command_parts(loc, name, &mut keys, &table_origin)?
@@ -411,15 +428,16 @@ fn validate_stage(
     })
 }
 
-/// `input = "stage[/port]"` (the input `samples`) or `inputs = { port = "stage[/port]" }`.
+/// `input = "stage[/port]"` (the input `first_port`) or `inputs = { port = "stage[/port]" }`.
 fn take_inputs(
     loc: &Locator,
     stage: &str,
+    first_port: &str,
     keys: &mut Keys,
 ) -> Result<BTreeMap<String, (String, Origin)>, PipelineError> {
     let mut inputs = BTreeMap::new();
     if let Some((producer, origin)) = take_string(loc, stage, keys, "input")? {
-        inputs.insert("samples".to_string(), (producer, origin));
+        inputs.insert(first_port.to_string(), (producer, origin));
     }
     match keys.remove("inputs") {
         None => {}
@@ -655,4 +673,129 @@ fn start_order(
         }
     }
     Ok(placed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Pipeline, String> {
+        Pipeline::parse(Path::new("p.toml"), text, &[]).map_err(|e| e.to_string())
+    }
+
+    const GOOD: &str = r#"
+name = "demo"
+[stages.correct]
+kind = "correct"
+input = "source"
+
+[stages.source]
+kind = "replay"
+path = "in.csv"
+"#;
+
+    #[test]
+    fn a_good_pipeline_is_ordered_and_filled_with_defaults() {
+        let p = parse(GOOD).unwrap();
+        let names: Vec<&str> = p.stages.iter().map(|s| s.spec.name.as_str()).collect();
+        assert_eq!(names, ["source", "correct"], "producers before consumers");
+        let source = p.stage("source").unwrap();
+        assert_eq!(source.spec.config["speed"], toml::Value::Float(1.0));
+        assert_eq!(
+            source.spec.config["path"],
+            toml::Value::String("in.csv".into())
+        );
+        let correct = p.stage("correct").unwrap();
+        assert_eq!(correct.spec.inputs["samples"], "source/samples");
+        assert_eq!(p.supervisor, Supervisor::default());
+    }
+
+    #[test]
+    fn overrides_replace_keys_and_name_the_set_at_fault() {
+        let set = |s: &str| s.parse::<Override>().unwrap();
+        let p = Pipeline::parse(
+            Path::new("p.toml"),
+            GOOD,
+            &[set("source.speed=20"), set("source.path=other.csv")],
+        )
+        .unwrap();
+        let config = &p.stage("source").unwrap().spec.config;
+        assert_eq!(
+            config["speed"],
+            toml::Value::Float(20.0),
+            "an integer is a valid float"
+        );
+        assert_eq!(config["path"], toml::Value::String("other.csv".into()));
+        let err = Pipeline::parse(Path::new("p.toml"), GOOD, &[set("source.speed=fast")])
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            err,
+            "--set source.speed=fast: stage `source`: `speed` must be a number, not a string"
+        );
+    }
+
+    #[test]
+    fn every_mistake_is_one_line_with_file_line_and_key() {
+        let cases = [
+            (
+                "[stages.a]\nkind = \"replay\"\npath = \"x\"\nsped = 2\n",
+                "p.toml:4: stage `a` (replay): unknown key `sped` (known: path, speed, loop, batch)",
+            ),
+            ("[stages.a]\nkind = \"telepathy\"\n", "p.toml:2: stage `a`: unknown kind `telepathy`"),
+            ("[stages.a]\npath = \"x\"\n", "p.toml:1: stage `a` has no `kind`"),
+            ("[stages.a]\nkind = \"replay\"\n", "p.toml:1: stage `a` (replay) needs `path`"),
+            (
+                "[stages.a]\nkind = \"replay\"\npath = \"x\"\n[stages.b]\nkind = \"correct\"\ninput = \"nobody\"\n",
+                "p.toml:6: stage `b`: input `samples` reads `nobody/samples`, which no stage produces",
+            ),
+            (
+                "[stages.b]\nkind = \"correct\"\n",
+                "p.toml:1: stage `b` (correct): input `samples` is not wired",
+            ),
+            (
+                "[stages.a]\nkind = \"replay\"\npath = \"x\"\n[stages.b]\nkind = \"correct\"\ninputs = { samples = \"a\", calibration = \"a\" }\n",
+                "p.toml:6: stage `b`: input `calibration` takes calflow::Calibration records but `a/samples` produces calflow::Sample",
+            ),
+            (
+                "[stages.b]\nkind = \"correct\"\ninput = \"c\"\n[stages.c]\nkind = \"correct\"\ninput = \"b\"\n",
+                "p.toml:1: stages b, c read from each other in a cycle",
+            ),
+            (
+                "[stages.a]\nkind = \"replay\"\npath = 3\n",
+                "p.toml:3: stage `a`: `path` must be a string, not an integer",
+            ),
+            ("[stages.a]\nkind = \"replay\"\npath = \"x\"\n[supervisor]\nretries = 3\n", "p.toml:5: [supervisor]: unknown field `retries`"),
+            ("[stages.a\nkind = 1", "p.toml:1: "),
+            ("", "p.toml: the pipeline has no stages"),
+            ("[stages.\"a b\"]\nkind = \"replay\"\n", "p.toml:1: stage `a b`: `a b` must be"),
+        ];
+        for (text, expected) in cases {
+            let err = parse(text).unwrap_err();
+            assert!(
+                err.starts_with(expected),
+                "for\n{text}\nexpected `{expected}`, got `{err}`"
+            );
+            assert!(!err.contains('\n'), "one line: {err}");
+        }
+    }
+
+    #[test]
+    fn a_command_stage_keeps_its_own_keys_for_the_program() {
+        let p = parse(
+            "[stages.a]\nkind = \"replay\"\npath = \"x\"\n[stages.f]\nkind = \"command\"\nexecutable = \"lowpass\"\ninput = \"a\"\nalpha = 0.5\noutputs = [\"samples\", \"extra\"]\n",
+        )
+        .unwrap();
+        let f = p.stage("f").unwrap();
+        assert_eq!(f.spec.config["alpha"], toml::Value::Float(0.5));
+        assert_eq!(f.command.as_ref().unwrap().0, PathBuf::from("lowpass"));
+        let ports: Vec<&str> = f.outputs.iter().map(|(p, _)| p.as_str()).collect();
+        assert_eq!(ports, ["samples", "extra"]);
+        let err =
+            parse("[stages.f]\nkind = \"command\"\nexecutable = \"./nope/prog\"\n").unwrap_err();
+        assert!(
+            err.starts_with("p.toml:3: stage `f`: executable `./nope/prog` does not exist"),
+            "{err}"
+        );
+    }
 }

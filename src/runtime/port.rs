@@ -268,6 +268,11 @@ impl<T: Record> Output<T> {
         self.counters
     }
 
+    /// The sequence number the next record sent will carry.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
     /// Sends `records` (split into batches of at most [`Qos::MAX_BATCH`]), assigning their
     /// sequence numbers.
     pub fn send(&mut self, records: &mut [T]) -> Result<(), SendError> {

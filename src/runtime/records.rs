@@ -110,7 +110,7 @@ impl Record for Sample {
     }
 }
 
-/// The estimator's current calibration, published after every update. 448 bytes.
+/// The estimator's current calibration, published after every update. 384 bytes.
 ///
 /// | field        | type      | ctypes          | meaning                                   |
 /// |--------------|-----------|-----------------|-------------------------------------------|
@@ -216,6 +216,377 @@ impl Record for CalibrationRecord {
             self.equations,
             self.rejected,
             values.join(",")
+        )
+    }
+}
+
+/// A rest as the detector summarised it. 80 bytes; part of [`SegmentRecord`] and
+/// [`RegressorRecord`].
+///
+/// | field | type     | ctypes       | meaning                          |
+/// |-------|----------|--------------|----------------------------------|
+/// | t0    | f64      | c_double     | first sample of the rest, s      |
+/// | t1    | f64      | c_double     | last sample of the rest, s       |
+/// | n     | u64      | c_uint64     | samples in it                    |
+/// | mean  | [f64; 3] | c_double * 3 | mean reading, m/s^2              |
+/// | std   | [f64; 3] | c_double * 3 | standard deviation per axis      |
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("calflow::Rest")]
+pub struct RestFields {
+    pub t0: f64,
+    pub t1: f64,
+    pub n: u64,
+    pub mean: [f64; 3],
+    pub std: [f64; 3],
+}
+
+impl From<&crate::calib::detector::RestSummary> for RestFields {
+    fn from(r: &crate::calib::detector::RestSummary) -> Self {
+        Self {
+            t0: r.t0,
+            t1: r.t1,
+            n: r.n as u64,
+            mean: r.mean.into(),
+            std: r.std.into(),
+        }
+    }
+}
+
+impl From<&RestFields> for crate::calib::detector::RestSummary {
+    fn from(r: &RestFields) -> Self {
+        Self {
+            t0: r.t0,
+            t1: r.t1,
+            n: r.n as usize,
+            mean: r.mean.into(),
+            std: r.std.into(),
+        }
+    }
+}
+
+/// Values of [`SegmentRecord::kind`] and [`RegressorRecord::kind`].
+pub mod segment_kind {
+    pub const REST: u32 = 0;
+    pub const MOTION: u32 = 1;
+}
+
+/// A rest or a motion, published by the detector as soon as it has ended. 112 bytes.
+///
+/// | field     | type       | ctypes    | meaning                                              |
+/// |-----------|------------|-----------|------------------------------------------------------|
+/// | seq       | u64        | c_uint64  | sequence number on this port                         |
+/// | after_seq | u64        | c_uint64  | seq (on the detector's `samples` port) of the sample that ended it |
+/// | kind      | u32        | c_uint32  | 0 rest, 1 motion                                     |
+/// | index     | u32        | c_uint32  | count of segments of this kind before it             |
+/// | t0, t1    | f64        | c_double  | start and end, s                                     |
+/// | rest      | RestFields | struct    | the rest (zero for a motion)                         |
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("calflow::Segment")]
+pub struct SegmentRecord {
+    pub seq: u64,
+    pub after_seq: u64,
+    pub kind: u32,
+    pub index: u32,
+    pub t0: f64,
+    pub t1: f64,
+    pub rest: RestFields,
+}
+
+impl SegmentRecord {
+    pub fn from_segment(
+        segment: &crate::calib::detector::Segment,
+        index: u32,
+        after_seq: u64,
+    ) -> Self {
+        use crate::calib::detector::Segment;
+        match segment {
+            Segment::Rest(rest) => Self {
+                after_seq,
+                kind: segment_kind::REST,
+                index,
+                t0: rest.t0,
+                t1: rest.t1,
+                rest: rest.into(),
+                ..Self::default()
+            },
+            Segment::Motion { t0, t1 } => Self {
+                after_seq,
+                kind: segment_kind::MOTION,
+                index,
+                t0: *t0,
+                t1: *t1,
+                ..Self::default()
+            },
+        }
+    }
+
+    pub fn segment(&self) -> crate::calib::detector::Segment {
+        use crate::calib::detector::Segment;
+        match self.kind {
+            segment_kind::REST => Segment::Rest((&self.rest).into()),
+            _ => Segment::Motion {
+                t0: self.t0,
+                t1: self.t1,
+            },
+        }
+    }
+}
+
+impl Record for SegmentRecord {
+    const TYPE_NAME: &'static str = "calflow::Segment";
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.seq = seq;
+    }
+    fn time(&self) -> f64 {
+        self.t1
+    }
+    fn csv_header() -> &'static str {
+        "seq,kind,index,t0,t1,n,mean_x,mean_y,mean_z,std_x,std_y,std_z"
+    }
+    fn csv_row(&self) -> String {
+        let kind = if self.kind == segment_kind::REST {
+            "rest"
+        } else {
+            "motion"
+        };
+        let r = &self.rest;
+        format!(
+            "{},{kind},{},{:.4},{:.4},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
+            self.seq,
+            self.index,
+            self.t0,
+            self.t1,
+            r.n,
+            r.mean[0],
+            r.mean[1],
+            r.mean[2],
+            r.std[0],
+            r.std[1],
+            r.std[2]
+        )
+    }
+}
+
+/// What the integrator hands the estimator: a rest (for its static equations) or a motion's
+/// regressors (DESIGN §1). 472 bytes.
+///
+/// | field        | type       | ctypes       | meaning                                        |
+/// |--------------|------------|--------------|------------------------------------------------|
+/// | seq          | u64        | c_uint64     | sequence number on this port                   |
+/// | kind         | u32        | c_uint32     | 0 rest, 1 motion                               |
+/// | index        | u32        | c_uint32     | count of records of this kind before it        |
+/// | t0, t1       | f64        | c_double     | the motion's (or rest's) span, s               |
+/// | samples      | u64        | c_uint64     | samples integrated                             |
+/// | p, p2        | [f64; 3]   | c_double * 3 | position regressors P, P2                      |
+/// | v, v2        | [f64; 3]   | c_double * 3 | velocity regressors V, V2                      |
+/// | rest_reading | [f64; 3]   | c_double * 3 | E_r, the reading at rest the motion is measured from |
+/// | sigma_p      | [f64; 3]   | c_double * 3 | noise standard deviation of P                  |
+/// | sigma_v      | [f64; 3]   | c_double * 3 | noise standard deviation of V                  |
+/// | before       | RestFields | struct       | the rest before (a rest record: the rest)      |
+/// | after        | RestFields | struct       | the rest after (zero for a rest record)        |
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("calflow::Regressors")]
+pub struct RegressorRecord {
+    pub seq: u64,
+    pub kind: u32,
+    pub index: u32,
+    pub t0: f64,
+    pub t1: f64,
+    pub samples: u64,
+    pub p: [f64; 3],
+    pub p2: [f64; 3],
+    pub v: [f64; 3],
+    pub v2: [f64; 3],
+    pub rest_reading: [f64; 3],
+    pub sigma_p: [f64; 3],
+    pub sigma_v: [f64; 3],
+    pub before: RestFields,
+    pub after: RestFields,
+}
+
+impl RegressorRecord {
+    pub fn rest(rest: &crate::calib::detector::RestSummary, index: u32) -> Self {
+        Self {
+            kind: segment_kind::REST,
+            index,
+            t0: rest.t0,
+            t1: rest.t1,
+            samples: rest.n as u64,
+            before: rest.into(),
+            ..Self::default()
+        }
+    }
+
+    pub fn motion(m: &crate::calib::integrate::MotionRegressors, index: u32) -> Self {
+        Self {
+            kind: segment_kind::MOTION,
+            index,
+            t0: m.t0,
+            t1: m.t1,
+            samples: m.samples as u64,
+            p: m.p.into(),
+            p2: m.p2.into(),
+            v: m.v.into(),
+            v2: m.v2.into(),
+            rest_reading: m.rest_reading.into(),
+            sigma_p: m.sigma_p.into(),
+            sigma_v: m.sigma_v.into(),
+            before: (&m.rest_before).into(),
+            after: (&m.rest_after).into(),
+            ..Self::default()
+        }
+    }
+
+    pub fn regressors(&self) -> crate::calib::integrate::MotionRegressors {
+        crate::calib::integrate::MotionRegressors {
+            t0: self.t0,
+            t1: self.t1,
+            samples: self.samples as usize,
+            p: self.p.into(),
+            p2: self.p2.into(),
+            v: self.v.into(),
+            v2: self.v2.into(),
+            rest_before: (&self.before).into(),
+            rest_after: (&self.after).into(),
+            rest_reading: self.rest_reading.into(),
+            sigma_p: self.sigma_p.into(),
+            sigma_v: self.sigma_v.into(),
+        }
+    }
+}
+
+impl Record for RegressorRecord {
+    const TYPE_NAME: &'static str = "calflow::Regressors";
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.seq = seq;
+    }
+    fn time(&self) -> f64 {
+        self.t1
+    }
+    fn csv_header() -> &'static str {
+        "seq,kind,index,t0,t1,samples,px,py,pz,vx,vy,vz"
+    }
+    fn csv_row(&self) -> String {
+        let kind = if self.kind == segment_kind::REST {
+            "rest"
+        } else {
+            "motion"
+        };
+        format!(
+            "{},{kind},{},{:.4},{:.4},{},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}",
+            self.seq,
+            self.index,
+            self.t0,
+            self.t1,
+            self.samples,
+            self.p[0],
+            self.p[1],
+            self.p[2],
+            self.v[0],
+            self.v[1],
+            self.v[2]
+        )
+    }
+}
+
+/// Values of [`ReferenceRecord::kind`].
+pub mod reference_kind {
+    pub const SLIDE: u32 = 0;
+    pub const POSE: u32 = 1;
+    pub const IGNORE: u32 = 2;
+}
+
+/// A reference given live with `calflow mark`. 72 bytes.
+///
+/// | field     | type     | ctypes       | meaning                                   |
+/// |-----------|----------|--------------|-------------------------------------------|
+/// | seq       | u64      | c_uint64     | sequence number                           |
+/// | t         | f64      | c_double     | wall-clock time it was given, s (Unix)     |
+/// | kind      | u32      | c_uint32     | 0 slide, 1 pose, 2 ignore                 |
+/// | reserved  | u32      | c_uint32     | zero                                      |
+/// | direction | [f64; 3] | c_double * 3 | slide: unit direction; pose: the face up  |
+/// | distance  | f64      | c_double     | slide: metres, signed                     |
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("calflow::Reference")]
+pub struct ReferenceRecord {
+    pub seq: u64,
+    pub t: f64,
+    pub kind: u32,
+    pub reserved: u32,
+    pub direction: [f64; 3],
+    pub distance: f64,
+}
+
+impl ReferenceRecord {
+    pub fn from_reference(r: &crate::io::references::Reference, t: f64) -> Self {
+        use crate::io::references::Reference;
+        let (kind, direction, distance) = match r {
+            Reference::Slide {
+                direction,
+                distance,
+            } => (reference_kind::SLIDE, (*direction).into(), *distance),
+            Reference::Pose { up } => (reference_kind::POSE, (*up).into(), 0.0),
+            Reference::Ignore => (reference_kind::IGNORE, [0.0; 3], 0.0),
+        };
+        Self {
+            t,
+            kind,
+            direction,
+            distance,
+            ..Self::default()
+        }
+    }
+
+    pub fn reference(&self) -> Option<crate::io::references::Reference> {
+        use crate::io::references::Reference;
+        match self.kind {
+            reference_kind::SLIDE => Some(Reference::Slide {
+                direction: self.direction.into(),
+                distance: self.distance,
+            }),
+            reference_kind::POSE => Some(Reference::Pose {
+                up: self.direction.into(),
+            }),
+            reference_kind::IGNORE => Some(Reference::Ignore),
+            _ => None,
+        }
+    }
+}
+
+impl Record for ReferenceRecord {
+    const TYPE_NAME: &'static str = "calflow::Reference";
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.seq = seq;
+    }
+    fn time(&self) -> f64 {
+        self.t
+    }
+    fn csv_header() -> &'static str {
+        "seq,t,kind,ux,uy,uz,distance"
+    }
+    fn csv_row(&self) -> String {
+        format!(
+            "{},{:.3},{},{},{},{},{}",
+            self.seq,
+            self.t,
+            self.kind,
+            self.direction[0],
+            self.direction[1],
+            self.direction[2],
+            self.distance
         )
     }
 }

@@ -3,8 +3,11 @@
 
 pub mod command;
 pub mod correct;
+pub mod integrate;
 pub mod record;
 pub mod replay;
+pub mod rls;
+pub mod segment;
 pub mod serial;
 pub mod sim;
 pub mod source;
@@ -127,6 +130,9 @@ pub fn kinds() -> &'static [&'static KindSpec] {
         &replay::SPEC,
         &serial::SPEC,
         &sim::SPEC,
+        &segment::SPEC,
+        &integrate::SPEC,
+        &rls::SPEC,
         &correct::SPEC,
         &record::SPEC,
         &command::SPEC,

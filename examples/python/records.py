@@ -1,0 +1,82 @@
+"""ctypes twins of calflow's stream records (`src/runtime/records.rs`).
+
+Each class mirrors one `#[repr(C)]` Rust struct field by field, in the same order, and carries
+the same iceoryx2 type name through the static `type_name()` method that the iceoryx2 Python
+package looks for (`iceoryx2.get_type_name`). A service opened with a different name, size or
+alignment is refused by iceoryx2, so a mismatch is an error at `open()`, never garbage.
+
+See `docs/records.md` for the meaning of every field.
+"""
+
+import ctypes
+
+# Bits of `Sample.flags` (`calflow::runtime::records::flags`).
+FLAG_GAP = 1 << 0  # samples were lost just before this one
+FLAG_MOTION = 1 << 1  # the motion-segment detector saw this sample in motion
+FLAG_CORRECTED = 1 << 2  # values corrected by a calibration or a network
+
+# Event ids on a stream's paired event service (`calflow::runtime::port::event`).
+EVENT_DATA = 0  # new data was sent
+EVENT_END_OF_STREAM = 1  # the writer has sent its last record
+
+
+class Sample(ctypes.Structure):
+    """One accelerometer sample: Rust `calflow::runtime::records::Sample`, 56 bytes."""
+
+    _fields_ = [
+        ("seq", ctypes.c_uint64),  # sequence number on this port, +1 per record
+        ("t", ctypes.c_double),  # time, seconds (source clock)
+        ("ax", ctypes.c_double),  # specific force, m/s^2 (raw or corrected)
+        ("ay", ctypes.c_double),
+        ("az", ctypes.c_double),
+        ("temp", ctypes.c_double),  # temperature, degC; NaN when the source has none
+        ("flags", ctypes.c_uint32),  # FLAG_* bits
+        ("segment", ctypes.c_uint32),  # index of the rest/motion segment (detector)
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "calflow::Sample"
+
+    def __str__(self) -> str:
+        return (
+            f"Sample {{ seq: {self.seq}, t: {self.t}, a: [{self.ax}, {self.ay}, {self.az}], "
+            f"temp: {self.temp}, flags: {self.flags:#x}, segment: {self.segment} }}"
+        )
+
+
+class CalibrationRecord(ctypes.Structure):
+    """The estimator's current calibration: Rust `CalibrationRecord`, 384 bytes.
+
+    `a = T·E + S·(E∘E) + b` with `T` and `S` row-major.
+    """
+
+    _fields_ = [
+        ("seq", ctypes.c_uint64),  # sequence number on this port
+        ("t", ctypes.c_double),  # time of the last equation's data, s
+        ("equations", ctypes.c_uint64),  # equations used so far
+        ("rejected", ctypes.c_uint64),  # equations rejected so far
+        ("t_matrix", ctypes.c_double * 9),  # T, row-major
+        ("s_matrix", ctypes.c_double * 9),  # S, row-major
+        ("b", ctypes.c_double * 3),  # bias, m/s^2
+        ("std_t", ctypes.c_double * 9),  # standard deviation of each T entry
+        ("std_s", ctypes.c_double * 9),  # standard deviation of each S entry
+        ("std_b", ctypes.c_double * 3),  # standard deviation of each b entry
+        ("g", ctypes.c_double),  # gravity the calibration assumes, m/s^2
+        ("unobservable", ctypes.c_uint32),  # bit i: parameter i still at its prior
+        ("model", ctypes.c_uint32),  # 0 linear, 1 quadratic, 2 full
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "calflow::Calibration"
+
+
+# The Rust sizes (`core::mem::size_of`), checked by tests/python_tap.rs on the Rust side too.
+assert ctypes.sizeof(Sample) == 56, ctypes.sizeof(Sample)
+assert ctypes.alignment(Sample) == 8
+assert ctypes.sizeof(CalibrationRecord) == 384, ctypes.sizeof(CalibrationRecord)
+assert ctypes.alignment(CalibrationRecord) == 8
+
+# Records by iceoryx2 type name, for a tool that finds the type of a stream at run time.
+BY_TYPE_NAME = {cls.type_name(): cls for cls in (Sample, CalibrationRecord)}

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The whole test suite, on a fresh machine too: installs what the tests need (a Python venv
+# with the iceoryx2 package, the iox2 command-line tool), then runs every test.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# The Python tap test reads a pipeline's stream with the real iceoryx2 package.
+if ! .venv/bin/python -c "import iceoryx2" 2>/dev/null; then
+  echo "test.sh: creating .venv with iceoryx2 0.10.0" >&2
+  python3 -m venv .venv
+  .venv/bin/pip install --quiet --disable-pip-version-check iceoryx2==0.10.0
+fi
+export CALFLOW_PYTHON="$PWD/.venv/bin/python"
+
+# The iox2 test lists a running pipeline's services with iceoryx2's own tool.
+export PATH="$HOME/.cargo/bin:$PATH"
+if ! command -v iox2 >/dev/null 2>&1; then
+  echo "test.sh: installing iox2 (iceoryx2-cli 0.10.0)" >&2
+  cargo install --quiet --locked iceoryx2-cli --version 0.10.0
+fi
+
+# Release: the accuracy and network tests do real numerical work.
+cargo test --release "$@"

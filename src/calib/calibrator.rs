@@ -1,0 +1,687 @@
+//! The whole chain: rests, motions and references in, equations into the recursive
+//! estimator, a calibration out. The live `rls` stage feeds it event by event; the offline
+//! [`calibrate_recording`] runs the detector and integrator over a recording first and, at
+//! the end, iterates the nonlinear gravity rows over the stored rests.
+
+use std::fmt::Write as _;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use crate::calib::detector::{Detector, DetectorConfig, RestSummary, Segment};
+use crate::calib::equations::{gravity_row, pose_rows, slide_rows, ExtraNoise, Row, RowKind};
+use crate::calib::integrate::{Integrator, IntegratorConfig, MotionRegressors};
+use crate::calib::model::{Model, Reading, STANDARD_GRAVITY};
+use crate::calib::observability;
+use crate::calib::params::{ModelKind, Prior};
+use crate::calib::references::{check_slide, Matched, ReferenceQueue, RejectionBound};
+use crate::calib::rls::{Rls, UpdateError};
+use crate::io::calibration_file::CalibrationFile;
+use crate::io::references::Reference;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CalibratorConfig {
+    pub model: ModelKind,
+    /// Local gravity, m/s^2.
+    pub gravity: f64,
+    pub prior: Prior,
+    /// Forgetting factor in (0, 1]; 1 keeps all history.
+    pub forgetting: f64,
+    /// Whether the operator gives references. Without, every rest is of unknown orientation
+    /// and motions give no equations.
+    pub references: bool,
+    /// The face up of a rest on the rail (before or after a slide); `None`: unknown.
+    pub rail_up: Option<Vector3<f64>>,
+    pub rejection: RejectionBound,
+    pub noise: ExtraNoise,
+}
+
+impl Default for CalibratorConfig {
+    fn default() -> Self {
+        Self {
+            model: ModelKind::default(),
+            gravity: STANDARD_GRAVITY,
+            prior: Prior::default(),
+            forgetting: 1.0,
+            references: true,
+            rail_up: Some(Vector3::z()),
+            rejection: RejectionBound::default(),
+            noise: ExtraNoise::default(),
+        }
+    }
+}
+
+/// An equation as used, with the rest a gravity row is linearised from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Equation {
+    row: Row,
+    gravity_of_rest: Option<usize>,
+}
+
+/// A slide that contradicted its reference.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rejection {
+    pub motion: usize,
+    pub t0: f64,
+    pub t1: f64,
+    pub reason: String,
+}
+
+/// What is known after the latest update.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Status {
+    pub model: Model,
+    /// Per-parameter standard deviations in θ order (see `ModelKind::names`).
+    pub std: Vec<f64>,
+    /// Names of the parameters still poorly determined.
+    pub unobservable: Vec<String>,
+    /// Which motions would determine them.
+    pub hints: Vec<String>,
+    pub updates: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Calibrator {
+    config: CalibratorConfig,
+    rls: Rls,
+    rests: Vec<RestSummary>,
+    /// Rests before this index have given their equations.
+    rests_done: usize,
+    queue: ReferenceQueue,
+    equations: Vec<Equation>,
+    rejections: Vec<Rejection>,
+    /// No more motions or references will come.
+    finished: bool,
+}
+
+impl Calibrator {
+    pub fn new(config: CalibratorConfig) -> Self {
+        Self {
+            rls: Rls::new(config.model, &config.prior, config.forgetting),
+            config,
+            rests: Vec::new(),
+            rests_done: 0,
+            queue: ReferenceQueue::default(),
+            equations: Vec::new(),
+            rejections: Vec::new(),
+            finished: false,
+        }
+    }
+
+    pub fn config(&self) -> &CalibratorConfig {
+        &self.config
+    }
+
+    pub fn model(&self) -> Model {
+        self.rls.model()
+    }
+
+    pub fn rests(&self) -> &[RestSummary] {
+        &self.rests
+    }
+
+    pub fn rejections(&self) -> &[Rejection] {
+        &self.rejections
+    }
+
+    pub fn push_rest(&mut self, rest: RestSummary) -> Result<(), UpdateError> {
+        self.rests.push(rest);
+        self.process_rests()
+    }
+
+    pub fn push_motion(&mut self, motion: MotionRegressors) -> Result<(), UpdateError> {
+        match self.queue.push_motion(motion) {
+            Some(matched) => self.use_match(matched),
+            None => Ok(()),
+        }
+    }
+
+    pub fn push_reference(&mut self, reference: Reference) -> Result<(), UpdateError> {
+        if let Some(matched) = self.queue.push_reference(reference) {
+            self.use_match(matched)?;
+        }
+        self.process_rests()
+    }
+
+    /// The end of the stream: rests still waiting for a reference that will not come are
+    /// used as of unknown orientation.
+    pub fn finish(&mut self) -> Result<(), UpdateError> {
+        self.finished = true;
+        self.process_rests()
+    }
+
+    /// Re-runs all equations from the prior with every gravity row linearised at the
+    /// previous pass's estimate, until θ changes by less than 1e-12 relative; returns the
+    /// passes made. Offline only: the live estimator never refits its history.
+    pub fn relinearise(&mut self, max_passes: usize) -> Result<usize, UpdateError> {
+        for pass in 1..=max_passes {
+            let before = self.rls.theta();
+            let at = self.rls.model();
+            let mut rls = Rls::new(
+                self.config.model,
+                &self.config.prior,
+                self.config.forgetting,
+            );
+            let mut equations = Vec::with_capacity(self.equations.len());
+            for equation in &self.equations {
+                let row = match equation.gravity_of_rest {
+                    Some(rest) => match self.gravity_row(rest, &at) {
+                        Some(row) => row,
+                        None => continue,
+                    },
+                    None => equation.row.clone(),
+                };
+                rls.update(&row)?;
+                equations.push(Equation {
+                    row,
+                    gravity_of_rest: equation.gravity_of_rest,
+                });
+            }
+            self.rls = rls;
+            self.equations = equations;
+            let after = self.rls.theta();
+            let scale = after.iter().fold(1.0_f64, |m, v| m.max(v.abs()));
+            let change = before
+                .iter()
+                .zip(&after)
+                .fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
+            if change <= 1e-12 * scale {
+                return Ok(pass);
+            }
+        }
+        Ok(max_passes)
+    }
+
+    fn gravity_row(&self, rest: usize, at: &Model) -> Option<Row> {
+        let c = &self.config;
+        gravity_row(c.model, &self.rests[rest], c.gravity, at, &c.noise)
+    }
+
+    fn update(&mut self, row: Row, gravity_of_rest: Option<usize>) -> Result<(), UpdateError> {
+        self.rls.update(&row)?;
+        self.equations.push(Equation {
+            row,
+            gravity_of_rest,
+        });
+        Ok(())
+    }
+
+    /// Every equation used so far, in order (gravity rows as last linearised).
+    pub fn rows(&self) -> impl Iterator<Item = &Row> {
+        self.equations.iter().map(|e| &e.row)
+    }
+
+    fn use_match(&mut self, matched: Matched) -> Result<(), UpdateError> {
+        let Reference::Slide {
+            direction,
+            distance,
+        } = matched.reference
+        else {
+            return Ok(());
+        };
+        let motion = &matched.motion;
+        let c = self.config;
+        if let Err(reason) = check_slide(&self.model(), motion, &direction, distance, &c.rejection)
+        {
+            tracing::warn!(motion = matched.index, "slide rejected: {reason}");
+            self.rejections.push(Rejection {
+                motion: matched.index,
+                t0: motion.t0,
+                t1: motion.t1,
+                reason,
+            });
+            return Ok(());
+        }
+        for row in slide_rows(c.model, motion, &direction, distance, &c.noise) {
+            self.update(row, None)?;
+        }
+        Ok(())
+    }
+
+    /// Gives each rest its equations, in order, as soon as its orientation is decided.
+    fn process_rests(&mut self) -> Result<(), UpdateError> {
+        while self.rests_done < self.rests.len() {
+            let index = self.rests_done;
+            let Some(up) = self.orientation(index) else {
+                break;
+            };
+            let c = self.config;
+            match up {
+                Some(up) => {
+                    for row in pose_rows(c.model, &self.rests[index], &up, c.gravity, &c.noise) {
+                        self.update(row, None)?;
+                    }
+                }
+                None => {
+                    if let Some(row) = self.gravity_row(index, &self.model()) {
+                        self.update(row, Some(index))?;
+                    }
+                }
+            }
+            self.rests_done += 1;
+        }
+        Ok(())
+    }
+
+    /// The face up of rest `index` (between motions `index − 1` and `index`): `Some(Some)`
+    /// declared, `Some(None)` unknown, `None` not decidable until a reference arrives.
+    fn orientation(&self, index: usize) -> Option<Option<Vector3<f64>>> {
+        if !self.config.references {
+            return Some(None);
+        }
+        // `Some(reference)` once known; `Some(None)` if it never will be.
+        let known = |motion: usize| match self.queue.reference(motion) {
+            Some(reference) => Some(Some(reference)),
+            None if self.finished => Some(None),
+            None => None,
+        };
+        let rail = self.config.rail_up;
+        let before = match index {
+            0 => None,
+            _ => known(index - 1)?,
+        };
+        match before {
+            Some(Reference::Pose { up }) => return Some(Some(up)),
+            Some(Reference::Slide { .. }) => return Some(rail),
+            _ => {}
+        }
+        match known(index)? {
+            Some(Reference::Slide { .. }) => Some(rail),
+            _ => Some(None),
+        }
+    }
+
+    pub fn status(&self) -> Status {
+        let std = self.rls.std();
+        let poorly = observability::poorly_determined(&std, self.rls.prior_std());
+        let names = self.config.model.names();
+        Status {
+            model: self.model(),
+            unobservable: poorly.iter().map(|&i| names[i].clone()).collect(),
+            hints: observability::hints(self.config.model, &poorly),
+            std,
+            updates: self.rls.updates(),
+        }
+    }
+
+    /// RMS over the rests of `|model(Ē)| − g`, m/s^2.
+    pub fn gravity_residual_rms(&self, model: &Model) -> f64 {
+        if self.rests.is_empty() {
+            return 0.0;
+        }
+        let sum: f64 = self
+            .rests
+            .iter()
+            .map(|r| (model.apply(&r.mean).norm() - self.config.gravity).powi(2))
+            .sum();
+        (sum / self.rests.len() as f64).sqrt()
+    }
+
+    fn count(&self, kind: RowKind) -> usize {
+        self.rows().filter(|row| row.kind == kind).count()
+    }
+
+    pub fn calibration_file(&self) -> CalibrationFile {
+        let status = self.status();
+        let kind = self.config.model;
+        let std_of = |index: Option<usize>| index.map_or(Value::Null, |i| json!(status.std[i]));
+        let matrix = |index: &dyn Fn(usize, usize) -> Option<usize>| {
+            Value::Array(
+                (0..3)
+                    .map(|r| Value::Array((0..3).map(|c| std_of(index(r, c))).collect()))
+                    .collect(),
+            )
+        };
+        let mut file = CalibrationFile::from_model(&status.model, self.config.gravity);
+        file.std = json!({
+            "T": matrix(&|r, c| Some(kind.t_index(r, c))),
+            "S": matrix(&|r, c| kind.s_index(r, c)),
+            "b": (0..3).map(|r| std_of(Some(kind.b_index(r)))).collect::<Vec<_>>(),
+        });
+        file.equations = json!({
+            "slide": self.count(RowKind::Slide),
+            "velocity": self.count(RowKind::Velocity),
+            "pose": self.count(RowKind::Pose),
+            "gravity": self.count(RowKind::Gravity),
+            "rests": self.rests.len(),
+            "motions": self.queue.motions(),
+            "references": self.queue.references(),
+            "motions_without_reference": self.queue.unmatched_motions(),
+            "rejected": self.rejections,
+        });
+        file.extra.insert("model".into(), json!(kind.name()));
+        file.extra
+            .insert("unobservable".into(), json!(status.unobservable));
+        file.extra
+            .insert("observability".into(), json!(status.hints));
+        file.extra.insert(
+            "gravity_residual_rms".into(),
+            json!({
+                "uncalibrated": self.gravity_residual_rms(&Model::identity()),
+                "calibrated": self.gravity_residual_rms(&status.model),
+            }),
+        );
+        file
+    }
+
+    /// A human-readable account of the estimate and what it rests on.
+    pub fn summary(&self) -> String {
+        let status = self.status();
+        let names = self.config.model.names();
+        let theta = self.config.model.theta(&status.model);
+        let mut out = String::new();
+        let _ = writeln!(
+            out,
+            "model {}: {} rests, {} motions, {} references; equations: {} slide, {} velocity, \
+             {} pose, {} gravity",
+            self.config.model,
+            self.rests.len(),
+            self.queue.motions(),
+            self.queue.references(),
+            self.count(RowKind::Slide),
+            self.count(RowKind::Velocity),
+            self.count(RowKind::Pose),
+            self.count(RowKind::Gravity),
+        );
+        for (i, name) in names.iter().enumerate() {
+            let _ = writeln!(
+                out,
+                "  {name:5} = {:>13.6e} ± {:.2e}",
+                theta[i], status.std[i]
+            );
+        }
+        let _ = writeln!(
+            out,
+            "gravity residual RMS over the rests: {:.6} m/s^2 uncalibrated, {:.6} m/s^2 calibrated",
+            self.gravity_residual_rms(&Model::identity()),
+            self.gravity_residual_rms(&status.model),
+        );
+        if !self.config.references {
+            let _ = writeln!(out, "no references: rests only, all of unknown orientation");
+        } else if self.queue.unmatched_motions() > 0 {
+            let _ = writeln!(
+                out,
+                "{} motions had no reference and gave no equation",
+                self.queue.unmatched_motions()
+            );
+        }
+        for r in &self.rejections {
+            let _ = writeln!(
+                out,
+                "rejected motion {} ({:.2}-{:.2} s): {}",
+                r.motion, r.t0, r.t1, r.reason
+            );
+        }
+        for hint in &status.hints {
+            let _ = writeln!(out, "poorly determined: {hint}");
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct OfflineConfig {
+    pub detector: DetectorConfig,
+    pub calibrator: CalibratorConfig,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrateError {
+    #[error("sample {index}: time goes backwards ({t} s after {previous} s)")]
+    TimeBackwards { index: usize, t: f64, previous: f64 },
+    #[error("no rest found: the recording must start at rest for at least {learn} s")]
+    NoRest { learn: f64 },
+    #[error("{0}")]
+    Update(#[from] UpdateError),
+}
+
+/// Calibrates a recording: detection, integration, references matched in order, recursive
+/// least squares, then the gravity rows iterated to convergence.
+pub fn calibrate_recording(
+    readings: &[Reading],
+    references: &[Reference],
+    config: &OfflineConfig,
+) -> Result<Calibrator, CalibrateError> {
+    let mut detector = Detector::new(config.detector);
+    let mut integrator = Integrator::new(IntegratorConfig::for_detector(&config.detector));
+    let mut calibrator = Calibrator::new(config.calibrator);
+    if config.calibrator.references {
+        for reference in references {
+            calibrator.push_reference(*reference)?;
+        }
+    }
+    let mut previous = f64::NEG_INFINITY;
+    for (index, reading) in readings.iter().enumerate() {
+        if reading.t < previous {
+            return Err(CalibrateError::TimeBackwards {
+                index,
+                t: reading.t,
+                previous,
+            });
+        }
+        previous = reading.t;
+        let segment = detector.push(reading);
+        integrator.push_sample(reading);
+        if let Some(segment) = segment {
+            feed(&mut integrator, &mut calibrator, segment)?;
+        }
+    }
+    for segment in detector.finish() {
+        feed(&mut integrator, &mut calibrator, segment)?;
+    }
+    if calibrator.rests.is_empty() {
+        return Err(CalibrateError::NoRest {
+            learn: config.detector.learn,
+        });
+    }
+    calibrator.finish()?;
+    calibrator.relinearise(50)?;
+    Ok(calibrator)
+}
+
+/// Hands one segment to the integrator and what comes out of it to the calibrator.
+fn feed(
+    integrator: &mut Integrator,
+    calibrator: &mut Calibrator,
+    segment: Segment,
+) -> Result<(), UpdateError> {
+    if let Some(motion) = integrator.push_segment(&segment) {
+        calibrator.push_motion(motion)?;
+    }
+    match segment {
+        Segment::Rest(rest) => calibrator.push_rest(rest),
+        Segment::Motion { .. } => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calib::batch;
+    use crate::calib::testkit::{error_rms, rail_slides, six_face_tumble, true_sensor, Recording};
+
+    /// Rail slides along x, y, z and a six-face tumble at 200 Hz with 0.02 m/s^2 noise.
+    fn rail_and_tumble(seed: u64) -> Recording {
+        let mut rec = Recording::new(true_sensor(), 200.0, 0.02, seed);
+        rail_slides(&mut rec, 4);
+        six_face_tumble(&mut rec, 6.0);
+        rec
+    }
+
+    fn calibrate(rec: &Recording, model: ModelKind) -> Calibrator {
+        let config = OfflineConfig {
+            calibrator: CalibratorConfig {
+                model,
+                ..CalibratorConfig::default()
+            },
+            ..OfflineConfig::default()
+        };
+        calibrate_recording(&rec.readings, &rec.references, &config).expect("calibrates")
+    }
+
+    #[test]
+    fn rail_and_tumble_reach_a_millimetre_per_second_squared() {
+        let rec = rail_and_tumble(11);
+        let calibrator = calibrate(&rec, ModelKind::Quadratic);
+        assert!(
+            calibrator.rejections().is_empty(),
+            "{:?}",
+            calibrator.rejections()
+        );
+        let error = error_rms(&rec.sensor, &calibrator.model(), 1);
+        // The issue's figure: at most 0.001 m/s^2 per axis over directions up to 1.5 g.
+        assert!(error.max() <= 1e-3, "{error}\n{}", calibrator.summary());
+        let uncalibrated = error_rms(&rec.sensor, &Model::identity(), 1);
+        assert!(uncalibrated.min() > 0.05, "{uncalibrated}");
+    }
+
+    #[test]
+    fn recursive_and_batch_agree() {
+        let rec = rail_and_tumble(12);
+        for kind in [ModelKind::Linear, ModelKind::Quadratic, ModelKind::Full] {
+            let calibrator = calibrate(&rec, kind);
+            let rows: Vec<Row> = calibrator.rows().cloned().collect();
+            let batch = batch::solve(kind, &calibrator.config().prior, &rows).expect("solves");
+            let recursive = kind.theta(&calibrator.model());
+            for (i, (r, b)) in recursive.iter().zip(&batch).enumerate() {
+                let relative = (r - b).abs() / b.abs().max(1e-3);
+                assert!(relative < 1e-9, "{kind} θ[{i}]: {r} vs {b}");
+            }
+        }
+    }
+
+    /// On rail slides alone the second-order terms are nearly unobservable; held at their
+    /// prior they must not make the quadratic fit worse than a linear batch fit.
+    #[test]
+    fn rail_slides_alone_are_no_worse_than_linear_batch() {
+        let mut rec = Recording::new(true_sensor(), 200.0, 0.02, 13);
+        rail_slides(&mut rec, 6);
+        let linear = calibrate(&rec, ModelKind::Linear);
+        let rows: Vec<Row> = linear.rows().cloned().collect();
+        let prior = linear.config().prior;
+        let batch =
+            ModelKind::Linear.model(&batch::solve(ModelKind::Linear, &prior, &rows).unwrap());
+        let batch_error = error_rms(&rec.sensor, &batch, 2);
+        for kind in [ModelKind::Quadratic, ModelKind::Full] {
+            let calibrator = calibrate(&rec, kind);
+            let error = error_rms(&rec.sensor, &calibrator.model(), 2);
+            // 2 %: the quadratic fit may trade a little along directions the rail never saw.
+            assert!(
+                error.norm() <= 1.02 * batch_error.norm(),
+                "{kind}: {error} vs linear {batch_error}"
+            );
+            let status = calibrator.status();
+            assert!(
+                status.unobservable.iter().any(|n| n.starts_with("S_")),
+                "{:?}",
+                status.unobservable
+            );
+        }
+    }
+
+    #[test]
+    fn a_wrong_reference_is_rejected_and_reported() {
+        let mut rec = rail_and_tumble(14);
+        // The operator wrote the fourth slide's distance with the wrong sign.
+        if let Reference::Slide { distance, .. } = &mut rec.references[3] {
+            *distance = -*distance;
+        }
+        let calibrator = calibrate(&rec, ModelKind::Quadratic);
+        let rejected: Vec<usize> = calibrator.rejections().iter().map(|r| r.motion).collect();
+        assert_eq!(rejected, vec![3]);
+        assert!(calibrator.rejections()[0]
+            .reason
+            .contains("from the reference"));
+        assert!(calibrator.summary().contains("rejected motion 3"));
+        let file = calibrator.calibration_file();
+        assert_eq!(file.equations["rejected"][0]["motion"], 3);
+        // Without the bad slide the calibration is still good.
+        assert!(error_rms(&rec.sensor, &calibrator.model(), 3).max() <= 1e-3);
+    }
+
+    /// References may arrive before or after their motions, and a calibrator restored from
+    /// its serialised state continues exactly where it stopped.
+    #[test]
+    fn late_references_and_restarts_give_the_same_estimate() {
+        let rec = rail_and_tumble(15);
+        let early = calibrate(&rec, ModelKind::Quadratic);
+
+        let detector_config = DetectorConfig::default();
+        let mut detector = Detector::new(detector_config);
+        let mut integrator = Integrator::new(IntegratorConfig::for_detector(&detector_config));
+        let mut calibrator = Calibrator::new(*early.config());
+        let mut references = rec.references.iter();
+        let mut rests = 0;
+        let mut handle =
+            |segment: Segment, integrator: &mut Integrator, calibrator: &mut Calibrator| {
+                feed(integrator, calibrator, segment).unwrap();
+                if matches!(segment, Segment::Rest(_)) {
+                    rests += 1;
+                    // The operator types each reference after its motion, then the stage restarts.
+                    if rests > 1 {
+                        calibrator
+                            .push_reference(*references.next().unwrap())
+                            .unwrap();
+                        let saved = serde_json::to_string(&*calibrator).unwrap();
+                        *calibrator = serde_json::from_str(&saved).unwrap();
+                    }
+                }
+            };
+        for r in &rec.readings {
+            let segment = detector.push(r);
+            integrator.push_sample(r);
+            if let Some(segment) = segment {
+                handle(segment, &mut integrator, &mut calibrator);
+            }
+        }
+        for segment in detector.finish() {
+            handle(segment, &mut integrator, &mut calibrator);
+        }
+        calibrator.finish().unwrap();
+        calibrator.relinearise(50).unwrap();
+        let (a, b) = (early.model(), calibrator.model());
+        let difference = [
+            (a.t - b.t).abs().max(),
+            (a.s - b.s).abs().max(),
+            (a.b - b.b).abs().max(),
+        ];
+        assert!(difference.iter().all(|d| *d < 1e-12), "{difference:?}");
+    }
+
+    #[test]
+    fn unknown_orientations_still_calibrate_scale_and_bias() {
+        // Turns into many orientations, no references: gravity magnitude only.
+        let mut rec = Recording::new(true_sensor(), 100.0, 0.02, 16);
+        rec.rest(4.0);
+        let mut rng = crate::calib::testkit::Rng::new(99);
+        for _ in 0..30 {
+            rec.turn(rng.direction(), 2.0).rest(5.0);
+        }
+        let config = OfflineConfig {
+            calibrator: CalibratorConfig {
+                model: ModelKind::Quadratic,
+                references: false,
+                ..CalibratorConfig::default()
+            },
+            ..OfflineConfig::default()
+        };
+        let calibrator = calibrate_recording(&rec.readings, &[], &config).unwrap();
+        assert_eq!(calibrator.rests().len(), 31);
+        // Gravity magnitudes fix the model up to a rotation of its output: compare what a
+        // rotation leaves alone, the magnitude of the corrected specific force.
+        let (truth, estimate) = (rec.sensor, calibrator.model());
+        let mut rng = crate::calib::testkit::Rng::new(5);
+        for _ in 0..500 {
+            let a = rng.direction() * (1.5 * STANDARD_GRAVITY * rng.uniform());
+            let e = crate::calib::testkit::reading_for(&truth, &a);
+            // 31 rests of 500 samples: each mean to 1e-3 m/s^2, the fit to a few 1e-4.
+            let error = (estimate.apply(&e).norm() - a.norm()).abs();
+            assert!(error < 2e-3, "{a}: {error}");
+        }
+        let status = calibrator.status();
+        assert_eq!(status.hints.len(), 3, "{:?}", status.hints);
+        assert!(status.hints.iter().all(|h| h.starts_with("rotation about")));
+        assert!(calibrator.gravity_residual_rms(&estimate) < 0.01);
+    }
+}

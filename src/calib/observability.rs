@@ -1,0 +1,104 @@
+//! What the data have not yet determined, and which motion would determine it, in words.
+
+use crate::calib::params::ModelKind;
+
+/// A parameter is poorly determined while the data have not at least halved its prior
+/// standard deviation (a parameter the data pin down ends far below that).
+pub const POORLY_DETERMINED: f64 = 0.5;
+
+const AXES: [&str; 3] = ["x", "y", "z"];
+
+/// Indices of parameters whose standard deviation is still above `POORLY_DETERMINED` of
+/// their prior's.
+pub fn poorly_determined(std: &[f64], prior_std: &[f64]) -> Vec<usize> {
+    std.iter()
+        .zip(prior_std)
+        .enumerate()
+        .filter(|(_, (s, p))| **s > POORLY_DETERMINED * **p)
+        .map(|(i, _)| i)
+        .collect()
+}
+
+/// One hint per group of poorly determined parameters.
+pub fn hints(kind: ModelKind, poorly: &[usize]) -> Vec<String> {
+    let mut poor: Vec<bool> = (0..kind.len()).map(|i| poorly.contains(&i)).collect();
+    let mut hints = Vec::new();
+    // Both of T_ij and T_ji open: a rotation of the output about the third axis, which
+    // gravity magnitudes cannot see.
+    for (i, j, about) in [(1, 2, 0), (0, 2, 1), (0, 1, 2)] {
+        let (ij, ji) = (kind.t_index(i, j), kind.t_index(j, i));
+        if poor[ij] && poor[ji] {
+            poor[ij] = false;
+            poor[ji] = false;
+            hints.push(format!(
+                "rotation about {} (T_{}{}, T_{}{}): rests of unknown orientation cannot see it; \
+                 slide along {} or {}, or declare a face up",
+                AXES[about], AXES[i], AXES[j], AXES[j], AXES[i], AXES[i], AXES[j]
+            ));
+        }
+    }
+    for (c, axis) in AXES.iter().enumerate() {
+        let rows: Vec<&str> = (0..3)
+            .filter(|&r| poor[kind.t_index(r, c)])
+            .map(|r| AXES[r])
+            .collect();
+        if !rows.is_empty() {
+            hints.push(format!(
+                "response to sensor {axis} (T column {axis}, rows {}): no slide along {axis} \
+                 yet, or rest with {axis} up or down",
+                rows.join(",")
+            ));
+        }
+    }
+    for (r, axis) in AXES.iter().enumerate() {
+        if poor[kind.b_index(r)] {
+            hints.push(format!(
+                "bias {axis}: rest on another face (with {axis} level, and with {axis} up and down)"
+            ));
+        }
+    }
+    for (c, axis) in AXES.iter().enumerate() {
+        if (0..3).any(|r| kind.s_index(r, c).is_some_and(|i| poor[i])) {
+            hints.push(format!(
+                "second order in sensor {axis} (S column {axis}): rest with {axis} up and with \
+                 {axis} down, and with {axis} level"
+            ));
+        }
+    }
+    hints
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hints_name_the_missing_motion() {
+        let kind = ModelKind::Quadratic;
+        let poorly = vec![
+            kind.t_index(0, 1),
+            kind.b_index(2),
+            kind.s_index(0, 0).unwrap(),
+        ];
+        let hints = hints(kind, &poorly);
+        assert_eq!(hints.len(), 3, "{hints:?}");
+        assert!(hints[0].contains("no slide along y"), "{hints:?}");
+        assert!(
+            hints[1].starts_with("bias z: rest on another face"),
+            "{hints:?}"
+        );
+        assert!(hints[2].contains("sensor x"), "{hints:?}");
+        assert!(super::hints(kind, &[]).is_empty());
+        let rotation = super::hints(kind, &[kind.t_index(0, 1), kind.t_index(1, 0)]);
+        assert_eq!(rotation.len(), 1, "{rotation:?}");
+        assert!(rotation[0].starts_with("rotation about z"), "{rotation:?}");
+    }
+
+    #[test]
+    fn poorly_determined_compares_with_the_prior() {
+        assert_eq!(
+            poorly_determined(&[0.09, 0.01, 2.0], &[0.1, 0.1, 1.0]),
+            vec![0, 2]
+        );
+    }
+}

@@ -1,0 +1,167 @@
+//! `calflow calibrate --input FILE.csv [--references REFS.toml] [--gravity G] --output CAL.json
+//! [--model linear|quadratic|full]`: the calibration chain of the live pipeline, run over a
+//! file without processes. Without references every rest is of unknown orientation.
+
+use std::path::PathBuf;
+
+use anyhow::{anyhow, bail};
+
+use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineConfig};
+use crate::calib::model::STANDARD_GRAVITY;
+use crate::calib::params::ModelKind;
+use crate::io::calibration_file::CalibrationFile;
+use crate::io::csv::{read_samples, Units};
+use crate::io::references;
+
+/// How the numbers in the input file become m/s^2.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UnitsName {
+    /// Already m/s^2.
+    Mps2,
+    /// Multiples of standard gravity.
+    G,
+    /// Raw counts: (raw − offset) / scale, per axis.
+    Counts,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct CalibrateArgs {
+    /// The samples: t,ax,ay,az.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// One reference per detected motion, in order (references TOML).
+    #[arg(long)]
+    pub references: Option<PathBuf>,
+    /// Local gravity, m/s^2.
+    #[arg(long, default_value_t = STANDARD_GRAVITY)]
+    pub gravity: f64,
+    /// The calibration JSON to write.
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Which second-order terms to fit.
+    #[arg(long, default_value_t = ModelKind::default())]
+    pub model: ModelKind,
+    /// Units of the input's acceleration columns.
+    #[arg(long, value_enum, default_value_t = UnitsName::Mps2)]
+    pub units: UnitsName,
+    /// Counts per m/s^2 per axis (with `--units counts`).
+    #[arg(long, value_delimiter = ',', num_args = 3, value_names = ["SX", "SY", "SZ"])]
+    pub scale: Option<Vec<f64>>,
+    /// Counts at zero per axis (with `--units counts`).
+    #[arg(long, value_delimiter = ',', num_args = 3, value_names = ["OX", "OY", "OZ"])]
+    pub offset: Option<Vec<f64>>,
+    /// Forgetting factor in (0, 1]; 1 keeps all history.
+    #[arg(long, default_value_t = 1.0)]
+    pub forgetting: f64,
+}
+
+fn three(values: &Option<Vec<f64>>, option: &str) -> anyhow::Result<[f64; 3]> {
+    let Some(values) = values else {
+        bail!("--units counts needs --{option} X,Y,Z");
+    };
+    match values.as_slice() {
+        [x, y, z] if [x, y, z].iter().all(|v| v.is_finite()) => Ok([*x, *y, *z]),
+        _ => bail!("--{option} needs three finite numbers X,Y,Z"),
+    }
+}
+
+impl CalibrateArgs {
+    fn units(&self) -> anyhow::Result<Units> {
+        Ok(match self.units {
+            UnitsName::Mps2 => Units::MetresPerSecond2,
+            UnitsName::G => Units::G,
+            UnitsName::Counts => {
+                let scale = three(&self.scale, "scale")?;
+                if scale.contains(&0.0) {
+                    bail!("--scale must not be zero");
+                }
+                Units::Counts {
+                    scale,
+                    offset: three(&self.offset, "offset")?,
+                }
+            }
+        })
+    }
+}
+
+pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
+    if !(args.gravity.is_finite() && args.gravity > 0.0) {
+        bail!("--gravity must be a positive number of m/s^2");
+    }
+    if !(args.forgetting > 0.0 && args.forgetting <= 1.0) {
+        bail!("--forgetting must be in (0, 1]");
+    }
+    let readings = read_samples(&args.input, args.units()?)?;
+    let refs = match &args.references {
+        Some(path) => references::load(path)?,
+        None => Vec::new(),
+    };
+    let config = OfflineConfig {
+        calibrator: CalibratorConfig {
+            model: args.model,
+            gravity: args.gravity,
+            forgetting: args.forgetting,
+            references: args.references.is_some(),
+            ..CalibratorConfig::default()
+        },
+        ..OfflineConfig::default()
+    };
+    let calibrator = calibrate_recording(&readings, &refs, &config)
+        .map_err(|e| anyhow!("{}: {e}", args.input.display()))?;
+    let file: CalibrationFile = calibrator.calibration_file();
+    file.save(&args.output)?;
+    print!("{}", calibrator.summary());
+    println!("wrote {}", args.output.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calib::testkit::{error_rms, rail_slides, six_face_tumble, true_sensor, Recording};
+    use crate::io::csv::write_samples;
+
+    fn args(dir: &std::path::Path, references: bool) -> CalibrateArgs {
+        CalibrateArgs {
+            input: dir.join("run.csv"),
+            references: references.then(|| dir.join("refs.toml")),
+            gravity: STANDARD_GRAVITY,
+            output: dir.join("cal.json"),
+            model: ModelKind::Quadratic,
+            units: UnitsName::Mps2,
+            scale: None,
+            offset: None,
+            forgetting: 1.0,
+        }
+    }
+
+    #[test]
+    fn calibrates_a_file_with_references() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = Recording::new(true_sensor(), 200.0, 0.02, 21);
+        rail_slides(&mut rec, 4);
+        six_face_tumble(&mut rec, 6.0);
+        write_samples(&dir.path().join("run.csv"), &rec.readings).unwrap();
+        std::fs::write(
+            dir.path().join("refs.toml"),
+            references::to_toml(&rec.references),
+        )
+        .unwrap();
+        run(&args(dir.path(), true)).unwrap();
+        let file = CalibrationFile::load(&dir.path().join("cal.json")).unwrap();
+        // The CSV keeps 9 decimals; the file's model is as good as the library's.
+        assert!(error_rms(&rec.sensor, &file.model(), 4).max() <= 1e-3);
+        assert_eq!(file.extra["model"], "quadratic");
+        assert_eq!(file.equations["slide"], 36);
+        assert!(file.std["b"][0].as_f64().unwrap() > 0.0);
+    }
+
+    #[test]
+    fn counts_need_scale_and_offset() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut bad = args(dir.path(), false);
+        bad.units = UnitsName::Counts;
+        let err = run(&bad).unwrap_err().to_string();
+        assert_eq!(err, "--units counts needs --scale X,Y,Z");
+    }
+}

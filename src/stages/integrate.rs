@@ -1,0 +1,111 @@
+//! `kind = "integrate"`: for every motion, the position and velocity regressors of DESIGN §1
+//! from the rests before and after (in f64, without assuming uniform time steps); rests pass
+//! on for their static equations.
+
+use std::collections::VecDeque;
+
+use super::{KindSpec, PortSpec};
+use crate::calib::detector::{DetectorConfig, Segment};
+use crate::calib::integrate::{Integrator, IntegratorConfig};
+use crate::calib::model::Reading;
+use crate::runtime::records::{Record, RegressorRecord, Sample, SegmentRecord};
+use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+
+pub const SPEC: KindSpec = KindSpec {
+    kind: "integrate",
+    summary: "integrates each motion twice into the regressors of the slide equations",
+    inputs: &[
+        PortSpec {
+            name: "samples",
+            record: Sample::TYPE_NAME,
+            required: true,
+            help: "the detector's samples (`segment/samples`)",
+        },
+        PortSpec {
+            name: "segments",
+            record: SegmentRecord::TYPE_NAME,
+            required: true,
+            help: "the detector's segments (`segment/segments`)",
+        },
+    ],
+    outputs: &[PortSpec {
+        name: "regressors",
+        record: RegressorRecord::TYPE_NAME,
+        required: false,
+        help: "each rest, and each motion's regressors once the rest after it is known",
+    }],
+    keys: &[],
+    run: Some(run),
+};
+
+/// The integrator with the numbering of what it hands on.
+struct Regressors {
+    integrator: Integrator,
+    rests: u32,
+    motions: u32,
+}
+
+impl Regressors {
+    fn segment(&mut self, segment: &SegmentRecord, out: &mut Vec<RegressorRecord>) {
+        let segment = segment.segment();
+        if let Segment::Rest(rest) = &segment {
+            out.push(RegressorRecord::rest(rest, self.rests));
+            self.rests += 1;
+        }
+        if let Some(regressors) = self.integrator.push_segment(&segment) {
+            out.push(RegressorRecord::motion(&regressors, self.motions));
+            self.motions += 1;
+        }
+    }
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
+    let mut regressors = Regressors {
+        integrator: Integrator::new(IntegratorConfig::for_detector(&DetectorConfig::default())),
+        rests: 0,
+        motions: 0,
+    };
+    // Drained first on every wake: the detector sends a segment before the sample ending it.
+    let segments_in = ctx.input::<SegmentRecord>("segments")?;
+    let samples_in = ctx.input::<Sample>("samples")?;
+    let mut output = ctx.output::<RegressorRecord>("regressors")?;
+    ctx.ready();
+    let mut pending: VecDeque<SegmentRecord> = VecDeque::new();
+    let mut out = Vec::new();
+    let listeners = [segments_in.listener(), samples_in.listener()];
+    ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
+        segments_in.drain(|batch, _| pending.extend(batch.iter().copied()))?;
+        out.clear();
+        samples_in.drain(|batch, _| {
+            for s in batch {
+                regressors.integrator.push_sample(&Reading::new(s.t, s.a()));
+                while pending.front().is_some_and(|seg| seg.after_seq <= s.seq) {
+                    let segment = pending.pop_front().expect("front exists");
+                    regressors.segment(&segment, &mut out);
+                }
+            }
+        })?;
+        if samples_in.ended() {
+            // The detector's last segments end with the stream.
+            segments_in.drain(|batch, _| pending.extend(batch.iter().copied()))?;
+            while let Some(segment) = pending.pop_front() {
+                regressors.segment(&segment, &mut out);
+            }
+        }
+        output.send(&mut out)?;
+        if wake == Wake::Tick {
+            ctx.publish_stats(
+                &[samples_in.counters(), segments_in.counters()],
+                &[output.counters()],
+                0,
+            );
+        }
+        Ok(if samples_in.ended() {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        })
+    })?;
+    output.end();
+    Ok(())
+}
