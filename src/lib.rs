@@ -3,6 +3,7 @@
 pub mod calib;
 pub mod commands;
 pub mod io;
+pub mod nn;
 pub mod pipeline;
 pub mod runtime;
 pub mod sim;

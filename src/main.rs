@@ -26,8 +26,14 @@ enum Command {
     Tap(commands::tap::TapArgs),
     /// Calibrate from a recording, without processes.
     Calibrate(commands::calibrate::CalibrateArgs),
+    /// Correct a sample file with a calibration or a network.
+    Apply(commands::apply::ApplyArgs),
+    /// Train the paper's network (or a residual one) on a two-axis-table recording.
+    Train(commands::train::TrainArgs),
     /// Simulate an experiment: rail slides and tumble, or the two-axis table.
     Sim(commands::sim::SimArgs),
+    /// Tell the estimator what the last motion was: a slide, a turn, or neither.
+    Mark(commands::mark::MarkArgs),
     /// Run one stage of a pipeline (started by `calflow run`, not by hand).
     #[command(hide = true)]
     Stage(commands::stage::StageArgs),
@@ -42,6 +48,9 @@ fn main() {
         Command::List(args) => commands::list::run(args),
         Command::Tap(args) => commands::tap::run(args),
         Command::Sim(args) => commands::sim::run(args),
+        Command::Train(args) => commands::train::run(args),
+        Command::Apply(args) => commands::apply::run(args),
+        Command::Mark(args) => commands::mark::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Stage(args) => commands::stage::run(args),
     };

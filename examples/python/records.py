@@ -46,7 +46,7 @@ class Sample(ctypes.Structure):
 
 
 class CalibrationRecord(ctypes.Structure):
-    """The estimator's current calibration: Rust `CalibrationRecord`, 384 bytes.
+    """The estimator's current calibration: Rust `CalibrationRecord`, 392 bytes.
 
     `a = T·E + S·(E∘E) + b` with `T` and `S` row-major.
     """
@@ -65,6 +65,7 @@ class CalibrationRecord(ctypes.Structure):
         ("g", ctypes.c_double),  # gravity the calibration assumes, m/s^2
         ("unobservable", ctypes.c_uint32),  # bit i: parameter i still at its prior
         ("model", ctypes.c_uint32),  # 0 linear, 1 quadratic, 2 full
+        ("references", ctypes.c_uint64),  # references received so far (file or marks)
     ]
 
     @staticmethod
@@ -75,7 +76,7 @@ class CalibrationRecord(ctypes.Structure):
 # The Rust sizes (`core::mem::size_of`), checked by tests/python_tap.rs on the Rust side too.
 assert ctypes.sizeof(Sample) == 56, ctypes.sizeof(Sample)
 assert ctypes.alignment(Sample) == 8
-assert ctypes.sizeof(CalibrationRecord) == 384, ctypes.sizeof(CalibrationRecord)
+assert ctypes.sizeof(CalibrationRecord) == 392, ctypes.sizeof(CalibrationRecord)
 assert ctypes.alignment(CalibrationRecord) == 8
 
 # Records by iceoryx2 type name, for a tool that finds the type of a stream at run time.

@@ -1,13 +1,16 @@
 //! The bodies of the subcommands. Each file is one command; `main.rs` only parses arguments.
 
+pub mod apply;
 pub mod calibrate;
 pub mod discover;
 pub mod list;
+pub mod mark;
 
 pub mod run;
 pub mod sim;
 pub mod stage;
 pub mod tap;
+pub mod train;
 
 use std::path::{Path, PathBuf};
 

@@ -217,6 +217,12 @@ impl<T: Record> Writer<T> {
         Ok(())
     }
 
+    fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        // Best effort: a failure here only delays a new reader to the next send.
+        let _ = self.publisher.update_connections();
+    }
+
     fn end(&self) {
         // Best effort: a reader that has gone needs no end marker.
         let _ = self
@@ -268,6 +274,14 @@ impl<T: Record> Output<T> {
         self.counters
     }
 
+    /// Pipeline stages subscribed to this port (on its lossless edge).
+    pub fn readers(&self) -> usize {
+        self.lossless
+            .service
+            .dynamic_config()
+            .number_of_subscribers()
+    }
+
     /// The sequence number the next record sent will carry.
     pub fn next_seq(&self) -> u64 {
         self.next_seq
@@ -296,6 +310,13 @@ impl<T: Record> Output<T> {
             self.counters.batches += 1;
         }
         Ok(())
+    }
+
+    /// Connects readers that joined since the last send, handing them the stream's history:
+    /// for a stream that sends rarely, so a new reader need not wait for the next record.
+    pub fn update_connections(&self) {
+        self.lossless.update_connections();
+        self.public.update_connections();
     }
 
     /// Tells every reader that the stream has ended.

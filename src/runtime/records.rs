@@ -110,7 +110,8 @@ impl Record for Sample {
     }
 }
 
-/// The estimator's current calibration, published after every update. 384 bytes.
+/// The estimator's current calibration, published after every update and whenever a
+/// reference arrives. 392 bytes.
 ///
 /// | field        | type      | ctypes          | meaning                                   |
 /// |--------------|-----------|-----------------|-------------------------------------------|
@@ -127,6 +128,7 @@ impl Record for Sample {
 /// | g            | f64       | c_double        | gravity the calibration assumes, m/s^2    |
 /// | unobservable | u32       | c_uint32        | bit i: parameter i still at its prior (T row-major 0..8, S 9..17, b 18..20) |
 /// | model        | u32       | c_uint32        | 0 linear, 1 quadratic, 2 full             |
+/// | references   | u64       | c_uint64        | references received so far (file or marks) |
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("calflow::Calibration")]
@@ -144,6 +146,7 @@ pub struct CalibrationRecord {
     pub g: f64,
     pub unobservable: u32,
     pub model: u32,
+    pub references: u64,
 }
 
 impl Default for CalibrationRecord {
@@ -178,6 +181,7 @@ impl CalibrationRecord {
             g,
             unobservable: 0,
             model: 0,
+            references: 0,
         }
     }
 

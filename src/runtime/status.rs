@@ -271,7 +271,7 @@ pub fn latest<T: Record>(
     timeout: std::time::Duration,
 ) -> Result<Option<T>, PortError> {
     let input = super::port::Input::<T>::open_existing(node, service, Flavour::Public)?;
-    Ok(wait_for_latest(&[Some(input)], timeout).remove(0))
+    Ok(wait_for_latest(&[Some(&input)], timeout).remove(0))
 }
 
 /// The latest record of each of `services` (`None` for a stream that is gone or silent),
@@ -285,11 +285,14 @@ pub fn latest_of_each<T: Record>(
         .iter()
         .map(|s| super::port::Input::<T>::open_existing(node, s, Flavour::Public).ok())
         .collect();
-    wait_for_latest(&inputs, timeout)
+    let refs: Vec<_> = inputs.iter().map(Option::as_ref).collect();
+    wait_for_latest(&refs, timeout)
 }
 
-fn wait_for_latest<T: Record>(
-    inputs: &[Option<super::port::Input<T>>],
+/// The latest record on each input that has one, waiting up to `timeout` for those that
+/// have none yet.
+pub fn wait_for_latest<T: Record>(
+    inputs: &[Option<&super::port::Input<T>>],
     timeout: std::time::Duration,
 ) -> Vec<Option<T>> {
     let deadline = Instant::now() + timeout;

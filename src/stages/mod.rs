@@ -3,6 +3,7 @@
 
 pub mod command;
 pub mod correct;
+pub mod infer;
 pub mod integrate;
 pub mod record;
 pub mod replay;
@@ -133,6 +134,7 @@ pub fn kinds() -> &'static [&'static KindSpec] {
         &segment::SPEC,
         &integrate::SPEC,
         &rls::SPEC,
+        &infer::SPEC,
         &correct::SPEC,
         &record::SPEC,
         &command::SPEC,

@@ -162,7 +162,8 @@ impl ReferenceFile {
 }
 
 /// The estimate as a record, with per-entry standard deviations and the unobservable mask.
-fn record(calibrator: &Calibrator, t: f64) -> CalibrationRecord {
+fn record(state: &State, t: f64) -> CalibrationRecord {
+    let calibrator = &state.calibrator;
     let status = calibrator.status();
     let kind = calibrator.config().model;
     let mut r = CalibrationRecord::from_model(&status.model, calibrator.config().gravity);
@@ -170,6 +171,7 @@ fn record(calibrator: &Calibrator, t: f64) -> CalibrationRecord {
     r.equations = calibrator.rows().count() as u64;
     r.rejected = calibrator.rejections().len() as u64;
     r.model = kind as u32;
+    r.references = state.references_used as u64;
     let names = kind.names();
     let bit = |index: usize, position: usize, r: &mut CalibrationRecord| {
         if status.unobservable.contains(&names[index]) {
@@ -241,7 +243,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let mut listeners = vec![regressors.listener()];
     listeners.extend(marks.as_ref().map(|m| m.listener()));
     ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
-        let before = state.calibrator.rows().count();
+        let before = (state.calibrator.rows().count(), state.references_used);
         let mut new_references = Vec::new();
         if let Some(file) = file.as_mut() {
             if let Some(all) = file.changed()? {
@@ -280,7 +282,9 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         if regressors.ended() {
             state.calibrator.finish()?;
         }
-        if state.calibrator.rows().count() != before {
+        // A new reference is published even before it gives an equation: `calflow mark`
+        // waits for it to be counted.
+        if (state.calibrator.rows().count(), state.references_used) != before {
             publish(
                 &state,
                 &mut output,
@@ -305,6 +309,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             }
         }
         if wake == Wake::Tick {
+            output.update_connections();
             let mut inputs = vec![regressors.counters()];
             inputs.extend(marks.as_ref().map(|m| m.counters()));
             ctx.publish_stats(&inputs, &[output.counters()], 0);
@@ -338,7 +343,7 @@ fn publish(
     state_path: Option<&Path>,
     t: f64,
 ) -> anyhow::Result<()> {
-    output.send(&mut [record(&state.calibrator, t)])?;
+    output.send(&mut [record(state, t)])?;
     if let Some(path) = output_path {
         state.calibrator.calibration_file().save(path)?;
     }
