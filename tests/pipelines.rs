@@ -1,0 +1,202 @@
+//! The shipped pipelines: valid, named as scripts expect, and correct when run on the
+//! simulator against its known truth.
+
+mod common;
+
+use std::path::Path;
+use std::time::Duration;
+
+use calflow::io::calibration_file::CalibrationFile;
+use calflow::pipeline::Pipeline;
+use common::*;
+
+const MANIFEST: &str = env!("CARGO_MANIFEST_DIR");
+
+#[test]
+fn every_shipped_pipeline_is_valid_and_names_its_stages_as_documented() {
+    let mut seen = 0;
+    for entry in std::fs::read_dir(Path::new(MANIFEST).join("pipelines")).unwrap() {
+        let path = entry.unwrap().path();
+        let pipeline = Pipeline::load(&path, &[]).unwrap_or_else(|e| panic!("{e}"));
+        let names: Vec<&str> = pipeline
+            .stages
+            .iter()
+            .map(|s| s.spec.name.as_str())
+            .collect();
+        for stage in ["source", "correct"] {
+            assert!(
+                names.contains(&stage),
+                "{}: no stage `{stage}` ({names:?})",
+                path.display()
+            );
+        }
+        let calibrates = names.contains(&"rls");
+        if calibrates {
+            for stage in ["segment", "integrate"] {
+                assert!(
+                    names.contains(&stage),
+                    "{}: no stage `{stage}`",
+                    path.display()
+                );
+            }
+        }
+        seen += 1;
+    }
+    assert!(seen >= 3, "demo, serial-rail and table ship");
+}
+
+fn max_abs_diff(a: &CalibrationFile, b: &CalibrationFile) -> (f64, f64, f64) {
+    let m = |x: &[[f64; 3]; 3], y: &[[f64; 3]; 3]| {
+        (0..9)
+            .map(|i| (x[i / 3][i % 3] - y[i / 3][i % 3]).abs())
+            .fold(0.0, f64::max)
+    };
+    let b_diff = (0..3).map(|i| (a.b[i] - b.b[i]).abs()).fold(0.0, f64::max);
+    (m(&a.t, &b.t), m(&a.s, &b.s), b_diff)
+}
+
+/// The demo as shipped (five stage processes), as fast as possible: the online calibration
+/// lands on the simulator's truth, and equals `calflow calibrate` over the same session.
+#[test]
+fn the_demo_calibrates_online_as_the_offline_command_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = unique_name("demo");
+    let mut run = Running::start(
+        dir.path(),
+        &Path::new(MANIFEST).join("pipelines/demo.toml"),
+        &name,
+        &["--set", "source.speed=0", "--set", "source.seed=7"],
+    );
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the demo ends by itself");
+    let log = run.stderr();
+    assert!(status.success(), "{log}");
+    let online = CalibrationFile::load(&dir.path().join("demo-calibration.json")).unwrap();
+    let truth = CalibrationFile::load(&dir.path().join("demo-truth.json")).unwrap();
+    let (t, s, b) = max_abs_diff(&online, &truth);
+    // Slides and a six-face tumble at 0.02 m/s^2 noise: the posterior std of T is ~6e-5 and of
+    // b ~4e-4 (see the estimate's own `std`); 5 sigma.
+    assert!(
+        t < 3e-4 && s < 5e-5 && b < 2e-3,
+        "online vs truth: T {t:e}, S {s:e}, b {b:e}"
+    );
+
+    // The same session offline: the simulator is deterministic for a seed.
+    let out = calflow(
+        dir.path(),
+        &[
+            "sim",
+            "rail",
+            "--seed",
+            "7",
+            "--out",
+            "rail.csv",
+            "--refs",
+            "refs.toml",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let same_refs = std::fs::read_to_string(dir.path().join("refs.toml")).unwrap()
+        == std::fs::read_to_string(dir.path().join("demo-references.toml")).unwrap();
+    assert!(
+        same_refs,
+        "the sim stage and `calflow sim` simulate the same session"
+    );
+    let out = calflow(
+        dir.path(),
+        &[
+            "calibrate",
+            "--input",
+            "rail.csv",
+            "--references",
+            "refs.toml",
+            "--output",
+            "offline.json",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let offline = CalibrationFile::load(&dir.path().join("offline.json")).unwrap();
+    let (t, s, b) = max_abs_diff(&online, &offline);
+    assert!(
+        t < 1e-9 && s < 1e-9 && b < 1e-9,
+        "online vs offline: T {t:e}, S {s:e}, b {b:e}"
+    );
+    assert_clean(&name);
+}
+
+/// The table workflow: simulate a table-train session, train the paper's network, then run
+/// the table pipeline with it: the live inference corrects the verify run far better than
+/// the raw sensor.
+#[test]
+fn the_table_pipeline_runs_a_trained_network_live() {
+    let dir = tempfile::tempdir().unwrap();
+    let ok = |out: std::process::Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    ok(calflow(
+        dir.path(),
+        &["sim", "table-train", "--seed", "4", "--out", "train.csv"],
+    ));
+    ok(calflow(
+        dir.path(),
+        &["sim", "table-verify", "--seed", "4", "--out", "verify.csv"],
+    ));
+    ok(calflow(
+        dir.path(),
+        &[
+            "train",
+            "--input",
+            "train.csv",
+            "--output",
+            "table-net.json",
+            "--epochs",
+            "60",
+        ],
+    ));
+    let name = unique_name("table");
+    let mut run = Running::start(
+        dir.path(),
+        &Path::new(MANIFEST).join("pipelines/table.toml"),
+        &name,
+        &["--set", "source.speed=0", "--set", "session.input=infer"],
+    );
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the table run ends by itself");
+    assert!(status.success(), "{}", run.stderr());
+    let corrected = read_recording(&dir.path().join("table-session.csv"));
+    let verify = std::fs::read_to_string(dir.path().join("verify.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = verify
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(corrected.len(), rows.len(), "every sample inferred");
+    let mse = |pick: &dyn Fn(usize) -> [f64; 3]| -> f64 {
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let a = pick(i);
+                (0..3).map(|k| (a[k] - r[4 + k]).powi(2)).sum::<f64>()
+            })
+            .sum::<f64>()
+            / rows.len() as f64
+    };
+    let raw = mse(&|i| [rows[i][1], rows[i][2], rows[i][3]]);
+    let network = mse(&|i| [corrected[i][1], corrected[i][2], corrected[i][3]]);
+    assert!(network < raw / 3.0, "network MSE {network} vs raw {raw}");
+    assert_clean(&name);
+}

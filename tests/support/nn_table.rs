@@ -1,0 +1,108 @@
+//! Table-like data from a known nonlinear sensor, shared by the network's tests and
+//! benchmark: true specific forces in constant-acceleration experiments up to 1.5 g, read
+//! through scale, cross-axis, quadratic and bias errors with seeded white noise.
+
+use calflow::calib::model::Model;
+use calflow::io::csv::TableRow;
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+
+pub const G: f64 = 9.80665;
+pub const NOISE_STD: f64 = 0.02;
+
+/// A small deterministic generator for the test data (SplitMix64 + Box–Muller).
+struct Rng(u64);
+
+impl Rng {
+    fn unit(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    fn normal(&mut self) -> f64 {
+        let (u, v) = (1.0 - self.unit(), self.unit());
+        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+    }
+}
+
+/// The sensor: `E = K·a + Q·(a∘a) + offset + noise`.
+fn read(a: Vector3<f64>, rng: &mut Rng) -> [f64; 3] {
+    let k = Matrix3::new(1.02, 0.015, -0.01, 0.008, 0.97, 0.02, -0.012, 0.01, 1.01);
+    let q = Vector3::new(0.002, -0.003, 0.0015);
+    let offset = Vector3::new(0.15, -0.1, 0.2);
+    let noise = Vector3::from_fn(|_, _| NOISE_STD * rng.normal());
+    (k * a + q.component_mul(&a.component_mul(&a)) + offset + noise).into()
+}
+
+/// `experiments` constant specific forces (random directions, 1 to 1.5 g), `per` samples each.
+pub fn table_train(experiments: usize, per: usize, seed: u64) -> Vec<TableRow> {
+    let mut rng = Rng(seed);
+    let mut rows = Vec::new();
+    for _ in 0..experiments {
+        let direction = Vector3::from_fn(|_, _| rng.normal())
+            .try_normalize(1e-9)
+            .unwrap_or(Vector3::z());
+        let a = direction * G * (1.0 + 0.5 * rng.unit());
+        for _ in 0..per {
+            let t = rows.len() as f64 * 0.01;
+            rows.push(TableRow {
+                t,
+                a: read(a, &mut rng),
+                reference: a.into(),
+            });
+        }
+    }
+    rows
+}
+
+/// A periodically varying specific force sweeping the sphere, magnitude 1 to 1.5 g.
+pub fn table_verify(samples: usize, seed: u64) -> Vec<TableRow> {
+    let mut rng = Rng(seed);
+    (0..samples)
+        .map(|i| {
+            let t = i as f64 * 0.01;
+            let (theta, phi) = (0.3 * t, 0.71 * t);
+            let magnitude = G * (1.25 + 0.25 * (0.13 * t).sin());
+            let a = magnitude
+                * Vector3::new(
+                    theta.sin() * phi.cos(),
+                    theta.sin() * phi.sin(),
+                    theta.cos(),
+                );
+            TableRow {
+                t,
+                a: read(a, &mut rng),
+                reference: a.into(),
+            }
+        })
+        .collect()
+}
+
+/// The least-squares linear calibration `a = T·E + diag(S)·(E∘E) + b` of `rows`.
+pub fn fit_calibration(rows: &[TableRow]) -> Model {
+    let design = DMatrix::from_fn(rows.len(), 7, |r, c| {
+        let e = rows[r].a;
+        match c {
+            0..=2 => e[c],
+            3..=5 => e[c - 3] * e[c - 3],
+            _ => 1.0,
+        }
+    });
+    let mut model = Model::identity();
+    for axis in 0..3 {
+        let target = DVector::from_fn(rows.len(), |r, _| rows[r].reference[axis]);
+        let theta = design
+            .clone()
+            .svd(true, true)
+            .solve(&target, 1e-12)
+            .unwrap();
+        for c in 0..3 {
+            model.t[(axis, c)] = theta[c];
+        }
+        model.s[(axis, axis)] = theta[3 + axis];
+        model.b[axis] = theta[6];
+    }
+    model
+}
