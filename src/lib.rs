@@ -5,6 +5,7 @@ pub mod commands;
 pub mod io;
 pub mod nn;
 pub mod pipeline;
+pub mod report;
 pub mod runtime;
 pub mod sim;
 pub mod stages;

@@ -32,6 +32,8 @@ enum Command {
     Train(commands::train::TrainArgs),
     /// Simulate an experiment: rail slides and tumble, or the two-axis table.
     Sim(commands::sim::SimArgs),
+    /// Write an HTML report of a calibration: convergence, residuals, accuracy, figures.
+    Report(commands::report::ReportArgs),
     /// Tell the estimator what the last motion was: a slide, a turn, or neither.
     Mark(commands::mark::MarkArgs),
     /// Run one stage of a pipeline (started by `calflow run`, not by hand).
@@ -52,6 +54,7 @@ fn main() {
         Command::Apply(args) => commands::apply::run(args),
         Command::Mark(args) => commands::mark::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args),
+        Command::Report(args) => commands::report::run(args),
         Command::Stage(args) => commands::stage::run(args),
     };
     if let Err(e) = result {

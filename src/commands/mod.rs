@@ -5,6 +5,7 @@ pub mod calibrate;
 pub mod discover;
 pub mod list;
 pub mod mark;
+pub mod report;
 
 pub mod run;
 pub mod sim;

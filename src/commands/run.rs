@@ -1,15 +1,25 @@
-//! `calflow run [PIPELINE.toml] [--set STAGE.KEY=VALUE ...]`.
+//! `calflow run [PIPELINE.toml] [--set STAGE.KEY=VALUE ...]`, with a live status view on
+//! stderr: every stage's state, rates, drops and restarts; the motions and references; the
+//! estimate with its standard deviations; what to do next; and a line when it has converged.
 
+use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
 
+use crate::calib::params::ModelKind;
+use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Override, Pipeline};
 use crate::runtime::launcher::{Launcher, RunEnd, RunOptions};
 use crate::runtime::port::{public_name, Flavour, Input};
-use crate::runtime::records::Sample;
-use crate::runtime::status::{text_of, LauncherStatus, StageState};
+use crate::runtime::records::{CalibrationRecord, Record, Sample};
+use crate::runtime::status::{
+    text_of, wait_for_latest, LauncherStatus, StageState, StageStats, STATS_PORT,
+};
+
+/// Default of `--target-std`, m/s^2: the accuracy the rail method reaches (DESIGN §1).
+const DEFAULT_TARGET_STD: f64 = 1e-3;
 
 #[derive(clap::Args, Debug, Default)]
 pub struct RunArgs {
@@ -26,9 +36,13 @@ pub struct RunArgs {
     /// else the last stage).
     #[arg(long)]
     pub show: Option<String>,
-    /// Seconds between status lines; 0 for none [default: 2].
+    /// Seconds between status updates; 0 for none [default: 2].
     #[arg(long)]
     pub status_every: Option<f64>,
+    /// Converged once every parameter's standard deviation, as an error of a 1 g reading
+    /// (T·g, S·g², b), is below this, m/s^2 [default: 0.001].
+    #[arg(long)]
+    pub target_std: Option<f64>,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -36,13 +50,21 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let path = args.pipeline.clone().or(project.pipeline).ok_or_else(|| {
         anyhow::anyhow!("no pipeline given, and config.toml names none (`pipeline = \"...\"`)")
     })?;
+    let target_std = args.target_std.unwrap_or(DEFAULT_TARGET_STD);
+    if !(target_std.is_finite() && target_std > 0.0) {
+        anyhow::bail!("--target-std must be a positive number of m/s^2, not {target_std}");
+    }
+    let status_every = args.status_every.unwrap_or(2.0);
+    if !(status_every.is_finite() && status_every >= 0.0) {
+        anyhow::bail!("--status-every must be a number of seconds >= 0, not {status_every}");
+    }
     let mut pipeline = Pipeline::load(&path, &args.overrides)?;
     if let Some(name) = &args.name {
         pipeline.rename(name)?;
     }
-    let status_every = args.status_every.unwrap_or(2.0);
     let options = RunOptions {
         executable: std::env::current_exe()?,
+        // With no status wanted, the launcher still needs a period; an hour never comes.
         status_every: Duration::from_secs_f64(if status_every > 0.0 {
             status_every
         } else {
@@ -55,14 +77,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         .or(project.show)
         .or_else(|| pipeline.stages.last().map(|s| s.spec.name.clone()))
         .unwrap_or_default();
+    let mut view = (status_every > 0.0).then(|| StatusView::new(&pipeline, &shown, target_std));
     let mut launcher = Launcher::new(pipeline, options)?;
     let name = launcher.pipeline().name.clone();
-    let mut summary = (status_every > 0.0).then(|| StreamSummary::new(&name, &shown));
     let end = launcher.run(|status| {
-        if let Some(summary) = summary.as_mut() {
-            eprintln!("[{name}] {}", summary.line(status));
+        if let Some(view) = view.as_mut() {
+            view.show(Some(status));
         }
     })?;
+    // The last estimate arrives as the stages drain, usually after the last period.
+    if let Some(view) = view.as_mut() {
+        view.show(None);
+    }
     match end {
         RunEnd::Drained => tracing::info!("pipeline `{name}` drained: every stage finished"),
         RunEnd::Stopped => tracing::info!("pipeline `{name}` stopped cleanly"),
@@ -70,59 +96,285 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Follows one public stream and says, every status period, how it flows.
-struct StreamSummary {
-    stream: String,
-    node: Option<Node<ipc::Service>>,
-    input: Option<Input<Sample>>,
+/// The latest record of one public stream, opened once it exists.
+struct Follow<T: Record> {
     service: String,
-    last: Option<Sample>,
+    input: Option<Input<T>>,
+    latest: Option<T>,
 }
 
-impl StreamSummary {
-    fn new(pipeline: &str, stream: &str) -> Self {
-        let (stage, port) = stream.split_once('/').unwrap_or((stream, "samples"));
-        let node = super::discover::tool_node("run").ok();
+impl<T: Record> Follow<T> {
+    fn new(service: String) -> Self {
         Self {
-            stream: format!("{stage}/{port}"),
-            node,
+            service,
             input: None,
-            service: public_name(pipeline, stage, port),
-            last: None,
+            latest: None,
         }
     }
 
-    fn line(&mut self, status: &LauncherStatus) -> String {
+    /// Takes what arrived since the last poll, without waiting.
+    fn poll(&mut self, node: Option<&Node<ipc::Service>>) -> Option<&T> {
         if self.input.is_none() {
-            if let Some(node) = &self.node {
-                self.input = Input::open_existing(node, &self.service, Flavour::Public).ok();
-            }
+            self.input =
+                node.and_then(|n| Input::open_existing(n, &self.service, Flavour::Public).ok());
         }
-        if let Some(input) = &self.input {
-            let _ = input.drain(|batch, _| self.last = batch.last().copied());
+        if let Some(latest) = wait_for_latest(&[self.input.as_ref()], Duration::ZERO).remove(0) {
+            self.latest = Some(latest);
         }
-        let stages: Vec<String> = status
-            .stages()
+        self.latest.as_ref()
+    }
+}
+
+/// The estimator the view reports on: the pipeline's (first) `rls` stage.
+struct Estimator {
+    record: Follow<CalibrationRecord>,
+    /// Its calibration JSON (`rls.output`), for the hints and the unmatched motions.
+    file: Option<PathBuf>,
+}
+
+/// What the operator sees while a pipeline runs. On a terminal the block is redrawn in
+/// place; otherwise each update prints plain lines prefixed with the pipeline's name, so a
+/// log stays readable.
+struct StatusView {
+    pipeline: String,
+    node: Option<Node<ipc::Service>>,
+    stages: Vec<Follow<StageStats>>,
+    shown: (String, Follow<Sample>),
+    estimator: Option<Estimator>,
+    target_std: f64,
+    terminal: bool,
+    /// Lines of the block last drawn on the terminal, to move back over.
+    drawn: usize,
+    converged: bool,
+    last_status: Option<LauncherStatus>,
+}
+
+impl StatusView {
+    fn new(pipeline: &Pipeline, shown: &str, target_std: f64) -> Self {
+        let name = &pipeline.name;
+        let (stage, port) = shown.split_once('/').unwrap_or((shown, "samples"));
+        let estimator = pipeline
+            .stages
             .iter()
-            .filter(|s| s.state != StageState::Running as u32 || s.restarts > 0)
-            .map(|s| {
-                let state = StageState::from_u32(s.state)
-                    .map(|s| s.label())
-                    .unwrap_or("?");
-                format!("{} {state} (restarts {})", text_of(&s.name), s.restarts)
-            })
-            .collect();
-        let stages = if stages.is_empty() {
-            format!("{} stages running", status.stage_count)
-        } else {
-            stages.join(", ")
-        };
-        match &self.last {
-            Some(s) => format!(
-                "{stages}; {}: seq {} t {:.2} s a = ({:+.4}, {:+.4}, {:+.4}) m/s^2",
-                self.stream, s.seq, s.t, s.ax, s.ay, s.az
+            .find(|s| s.spec.kind == "rls")
+            .map(|s| Estimator {
+                record: Follow::new(public_name(name, &s.spec.name, "calibration")),
+                file: s
+                    .spec
+                    .config
+                    .get("output")
+                    .and_then(|v| v.as_str())
+                    .map(PathBuf::from),
+            });
+        Self {
+            pipeline: name.clone(),
+            node: super::discover::tool_node("run").ok(),
+            stages: pipeline
+                .stages
+                .iter()
+                .map(|s| Follow::new(public_name(name, &s.spec.name, STATS_PORT)))
+                .collect(),
+            shown: (
+                format!("{stage}/{port}"),
+                Follow::new(public_name(name, stage, port)),
             ),
-            None => format!("{stages}; {}: no samples yet", self.stream),
+            estimator,
+            target_std,
+            terminal: std::io::stderr().is_terminal(),
+            drawn: 0,
+            converged: false,
+            last_status: None,
         }
     }
+
+    /// Draws the view. `None`: the run has ended, every stage exited cleanly.
+    fn show(&mut self, status: Option<&LauncherStatus>) {
+        let status = match status {
+            Some(status) => *status,
+            None => {
+                let mut last = self.last_status.unwrap_or_default();
+                let count = last.stages().len();
+                for stage in &mut last.stages[..count] {
+                    stage.state = StageState::Finished as u32;
+                }
+                last
+            }
+        };
+        self.last_status = Some(status);
+        let mut lines = self.stage_lines(&status);
+        lines.extend(self.stream_line());
+        let (estimate, converged) = self.estimate_lines();
+        lines.extend(estimate);
+        let mut out = String::new();
+        if self.terminal && self.drawn > 0 {
+            // Back to the top of the previous block, and clear from there down.
+            out.push_str(&format!("\x1b[{}F\x1b[J", self.drawn));
+        }
+        let mut emit = |line: &str| {
+            if !self.terminal {
+                out.push_str(&format!("[{}] ", self.pipeline));
+            }
+            out.push_str(line);
+            out.push('\n');
+        };
+        if let Some(converged) = converged.filter(|_| !self.converged) {
+            // Above the block on a terminal, so it stays on screen as the block redraws.
+            emit(&converged);
+            self.converged = true;
+        }
+        for line in &lines {
+            emit(line);
+        }
+        self.drawn = lines.len();
+        let mut stderr = std::io::stderr().lock();
+        let _ = stderr.write_all(out.as_bytes());
+        let _ = stderr.flush();
+    }
+
+    fn stage_lines(&mut self, status: &LauncherStatus) -> Vec<String> {
+        let mut lines = vec![format!(
+            "{:<12} {:<10} {:>9} {:>9} {:>6} {:>5} {:>8}",
+            "stage", "state", "in/s", "out/s", "lost", "bad", "restarts"
+        )];
+        for (stage, follow) in status.stages().iter().zip(&mut self.stages) {
+            let stats = follow.poll(self.node.as_ref()).copied().unwrap_or_default();
+            let state = StageState::from_u32(stage.state)
+                .map(|s| s.label())
+                .unwrap_or("?");
+            lines.push(format!(
+                "{:<12} {:<10} {:>9.0} {:>9.0} {:>6} {:>5} {:>8}",
+                text_of(&stage.name),
+                state,
+                stats.rate_in,
+                stats.rate_out,
+                stats.lost,
+                stats.bad_input,
+                stage.restarts
+            ));
+        }
+        lines
+    }
+
+    fn stream_line(&mut self) -> Option<String> {
+        let (name, follow) = &mut self.shown;
+        let s = follow.poll(self.node.as_ref())?;
+        Some(format!(
+            "{name}: seq {} t {:.2} s a = ({:+.4}, {:+.4}, {:+.4}) m/s^2",
+            s.seq, s.t, s.ax, s.ay, s.az
+        ))
+    }
+
+    /// The estimate's lines, and the converged line if it has converged.
+    fn estimate_lines(&mut self) -> (Vec<String>, Option<String>) {
+        let Some(estimator) = self.estimator.as_mut() else {
+            return (Vec::new(), None);
+        };
+        // Best effort: the file may not exist yet, or be from an older run.
+        let file = estimator
+            .file
+            .as_deref()
+            .and_then(|p| CalibrationFile::load(p).ok());
+        let Some(record) = estimator.record.poll(self.node.as_ref()) else {
+            return (
+                vec!["estimate: waiting for the first equation".into()],
+                None,
+            );
+        };
+        let mut lines = vec![progress_line(record, file.as_ref())];
+        lines.extend(estimate_table(record));
+        let worst = worst_error(record);
+        let hints: Vec<String> = file
+            .as_ref()
+            .and_then(|f| f.extra.get("observability"))
+            .and_then(|v| serde_json::from_value(v.clone()).ok())
+            .unwrap_or_default();
+        let converged = record.unobservable == 0 && worst < self.target_std;
+        match hints.as_slice() {
+            [] if record.unobservable != 0 => {
+                lines.push("next: some parameters are still undetermined".into())
+            }
+            [] => lines.push(format!(
+                "precision: worst {worst:.1e} m/s^2 at 1 g (target {:.1e})",
+                self.target_std
+            )),
+            [first] => lines.push(format!("next: {first}")),
+            [first, rest @ ..] => lines.push(format!("next: {first} (and {} more)", rest.len())),
+        }
+        let converged = converged.then(|| {
+            format!(
+                "CONVERGED: every parameter below {:.1e} m/s^2 at 1 g (worst {worst:.1e}) after \
+                 {} equations",
+                self.target_std, record.equations
+            )
+        });
+        (lines, converged)
+    }
+}
+
+/// Motions, references and equations so far.
+fn progress_line(record: &CalibrationRecord, file: Option<&CalibrationFile>) -> String {
+    let count = |key: &str| {
+        file.and_then(|f| f.equations.get(key))
+            .and_then(|v| v.as_u64())
+    };
+    let motions = match (count("motions"), count("motions_without_reference")) {
+        (Some(seen), Some(pending)) => {
+            format!("motions {seen} seen, {pending} without a reference; ")
+        }
+        _ => String::new(),
+    };
+    format!(
+        "{motions}references {}; equations {} ({} rejected)",
+        record.references, record.equations, record.rejected
+    )
+}
+
+/// `T`, `S` (as the model fits it) and `b`, each value with its standard deviation.
+fn estimate_table(r: &CalibrationRecord) -> Vec<String> {
+    // Scale factors near 1 read best fixed; second-order terms near 1e-4 in exponent form.
+    let row = |label: &str, values: &[f64], std: &[f64], exponent: bool| {
+        let values: Vec<String> = values
+            .iter()
+            .map(|v| match exponent {
+                true => format!("{v:+.4e}"),
+                false => format!("{v:+.6}"),
+            })
+            .collect();
+        let std: Vec<String> = std.iter().map(|v| format!("{v:.1e}")).collect();
+        format!("{label:<6} {}  ± {}", values.join(" "), std.join(" "))
+    };
+    let matrix = |label: &str, values: &[f64; 9], std: &[f64; 9], exponent: bool| {
+        (0..3)
+            .map(|i| {
+                let label = if i == 0 { label } else { "" };
+                let span = 3 * i..3 * i + 3;
+                row(label, &values[span.clone()], &std[span], exponent)
+            })
+            .collect::<Vec<_>>()
+    };
+    let mut lines: Vec<String> = matrix("T", &r.t_matrix, &r.std_t, false);
+    let diagonal = |m: &[f64; 9]| [m[0], m[4], m[8]];
+    let kind = [ModelKind::Linear, ModelKind::Quadratic, ModelKind::Full]
+        .into_iter()
+        .find(|k| *k as u32 == r.model)
+        .unwrap_or_default();
+    match kind {
+        ModelKind::Linear => {}
+        ModelKind::Quadratic => lines.push(row(
+            "S diag",
+            &diagonal(&r.s_matrix),
+            &diagonal(&r.std_s),
+            true,
+        )),
+        ModelKind::Full => lines.extend(matrix("S", &r.s_matrix, &r.std_s, true)),
+    }
+    lines.push(row("b", &r.b, &r.std_b, false));
+    lines
+}
+
+/// The largest standard deviation as an error of a 1 g reading, m/s^2: `T·g`, `S·g²`, `b`.
+fn worst_error(r: &CalibrationRecord) -> f64 {
+    let t = r.std_t.iter().map(|s| s * r.g);
+    let s = r.std_s.iter().map(|s| s * r.g * r.g);
+    t.chain(s).chain(r.std_b).fold(0.0, f64::max)
 }

@@ -5,7 +5,9 @@
 //!
 //! - `calflow/<pipeline>/<stage>/<port>/lossless` feeds the pipeline's own stages. Safe
 //!   overflow is off and the publisher retries until delivered, so the calibration path loses
-//!   no sample: a full buffer holds the producer back instead of dropping data.
+//!   no sample: a full buffer holds the producer back instead of dropping data. The low-rate
+//!   streams (regressors, calibrations) also keep a history, so that a reader restarted after
+//!   a crash is handed what was sent while it was down (see [`Qos::history`]).
 //! - `calflow/<pipeline>/<stage>/<port>` is the public stream for taps, Python and `iox2`. Safe
 //!   overflow is on: a slow or stalled reader loses its own oldest batches and never slows the
 //!   pipeline. History 1, so a reader that joins late sees the latest batch at once (useful for
@@ -16,6 +18,7 @@
 
 use std::cell::Cell;
 use std::marker::PhantomData;
+use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -56,7 +59,29 @@ impl Qos {
     pub const MAX_TAPS: usize = 16;
     /// Nodes that may open one service: its stages, their restarts, taps, `calflow list`.
     pub const MAX_NODES: usize = 40;
+
+    /// History of a lossless edge carrying `T`. A publisher only delivers to live subscribers,
+    /// so without history whatever is sent while a reader is dead is lost. The low-rate
+    /// streams, one record per segment or per update, keep their last [`Qos::LOSSLESS_BUFFER`]
+    /// batches (minutes of a session) for a restarted reader, which skips what it had already
+    /// used. Sample streams keep none: at 1 kHz a replay would be stale and large, and their
+    /// readers flag the hole instead. Derived from the type so that every opener agrees.
+    pub fn history<T: Record>() -> usize {
+        use super::records::{CalibrationRecord, RegressorRecord};
+        match T::TYPE_NAME {
+            RegressorRecord::TYPE_NAME | CalibrationRecord::TYPE_NAME => Self::LOSSLESS_BUFFER,
+            _ => 0,
+        }
+    }
 }
+
+/// How long a lossless writer resends a batch that did not reach every reader.
+const UNDELIVERED_TIMEOUT: Duration = Duration::from_secs(5);
+/// Pause between those resends.
+const UNDELIVERED_RETRY: Duration = Duration::from_millis(1);
+
+/// How often a finished writer looks whether its readers have drained.
+const LINGER_POLL: Duration = Duration::from_millis(5);
 
 /// Service name of an output port's public stream.
 pub fn public_name(pipeline: &str, stage: &str, port: &str) -> String {
@@ -120,7 +145,7 @@ fn data_service<T: Record>(
     let builder = match flavour {
         Flavour::Lossless => builder
             .enable_safe_overflow(false)
-            .history_size(0)
+            .history_size(Qos::history::<T>())
             .subscriber_max_buffer_size(Qos::LOSSLESS_BUFFER)
             .max_subscribers(Qos::MAX_PIPELINE_SUBSCRIBERS),
         Flavour::Public => builder
@@ -173,6 +198,7 @@ struct Writer<T: Record> {
     service: PubSubFactory<ipc::Service, [T], ()>,
     publisher: Publisher<ipc::Service, [T], ()>,
     notifier: Notifier<ipc::Service>,
+    flavour: Flavour,
 }
 
 impl<T: Record> Writer<T> {
@@ -197,6 +223,7 @@ impl<T: Record> Writer<T> {
             service,
             publisher,
             notifier,
+            flavour,
         })
     }
 
@@ -205,16 +232,38 @@ impl<T: Record> Writer<T> {
     }
 
     fn send(&self, records: &[T]) -> Result<(), String> {
-        let sample = self
-            .publisher
-            .loan_slice_uninit(records.len())
-            .map_err(|e| format!("{e:?}"))?;
-        let sample = sample.write_from_slice(records);
-        sample.send().map_err(|e| format!("{e:?}"))?;
-        self.notifier
-            .notify_with_custom_event_id(EventId::new(event::DATA))
-            .map_err(|e| format!("{e:?}"))?;
-        Ok(())
+        let deadline = Instant::now() + UNDELIVERED_TIMEOUT;
+        loop {
+            let sample = self
+                .publisher
+                .loan_slice_uninit(records.len())
+                .map_err(|e| format!("{e:?}"))?;
+            let delivered = sample
+                .write_from_slice(records)
+                .send()
+                .map_err(|e| format!("{e:?}"))?;
+            self.notifier
+                .notify_with_custom_event_id(EventId::new(event::DATA))
+                .map_err(|e| format!("{e:?}"))?;
+            let readers = self.service.dynamic_config().number_of_subscribers();
+            if self.flavour == Flavour::Public || delivered >= readers {
+                return Ok(());
+            }
+            // iceoryx2 skips a reader whose buffer is full while it has not yet attached to
+            // the connection (it cannot tell it from a dead one): a producer that starts with
+            // a burst outruns a reader that is still waking. Send the batch again once the
+            // reader had time to attach; readers that got it drop the copy by its sequence
+            // number. A reader that never attaches is dead, and given up after the timeout.
+            if Instant::now() >= deadline {
+                tracing::warn!(
+                    service = %self.service.name(),
+                    "{} of {readers} readers took no batch for {UNDELIVERED_TIMEOUT:?}; sending without them",
+                    readers - delivered
+                );
+                return Ok(());
+            }
+            std::thread::sleep(UNDELIVERED_RETRY);
+        }
     }
 
     fn update_connections(&self) {
@@ -261,9 +310,9 @@ impl<T: Record> Output<T> {
         })
     }
 
-    /// Continues numbering after `seq` (a restarted stage resuming its stream).
-    pub fn resume_after(&mut self, seq: u64) {
-        self.next_seq = seq + 1;
+    /// Numbers the next record `seq` (a restarted stage resuming its stream).
+    pub fn resume_at(&mut self, seq: u64) {
+        self.next_seq = seq;
     }
 
     pub fn name(&self) -> &str {
@@ -290,11 +339,21 @@ impl<T: Record> Output<T> {
     /// Sends `records` (split into batches of at most [`Qos::MAX_BATCH`]), assigning their
     /// sequence numbers.
     pub fn send(&mut self, records: &mut [T]) -> Result<(), SendError> {
-        for chunk in records.chunks_mut(Qos::MAX_BATCH) {
-            for record in chunk.iter_mut() {
-                record.set_seq(self.next_seq);
-                self.next_seq += 1;
-            }
+        for record in records.iter_mut() {
+            record.set_seq(self.next_seq);
+            self.next_seq += 1;
+        }
+        self.send_numbered(records)
+    }
+
+    /// Sends `records` with the sequence numbers they carry: a stage that passes one record on
+    /// for each it receives keeps its input's numbering, so that after it restarts its stream
+    /// goes on from where the input is and its readers see the hole as a gap.
+    pub fn send_numbered(&mut self, records: &[T]) -> Result<(), SendError> {
+        if let Some(last) = records.last() {
+            self.next_seq = last.seq() + 1;
+        }
+        for chunk in records.chunks(Qos::MAX_BATCH) {
             self.lossless.send(chunk).map_err(|detail| SendError {
                 port: self.name.clone(),
                 detail,
@@ -323,6 +382,20 @@ impl<T: Record> Output<T> {
     pub fn end(&self) {
         self.lossless.end();
         self.public.end();
+    }
+
+    /// Waits until every pipeline reader has let go of the stream. A reader maps a writer's
+    /// shared memory only when it next receives; were the writer to exit first, the records
+    /// still queued for that reader would go with the memory. Readers leave once they have
+    /// drained, so this returns when the stream has been consumed (or on SIGINT/SIGTERM).
+    pub fn linger(&self, node: &Node<ipc::Service>) {
+        while self.readers() > 0 && node.wait(LINGER_POLL).is_ok() {}
+    }
+
+    /// Ends the stream and lingers until it has been consumed.
+    pub fn finish(&self, node: &Node<ipc::Service>) {
+        self.end();
+        self.linger(node);
     }
 }
 
@@ -398,7 +471,10 @@ impl<T: Record> Input<T> {
             name: service.to_string(),
             subscriber,
             listener,
-            next_seq: Cell::new(None),
+            // A pipeline reader starts before its writer, so the first record it is owed is
+            // seq 0; a reader restarted mid-stream thus counts what it missed as lost. A tap
+            // joins whenever it likes and counts gaps from its first record on.
+            next_seq: Cell::new((flavour == Flavour::Lossless).then_some(0)),
             ended: Cell::new(false),
             counters: Cell::new(PortCounters::default()),
             _record: PhantomData,
@@ -438,6 +514,11 @@ impl<T: Record> Input<T> {
             .map_err(|e| self.receive_error(e))?
         {
             let records: &[T] = sample.payload();
+            // A batch sent again to a reader that had it already (see `Writer::send`).
+            let seen = matches!((records.last(), self.next_seq.get()), (Some(last), Some(next)) if last.seq() < next);
+            if seen && self.counters.get().batches > 0 {
+                continue;
+            }
             let lost = self.track(records);
             received += records.len();
             batch(records, lost);

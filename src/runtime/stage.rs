@@ -281,10 +281,6 @@ pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Re
     let mut buffer = Vec::with_capacity(super::port::Qos::MAX_BATCH);
     // Whether the input ended or the process was asked to stop, the filter then flushes.
     ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
-        if wake == Wake::Tick {
-            ctx.publish_stats(&[input.counters()], &[output.counters()], 0);
-            return Ok(Flow::Continue);
-        }
         let mut send_error = None;
         input.drain(|batch, lost| {
             buffer.clear();
@@ -304,6 +300,9 @@ pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Re
         if let Some(e) = send_error {
             return Err(e);
         }
+        if wake == Wake::Tick {
+            ctx.publish_stats(&[input.counters()], &[output.counters()], 0);
+        }
         Ok(if input.ended() {
             Flow::Stop
         } else {
@@ -314,6 +313,6 @@ pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Re
     filter.finish(&mut buffer)?;
     output.send(&mut buffer)?;
     ctx.publish_stats(&[input.counters()], &[output.counters()], 0);
-    output.end();
+    output.finish(ctx.node());
     Ok(())
 }

@@ -89,7 +89,9 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             if lost > 0 {
                 buffer[0].flags |= flags::GAP;
             }
-            if let Err(e) = output.send(&mut buffer) {
+            // One out for one in, numbered as the input: after a restart the stream goes on
+            // at the source's numbering and its readers see the samples missed as a gap.
+            if let Err(e) = output.send_numbered(&buffer) {
                 failure = Some(e);
             }
         })?;
@@ -107,6 +109,6 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             Flow::Continue
         })
     })?;
-    output.end();
+    output.finish(ctx.node());
     Ok(())
 }

@@ -118,6 +118,6 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             Flow::Continue
         })
     })?;
-    output.end();
+    output.finish(ctx.node());
     Ok(())
 }

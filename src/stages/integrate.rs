@@ -60,8 +60,9 @@ impl Regressors {
 }
 
 fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
+    let config = IntegratorConfig::for_detector(&DetectorConfig::default());
     let mut regressors = Regressors {
-        integrator: Integrator::new(IntegratorConfig::for_detector(&DetectorConfig::default())),
+        integrator: Integrator::new(config),
         rests: 0,
         motions: 0,
     };
@@ -74,9 +75,23 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let mut out = Vec::new();
     let listeners = [segments_in.listener(), samples_in.listener()];
     ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
-        segments_in.drain(|batch, _| pending.extend(batch.iter().copied()))?;
+        let mut hole = false;
+        segments_in.drain(|batch, lost| {
+            hole |= lost > 0;
+            pending.extend(batch.iter().copied());
+        })?;
         out.clear();
-        samples_in.drain(|batch, _| {
+        samples_in.drain(|batch, lost| {
+            // A motion whose samples or rests are not all here (the detector or this stage
+            // restarted, a device reconnected) would give a wrong equation: drop it.
+            if hole || lost > 0 {
+                hole = false;
+                tracing::warn!(
+                    "input gap before t = {:.3} s: the motion in flight, if any, is dropped",
+                    batch[0].t
+                );
+                regressors.integrator = Integrator::new(config);
+            }
             for s in batch {
                 regressors.integrator.push_sample(&Reading::new(s.t, s.a()));
                 while pending.front().is_some_and(|seg| seg.after_seq <= s.seq) {
@@ -94,6 +109,9 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         }
         output.send(&mut out)?;
         if wake == Wake::Tick {
+            // Hands a restarted estimator the history it missed without waiting for the next
+            // regressor, which may be a whole slide away.
+            output.update_connections();
             ctx.publish_stats(
                 &[samples_in.counters(), segments_in.counters()],
                 &[output.counters()],
@@ -106,6 +124,6 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             Flow::Continue
         })
     })?;
-    output.end();
+    output.finish(ctx.node());
     Ok(())
 }

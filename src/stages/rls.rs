@@ -16,7 +16,10 @@ use crate::runtime::port::{Flavour, Input};
 use crate::runtime::records::{
     segment_kind, CalibrationRecord, Record, ReferenceRecord, RegressorRecord,
 };
-use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+use crate::runtime::stage::{Flow, StageContext, Wake};
+
+/// How often new readers of the calibration are connected (and the counters published).
+const CONNECT_PERIOD: std::time::Duration = std::time::Duration::from_millis(100);
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "rls",
@@ -96,10 +99,23 @@ enum Source {
 #[derive(Serialize, Deserialize)]
 struct State {
     calibrator: Calibrator,
-    /// Sequence number of the last regressor record used.
-    last_regressor: Option<u64>,
+    /// Where in the session the last regressor record used stands (see [`position`]).
+    last_regressor: Option<(f64, u32)>,
     /// References taken from the file or from marks.
     references_used: usize,
+    /// Sequence number of the next calibration record, so a restart continues the stream.
+    next_calibration: u64,
+}
+
+/// A regressor record's place in the session: the end of the rest that closed it (a motion is
+/// closed by the rest after it and sent just after that rest). Unlike sequence numbers, which
+/// start over when `integrate` restarts, source time only grows, so a restarted estimator can
+/// tell the records it has used (replayed from the edge's history) from new ones.
+fn position(r: &RegressorRecord) -> (f64, u32) {
+    match r.kind {
+        segment_kind::REST => (r.t1, 0),
+        _ => (r.after.t1, 1),
+    }
 }
 
 /// The service `calflow mark` publishes to, and every `rls` stage of the pipeline reads.
@@ -216,6 +232,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             calibrator: Calibrator::new(calibrator_config(&config, &source, ctx.name())?),
             last_regressor: None,
             references_used: 0,
+            next_calibration: 0,
         },
     };
     let mut file = match &source {
@@ -235,6 +252,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         _ => None,
     };
     let mut output = ctx.output::<CalibrationRecord>("calibration")?;
+    output.resume_at(state.next_calibration);
     ctx.ready();
 
     let output_path = config.output.as_ref().map(PathBuf::from);
@@ -242,7 +260,10 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let mut last_hints: Vec<String> = Vec::new();
     let mut listeners = vec![regressors.listener()];
     listeners.extend(marks.as_ref().map(|m| m.listener()));
-    ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
+    // The calibration edge hands its history to a restarted corrector only when this side
+    // updates its connections, so tick often: a restarted `correct` is correcting again
+    // within a tick.
+    ctx.wait_loop(&listeners, CONNECT_PERIOD, |wake| {
         let before = (state.calibrator.rows().count(), state.references_used);
         let mut new_references = Vec::new();
         if let Some(file) = file.as_mut() {
@@ -262,7 +283,8 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         let mut failure = None;
         regressors.drain(|batch, _| {
             for r in batch {
-                if failure.is_some() || state.last_regressor.is_some_and(|last| r.seq <= last) {
+                let at = position(r);
+                if failure.is_some() || state.last_regressor.is_some_and(|last| at <= last) {
                     continue;
                 }
                 let pushed = match r.kind {
@@ -272,7 +294,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                 if let Err(e) = pushed {
                     failure = Some(e);
                 }
-                state.last_regressor = Some(r.seq);
+                state.last_regressor = Some(at);
                 last_t = r.t1;
             }
         })?;
@@ -286,7 +308,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         // waits for it to be counted.
         if (state.calibrator.rows().count(), state.references_used) != before {
             publish(
-                &state,
+                &mut state,
                 &mut output,
                 output_path.as_deref(),
                 state_path.as_deref(),
@@ -322,7 +344,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     })?;
     // Whether the input ended or the run was stopped, the files say where the estimate is.
     publish(
-        &state,
+        &mut state,
         &mut output,
         output_path.as_deref(),
         state_path.as_deref(),
@@ -331,19 +353,22 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     if output_path.is_some() {
         eprint!("{}", state.calibrator.summary());
     }
-    output.end();
+    output.finish(ctx.node());
     Ok(())
 }
 
 /// Publishes the estimate and rewrites the calibration and state files, each atomically.
+/// The state goes last: a crash in between leaves it behind the calibration file, and the
+/// restart redoes the update from the regressors' history.
 fn publish(
-    state: &State,
+    state: &mut State,
     output: &mut crate::runtime::port::Output<CalibrationRecord>,
     output_path: Option<&Path>,
     state_path: Option<&Path>,
     t: f64,
 ) -> anyhow::Result<()> {
     output.send(&mut [record(state, t)])?;
+    state.next_calibration = output.next_seq();
     if let Some(path) = output_path {
         state.calibrator.calibration_file().save(path)?;
     }

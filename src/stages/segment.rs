@@ -130,11 +130,10 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             }
             samples.clear();
             segments.clear();
-            let first_seq = samples_out.next_seq();
             for (i, s) in batch.iter().enumerate() {
                 let reading = Reading::new(s.t, s.a());
                 if let Some(segment) = detector.push(&reading) {
-                    segments.push(counts.record(&segment, first_seq + i as u64));
+                    segments.push(counts.record(&segment, s.seq));
                 }
                 let mut out = *s;
                 if detector.activity() == Activity::Motion {
@@ -148,9 +147,11 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             }
             // Segments before the samples that ended them: a reader of both that drains the
             // segments first has every segment when it reaches the sample that ended it.
+            // The samples keep the source's numbering (see `Output::send_numbered`), so a
+            // restart of this stage shows downstream as a gap, not as a stream starting over.
             let sent = segments_out
                 .send(&mut segments)
-                .and_then(|_| samples_out.send(&mut samples));
+                .and_then(|_| samples_out.send_numbered(&samples));
             if let Err(e) = sent {
                 failure = Some(e.into());
             }
@@ -181,5 +182,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     segments_out.send(&mut rest)?;
     samples_out.end();
     segments_out.end();
+    samples_out.linger(ctx.node());
+    segments_out.linger(ctx.node());
     Ok(())
 }

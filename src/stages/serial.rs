@@ -157,7 +157,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         &[output.counters()],
         source.stats().bad.snapshot().total(),
     );
-    output.end();
+    output.finish(ctx.node());
     source.stop();
     Ok(())
 }

@@ -114,7 +114,7 @@ pub fn run_source(
     }
     output.send(&mut pending)?;
     ctx.publish_stats(&[], &[output.counters()], bad_input());
-    output.end();
+    output.finish(ctx.node());
     if stopped {
         tracing::info!("stopped");
     } else {

@@ -1,0 +1,292 @@
+//! The numbers a report shows, gathered from the calibration JSON, the session recording and
+//! the verify data.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, Context as _};
+use nalgebra::Vector3;
+
+use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineConfig};
+use crate::calib::detector::{Detector, Segment};
+use crate::calib::equations::{Row, RowKind};
+use crate::calib::model::{Model, Reading};
+use crate::calib::params::ModelKind;
+use crate::calib::rls::Rls;
+use crate::io::calibration_file::CalibrationFile;
+use crate::io::csv::{read_samples, read_table, Units};
+use crate::io::references;
+use crate::nn::metrics::Metrics;
+use crate::sim::Truth;
+
+/// Most points a time series keeps for drawing: enough for a page-wide figure.
+const MAX_PLOT_POINTS: usize = 4000;
+
+/// Where the verify data's true specific force comes from.
+#[derive(Debug, Clone)]
+pub enum VerifyData {
+    /// A sample CSV from the simulator and its truth file.
+    Truth { samples: PathBuf, truth: PathBuf },
+    /// A table CSV: every row carries its reference.
+    Table(PathBuf),
+}
+
+/// What a report is made from.
+#[derive(Debug, Clone)]
+pub struct Inputs {
+    pub calibration: PathBuf,
+    /// The session the calibration was estimated from (sample CSV).
+    pub recording: Option<PathBuf>,
+    /// The session's references; without, every rest is of unknown orientation.
+    pub references: Option<PathBuf>,
+    pub verify: Option<VerifyData>,
+}
+
+/// The estimate after one equation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub theta: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+/// A stretch of the recording as the detector saw it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Span {
+    pub t0: f64,
+    pub t1: f64,
+    pub motion: bool,
+}
+
+/// A rest and how far the calibrated magnitude of its mean is from gravity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RestResidual {
+    pub t0: f64,
+    pub t1: f64,
+    /// `|model(Ē)| − g`, m/s^2.
+    pub residual: f64,
+}
+
+/// The session, replayed.
+#[derive(Debug, Clone)]
+pub struct Session {
+    pub recording: PathBuf,
+    /// The prior first, then the estimate after each equation.
+    pub history: Vec<Step>,
+    pub row_kinds: Vec<RowKind>,
+    /// Position residual `d·u − (T·P + S·P2)` of every slide used, m.
+    pub slides: Vec<Vector3<f64>>,
+    pub rests: Vec<RestResidual>,
+    pub spans: Vec<Span>,
+    /// The raw stream, thinned for drawing.
+    pub samples: Vec<Reading>,
+    /// Largest difference between the replayed estimate and the file's, over θ.
+    pub disagreement: f64,
+}
+
+/// Raw and corrected error on data with a known specific force.
+#[derive(Debug, Clone)]
+pub struct Verify {
+    pub source: PathBuf,
+    /// Thinned for drawing: time, raw error, corrected error (m/s^2 per axis).
+    pub t: Vec<f64>,
+    pub raw_error: Vec<[f64; 3]>,
+    pub corrected_error: Vec<[f64; 3]>,
+    /// Over every sample.
+    pub raw: Metrics,
+    pub corrected: Metrics,
+}
+
+/// Everything a report shows.
+#[derive(Debug, Clone)]
+pub struct Report {
+    pub calibration_path: PathBuf,
+    pub calibration: CalibrationFile,
+    pub kind: ModelKind,
+    pub session: Option<Session>,
+    pub verify: Option<Verify>,
+}
+
+pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
+    let path = &inputs.calibration;
+    let calibration = CalibrationFile::load(path)?;
+    let kind = match calibration.extra.get("model") {
+        None => ModelKind::default(),
+        Some(value) => value
+            .as_str()
+            .ok_or_else(|| "is not a string".to_string())
+            .and_then(str::parse)
+            .map_err(|e| anyhow!("{}: `model`: {e}", path.display()))?,
+    };
+    let session = match &inputs.recording {
+        Some(recording) => Some(replay(
+            recording,
+            inputs.references.as_deref(),
+            kind,
+            &calibration,
+        )?),
+        None => None,
+    };
+    let verify = match &inputs.verify {
+        Some(data) => Some(verify(data, &calibration.model())?),
+        None => None,
+    };
+    Ok(Report {
+        calibration_path: path.clone(),
+        calibration,
+        kind,
+        session,
+        verify,
+    })
+}
+
+/// Runs the session through the offline calibrator, then its equations one by one through a
+/// fresh estimator, keeping the estimate after each.
+fn replay(
+    recording: &Path,
+    references: Option<&Path>,
+    kind: ModelKind,
+    file: &CalibrationFile,
+) -> anyhow::Result<Session> {
+    let readings = read_samples(recording, Units::default())?;
+    let refs = match references {
+        Some(path) => references::load(path)?,
+        None => Vec::new(),
+    };
+    let config = OfflineConfig {
+        calibrator: CalibratorConfig {
+            model: kind,
+            gravity: file.g,
+            references: references.is_some(),
+            ..CalibratorConfig::default()
+        },
+        ..OfflineConfig::default()
+    };
+    let calibrator = calibrate_recording(&readings, &refs, &config)
+        .map_err(|e| anyhow!("{}: {e}", recording.display()))?;
+    let c = calibrator.config();
+    let mut rls = Rls::new(kind, &c.prior, c.forgetting);
+    let step = |rls: &Rls| Step {
+        theta: rls.theta(),
+        std: rls.std(),
+    };
+    let mut history = vec![step(&rls)];
+    let rows: Vec<&Row> = calibrator.rows().collect();
+    for row in &rows {
+        rls.update(row)
+            .with_context(|| format!("{}: replaying the equations", recording.display()))?;
+        history.push(step(&rls));
+    }
+    let model = rls.model();
+    let theta = kind.theta(&model);
+    let disagreement = theta
+        .iter()
+        .zip(kind.theta(&file.model()))
+        .fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
+    let slides = slide_residuals(&rows, &theta);
+    let rests = calibrator
+        .rests()
+        .iter()
+        .map(|r| RestResidual {
+            t0: r.t0,
+            t1: r.t1,
+            residual: model.apply(&r.mean).norm() - c.gravity,
+        })
+        .collect();
+    Ok(Session {
+        recording: recording.to_path_buf(),
+        history,
+        row_kinds: rows.iter().map(|r| r.kind).collect(),
+        slides,
+        rests,
+        spans: spans(&readings, &config),
+        samples: thin(&readings),
+        disagreement,
+    })
+}
+
+/// A slide gives three position rows in a row (x, y, z of `d·u`); their residuals at the
+/// final estimate, per slide.
+fn slide_residuals(rows: &[&Row], theta: &[f64]) -> Vec<Vector3<f64>> {
+    let residuals: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.kind == RowKind::Slide)
+        .map(|r| r.y - r.h.iter().zip(theta).map(|(h, t)| h * t).sum::<f64>())
+        .collect();
+    residuals
+        .chunks_exact(3)
+        .map(Vector3::from_column_slice)
+        .collect()
+}
+
+/// The rests and motions of the recording, as the calibration's detector finds them.
+fn spans(readings: &[Reading], config: &OfflineConfig) -> Vec<Span> {
+    let mut detector = Detector::new(config.detector);
+    let mut segments: Vec<Segment> = readings.iter().filter_map(|r| detector.push(r)).collect();
+    segments.extend(detector.finish());
+    segments
+        .iter()
+        .map(|s| match s {
+            Segment::Rest(rest) => Span {
+                t0: rest.t0,
+                t1: rest.t1,
+                motion: false,
+            },
+            Segment::Motion { t0, t1 } => Span {
+                t0: *t0,
+                t1: *t1,
+                motion: true,
+            },
+        })
+        .collect()
+}
+
+fn verify(data: &VerifyData, model: &Model) -> anyhow::Result<Verify> {
+    type Known = (Vec<f64>, Vec<Vector3<f64>>, Vec<[f64; 3]>);
+    let (source, (times, readings, reference)): (&Path, Known) = match data {
+        VerifyData::Truth { samples, truth } => {
+            let readings = read_samples(samples, Units::default())?;
+            let truth = Truth::load(truth)?;
+            let known = (
+                readings.iter().map(|r| r.t).collect(),
+                readings.iter().map(|r| r.a).collect(),
+                readings
+                    .iter()
+                    .map(|r| truth.model.apply(&r.a).into())
+                    .collect(),
+            );
+            (samples, known)
+        }
+        VerifyData::Table(path) => {
+            let rows = read_table(path)?;
+            let known = (
+                rows.iter().map(|r| r.t).collect(),
+                rows.iter().map(|r| Vector3::from(r.a)).collect(),
+                rows.iter().map(|r| r.reference).collect(),
+            );
+            (path, known)
+        }
+    };
+    let raw: Vec<[f64; 3]> = readings.iter().map(|e| (*e).into()).collect();
+    let corrected: Vec<[f64; 3]> = readings.iter().map(|e| model.apply(e).into()).collect();
+    let error = |values: &[[f64; 3]]| -> Vec<[f64; 3]> {
+        let all: Vec<[f64; 3]> = values
+            .iter()
+            .zip(&reference)
+            .map(|(v, r)| [0, 1, 2].map(|i| v[i] - r[i]))
+            .collect();
+        thin(&all)
+    };
+    Ok(Verify {
+        source: source.to_path_buf(),
+        t: thin(&times),
+        raw_error: error(&raw),
+        corrected_error: error(&corrected),
+        raw: Metrics::of(&raw, &reference),
+        corrected: Metrics::of(&corrected, &reference),
+    })
+}
+
+/// Every n-th item, so that at most [`MAX_PLOT_POINTS`] remain.
+fn thin<T: Clone>(items: &[T]) -> Vec<T> {
+    let step = items.len().div_ceil(MAX_PLOT_POINTS).max(1);
+    items.iter().step_by(step).cloned().collect()
+}

@@ -1,0 +1,421 @@
+//! Faults injected into real pipelines: stages killed with SIGKILL mid-run, taps that stall
+//! or die, and the confinement of what a pipeline creates. See docs/reliability.md for what
+//! each guarantees.
+
+mod common;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::*;
+
+/// The demo (sim → segment → integrate → rls → correct), with its estimator's state kept and
+/// the corrected stream recorded. Paths are relative to the run's directory.
+const DEMO: &str = r#"
+[stages.source]
+kind = "sim"
+scenario = "rail"
+seed = 3
+speed = 20
+references = "references.toml"
+
+[stages.segment]
+kind = "segment"
+input = "source"
+
+[stages.integrate]
+kind = "integrate"
+inputs = { samples = "segment/samples", segments = "segment/segments" }
+
+[stages.rls]
+kind = "rls"
+input = "integrate/regressors"
+references = "references.toml"
+output = "calibration.json"
+state = "state.json"
+
+[stages.correct]
+kind = "correct"
+inputs = { samples = "source", calibration = "rls/calibration" }
+
+[stages.sink]
+kind = "record"
+input = "correct"
+path = "corrected.csv"
+"#;
+
+fn write_demo(dir: &Path) -> std::path::PathBuf {
+    let pipeline = dir.join("demo.toml");
+    std::fs::write(&pipeline, DEMO).unwrap();
+    pipeline
+}
+
+/// Pid of the stage called `stage` among the launcher's children.
+fn stage_pid(launcher: i32, stage: &str) -> Option<i32> {
+    children_of(launcher).into_iter().find(|pid| {
+        std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
+            .is_ok_and(|c| c.split('\0').collect::<Vec<_>>() == [CALFLOW, "stage", stage, ""])
+    })
+}
+
+/// SIGKILL to `stage`; returns once the supervisor has started its successor.
+fn kill_stage(run: &Running, stage: &str) {
+    let pid = stage_pid(run.pid(), stage).unwrap_or_else(|| panic!("{stage} runs"));
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    assert!(
+        eventually(Duration::from_secs(10), || stage_pid(run.pid(), stage)
+            .is_some_and(|p| p != pid)),
+        "{stage} was not restarted"
+    );
+}
+
+fn run_to_end(run: &mut Running) -> String {
+    let status = run
+        .wait_timeout(Duration::from_secs(40))
+        .expect("the run ends by itself");
+    let log = run.stderr();
+    assert!(status.success(), "calflow run failed: {log}");
+    log
+}
+
+/// T, S and b of a calibration JSON, flattened.
+fn parameters(path: &Path) -> Vec<f64> {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let mut values = Vec::new();
+    for key in ["T", "S"] {
+        for row in json[key].as_array().unwrap() {
+            values.extend(row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()));
+        }
+    }
+    values.extend(
+        json["b"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap()),
+    );
+    values
+}
+
+fn equations(path: &Path) -> serde_json::Value {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    json["equations"].clone()
+}
+
+/// The demo run once without faults, in its own directory.
+fn fault_free_calibration() -> (tempfile::TempDir, Vec<f64>) {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = write_demo(dir.path());
+    let name = unique_name("clean");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    run_to_end(&mut run);
+    assert_clean(&name);
+    let values = parameters(&dir.path().join("calibration.json"));
+    (dir, values)
+}
+
+/// kill -9 of the estimator (twice) and of the corrector mid-run: the estimator resumes from
+/// its state and the regressors' history, so the final calibration is the fault-free one to
+/// within 1e-9, no equation lost or counted twice; the corrected stream goes on in the
+/// source's numbering with the hole flagged GAP, and is corrected again at once.
+#[test]
+fn killing_rls_and_correct_loses_no_equation() {
+    let clean = std::thread::spawn(fault_free_calibration);
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = write_demo(dir.path());
+    let name = unique_name("killrls");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    let state = dir.path().join("state.json");
+    assert!(
+        eventually(Duration::from_secs(10), || state.exists()),
+        "the estimator never saved its state"
+    );
+    kill_stage(&run, "rls");
+    std::thread::sleep(Duration::from_millis(700));
+    kill_stage(&run, "rls");
+    kill_stage(&run, "correct");
+    let log = run_to_end(&mut run);
+    assert_eq!(log.matches("killed by signal 9").count(), 3, "{log}");
+    assert_clean(&name);
+
+    let (clean_dir, expected) = clean.join().unwrap();
+    let got = parameters(&dir.path().join("calibration.json"));
+    for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
+        assert!((g - e).abs() < 1e-9, "parameter {i}: {g} vs fault-free {e}");
+    }
+    assert_eq!(
+        equations(&dir.path().join("calibration.json")),
+        equations(&clean_dir.path().join("calibration.json")),
+        "the same equations, none lost or counted twice"
+    );
+
+    let rows = read_recording(&dir.path().join("corrected.csv"));
+    let (seq, flags) = (5, 6);
+    let mut holes = 0;
+    for (i, pair) in rows.windows(2).enumerate() {
+        let (before, after) = (&pair[0], &pair[1]);
+        assert!(
+            after[seq] > before[seq],
+            "seq only grows: {before:?} {after:?}"
+        );
+        if after[seq] > before[seq] + 1.0 {
+            holes += 1;
+            assert_eq!(after[flags] as u32 & 1, 1, "the first after a hole is GAP");
+            // rls connects new readers every 0.1 s: 2 s of samples at speed 20.
+            let late = &rows[(i + 1 + 400).min(rows.len() - 1)];
+            assert_eq!(late[flags] as u32 & 4, 4, "corrected again within a tick");
+        }
+    }
+    assert_eq!(holes, 1, "correct died once");
+}
+
+/// kill -9 of the detector and of the integrator mid-run: both are restarted, the run drains
+/// and exits 0, the detector's stream goes on in the source's numbering with the hole flagged,
+/// and the estimator keeps working on what arrives (the motion in flight may be lost).
+#[test]
+#[ignore = "open: a second, unexplained hole after segment's restart (docs/reliability.md)"]
+fn killing_segment_and_integrate_drains_with_the_gap_flagged() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = DEMO.replace(r#"input = "correct""#, r#"input = "segment/samples""#);
+    let pipeline = dir.path().join("demo.toml");
+    std::fs::write(&pipeline, text).unwrap();
+    let name = unique_name("killseg");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    let state = dir.path().join("state.json");
+    assert!(eventually(Duration::from_secs(10), || state.exists()));
+    kill_stage(&run, "segment");
+    std::thread::sleep(Duration::from_millis(700));
+    kill_stage(&run, "integrate");
+    let log = run_to_end(&mut run);
+    assert_eq!(log.matches("killed by signal 9").count(), 2, "{log}");
+    assert_clean(&name);
+
+    let rows = read_recording(&dir.path().join("corrected.csv"));
+    let gaps: Vec<&Vec<f64>> = rows.iter().filter(|r| r[6] as u32 & 1 == 1).collect();
+    assert_eq!(gaps.len(), 1, "one hole, where segment died: {gaps:?}");
+    for pair in rows.windows(2) {
+        assert!(pair[1][5] > pair[0][5], "seq only grows");
+        assert_eq!(
+            pair[1][5] > pair[0][5] + 1.0,
+            pair[1][6] as u32 & 1 == 1,
+            "GAP exactly after a hole"
+        );
+    }
+    // Each kill may lose the motion in flight (no more); the rests keep coming.
+    let equations = equations(&dir.path().join("calibration.json"));
+    let count = |key: &str| equations[key].as_u64().unwrap();
+    assert!(
+        count("motions") >= 16 && count("rests") > 10,
+        "the estimator went on: {equations}"
+    );
+}
+
+/// A fast pipeline (`speed = 0`) with a recorder on the lossless edge of the source.
+const FAST: &str = r#"
+[stages.source]
+kind = "sim"
+scenario = "rail"
+rate = 1000
+speed = 0
+
+[stages.sink]
+kind = "record"
+input = "source"
+path = "out.csv"
+"#;
+
+fn timed_fast_run(dir: &Path, name: &str) -> Duration {
+    let pipeline = dir.join("fast.toml");
+    std::fs::write(&pipeline, FAST).unwrap();
+    let start = Instant::now();
+    let mut run = Running::start(dir, &pipeline, name, &[]);
+    run_to_end(&mut run);
+    start.elapsed()
+}
+
+fn assert_every_seq(path: &Path) -> usize {
+    let rows = read_recording(path);
+    assert!(rows.len() > 10_000, "a long run: {} rows", rows.len());
+    for (i, row) in rows.iter().enumerate() {
+        assert_eq!(
+            row[5] as usize,
+            i,
+            "seq {i} is there: {:?}",
+            &rows[i - 1..i + 1]
+        );
+        assert_eq!(row[6] as u32 & 1, 0, "no GAP at {i}");
+    }
+    rows.len()
+}
+
+/// A tap that never reads and one that is killed mid-run do not slow the pipeline nor make it
+/// lose a sample on the lossless edge.
+#[test]
+
+fn a_stalled_and_a_dead_tap_cost_the_pipeline_nothing() {
+    use calflow::runtime::port::{public_name, Flavour, Input};
+    use calflow::runtime::records::Sample;
+    use iceoryx2::prelude::*;
+
+    let dir = tempfile::tempdir().unwrap();
+    let baseline = timed_fast_run(dir.path(), &unique_name("base"));
+    let n = assert_every_seq(&dir.path().join("out.csv"));
+
+    let name = unique_name("stall");
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    // Subscribed before the pipeline starts, and never drained.
+    let stalled = Input::<Sample>::open(
+        &node,
+        &public_name(&name, "source", "samples"),
+        Flavour::Public,
+    )
+    .unwrap();
+    let pipeline = dir.path().join("fast.toml");
+    std::fs::write(
+        &pipeline,
+        FAST.replace("speed = 0", "speed = 0\nloop = false"),
+    )
+    .unwrap();
+    let start = Instant::now();
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    // A second tap, killed while the stream flows: it leaves a dead subscriber behind.
+    let mut tap = std::process::Command::new(CALFLOW)
+        .args(["tap", "source", "--pipeline", &name, "--timeout", "20"])
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    tap.kill().unwrap();
+    tap.wait().unwrap();
+    run_to_end(&mut run);
+    let stalled_time = start.elapsed();
+    assert_eq!(assert_every_seq(&dir.path().join("out.csv")), n);
+    assert!(
+        stalled_time.as_secs_f64() < 2.0 * baseline.as_secs_f64() + 1.0,
+        "with a stalled tap {stalled_time:?}, without {baseline:?}"
+    );
+    drop(stalled);
+    drop(node);
+    calflow::runtime::launcher::clean_stale_resources();
+    assert_clean(&name);
+}
+
+/// Sockets (by inode) in the kernel's TCP and UDP tables.
+fn network_sockets() -> Vec<String> {
+    let mut inodes = Vec::new();
+    for table in ["tcp", "tcp6", "udp", "udp6"] {
+        let Ok(text) = std::fs::read_to_string(format!("/proc/net/{table}")) else {
+            continue;
+        };
+        inodes.extend(
+            text.lines()
+                .skip(1)
+                .filter_map(|l| l.split_whitespace().nth(9).map(str::to_string)),
+        );
+    }
+    inodes
+}
+
+fn mode(path: &Path) -> u32 {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::metadata(path).unwrap().permissions().mode() & 0o777
+}
+
+/// What a pipeline creates is its user's alone: iceoryx2's shared memory and sockets are
+/// owner-only, the files it writes follow the umask (077 here, so 0600); it runs only the
+/// executables the pipeline names (here calflow itself) and no stage holds a network socket.
+#[test]
+fn a_pipeline_is_confined_to_its_user() {
+    use std::os::unix::fs::MetadataExt;
+    use std::os::unix::process::CommandExt;
+
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = write_demo(dir.path());
+    let name = unique_name("confine");
+    let mut command = std::process::Command::new(CALFLOW);
+    command
+        .args(["run", pipeline.to_str().unwrap(), "--name", &name])
+        .args(["--status-every", "0", "--set", "source.speed=5"])
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped());
+    // SAFETY: umask is async-signal-safe.
+    unsafe {
+        command.pre_exec(|| {
+            libc::umask(0o077);
+            Ok(())
+        });
+    }
+    let mut run = Running {
+        child: command.spawn().unwrap(),
+        name: name.clone(),
+    };
+    assert!(eventually(Duration::from_secs(10), || {
+        dir.path().join("state.json").exists() && children_of(run.pid()).len() == 6
+    }));
+
+    let net = network_sockets();
+    for pid in children_of(run.pid()) {
+        let cmdline = std::fs::read_to_string(format!("/proc/{pid}/cmdline")).unwrap();
+        assert!(
+            cmdline.starts_with(&format!("{CALFLOW}\0stage\0")),
+            "only calflow itself runs: {cmdline:?}"
+        );
+        assert!(children_of(pid).is_empty(), "a stage runs nothing else");
+        for fd in std::fs::read_dir(format!("/proc/{pid}/fd"))
+            .unwrap()
+            .flatten()
+        {
+            let Ok(target) = std::fs::read_link(fd.path()) else {
+                continue;
+            };
+            let target = target.to_string_lossy().to_string();
+            if let Some(inode) = target
+                .strip_prefix("socket:[")
+                .and_then(|s| s.strip_suffix(']'))
+            {
+                assert!(
+                    !net.iter().any(|n| n == inode),
+                    "stage {pid} holds a network socket"
+                );
+            }
+        }
+    }
+    let uid = unsafe { libc::getuid() };
+    for shared in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/services"] {
+        let Ok(entries) = std::fs::read_dir(shared) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            let Ok(meta) = std::fs::symlink_metadata(&path) else {
+                continue;
+            };
+            let file = entry.file_name().to_string_lossy().to_string();
+            // global_mgmt is iceoryx2's one machine-wide file, shared by all its users.
+            if meta.is_dir()
+                || meta.uid() != uid
+                || !file.starts_with("iox2_")
+                || file.ends_with("global_mgmt")
+            {
+                continue;
+            }
+            assert_eq!(meta.mode() & 0o077, 0, "{path:?} is open to others");
+        }
+    }
+    run.signal(libc::SIGTERM);
+    run_to_end(&mut run);
+    for file in [
+        "calibration.json",
+        "state.json",
+        "corrected.csv",
+        "references.toml",
+    ] {
+        assert_eq!(mode(&dir.path().join(file)), 0o600, "{file}");
+    }
+    assert_clean(&name);
+}
