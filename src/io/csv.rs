@@ -67,6 +67,9 @@ pub fn fields(line: &str) -> impl Iterator<Item = &str> {
         .filter(|f| !f.is_empty())
 }
 
+/// One parsed line: time, the three axes, and the reference of a table file.
+pub type Row = (f64, [f64; 3], Option<[f64; 3]>);
+
 /// Which column holds which quantity.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Columns {
@@ -122,8 +125,8 @@ impl Columns {
         w + 1
     }
 
-    /// Parses one data line into `(t, a, reference)`.
-    pub fn parse(&self, line: &str) -> Result<(f64, [f64; 3], Option<[f64; 3]>), String> {
+    /// Parses one data line.
+    pub fn parse(&self, line: &str) -> Result<Row, String> {
         let values: Vec<&str> = fields(line).collect();
         if values.len() < self.width() {
             return Err(format!(

@@ -224,8 +224,10 @@ impl Launcher {
     }
 
     fn publish_status(&mut self) -> LauncherStatus {
-        let mut status = LauncherStatus::default();
-        status.stage_count = self.stages.len() as u32;
+        let mut status = LauncherStatus {
+            stage_count: self.stages.len() as u32,
+            ..LauncherStatus::default()
+        };
         for (slot, s) in status.stages.iter_mut().zip(&self.stages) {
             *slot = StageStatus {
                 name: fixed_text(&s.stage.spec.name),

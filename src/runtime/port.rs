@@ -231,15 +231,16 @@ impl<T: Record> Writer<T> {
         self.service.dynamic_config().number_of_subscribers() > 0
     }
 
-    fn send(&self, records: &[T]) -> Result<(), String> {
+    /// Sends `len` records made by `make(i)`, written straight into the loaned shared memory.
+    fn send_with(&self, len: usize, make: &impl Fn(usize) -> T) -> Result<(), String> {
         let deadline = Instant::now() + UNDELIVERED_TIMEOUT;
         loop {
             let sample = self
                 .publisher
-                .loan_slice_uninit(records.len())
+                .loan_slice_uninit(len)
                 .map_err(|e| format!("{e:?}"))?;
             let delivered = sample
-                .write_from_slice(records)
+                .write_from_fn(make)
                 .send()
                 .map_err(|e| format!("{e:?}"))?;
             self.notifier
@@ -350,23 +351,34 @@ impl<T: Record> Output<T> {
     /// for each it receives keeps its input's numbering, so that after it restarts its stream
     /// goes on from where the input is and its readers see the hole as a gap.
     pub fn send_numbered(&mut self, records: &[T]) -> Result<(), SendError> {
-        if let Some(last) = records.last() {
-            self.next_seq = last.seq() + 1;
-        }
-        for chunk in records.chunks(Qos::MAX_BATCH) {
-            self.lossless.send(chunk).map_err(|detail| SendError {
-                port: self.name.clone(),
-                detail,
-            })?;
+        self.send_map(records, |_, record| *record)
+    }
+
+    /// Sends one record for each of `input`, made by `make(index, input)` straight into
+    /// shared memory (no intermediate buffer), with the sequence numbers `make` gives them.
+    pub fn send_map<S>(
+        &mut self,
+        input: &[S],
+        make: impl Fn(usize, &S) -> T,
+    ) -> Result<(), SendError> {
+        let failed = |detail| SendError {
+            port: self.name.clone(),
+            detail,
+        };
+        for (n, chunk) in input.chunks(Qos::MAX_BATCH).enumerate() {
+            let item = |i: usize| make(n * Qos::MAX_BATCH + i, &chunk[i]);
+            self.lossless
+                .send_with(chunk.len(), &item)
+                .map_err(failed)?;
             // The public copy costs a loan and a copy; skip it while nobody taps.
             if self.public.has_readers() {
-                self.public.send(chunk).map_err(|detail| SendError {
-                    port: self.name.clone(),
-                    detail,
-                })?;
+                self.public.send_with(chunk.len(), &item).map_err(failed)?;
             }
             self.counters.records += chunk.len() as u64;
             self.counters.batches += 1;
+        }
+        if let Some(last) = input.last() {
+            self.next_seq = make(input.len() - 1, last).seq() + 1;
         }
         Ok(())
     }

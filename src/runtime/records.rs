@@ -19,6 +19,19 @@ pub trait Record: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {
     fn csv_row(&self) -> String;
 }
 
+/// The `seq` accessors of [`Record`], for a record whose field is named `seq`.
+macro_rules! seq_accessors {
+    () => {
+        fn seq(&self) -> u64 {
+            self.seq
+        }
+        fn set_seq(&mut self, seq: u64) {
+            self.seq = seq;
+        }
+    };
+}
+pub(crate) use seq_accessors;
+
 /// Bits of [`Sample::flags`].
 pub mod flags {
     /// Samples were lost just before this one (a device reconnect, a restarted stage).
@@ -90,12 +103,7 @@ impl Sample {
 
 impl Record for Sample {
     const TYPE_NAME: &'static str = "calflow::Sample";
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.seq = seq;
-    }
+    seq_accessors!();
     fn time(&self) -> f64 {
         self.t
     }
@@ -196,12 +204,7 @@ impl CalibrationRecord {
 
 impl Record for CalibrationRecord {
     const TYPE_NAME: &'static str = "calflow::Calibration";
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.seq = seq;
-    }
+    seq_accessors!();
     fn time(&self) -> f64 {
         self.t
     }
@@ -340,12 +343,7 @@ impl SegmentRecord {
 
 impl Record for SegmentRecord {
     const TYPE_NAME: &'static str = "calflow::Segment";
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.seq = seq;
-    }
+    seq_accessors!();
     fn time(&self) -> f64 {
         self.t1
     }
@@ -467,12 +465,7 @@ impl RegressorRecord {
 
 impl Record for RegressorRecord {
     const TYPE_NAME: &'static str = "calflow::Regressors";
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.seq = seq;
-    }
+    seq_accessors!();
     fn time(&self) -> f64 {
         self.t1
     }
@@ -569,12 +562,7 @@ impl ReferenceRecord {
 
 impl Record for ReferenceRecord {
     const TYPE_NAME: &'static str = "calflow::Reference";
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.seq = seq;
-    }
+    seq_accessors!();
     fn time(&self) -> f64 {
         self.t
     }

@@ -78,6 +78,17 @@ pub enum Flow {
     Stop,
 }
 
+impl Flow {
+    /// Stop once the stream a stage follows has ended.
+    pub fn stop_if(ended: bool) -> Self {
+        if ended {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    }
+}
+
 /// A stage's view of the pipeline: its spec, its iceoryx2 node, its ports.
 pub struct StageContext {
     spec: StageSpec,
@@ -303,11 +314,7 @@ pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Re
         if wake == Wake::Tick {
             ctx.publish_stats(&[input.counters()], &[output.counters()], 0);
         }
-        Ok(if input.ended() {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        })
+        Ok(Flow::stop_if(input.ended()))
     })?;
     buffer.clear();
     filter.finish(&mut buffer)?;

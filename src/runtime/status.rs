@@ -6,7 +6,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use iceoryx2::prelude::*;
 
 use super::port::{Flavour, Output, PortCounters, PortError};
-use super::records::Record;
+use super::records::{seq_accessors, Record};
 
 /// Name of the port on which every stage publishes its [`StageStats`].
 pub const STATS_PORT: &str = "_stats";
@@ -54,12 +54,7 @@ impl StageStats {
 
 impl Record for StageStats {
     const TYPE_NAME: &'static str = "calflow::StageStats";
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.seq = seq;
-    }
+    seq_accessors!();
     fn time(&self) -> f64 {
         self.t
     }
@@ -150,7 +145,7 @@ impl StageState {
 
 /// One stage in the launcher's status.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("calflow::StageStatus")]
 pub struct StageStatus {
     /// Stage name, UTF-8, NUL-padded.
@@ -163,19 +158,6 @@ pub struct StageStatus {
     pub restarts: u32,
     /// Last exit: code, or -signal; 0 when none.
     pub last_exit: i32,
-}
-
-impl Default for StageStatus {
-    fn default() -> Self {
-        Self {
-            name: [0; 32],
-            kind: [0; 32],
-            pid: 0,
-            state: 0,
-            restarts: 0,
-            last_exit: 0,
-        }
-    }
 }
 
 /// Copies `text` into a NUL-padded fixed field, cutting it if it is too long.
@@ -229,12 +211,7 @@ impl LauncherStatus {
 
 impl Record for LauncherStatus {
     const TYPE_NAME: &'static str = "calflow::LauncherStatus";
-    fn seq(&self) -> u64 {
-        self.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.seq = seq;
-    }
+    seq_accessors!();
     fn time(&self) -> f64 {
         self.t
     }

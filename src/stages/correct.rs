@@ -46,13 +46,13 @@ struct Config {
     calibration: Option<String>,
 }
 
-/// Corrects samples in place with `model`.
-pub fn correct_batch(model: &Model, batch: &mut [Sample]) {
-    for s in batch {
-        let a = model.apply(&nalgebra::Vector3::from(s.a()));
-        s.set_a([a.x, a.y, a.z]);
-        s.flags |= flags::CORRECTED;
-    }
+/// `sample` corrected by `model`.
+pub fn corrected(model: &Model, sample: &Sample) -> Sample {
+    let a = model.apply(&nalgebra::Vector3::from(sample.a()));
+    let mut out = *sample;
+    out.set_a([a.x, a.y, a.z]);
+    out.flags |= flags::CORRECTED;
+    out
 }
 
 fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
@@ -70,7 +70,6 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     ctx.ready();
     let mut listeners = vec![samples.listener()];
     listeners.extend(calibrations.as_ref().map(|c| c.listener()));
-    let mut buffer = Vec::new();
     ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
         if let Some(calibrations) = &calibrations {
             calibrations.drain(|batch, _| {
@@ -81,17 +80,19 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         }
         let mut failure = None;
         samples.drain(|batch, lost| {
-            buffer.clear();
-            buffer.extend_from_slice(batch);
-            if let Some(model) = &model {
-                correct_batch(model, &mut buffer);
-            }
-            if lost > 0 {
-                buffer[0].flags |= flags::GAP;
-            }
             // One out for one in, numbered as the input: after a restart the stream goes on
             // at the source's numbering and its readers see the samples missed as a gap.
-            if let Err(e) = output.send_numbered(&buffer) {
+            let sent = output.send_map(batch, |i, s| {
+                let mut out = match &model {
+                    Some(model) => corrected(model, s),
+                    None => *s,
+                };
+                if i == 0 && lost > 0 {
+                    out.flags |= flags::GAP;
+                }
+                out
+            });
+            if let Err(e) = sent {
                 failure = Some(e);
             }
         })?;
@@ -103,11 +104,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             inputs.extend(calibrations.as_ref().map(|c| c.counters()));
             ctx.publish_stats(&inputs, &[output.counters()], 0);
         }
-        Ok(if samples.ended() {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        })
+        Ok(Flow::stop_if(samples.ended()))
     })?;
     output.finish(ctx.node());
     Ok(())

@@ -112,11 +112,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         if let Some(e) = failure {
             return Err(e.into());
         }
-        Ok(if input.ended() {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        })
+        Ok(Flow::stop_if(input.ended()))
     })?;
     output.finish(ctx.node());
     Ok(())

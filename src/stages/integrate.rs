@@ -118,11 +118,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                 0,
             );
         }
-        Ok(if samples_in.ended() {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        })
+        Ok(Flow::stop_if(samples_in.ended()))
     })?;
     output.finish(ctx.node());
     Ok(())

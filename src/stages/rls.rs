@@ -336,11 +336,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             inputs.extend(marks.as_ref().map(|m| m.counters()));
             ctx.publish_stats(&inputs, &[output.counters()], 0);
         }
-        Ok(if regressors.ended() {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        })
+        Ok(Flow::stop_if(regressors.ended()))
     })?;
     // Whether the input ended or the run was stopped, the files say where the estimate is.
     publish(

@@ -166,11 +166,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                 0,
             );
         }
-        Ok(if input.ended() {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        })
+        Ok(Flow::stop_if(input.ended()))
     })?;
     // The last segment ends with the stream.
     let last_seq = samples_out.next_seq().saturating_sub(1);
