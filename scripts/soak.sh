@@ -4,17 +4,21 @@
 # table row per sample and, at the end, a verdict per stage: flat when the mean RSS of the last
 # third of the run is within 10 % (and 2 MiB) of the first third's.
 #
-#   scripts/soak.sh SECONDS [PERIOD]      (exit 0 flat, 1 growing, 2 run failed)
+#   scripts/soak.sh SECONDS [PERIOD [NAME]]      (exit 0 flat, 1 growing, 2 run failed)
+#
+# NAME (default soak_PID) names the pipeline, so that a soak does not share streams with
+# another soak or a test running at the same time.
 set -euo pipefail
 
-seconds=${1:?usage: scripts/soak.sh SECONDS [PERIOD]}
+seconds=${1:?usage: scripts/soak.sh SECONDS [PERIOD [NAME]]}
 period=${2:-5}
+name=${3:-soak_$$}
 root=$(cd "$(dirname "$0")/.." && pwd)
 calflow=${CALFLOW:-$root/target/release/calflow}
 work=$(mktemp -d)
-name="soak_$$"
 log="$work/samples.tsv"
-trap 'kill -TERM "$launcher" 2>/dev/null || true; wait "$launcher" 2>/dev/null || true; rm -rf "$work"' EXIT
+launcher=
+trap 'if [[ -n $launcher ]]; then kill -TERM "$launcher" 2>/dev/null || true; wait "$launcher" 2>/dev/null || true; fi; rm -rf "$work"' EXIT
 
 cd "$work"
 "$calflow" run "$root/pipelines/demo.toml" --name "$name" --status-every 0 \

@@ -24,6 +24,8 @@ enum Command {
     List(commands::list::ListArgs),
     /// Print a running stream.
     Tap(commands::tap::TapArgs),
+    /// Write a running stream of samples to a replayable CSV, reporting every sample lost.
+    Record(commands::record::RecordArgs),
     /// Calibrate from a recording, without processes.
     Calibrate(commands::calibrate::CalibrateArgs),
     /// Correct a sample file with a calibration or a network.
@@ -49,6 +51,7 @@ fn main() {
         Command::Run(args) => commands::run::run(args),
         Command::List(args) => commands::list::run(args),
         Command::Tap(args) => commands::tap::run(args),
+        Command::Record(args) => commands::record::run(args),
         Command::Sim(args) => commands::sim::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Apply(args) => commands::apply::run(args),

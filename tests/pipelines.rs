@@ -200,3 +200,55 @@ fn the_table_pipeline_runs_a_trained_network_live() {
     assert!(network < raw / 3.0, "network MSE {network} vs raw {raw}");
     assert_clean(&name);
 }
+
+/// The demo recorded, then replayed from its recording in place of the simulator: the same
+/// motions detected, the same calibration.
+#[test]
+fn a_recorded_session_replays_to_the_same_calibration() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = std::fs::read_to_string(Path::new(MANIFEST).join("pipelines/demo.toml")).unwrap();
+    let recorded = format!(
+        "{demo}\n[stages.session]\nkind = \"record\"\ninput = \"source\"\npath = \"session.csv\"\n"
+    );
+    let (head, rest) = recorded.split_once("[stages.source]\n").unwrap();
+    let (_, tail) = rest.split_once("\n[stages.").unwrap();
+    let replayed = format!(
+        "{head}[stages.source]\nkind = \"replay\"\npath = \"session.csv\"\nspeed = 0\n\n[stages.{tail}"
+    );
+    let run = |file: &str, text: &str, sets: &[&str]| {
+        let pipeline = dir.path().join(file);
+        std::fs::write(&pipeline, text).unwrap();
+        let name = unique_name("replay");
+        let mut run = Running::start(dir.path(), &pipeline, &name, sets);
+        let status = run
+            .wait_timeout(Duration::from_secs(60))
+            .expect("the run ends by itself");
+        assert!(status.success(), "{file}: {}", run.stderr());
+        assert_clean(&name);
+    };
+    run("recorded.toml", &recorded, &["--set", "source.speed=0"]);
+    // With the references the simulator wrote; recording elsewhere than the file it reads,
+    // and keeping the first calibration.
+    let sets = [
+        "--set",
+        "session.path=again.csv",
+        "--set",
+        "rls.output=replayed.json",
+    ];
+    run("replayed.toml", &replayed, &sets);
+
+    let online = CalibrationFile::load(&dir.path().join("demo-calibration.json")).unwrap();
+    let replayed = CalibrationFile::load(&dir.path().join("replayed.json")).unwrap();
+    assert_eq!(
+        online.equations, replayed.equations,
+        "the same motions and rests"
+    );
+    // Rows carry 9 decimals, so each axis of a replayed sample is off by at most 5e-10 m/s^2:
+    // even were every error the same way, b would move by about that, T and S by that over g
+    // and g^2.
+    let (t, s, b) = max_abs_diff(&online, &replayed);
+    assert!(
+        t < 1e-9 && s < 1e-9 && b < 1e-9,
+        "recorded vs replayed: T {t:e}, S {s:e}, b {b:e}"
+    );
+}

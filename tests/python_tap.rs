@@ -15,6 +15,9 @@ use std::time::{Duration, Instant};
 
 use calflow::runtime::records::{flags, CalibrationRecord, Sample};
 
+mod common;
+use common::python;
+
 const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
 const MANIFEST_DIR: &str = env!("CARGO_MANIFEST_DIR");
 
@@ -120,33 +123,6 @@ impl Drop for Guard {
 
 // ---------------------------------------------------------------------------------------------
 // Python
-
-fn python() -> PathBuf {
-    let candidate = std::env::var_os("CALFLOW_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(MANIFEST_DIR).join(".venv/bin/python"));
-    let setup = format!(
-        "set up a Python with iceoryx2 for this test: `python3 -m venv {dir}/.venv && \
-         {dir}/.venv/bin/pip install iceoryx2==0.10.0`, or point CALFLOW_PYTHON at a Python \
-         that has it",
-        dir = MANIFEST_DIR
-    );
-    let probe = Command::new(&candidate)
-        .args(["-c", "import iceoryx2"])
-        .output();
-    match probe {
-        Ok(out) if out.status.success() => candidate,
-        Ok(out) => panic!(
-            "{} cannot import iceoryx2 ({}): {setup}",
-            candidate.display(),
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Err(e) => panic!("no Python at {} ({e}): {setup}", candidate.display()),
-    }
-}
 
 fn tap_script() -> PathBuf {
     Path::new(MANIFEST_DIR).join("examples/python/tap.py")

@@ -172,10 +172,11 @@ fn killing_rls_and_correct_loses_no_equation() {
 }
 
 /// kill -9 of the detector and of the integrator mid-run: both are restarted, the run drains
-/// and exits 0, the detector's stream goes on in the source's numbering with the hole flagged,
-/// and the estimator keeps working on what arrives (the motion in flight may be lost).
+/// and exits 0, the detector's stream goes on in the source's numbering with its one hole
+/// flagged, and the estimator goes on with what the restarted stages send. How many motions
+/// are lost is not bounded: each outage lasts a restart back-off (seconds of session time at
+/// speed 20, often a whole slide), and a slide is lost with any of its samples or segments.
 #[test]
-#[ignore = "open: a second, unexplained hole after segment's restart (docs/reliability.md)"]
 fn killing_segment_and_integrate_drains_with_the_gap_flagged() {
     let dir = tempfile::tempdir().unwrap();
     let text = DEMO.replace(r#"input = "correct""#, r#"input = "segment/samples""#);
@@ -188,12 +189,16 @@ fn killing_segment_and_integrate_drains_with_the_gap_flagged() {
     kill_stage(&run, "segment");
     std::thread::sleep(Duration::from_millis(700));
     kill_stage(&run, "integrate");
+    // What the estimator had from before the restarts (the file is rewritten atomically).
+    let before = equations(&dir.path().join("calibration.json"));
     let log = run_to_end(&mut run);
     assert_eq!(log.matches("killed by signal 9").count(), 2, "{log}");
     assert_clean(&name);
 
     let rows = read_recording(&dir.path().join("corrected.csv"));
     let gaps: Vec<&Vec<f64>> = rows.iter().filter(|r| r[6] as u32 & 1 == 1).collect();
+    // A dead reader holds its writer back until its successor's node removes it, so killing
+    // integrate costs segment's stream nothing.
     assert_eq!(gaps.len(), 1, "one hole, where segment died: {gaps:?}");
     for pair in rows.windows(2) {
         assert!(pair[1][5] > pair[0][5], "seq only grows");
@@ -203,13 +208,13 @@ fn killing_segment_and_integrate_drains_with_the_gap_flagged() {
             "GAP exactly after a hole"
         );
     }
-    // Each kill may lose the motion in flight (no more); the rests keep coming.
-    let equations = equations(&dir.path().join("calibration.json"));
-    let count = |key: &str| equations[key].as_u64().unwrap();
-    assert!(
-        count("motions") >= 16 && count("rests") > 10,
-        "the estimator went on: {equations}"
-    );
+    let after = equations(&dir.path().join("calibration.json"));
+    for key in ["motions", "rests"] {
+        assert!(
+            after[key].as_u64() > before[key].as_u64(),
+            "{key}: none after the restarts: {before} then {after}"
+        );
+    }
 }
 
 /// A fast pipeline (`speed = 0`) with a recorder on the lossless edge of the source.
@@ -302,6 +307,107 @@ fn a_stalled_and_a_dead_tap_cost_the_pipeline_nothing() {
     drop(node);
     calflow::runtime::launcher::clean_stale_resources();
     assert_clean(&name);
+}
+
+/// Median time of three fast runs under `name`, and the samples each recorded (all of them).
+fn median_fast_run(dir: &Path, name: &str) -> (Duration, usize) {
+    let mut times = Vec::new();
+    let mut counts = Vec::new();
+    for _ in 0..3 {
+        times.push(timed_fast_run(dir, name));
+        counts.push(assert_every_seq(&dir.join("out.csv")));
+    }
+    assert!(counts.windows(2).all(|c| c[0] == c[1]), "{counts:?}");
+    times.sort();
+    (times[1], counts[0])
+}
+
+/// A Python subscriber (`tap.py --stall-after 1`) that reads one batch and then sleeps,
+/// subscribed, through three fast runs: the recorder on the lossless edge gets every sample
+/// and the runs take about as long as without it.
+#[test]
+fn a_sleeping_python_subscriber_costs_the_pipeline_nothing() {
+    use calflow::runtime::port::{public_name, Flavour, Input};
+    use calflow::runtime::records::Sample;
+    use iceoryx2::prelude::*;
+    use std::io::{BufRead, Read};
+
+    let python = python();
+    let dir = tempfile::tempdir().unwrap();
+    let base_name = unique_name("pybase");
+    let (baseline, n) = median_fast_run(dir.path(), &base_name);
+
+    let name = unique_name("pysleep");
+    // A fast run is over before Python has started, and the tap opens only a stream that
+    // exists: create the stream here and let go of it once the tap has subscribed.
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let creator = Input::<Sample>::open(
+        &node,
+        &public_name(&name, "source", "samples"),
+        Flavour::Public,
+    )
+    .unwrap();
+    let mut tap = Sleeper(
+        std::process::Command::new(python)
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/examples/python/tap.py"
+            ))
+            .args([&name, "source", "--stall-after", "1"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut stdout = std::io::BufReader::new(tap.0.stdout.take().unwrap());
+    let mut header = String::new();
+    stdout.read_line(&mut header).unwrap();
+    assert_eq!(header, "seq,t,ax,ay,az,flags\n", "the tap has subscribed");
+    drop(creator);
+    drop(node);
+
+    let (stalled, m) = median_fast_run(dir.path(), &name);
+    assert_eq!(m, n, "the same samples with and without the sleeper");
+    unsafe { libc::kill(tap.0.id() as i32, libc::SIGTERM) };
+    let status = tap.0.wait().unwrap();
+    let mut rows = String::new();
+    stdout.read_to_string(&mut rows).unwrap();
+    let mut stderr = String::new();
+    tap.0
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    assert_eq!(status.code(), Some(130), "stopped by SIGTERM: {stderr}");
+    assert!(
+        rows.starts_with("0,") && rows.lines().count() == 1,
+        "the tap read the first batch's first sample and no more: {rows}"
+    );
+    assert!(stderr.contains("stalled after 1 samples"), "{stderr}");
+    // The sleeper costs the source a copy of each batch into the public stream.
+    assert!(
+        stalled.as_secs_f64() < 2.0 * baseline.as_secs_f64(),
+        "median run with a sleeping Python subscriber {stalled:?}, without {baseline:?}"
+    );
+    eprintln!(
+        "RATIO {:.2}",
+        stalled.as_secs_f64() / baseline.as_secs_f64()
+    );
+    assert_clean(&base_name);
+    assert_clean(&name);
+}
+
+/// The sleeping tap, stopped if a failed assertion leaves it running.
+struct Sleeper(std::process::Child);
+
+impl Drop for Sleeper {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+            let _ = self.0.wait();
+        }
+    }
 }
 
 /// Sockets (by inode) in the kernel's TCP and UDP tables.

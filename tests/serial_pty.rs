@@ -1,74 +1,15 @@
 //! The serial source against a pseudo-terminal standing in for the device: lines and frames
 //! with garbage among them at full speed, and a device that disappears and comes back.
 
-use std::fs::File;
-use std::io::Write;
-use std::os::fd::FromRawFd;
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use calflow::io::frame::{encode, Frame, Values};
 use calflow::io::line::SourceSample;
 use calflow::io::serial::{BadInputSnapshot, SerialConfig, SerialSource};
-
-/// The device side of a pty pair (`master`) and the slave kept open in raw mode until the
-/// source has opened it, so nothing written early is echoed or cooked.
-struct Device {
-    master: File,
-    _slave: File,
-}
-
-impl Device {
-    /// A new pty pair whose slave `link` points to (replacing any old link atomically).
-    fn plug(link: &Path) -> Device {
-        let (mut master, mut slave) = (-1, -1);
-        let mut name = [0 as libc::c_char; 128];
-        // SAFETY: the out-pointers are valid; `name` is larger than any pty path.
-        let rc = unsafe {
-            libc::openpty(
-                &mut master,
-                &mut slave,
-                name.as_mut_ptr(),
-                std::ptr::null(),
-                std::ptr::null(),
-            )
-        };
-        assert_eq!(rc, 0, "openpty: {}", std::io::Error::last_os_error());
-        // SAFETY: openpty returned two fresh descriptors that we now own.
-        let (master, slave) = unsafe { (File::from_raw_fd(master), File::from_raw_fd(slave)) };
-        // SAFETY: `name` was NUL-terminated by openpty.
-        let path = unsafe { std::ffi::CStr::from_ptr(name.as_ptr()) };
-        make_raw(&slave);
-        let temporary = link.with_extension("new");
-        std::os::unix::fs::symlink(path.to_str().expect("pty path"), &temporary).expect("symlink");
-        std::fs::rename(&temporary, link).expect("re-point the link");
-        Device {
-            master,
-            _slave: slave,
-        }
-    }
-
-    /// Like pulling the cable: the device node goes first (so that a reopen cannot reach a
-    /// pty another test has since been given the number of), then both ends close.
-    fn unplug(self, link: &Path) {
-        std::fs::remove_file(link).expect("remove the link");
-    }
-
-    fn write(&mut self, bytes: &[u8]) {
-        self.master.write_all(bytes).expect("write to the pty");
-    }
-}
-
-fn make_raw(tty: &File) {
-    use std::os::fd::AsRawFd;
-    // SAFETY: termios is plain data filled by tcgetattr before use.
-    unsafe {
-        let mut termios: libc::termios = std::mem::zeroed();
-        assert_eq!(libc::tcgetattr(tty.as_raw_fd(), &mut termios), 0);
-        libc::cfmakeraw(&mut termios);
-        assert_eq!(libc::tcsetattr(tty.as_raw_fd(), libc::TCSANOW, &termios), 0);
-    }
-}
+use common::pty::{axes, text_stream, Device};
 
 struct Bench {
     _dir: tempfile::TempDir,
@@ -112,50 +53,6 @@ fn micros(k: u64) -> u64 {
     ((1u64 << 32) - 5_000_000 + 1000 * k) % (1u64 << 32)
 }
 
-fn axes(k: u64) -> [f64; 3] {
-    [
-        k as f64 * 0.001,
-        -(k as f64) * 0.5,
-        9.80665 + (k % 7) as f64 * 0.125,
-    ]
-}
-
-/// `n` good lines with a bad line of a known kind after every 10th; the bad counts expected.
-fn text_stream(n: u64) -> (Vec<u8>, BadInputSnapshot) {
-    let mut text = String::from("t,ax,ay,az\n");
-    let mut bad = BadInputSnapshot::default();
-    for k in 0..n {
-        let a = axes(k);
-        text += &format!("{},{:?},{:?},{:?}\n", micros(k), a[0], a[1], a[2]);
-        match k % 50 {
-            9 => {
-                text += "123,4.5\n";
-                bad.field_count += 1;
-            }
-            19 => {
-                text += &format!("{},1.0,x,2.0\n", micros(k));
-                bad.parse += 1;
-            }
-            29 => {
-                // 2 ms behind the line before: dropped, not a device restart.
-                text += &format!("{},0,0,0\n", micros(k).wrapping_sub(2000) % (1 << 32));
-                bad.time_backwards += 1;
-            }
-            39 => {
-                text += &"9".repeat(400);
-                text += "\n";
-                bad.overlong += 1;
-            }
-            49 => {
-                text += "Sensor ready!\n";
-                bad.header += 1;
-            }
-            _ => {}
-        }
-    }
-    (text.into_bytes(), bad)
-}
-
 fn check_text_samples(samples: &[SourceSample], first: u64) {
     let t0 = micros(0) as f64 * 1e-6;
     for (i, s) in samples.iter().enumerate() {
@@ -178,7 +75,7 @@ fn text_at_full_speed_arrives_complete_and_in_order() {
     let mut device = Device::plug(&bench.link);
     let source = SerialSource::start(config(&bench.link, "timestamp = \"micros\"")).expect("open");
     let n = 30_000;
-    let (stream, expected_bad) = text_stream(n);
+    let (stream, expected_bad) = text_stream(n, |k| micros(k).to_string());
     let start = Instant::now();
     let writer = std::thread::spawn(move || {
         device.write(&stream);
@@ -204,7 +101,7 @@ fn a_device_that_goes_away_is_reopened_and_the_gap_marked() {
     let bench = bench();
     let mut device = Device::plug(&bench.link);
     let source = SerialSource::start(config(&bench.link, "timestamp = \"micros\"")).expect("open");
-    let (stream, _) = text_stream(200);
+    let (stream, _) = text_stream(200, |k| micros(k).to_string());
     let half = stream.len() / 2;
     let cut = half
         + stream[half..]

@@ -1,15 +1,16 @@
 #!/usr/bin/env python3
 """Print a running calflow stream from Python, the way `calflow tap` does.
 
-    python tap.py PIPELINE STAGE[/PORT] [--count N] [--timeout S]
+    python tap.py PIPELINE STAGE[/PORT] [--count N | --stall-after N] [--timeout S]
 
 Opens the public stream `calflow/<PIPELINE>/<STAGE>/<PORT>` (PORT defaults to `samples`), a
 publish-subscribe service of `Slice[Sample]`, and the event service of the same name that
 signals new data (event id 0) and the end of the stream (event id 1). Prints one CSV line
 `seq,t,ax,ay,az,flags` per sample on stdout (floats in Python's shortest round-trip form, so
 they parse back to the exact f64 the pipeline sent), reports gaps in `seq` on stderr, and stops
-after N samples or when the stream ends. Exit status 0 on success, 1 on any error (one line on
-stderr), 130 on Ctrl-C.
+after N samples or when the stream ends. `--stall-after N` is a stalled reader to test a
+pipeline against: after N samples it reads nothing more but stays subscribed until stopped.
+Exit status 0 on success, 1 on any error (one line on stderr), 130 on Ctrl-C or SIGTERM.
 
 It waits on a WaitSet with the stream's Listener attached, so it blocks without spinning; the
 WaitSet also turns SIGINT/SIGTERM into a clean return. It never touches the pipeline's
@@ -55,10 +56,19 @@ def parse_args(argv):
         type=float,
         help="fail if nothing arrives for this many seconds (default: wait forever)",
     )
+    parser.add_argument(
+        "--stall-after",
+        type=int,
+        metavar="N",
+        help="after N samples stop reading, stay subscribed until stopped (a stalled reader)",
+    )
     parser.add_argument("--no-header", action="store_true", help="do not print the CSV header")
     args = parser.parse_args(argv)
-    if args.count is not None and args.count < 0:
-        parser.error("--count must be >= 0")
+    for option, value in (("--count", args.count), ("--stall-after", args.stall_after)):
+        if value is not None and value < 0:
+            parser.error(f"{option} must be >= 0")
+    if args.count is not None and args.stall_after is not None:
+        parser.error("--count and --stall-after exclude each other")
     if args.timeout is not None and not args.timeout > 0:
         parser.error("--timeout must be > 0")
     return args
@@ -185,6 +195,16 @@ def drain(subscriber, printer):
             sample.delete()  # return the chunk to the publisher at once
 
 
+def stall(node):
+    """Holds the subscription without reading until SIGINT/SIGTERM: the publisher sees a
+    reader whose buffer stays full."""
+    try:
+        while True:
+            node.wait(iox2.Duration.from_secs(3600))
+    except iox2.NodeWaitFailure:  # a termination request
+        return 130
+
+
 def run(args):
     name, service = service_name(args.pipeline, args.stream)
     node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
@@ -192,7 +212,7 @@ def run(args):
     waitset = iox2.WaitSetBuilder.new().create(iox2.ServiceType.Ipc)
     guard = waitset.attach_notification(listener)
     out = sys.stdout
-    printer = Printer(out, args.count)
+    printer = Printer(out, args.count if args.stall_after is None else args.stall_after)
     if not args.no_header:
         out.write("seq,t,ax,ay,az,flags\n")
     status = 0
@@ -227,6 +247,9 @@ def run(args):
                 last_data = now
             elif args.timeout and now - last_data >= args.timeout:
                 raise TapError(f"no data on `{name}` for {args.timeout:g} s")
+        if args.stall_after is not None and printer.done():
+            print(f"tap: stalled after {printer.printed} samples", file=sys.stderr, flush=True)
+            status = stall(node)
     finally:
         # Release the ports before the node: if the pipeline has already gone, this process
         # is the last user of the services and removes them as its node goes away.

@@ -114,6 +114,33 @@ pub fn choose_pipeline(
     }
 }
 
+/// The stream a command names, `STAGE` (its `samples` port) or `STAGE/PORT`, of the pipeline
+/// given or the only one running.
+pub fn stream(
+    node: &Node<ipc::Service>,
+    pipeline: Option<&str>,
+    name: &str,
+) -> anyhow::Result<Stream> {
+    let streams = streams()?;
+    let pipeline = choose_pipeline(node, pipeline, &streams)?;
+    let (stage, port) = name.split_once('/').unwrap_or((name, "samples"));
+    if let Some(found) = streams
+        .iter()
+        .find(|s| s.pipeline == pipeline && s.stage == stage && s.port == port)
+    {
+        return Ok(found.clone());
+    }
+    let known: Vec<String> = streams
+        .iter()
+        .filter(|s| s.pipeline == pipeline && !is_bookkeeping(s))
+        .map(|s| format!("{}/{}", s.stage, s.port))
+        .collect();
+    anyhow::bail!(
+        "pipeline `{pipeline}` has no stream `{stage}/{port}` (streams: {})",
+        known.join(", ")
+    )
+}
+
 /// A short-lived node for a command-line tool.
 pub fn tool_node(tool: &str) -> anyhow::Result<Node<ipc::Service>> {
     let name = NodeName::new(&format!("calflow/_{tool}/{}", std::process::id()))

@@ -5,6 +5,7 @@ pub mod calibrate;
 pub mod discover;
 pub mod list;
 pub mod mark;
+pub mod record;
 pub mod report;
 
 pub mod run;

@@ -6,10 +6,11 @@
 use std::io::Write;
 use std::time::Duration;
 
+use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::prelude::*;
 
 use super::discover;
-use crate::runtime::port::{Flavour, Input};
+use crate::runtime::port::{event, Flavour, Input};
 use crate::runtime::records::{CalibrationRecord, Record, Sample};
 use crate::runtime::status::StageStats;
 
@@ -37,27 +38,8 @@ pub struct TapArgs {
 }
 
 pub fn run(args: &TapArgs) -> anyhow::Result<()> {
-    let streams = discover::streams()?;
     let node = discover::tool_node("tap")?;
-    let pipeline = discover::choose_pipeline(&node, args.pipeline.as_deref(), &streams)?;
-    let (stage, port) = args
-        .stream
-        .split_once('/')
-        .unwrap_or((args.stream.as_str(), "samples"));
-    let stream = streams
-        .iter()
-        .find(|s| s.pipeline == pipeline && s.stage == stage && s.port == port)
-        .ok_or_else(|| {
-            let known: Vec<String> = streams
-                .iter()
-                .filter(|s| s.pipeline == pipeline && !discover::is_bookkeeping(s))
-                .map(|s| format!("{}/{}", s.stage, s.port))
-                .collect();
-            anyhow::anyhow!(
-                "pipeline `{pipeline}` has no stream `{stage}/{port}` (streams: {})",
-                known.join(", ")
-            )
-        })?;
+    let stream = discover::stream(&node, args.pipeline.as_deref(), &args.stream)?;
     let mut out = std::io::stdout().lock();
     match stream.type_name.as_str() {
         Sample::TYPE_NAME => tap::<Sample>(&node, &stream.service, args, &mut out),
@@ -102,54 +84,83 @@ pub fn tap<T: Record>(
     args: &TapArgs,
     out: &mut impl Write,
 ) -> anyhow::Result<()> {
-    let input = Input::<T>::open_existing(node, service, Flavour::Public)?;
     if args.format == Format::Csv {
         writeln!(out, "{}", T::csv_header())?;
     }
     let wanted = args.count.unwrap_or(u64::MAX);
     let mut printed = 0u64;
     let timeout = args.timeout.map(Duration::from_secs_f64);
-    let mut write_error = None;
-    let mut batches = 0u64;
-    while printed < wanted {
-        input.drain(|batch, lost| {
-            batches += 1;
-            // The first batch may be the stream's history, sent long before the tap joined:
-            // the jump after it is not a loss.
-            if lost > 0 && batches > 2 {
-                eprintln!(
-                    "tap: {lost} records lost before seq {} (tap too slow)",
-                    batch[0].seq()
-                );
-            }
-            for record in batch {
-                if printed >= wanted || write_error.is_some() {
-                    return;
-                }
-                let line = match args.format {
-                    Format::Csv => record.csv_row(),
-                    Format::Json => json_of(record),
-                };
-                if let Err(e) = writeln!(out, "{line}") {
-                    write_error = Some(e);
-                }
-                printed += 1;
-            }
-        })?;
-        if let Some(e) = write_error {
+    follow::<T>(node, service, timeout, |batch, joint| {
+        if let Joint::Lost(lost) = joint {
+            eprintln!(
+                "tap: {lost} records lost before seq {} (tap too slow)",
+                batch[0].seq()
+            );
+        }
+        let take = usize::try_from(wanted - printed).map_or(batch.len(), |n| n.min(batch.len()));
+        let written = batch[..take]
+            .iter()
+            .try_for_each(|record| match args.format {
+                Format::Csv => writeln!(out, "{}", record.csv_row()),
+                Format::Json => writeln!(out, "{}", json_of(record)),
+            })
+            .and_then(|()| out.flush());
+        printed += take as u64;
+        match written {
+            Ok(()) => Ok(printed < wanted),
             // A closed pipe (`| head`) is a normal way to stop reading.
-            if e.kind() == std::io::ErrorKind::BrokenPipe {
-                return Ok(());
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(false),
+            Err(e) => Err(e.into()),
+        }
+    })
+}
+
+/// How a batch of a public stream follows the one before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Joint {
+    /// The first batch, or one with no hole before it.
+    Unbroken,
+    /// A hole right after the first batch. That batch was the stream's history, which may date
+    /// from long before this reader joined (the public copy is skipped while nobody reads), so
+    /// the hole is not a loss.
+    AfterHistory,
+    /// This many records were lost just before the batch: the reader was too slow.
+    Lost(u64),
+}
+
+/// Reads the public stream `service`, handing every batch to `each`, until `each` returns
+/// `Ok(false)`, the stream ends, nothing arrives for `timeout`, or Ctrl-C.
+pub fn follow<T: Record>(
+    node: &Node<ipc::Service>,
+    service: &str,
+    timeout: Option<Duration>,
+    mut each: impl FnMut(&[T], Joint) -> anyhow::Result<bool>,
+) -> anyhow::Result<()> {
+    let input = Input::<T>::open_existing(node, service, Flavour::Public)?;
+    let mut batches = 0u64;
+    let mut more = Ok(true);
+    // Set when the wait below takes the end marker, which `drain` then no longer sees.
+    let mut end_seen = false;
+    loop {
+        input.drain(|batch, lost| {
+            if !matches!(more, Ok(true)) {
+                return;
             }
-            return Err(e.into());
+            batches += 1;
+            let joint = match (lost, batches) {
+                (0, _) => Joint::Unbroken,
+                (_, 2) => Joint::AfterHistory,
+                (lost, _) => Joint::Lost(lost),
+            };
+            more = each(batch, joint);
+        })?;
+        if !std::mem::replace(&mut more, Ok(true))? || input.ended() || end_seen {
+            return Ok(());
         }
-        out.flush()?;
-        if printed >= wanted || input.ended() {
-            break;
-        }
-        let woke = input
-            .listener()
-            .timed_wait(|_| {}, timeout.unwrap_or(Duration::from_millis(500)));
+        let woke = input.listener().timed_wait(
+            |activation| end_seen |= activation.id.as_value() == event::END_OF_STREAM,
+            timeout.unwrap_or(Duration::from_millis(500)),
+        );
         match woke {
             Ok(0) if timeout.is_some() => {
                 anyhow::bail!(
@@ -157,12 +168,12 @@ pub fn tap<T: Record>(
                     timeout.unwrap_or_default()
                 )
             }
-            Ok(_) => {}
-            Err(_) => break,
+            // A signal: Ctrl-C (seen below), or a stop and continue (`kill -STOP`, Ctrl-Z).
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+            Err(e) => anyhow::bail!("cannot wait on `{service}`: {e:?}"),
         }
         if node.wait(Duration::ZERO).is_err() {
-            break;
+            return Ok(());
         }
     }
-    Ok(())
 }

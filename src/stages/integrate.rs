@@ -66,7 +66,6 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         rests: 0,
         motions: 0,
     };
-    // Drained first on every wake: the detector sends a segment before the sample ending it.
     let segments_in = ctx.input::<SegmentRecord>("segments")?;
     let samples_in = ctx.input::<Sample>("samples")?;
     let mut output = ctx.output::<RegressorRecord>("regressors")?;
@@ -75,13 +74,18 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let mut out = Vec::new();
     let listeners = [segments_in.listener(), samples_in.listener()];
     ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
+        // Samples before segments: the detector sends a segment before the sample ending it,
+        // so once that sample is here the segment is too. Drained the other way round, a
+        // segment sent between the two drains would come after the samples it needed.
+        let mut received = Vec::new();
+        samples_in.drain(|batch, lost| received.push((batch.to_vec(), lost)))?;
         let mut hole = false;
         segments_in.drain(|batch, lost| {
             hole |= lost > 0;
             pending.extend(batch.iter().copied());
         })?;
         out.clear();
-        samples_in.drain(|batch, lost| {
+        for (batch, lost) in received {
             // A motion whose samples or rests are not all here (the detector or this stage
             // restarted, a device reconnected) would give a wrong equation: drop it.
             if hole || lost > 0 {
@@ -92,14 +96,14 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                 );
                 regressors.integrator = Integrator::new(config);
             }
-            for s in batch {
+            for s in &batch {
                 regressors.integrator.push_sample(&Reading::new(s.t, s.a()));
                 while pending.front().is_some_and(|seg| seg.after_seq <= s.seq) {
                     let segment = pending.pop_front().expect("front exists");
                     regressors.segment(&segment, &mut out);
                 }
             }
-        })?;
+        }
         if samples_in.ended() {
             // The detector's last segments end with the stream.
             segments_in.drain(|batch, _| pending.extend(batch.iter().copied()))?;

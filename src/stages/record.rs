@@ -45,6 +45,19 @@ pub fn row(s: &Sample) -> String {
     )
 }
 
+/// Appends the rows of `batch` to `text`, flagging the first one GAP when `lost` samples are
+/// missing before it, so that the file itself says where it has a hole.
+pub fn push_rows(text: &mut String, batch: &[Sample], lost: u64) {
+    for (i, s) in batch.iter().enumerate() {
+        let mut s = *s;
+        if i == 0 && lost > 0 {
+            s.flags |= flags::GAP;
+        }
+        text.push_str(&row(&s));
+        text.push('\n');
+    }
+}
+
 fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let config: Config = ctx.config()?;
     let path = std::path::PathBuf::from(&config.path);
@@ -53,36 +66,22 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let input = ctx.input::<Sample>("samples")?;
     ctx.ready();
     let write_error = |e: std::io::Error| anyhow::anyhow!("{}: cannot write: {e}", path.display());
+    let mut text = String::new();
     ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
-        let mut failure = None;
         input.drain(|batch, lost| {
             if lost > 0 {
                 tracing::warn!(lost, "samples missing before seq {}", batch[0].seq);
             }
-            for (i, s) in batch.iter().enumerate() {
-                let mut s = *s;
-                if i == 0 && lost > 0 {
-                    s.flags |= flags::GAP;
-                }
-                if let Err(e) = writeln!(file, "{}", row(&s)) {
-                    failure = Some(e);
-                    return;
-                }
-            }
+            push_rows(&mut text, batch, lost);
         })?;
-        if let Some(e) = failure {
-            return Err(write_error(e));
-        }
+        file.write_all(text.as_bytes()).map_err(write_error)?;
+        text.clear();
         if wake == Wake::Tick {
             // At most a second of samples is ever only in memory.
             file.flush().map_err(write_error)?;
             ctx.publish_stats(&[input.counters()], &[], 0);
         }
-        Ok(if input.ended() {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        })
+        Ok(Flow::stop_if(input.ended()))
     })?;
     file.flush().map_err(write_error)?;
     file.get_ref().sync_all().map_err(write_error)?;

@@ -2,6 +2,8 @@
 //! and checking that nothing is left behind.
 #![allow(dead_code)]
 
+pub mod pty;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
@@ -37,7 +39,8 @@ pub fn calflow(dir: &Path, args: &[&str]) -> Output {
         .expect("run calflow")
 }
 
-/// A `calflow run` in the background; killed (and waited for) when dropped.
+/// A `calflow run` (or another command) in the background; stopped (and waited for) when
+/// dropped.
 pub struct Running {
     pub child: Child,
     pub name: String,
@@ -54,13 +57,18 @@ impl Running {
             "0".into(),
         ];
         args.extend(extra.iter().map(|s| s.to_string()));
+        Self::spawn(dir, &args, name)
+    }
+
+    /// `calflow ARGS` in the background: a `run` of pipeline `name`, or a tool reading it.
+    pub fn spawn(dir: &Path, args: &[impl AsRef<std::ffi::OsStr>], name: &str) -> Self {
         let child = Command::new(CALFLOW)
-            .args(&args)
+            .args(args)
             .current_dir(dir)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
-            .expect("start calflow run");
+            .expect("start calflow");
         Self {
             child,
             name: name.to_string(),
@@ -120,6 +128,51 @@ pub fn eventually(timeout: Duration, mut condition: impl FnMut() -> bool) -> boo
         std::thread::sleep(Duration::from_millis(25));
     }
     condition()
+}
+
+/// Polls `calflow list --pipeline NAME` until `condition` holds of the listing, which it
+/// returns; fails after 10 s saying `what` was awaited.
+pub fn wait_listing(
+    dir: &Path,
+    name: &str,
+    what: &str,
+    condition: impl Fn(&str) -> bool,
+) -> String {
+    let mut listing = String::new();
+    let ok = eventually(Duration::from_secs(10), || {
+        let out = calflow(dir, &["list", "--pipeline", name]);
+        listing = String::from_utf8_lossy(&out.stdout).into_owned();
+        condition(&listing)
+    });
+    assert!(ok, "{what}, in:\n{listing}");
+    listing
+}
+
+/// The columns of `stage`'s row in a `calflow list` (stage kind pid state restarts in/s out/s
+/// gaps lost bad).
+pub fn stage_row<'a>(listing: &'a str, stage: &str) -> Option<Vec<&'a str>> {
+    listing
+        .lines()
+        .map(|line| line.split_whitespace().collect::<Vec<_>>())
+        .find(|fields| fields.first() == Some(&stage))
+}
+
+/// Whether `stage` is running, by a `calflow list`.
+pub fn is_running(listing: &str, stage: &str) -> bool {
+    stage_row(listing, stage).is_some_and(|row| row.get(3) == Some(&"running"))
+}
+
+/// Polls a recording until it has at least `n` rows, which it returns.
+pub fn wait_rows(path: &Path, n: usize) -> Vec<Vec<f64>> {
+    let mut rows = Vec::new();
+    let ok = eventually(Duration::from_secs(10), || {
+        if path.exists() {
+            rows = read_recording(path);
+        }
+        rows.len() >= n
+    });
+    assert!(ok, "{}: {} of {n} rows", path.display(), rows.len());
+    rows
 }
 
 /// iceoryx2 services of a pipeline that still exist.
@@ -236,4 +289,33 @@ pub fn input_signal(t: f64) -> [f64; 3] {
         0.2 * (5.0 * t).cos(),
         9.81 + 0.05 * t,
     ]
+}
+
+/// A Python with the iceoryx2 package: `$CALFLOW_PYTHON`, else `<manifest>/.venv/bin/python`;
+/// panics with the set-up steps if there is none (the tests that need it must not pass silently).
+pub fn python() -> PathBuf {
+    let candidate = std::env::var_os("CALFLOW_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
+    let setup = format!(
+        "set up a Python with iceoryx2 for this test: `python3 -m venv {dir}/.venv && \
+         {dir}/.venv/bin/pip install iceoryx2==0.10.0`, or point CALFLOW_PYTHON at a Python \
+         that has it",
+        dir = env!("CARGO_MANIFEST_DIR")
+    );
+    let probe = Command::new(&candidate)
+        .args(["-c", "import iceoryx2"])
+        .output();
+    match probe {
+        Ok(out) if out.status.success() => candidate,
+        Ok(out) => panic!(
+            "{} cannot import iceoryx2 ({}): {setup}",
+            candidate.display(),
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ),
+        Err(e) => panic!("no Python at {} ({e}): {setup}", candidate.display()),
+    }
 }
