@@ -1,8 +1,9 @@
-//! Benchmark of the paper's network (not a timed test): training time in paper mode on a
-//! 24-experiment table set (19,200 samples, 300 epochs) and inference samples per second on
+//! Benchmark of the paper's network (not a timed test): training time in paper mode on the
+//! simulator's 24-experiment table set (table-train, 19,200 samples, 300 epochs) and inference samples per second on
 //! one core, beside scikit-learn's MLPRegressor running the same network on the same data
 //! (`benches/nn_reference.py`) when Python with scikit-learn is available. Then the accuracy
-//! of both modes on a verification sweep, in the layout of the paper's Table 1.
+//! of both modes on the simulator's table-verify run of the same sensor, in the layout of the
+//! paper's Table 1.
 //!
 //!     cargo bench --bench nn        # CALFLOW_PYTHON=/path/to/python to choose the interpreter
 
@@ -11,14 +12,27 @@ use std::time::Instant;
 
 use calflow::io::csv::write_table;
 use calflow::nn::{self, TrainConfig, TrainMode};
+use calflow::sim::{self, SensorConfig, TableConfig, TableRun};
 
 #[path = "../tests/support/nn_table.rs"]
 mod nn_table;
 
 const EPOCHS: usize = 300;
+/// A seed no test uses: the sensor of both table runs.
+const SEED: u64 = 11;
+
+fn table(run: TableRun) -> Vec<calflow::io::csv::TableRow> {
+    let config = TableConfig {
+        seed: SEED,
+        ..TableConfig::default()
+    };
+    sim::table(&config, run)
+        .expect("the default table runs are valid")
+        .rows
+}
 
 fn main() {
-    let rows = nn_table::table_train(24, 800, 1);
+    let rows = table(TableRun::Train);
     let config = TrainConfig {
         mode: TrainMode::Paper,
         epochs: EPOCHS,
@@ -70,7 +84,7 @@ fn main() {
         Err(why) => println!("reference not run: {why}"),
     }
 
-    let verify = nn_table::table_verify(6000, 2);
+    let verify = table(TableRun::Verify);
     let calibration = nn_table::fit_calibration(&rows);
     let paper = nn::evaluate(&report.network, &verify, Some(&calibration));
     print!("\n{}", paper.table1("paper mode, verification sweep"));
@@ -87,7 +101,7 @@ fn main() {
             );
             println!(
                 "sensor noise variance {:.5}; residual fell back to the calibration: {}",
-                nn_table::NOISE_STD.powi(2),
+                SensorConfig::default().noise_std.powi(2),
                 report.fell_back
             );
         }
