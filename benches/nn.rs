@@ -14,6 +14,8 @@ use calflow::io::csv::write_table;
 use calflow::nn::{self, TrainConfig, TrainMode};
 use calflow::sim::{self, SensorConfig, TableConfig, TableRun};
 
+// Shared with tests/nn.rs; the benchmark needs only its least-squares calibration fit.
+#[allow(dead_code)]
 #[path = "../tests/support/nn_table.rs"]
 mod nn_table;
 
