@@ -154,7 +154,9 @@ impl FromStr for ModelKind {
 pub struct Prior {
     /// Dimensionless: scale errors and misalignments of a few percent are common.
     pub t_std: f64,
-    /// 1/(m/s^2): `S·E∘E` of 1e-3·g² ≈ 0.1 m/s² at one standard deviation.
+    /// 1/(m/s^2). One standard deviation of 3e-4 is a nonlinearity of about 0.5 % of full
+    /// scale on a ±2 g part (0.1 m/s² at 19.6 m/s²), the order MEMS datasheets give; wider,
+    /// rail slides alone let `S` soak up noise and end a few percent worse than a linear fit.
     pub s_std: f64,
     /// m/s^2.
     pub b_std: f64,
@@ -164,7 +166,7 @@ impl Default for Prior {
     fn default() -> Self {
         Self {
             t_std: 0.1,
-            s_std: 1e-3,
+            s_std: 3e-4,
             b_std: 1.0,
         }
     }
