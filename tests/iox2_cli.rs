@@ -5,13 +5,15 @@
 //! (`cargo install iceoryx2-cli --version 0.10.0 --locked`); without them the test fails and
 //! says so.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use calflow::runtime::records::{flags, Sample};
 use serde_json::Value;
+
+mod common;
+use common::Guard;
 
 const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
 
@@ -20,76 +22,6 @@ const SAMPLES: usize = 400;
 
 // ---------------------------------------------------------------------------------------------
 // Processes
-
-/// A child process stopped (SIGTERM, then SIGKILL of its process group) when dropped.
-struct Guard {
-    child: Option<Child>,
-}
-
-impl Guard {
-    fn spawn(what: &str, command: &mut Command) -> Self {
-        use std::os::unix::process::CommandExt;
-        command.process_group(0);
-        let child = command
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {what}: {e}"));
-        Self { child: Some(child) }
-    }
-
-    fn terminate(&self) {
-        let pid = self.child.as_ref().expect("child").id() as i32;
-        unsafe { libc::kill(pid, libc::SIGTERM) };
-    }
-
-    fn running(&mut self) -> bool {
-        let child = self.child.as_mut().expect("child");
-        child.try_wait().expect("try_wait").is_none()
-    }
-
-    /// Waits for the exit (stderr must be piped); panics after `limit`.
-    fn finish(mut self, limit: Duration) -> (ExitStatus, String) {
-        let mut child = self.child.take().expect("child");
-        let mut stderr = child.stderr.take();
-        let err = std::thread::spawn(move || {
-            let mut s = String::new();
-            if let Some(p) = stderr.as_mut() {
-                let _ = p.read_to_string(&mut s);
-            }
-            s
-        });
-        let deadline = Instant::now() + limit;
-        loop {
-            if let Some(status) = child.try_wait().expect("try_wait") {
-                return (status, err.join().unwrap());
-            }
-            if Instant::now() >= deadline {
-                self.child = Some(child);
-                drop(self);
-                panic!("still running after {limit:?}:\n{}", err.join().unwrap());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-}
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let Some(mut child) = self.child.take() else {
-            return;
-        };
-        let pid = child.id() as i32;
-        if child.try_wait().ok().flatten().is_none() {
-            unsafe { libc::kill(pid, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(5);
-            while child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        }
-        unsafe { libc::kill(-pid, libc::SIGKILL) };
-        let _ = child.kill();
-        let _ = child.wait();
-    }
-}
 
 // ---------------------------------------------------------------------------------------------
 // The iox2 tool
@@ -411,7 +343,7 @@ fn iox2_sees_the_services_of_a_running_pipeline() {
 
     // A clean stop removes every service of the pipeline.
     run.terminate();
-    let (status, stderr) = run.finish(Duration::from_secs(10));
+    let (status, _, stderr) = run.finish(Duration::from_secs(10));
     assert!(
         status.success(),
         "calflow run after SIGTERM: {status}\n{stderr}"

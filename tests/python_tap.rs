@@ -8,15 +8,14 @@
 //! Needs a Python with the iceoryx2 package: `$CALFLOW_PYTHON`, or else
 //! `<manifest>/.venv/bin/python`. Without one the tests fail and say how to set it up.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use calflow::runtime::records::{flags, CalibrationRecord, Sample};
 
 mod common;
-use common::python;
+use common::{python, Guard};
 
 const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
 const MANIFEST_DIR: &str = env!("CARGO_MANIFEST_DIR");
@@ -29,97 +28,6 @@ const MIN_RUN: usize = 300;
 
 // ---------------------------------------------------------------------------------------------
 // Processes
-
-/// A child process that is stopped (SIGTERM, then SIGKILL of its whole process group) when the
-/// guard is dropped, so a failing assertion never leaves a pipeline or a tap behind.
-struct Guard {
-    child: Option<Child>,
-    what: &'static str,
-}
-
-impl Guard {
-    fn spawn(what: &'static str, command: &mut Command) -> Self {
-        use std::os::unix::process::CommandExt;
-        // Its own process group: the drop can reach the stages the launcher spawned.
-        command.process_group(0);
-        let child = command
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {what}: {e}"));
-        Self {
-            child: Some(child),
-            what,
-        }
-    }
-
-    /// Waits up to `limit` for the process to exit; `None` if it is still running.
-    fn wait_timeout(&mut self, limit: Duration) -> Option<ExitStatus> {
-        let deadline = Instant::now() + limit;
-        let child = self.child.as_mut().expect("child");
-        loop {
-            if let Some(status) = child.try_wait().expect("try_wait") {
-                return Some(status);
-            }
-            if Instant::now() >= deadline {
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    /// Waits for the exit and returns the status with everything written on stdout and stderr
-    /// (both must be piped). Panics if the process outlives `limit`.
-    fn finish(mut self, limit: Duration) -> (ExitStatus, String, String) {
-        let mut child = self.child.take().expect("child");
-        let mut stdout = child.stdout.take();
-        let mut stderr = child.stderr.take();
-        // Read both pipes while waiting, so a full pipe cannot stall the child.
-        let out = std::thread::spawn(move || {
-            let mut s = String::new();
-            if let Some(p) = stdout.as_mut() {
-                let _ = p.read_to_string(&mut s);
-            }
-            s
-        });
-        let err = std::thread::spawn(move || {
-            let mut s = String::new();
-            if let Some(p) = stderr.as_mut() {
-                let _ = p.read_to_string(&mut s);
-            }
-            s
-        });
-        self.child = Some(child);
-        let status = self.wait_timeout(limit);
-        let Some(status) = status else {
-            let what = self.what;
-            drop(self); // kills it, which closes the pipes
-            let (o, e) = (out.join().unwrap(), err.join().unwrap());
-            panic!("{what} still running after {limit:?}\nstdout:\n{o}\nstderr:\n{e}");
-        };
-        self.child = None;
-        (status, out.join().unwrap(), err.join().unwrap())
-    }
-}
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let Some(mut child) = self.child.take() else {
-            return;
-        };
-        let pid = child.id() as i32;
-        if child.try_wait().ok().flatten().is_none() {
-            // A clean stop first: a pipeline then removes its services.
-            unsafe { libc::kill(pid, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(5);
-            while child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        }
-        // Whatever is left of its group (stages of a launcher that did not stop).
-        unsafe { libc::kill(-pid, libc::SIGKILL) };
-        let _ = child.kill();
-        let _ = child.wait();
-    }
-}
 
 // ---------------------------------------------------------------------------------------------
 // Python

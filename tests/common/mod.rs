@@ -319,3 +319,106 @@ pub fn python() -> PathBuf {
         Err(e) => panic!("no Python at {} ({e}): {setup}", candidate.display()),
     }
 }
+
+/// A child process that is stopped (SIGTERM, then SIGKILL of its whole process group) when the
+/// guard is dropped, so a failing assertion never leaves a pipeline or a tap behind.
+pub struct Guard {
+    child: Option<Child>,
+    what: &'static str,
+}
+
+impl Guard {
+    pub fn spawn(what: &'static str, command: &mut Command) -> Self {
+        use std::os::unix::process::CommandExt;
+        // Its own process group: the drop can reach the stages the launcher spawned.
+        command.process_group(0);
+        let child = command
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {what}: {e}"));
+        Self {
+            child: Some(child),
+            what,
+        }
+    }
+
+    /// Asks the process to stop (SIGTERM).
+    pub fn terminate(&self) {
+        let pid = self.child.as_ref().expect("child").id() as i32;
+        unsafe { libc::kill(pid, libc::SIGTERM) };
+    }
+
+    pub fn running(&mut self) -> bool {
+        let child = self.child.as_mut().expect("child");
+        child.try_wait().expect("try_wait").is_none()
+    }
+
+    /// Waits up to `limit` for the process to exit; `None` if it is still running.
+    pub fn wait_timeout(&mut self, limit: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + limit;
+        let child = self.child.as_mut().expect("child");
+        loop {
+            if let Some(status) = child.try_wait().expect("try_wait") {
+                return Some(status);
+            }
+            if Instant::now() >= deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Waits for the exit and returns the status with everything written on stdout and stderr
+    /// (both must be piped). Panics if the process outlives `limit`.
+    pub fn finish(mut self, limit: Duration) -> (ExitStatus, String, String) {
+        use std::io::Read;
+        let mut child = self.child.take().expect("child");
+        let mut stdout = child.stdout.take();
+        let mut stderr = child.stderr.take();
+        // Read both pipes while waiting, so a full pipe cannot stall the child.
+        let out = std::thread::spawn(move || {
+            let mut s = String::new();
+            if let Some(p) = stdout.as_mut() {
+                let _ = p.read_to_string(&mut s);
+            }
+            s
+        });
+        let err = std::thread::spawn(move || {
+            let mut s = String::new();
+            if let Some(p) = stderr.as_mut() {
+                let _ = p.read_to_string(&mut s);
+            }
+            s
+        });
+        self.child = Some(child);
+        let status = self.wait_timeout(limit);
+        let Some(status) = status else {
+            let what = self.what;
+            drop(self); // kills it, which closes the pipes
+            let (o, e) = (out.join().unwrap(), err.join().unwrap());
+            panic!("{what} still running after {limit:?}\nstdout:\n{o}\nstderr:\n{e}");
+        };
+        self.child = None;
+        (status, out.join().unwrap(), err.join().unwrap())
+    }
+}
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let Some(mut child) = self.child.take() else {
+            return;
+        };
+        let pid = child.id() as i32;
+        if child.try_wait().ok().flatten().is_none() {
+            // A clean stop first: a pipeline then removes its services.
+            unsafe { libc::kill(pid, libc::SIGTERM) };
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        // Whatever is left of its group (stages of a launcher that did not stop).
+        unsafe { libc::kill(-pid, libc::SIGKILL) };
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+}
