@@ -5,7 +5,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{calflow, unique_name};
+use common::{assert_clean, calflow, unique_name};
 
 fn demo() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -117,4 +117,27 @@ fn an_unreachable_target_never_converges() {
         stderr.trim(),
         "error: --target-std must be a positive number of m/s^2, not 0"
     );
+}
+
+/// A run shorter than one status period (speed 0) ends before the estimate reaches the view:
+/// the final block then reads the estimate back from the calibration file this run wrote.
+#[test]
+fn a_run_faster_than_the_view_still_ends_with_its_estimate() {
+    let name = unique_name("fast");
+    let stderr = run_demo(&name, &["--set", "source.speed=0"]);
+    let prefix = format!("[{name}] ");
+    let last_block: Vec<&str> = stderr
+        .lines()
+        .filter_map(|l| l.strip_prefix(prefix.as_str()))
+        .rev()
+        .take_while(|l| !l.starts_with("stage "))
+        .collect();
+    let text = last_block.join("\n");
+    assert!(
+        text.contains("references 18; equations 129 (0 rejected)"),
+        "the final block has the estimate:\n{text}"
+    );
+    assert!(!text.contains("waiting for the first equation"), "{text}");
+    assert_eq!(stderr.matches("CONVERGED").count(), 1, "{stderr}");
+    assert_clean(&name);
 }

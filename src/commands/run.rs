@@ -147,6 +147,10 @@ struct StatusView {
     drawn: usize,
     converged: bool,
     last_status: Option<LauncherStatus>,
+    /// When the run started, to tell this run's calibration file from an older one.
+    started: std::time::SystemTime,
+    /// The run has ended: the final draw.
+    finished: bool,
 }
 
 impl StatusView {
@@ -184,6 +188,8 @@ impl StatusView {
             drawn: 0,
             converged: false,
             last_status: None,
+            started: std::time::SystemTime::now(),
+            finished: false,
         }
     }
 
@@ -192,6 +198,7 @@ impl StatusView {
         let status = match status {
             Some(status) => *status,
             None => {
+                self.finished = true;
                 let mut last = self.last_status.unwrap_or_default();
                 let count = last.stages().len();
                 for stage in &mut last.stages[..count] {
@@ -274,12 +281,27 @@ impl StatusView {
             .file
             .as_deref()
             .and_then(|p| CalibrationFile::load(p).ok());
-        let Some(record) = estimator.record.poll(self.node.as_ref()) else {
+        let polled = estimator.record.poll(self.node.as_ref()).copied();
+        // A run shorter than a status period ends before its estimate reaches the view (its
+        // writer is gone); its calibration file, rewritten by this run, then says the same.
+        let written_by_this_run = |path: &std::path::Path| {
+            std::fs::metadata(path)
+                .and_then(|m| m.modified())
+                .is_ok_and(|t| t >= self.started)
+        };
+        let from_file = || {
+            let fresh = estimator.file.as_deref().is_some_and(written_by_this_run);
+            file.as_ref()
+                .filter(|_| self.finished && fresh)
+                .map(record_of)
+        };
+        let Some(record) = polled.or_else(from_file) else {
             return (
                 vec!["estimate: waiting for the first equation".into()],
                 None,
             );
         };
+        let record = &record;
         let mut lines = vec![progress_line(record, file.as_ref())];
         lines.extend(estimate_table(record));
         let worst = worst_error(record);
@@ -309,6 +331,53 @@ impl StatusView {
         });
         (lines, converged)
     }
+}
+
+/// The estimate as the rls stage publishes it, read back from its calibration JSON.
+fn record_of(file: &CalibrationFile) -> CalibrationRecord {
+    let mut r = CalibrationRecord::from_model(&file.model(), file.g);
+    let std = |key: &str, row: usize, col: Option<usize>| {
+        let v = &file.std[key][row];
+        col.map_or(v, |c| &v[c]).as_f64().unwrap_or(0.0)
+    };
+    for row in 0..3 {
+        for col in 0..3 {
+            r.std_t[3 * row + col] = std("T", row, Some(col));
+            r.std_s[3 * row + col] = std("S", row, Some(col));
+        }
+        r.std_b[row] = std("b", row, None);
+    }
+    let count = |key: &str| file.equations[key].as_u64().unwrap_or(0);
+    r.equations = ["slide", "velocity", "pose", "gravity"]
+        .map(count)
+        .iter()
+        .sum();
+    r.rejected = file.equations["rejected"]
+        .as_array()
+        .map_or(0, |a| a.len() as u64);
+    r.references = count("references");
+    r.model = match file.extra.get("model").and_then(|m| m.as_str()) {
+        Some("linear") => 0,
+        Some("full") => 2,
+        _ => 1,
+    };
+    // Names as `T_xy`, `S_zz`, `b_x`; bits as in the record: T row-major, S, b.
+    let axis = |c: char| "xyz".find(c);
+    let names = file.extra.get("unobservable").and_then(|v| v.as_array());
+    for name in names.into_iter().flatten().filter_map(|n| n.as_str()) {
+        let mut chars = name.chars();
+        let (kind, _, first, second) = (chars.next(), chars.next(), chars.next(), chars.next());
+        let bit = match (kind, first.and_then(axis), second.and_then(axis)) {
+            (Some('T'), Some(i), Some(j)) => Some(3 * i + j),
+            (Some('S'), Some(i), Some(j)) => Some(9 + 3 * i + j),
+            (Some('b'), Some(i), None) => Some(18 + i),
+            _ => None,
+        };
+        if let Some(bit) = bit {
+            r.unobservable |= 1 << bit;
+        }
+    }
+    r
 }
 
 /// Motions, references and equations so far.
