@@ -52,6 +52,19 @@ pub enum Figure {
 
 type DrawResult<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
 
+/// The series' legend, boxed on a translucent white, as every figure draws it.
+fn legend<'a, DB: DrawingBackend + 'a, X: Ranged, Y: Ranged>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<X, Y>>,
+    font_size: u32,
+) -> DrawResult<DB> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT, font_size))
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()
+}
+
 impl Figure {
     /// The figures the report's inputs allow, in page order.
     pub fn available(report: &Report) -> Vec<Figure> {
@@ -258,12 +271,7 @@ fn residuals<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>)
             .label(AXES[axis])
             .legend(move |(x, y)| Circle::new((x + 8, y), 4, colour.filled()));
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()?;
+    legend(&mut chart, 13)?;
 
     let rests: Vec<f64> = session.rests.iter().map(|r| r.residual * 1e3).collect();
     let mut chart = ChartBuilder::on(&bottom)
@@ -327,12 +335,7 @@ fn segments<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) 
             .label(format!("a{}", AXES[axis]))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour));
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 13))
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()?;
+    legend(&mut chart, 13)?;
     Ok(())
 }
 
@@ -371,12 +374,7 @@ fn verify<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) ->
                 .label(label)
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour));
         }
-        chart
-            .configure_series_labels()
-            .label_font((FONT, 12))
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()?;
+        legend(&mut chart, 12)?;
     }
     Ok(())
 }
