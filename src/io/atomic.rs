@@ -9,6 +9,34 @@ pub fn write_with(
     path: &Path,
     fill: impl FnOnce(&mut BufWriter<&File>) -> std::io::Result<()>,
 ) -> std::io::Result<()> {
+    replace(path, Durability::Disk, fill)
+}
+
+/// Writes a whole byte string atomically.
+pub fn write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    write_with(path, |w| w.write_all(bytes))
+}
+
+/// Writes a whole byte string atomically for readers that live no longer than the machine
+/// stays up (a run's checkpoints): no sync, which costs milliseconds on a disk.
+pub fn write_unsynced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    replace(path, Durability::Process, |w| w.write_all(bytes))
+}
+
+/// What an atomic replacement must survive.
+#[derive(PartialEq)]
+enum Durability {
+    /// A crash of the writing process.
+    Process,
+    /// A crash of the machine too.
+    Disk,
+}
+
+fn replace(
+    path: &Path,
+    durability: Durability,
+    fill: impl FnOnce(&mut BufWriter<&File>) -> std::io::Result<()>,
+) -> std::io::Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -21,16 +49,13 @@ pub fn write_with(
         fill(&mut w)?;
         w.flush()?;
         drop(w);
-        file.sync_all()?;
+        if durability == Durability::Disk {
+            file.sync_all()?;
+        }
         fs::rename(&tmp, path)
     })();
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
     }
     result
-}
-
-/// Writes a whole byte string atomically.
-pub fn write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    write_with(path, |w| w.write_all(bytes))
 }

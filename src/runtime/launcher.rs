@@ -19,6 +19,7 @@ use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use signal_hook::consts::{SIGCHLD, SIGINT, SIGTERM};
 
+use super::checkpoint::{RunDir, RUN_DIR_ENV};
 use super::port::{Output, PortError};
 use super::stage::{READY_FD_ENV, SPEC_ENV, STATS_PERIOD as STATUS_PERIOD};
 use super::status::{
@@ -84,6 +85,8 @@ pub struct Launcher {
     status: Output<LauncherStatus>,
     stages: Vec<Supervised>,
     signals: Receiver<i32>,
+    /// Where restarted stages find their checkpoints; removed when the run ends.
+    run_dir: RunDir,
 }
 
 fn describe(status: ExitStatus) -> (String, i32) {
@@ -137,6 +140,12 @@ impl Launcher {
             return Err(RunError::AlreadyRunning(pipeline.name.clone()));
         }
         let status = Output::open(&node, &pipeline.name, LAUNCHER, STATUS_PORT)?;
+        let run_dir = RunDir::create(&pipeline.name).map_err(|e| {
+            RunError::Setup(format!(
+                "cannot create the run directory in {}: {e}",
+                std::env::temp_dir().display()
+            ))
+        })?;
         let stages = pipeline
             .stages
             .iter()
@@ -157,6 +166,7 @@ impl Launcher {
             status,
             stages,
             signals,
+            run_dir,
         })
     }
 
@@ -260,6 +270,7 @@ impl Launcher {
             SPEC_ENV,
             serde_json::to_string(&stage.spec).expect("stage specs serialise"),
         );
+        cmd.env(RUN_DIR_ENV, self.run_dir.path());
         cmd
     }
 

@@ -1,6 +1,7 @@
 //! The runtime: record types, ports over iceoryx2, the stage process loop, the launcher and
 //! its supervisor. Stages (in `crate::stages`) are thin loops built on it.
 
+pub mod checkpoint;
 pub mod launcher;
 pub mod port;
 pub mod records;

@@ -13,10 +13,16 @@
 //!   pipeline. History 1, so a reader that joins late sees the latest batch at once (useful for
 //!   the calibration stream, which changes rarely).
 //!
+//! A lossless edge also has a replay service, `.../lossless/replay`: a reader restarted after a
+//! crash asks there for the records from its last checkpoint on, and the writer sends them
+//! again from its replay ring (see [`Qos::replay`], [`Input::resume`]). Readers drop what they
+//! already had by sequence number, so a replay repeats nothing downstream.
+//!
 //! Sizes are set on purpose rather than left at iceoryx2's defaults (buffer 2, 2 publishers,
 //! 8 subscribers, 20 nodes); see [`Qos`].
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
+use std::collections::VecDeque;
 use std::marker::PhantomData;
 use std::time::{Duration, Instant};
 
@@ -73,6 +79,21 @@ impl Qos {
             _ => 0,
         }
     }
+
+    /// Records a writer of `T` keeps for readers that restart and ask for a replay. The sample
+    /// streams, which a history cannot cover, keep 4 MiB: at least 16 s at 1 kHz and more than
+    /// a dead reader's full buffer of the largest batches, which is what a reader can have
+    /// missed since its last checkpoint (see `stages::checkpoint`). Segments keep thousands,
+    /// a whole session. Regressors and calibrations have their history instead; bookkeeping
+    /// streams need neither.
+    pub fn replay<T: Record>() -> usize {
+        use super::records::{Sample, SegmentRecord};
+        match T::TYPE_NAME {
+            Sample::TYPE_NAME => (4 << 20) / std::mem::size_of::<T>(),
+            SegmentRecord::TYPE_NAME => 4096,
+            _ => 0,
+        }
+    }
 }
 
 /// How long a lossless writer resends a batch that did not reach every reader.
@@ -82,6 +103,13 @@ const UNDELIVERED_RETRY: Duration = Duration::from_millis(1);
 
 /// How often a finished writer looks whether its readers have drained.
 const LINGER_POLL: Duration = Duration::from_millis(5);
+/// How long a finished writer with a replay ring stays after its last reader went: a reader
+/// that crashed is removed by its successor's node a moment before the successor subscribes
+/// and asks for its replay.
+const LINGER_GRACE: Duration = Duration::from_millis(250);
+/// How long a resumed reader waits for its replay before it takes the stream as it comes.
+/// The writer may be retrying a batch to the dead reader for up to [`UNDELIVERED_TIMEOUT`].
+const REPLAY_WAIT: Duration = Duration::from_secs(6);
 
 /// Service name of an output port's public stream.
 pub fn public_name(pipeline: &str, stage: &str, port: &str) -> String {
@@ -91,6 +119,11 @@ pub fn public_name(pipeline: &str, stage: &str, port: &str) -> String {
 /// Service name of an output port's lossless pipeline edge.
 pub fn lossless_name(pipeline: &str, stage: &str, port: &str) -> String {
     format!("{}/lossless", public_name(pipeline, stage, port))
+}
+
+/// Service on which readers of the lossless edge `lossless` ask for a replay.
+fn replay_name(lossless: &str) -> String {
+    format!("{lossless}/replay")
 }
 
 /// Why a port could not be opened. The message names the service.
@@ -180,6 +213,74 @@ fn event_service(
     }
 }
 
+/// Opens (or creates) the replay service of a lossless edge. A request is the first sequence
+/// number a reader wants; the writer (and its restarted successor) reads them.
+fn replay_service(
+    node: &Node<ipc::Service>,
+    lossless: &str,
+) -> Result<PubSubFactory<ipc::Service, u64, ()>, PortError> {
+    let name = replay_name(lossless);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<u64>()
+        .max_publishers(2 * Qos::MAX_PIPELINE_SUBSCRIBERS)
+        .max_subscribers(Qos::MAX_PUBLISHERS)
+        .subscriber_max_buffer_size(Qos::MAX_PIPELINE_SUBSCRIBERS)
+        .max_nodes(Qos::MAX_NODES)
+        .open_or_create()
+        .map_err(|e| open_error(&name)(&e))
+}
+
+/// The last records a writer sent, kept for readers that ask for a replay.
+struct ReplayRing<T: Record> {
+    records: VecDeque<T>,
+    capacity: usize,
+    requests: Subscriber<ipc::Service, u64, ()>,
+}
+
+impl<T: Record> ReplayRing<T> {
+    fn open(node: &Node<ipc::Service>, lossless: &str) -> Result<Option<Self>, PortError> {
+        let capacity = Qos::replay::<T>();
+        if capacity == 0 {
+            return Ok(None);
+        }
+        let requests = replay_service(node, lossless)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| open_error(lossless)(&e))?;
+        // Touched now, so that the ring filling up does not show as growth later.
+        let mut records = VecDeque::with_capacity(capacity);
+        records.resize(capacity, T::default());
+        records.clear();
+        Ok(Some(Self {
+            records,
+            capacity,
+            requests,
+        }))
+    }
+
+    fn keep(&mut self, sent: &[T]) {
+        let sent = &sent[sent.len().saturating_sub(self.capacity)..];
+        let overflow = (self.records.len() + sent.len()).saturating_sub(self.capacity);
+        self.records.drain(..overflow);
+        self.records.extend(sent.iter().copied());
+    }
+
+    /// The oldest sequence number asked for since the last look, if any.
+    fn requested(&self) -> Option<u64> {
+        let mut from: Option<u64> = None;
+        while let Ok(Some(request)) = self.requests.receive() {
+            from = Some(from.map_or(*request, |f| f.min(*request)));
+        }
+        from
+    }
+
+    /// The records kept from `from` on.
+    fn since(&self, from: u64) -> Vec<T> {
+        let start = self.records.partition_point(|r| r.seq() < from);
+        self.records.range(start..).copied().collect()
+    }
+}
+
 /// Counters of one port, shown by `calflow list`.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct PortCounters {
@@ -231,18 +332,26 @@ impl<T: Record> Writer<T> {
         self.service.dynamic_config().number_of_subscribers() > 0
     }
 
-    /// Sends `len` records made by `make(i)`, written straight into the loaned shared memory.
-    fn send_with(&self, len: usize, make: &impl Fn(usize) -> T) -> Result<(), String> {
+    /// Sends `len` records made by `make(i)`, written straight into the loaned shared memory,
+    /// and hands them once to `sent`.
+    fn send_with(
+        &self,
+        len: usize,
+        make: &impl Fn(usize) -> T,
+        mut sent: impl FnMut(&[T]),
+    ) -> Result<(), String> {
         let deadline = Instant::now() + UNDELIVERED_TIMEOUT;
+        let mut first = true;
         loop {
             let sample = self
                 .publisher
                 .loan_slice_uninit(len)
-                .map_err(|e| format!("{e:?}"))?;
-            let delivered = sample
-                .write_from_fn(make)
-                .send()
-                .map_err(|e| format!("{e:?}"))?;
+                .map_err(|e| format!("{e:?}"))?
+                .write_from_fn(make);
+            if std::mem::take(&mut first) {
+                sent(sample.payload());
+            }
+            let delivered = sample.send().map_err(|e| format!("{e:?}"))?;
             self.notifier
                 .notify_with_custom_event_id(EventId::new(event::DATA))
                 .map_err(|e| format!("{e:?}"))?;
@@ -287,6 +396,9 @@ pub struct Output<T: Record> {
     name: String,
     lossless: Writer<T>,
     public: Writer<T>,
+    replay: Option<ReplayRing<T>>,
+    /// Whether [`Output::end`] was called: a replay after it is followed by the end again.
+    ended: Cell<bool>,
     next_seq: u64,
     counters: PortCounters,
 }
@@ -298,14 +410,13 @@ impl<T: Record> Output<T> {
         stage: &str,
         port: &str,
     ) -> Result<Self, PortError> {
+        let lossless = lossless_name(pipeline, stage, port);
         Ok(Self {
             name: format!("{stage}/{port}"),
-            lossless: Writer::open(
-                node,
-                &lossless_name(pipeline, stage, port),
-                Flavour::Lossless,
-            )?,
+            lossless: Writer::open(node, &lossless, Flavour::Lossless)?,
             public: Writer::open(node, &public_name(pipeline, stage, port), Flavour::Public)?,
+            replay: ReplayRing::open(node, &lossless)?,
+            ended: Cell::new(false),
             next_seq: 0,
             counters: PortCounters::default(),
         })
@@ -361,24 +472,63 @@ impl<T: Record> Output<T> {
         input: &[S],
         make: impl Fn(usize, &S) -> T,
     ) -> Result<(), SendError> {
+        self.serve_replays()?;
         let failed = |detail| SendError {
             port: self.name.clone(),
             detail,
         };
         for (n, chunk) in input.chunks(Qos::MAX_BATCH).enumerate() {
             let item = |i: usize| make(n * Qos::MAX_BATCH + i, &chunk[i]);
+            let replay = &mut self.replay;
             self.lossless
-                .send_with(chunk.len(), &item)
+                .send_with(chunk.len(), &item, |sent| {
+                    if let Some(ring) = replay.as_mut() {
+                        ring.keep(sent);
+                    }
+                })
                 .map_err(failed)?;
             // The public copy costs a loan and a copy; skip it while nobody taps.
             if self.public.has_readers() {
-                self.public.send_with(chunk.len(), &item).map_err(failed)?;
+                self.public
+                    .send_with(chunk.len(), &item, |_| {})
+                    .map_err(failed)?;
             }
             self.counters.records += chunk.len() as u64;
             self.counters.batches += 1;
         }
         if let Some(last) = input.last() {
             self.next_seq = make(input.len() - 1, last).seq() + 1;
+        }
+        Ok(())
+    }
+
+    /// Sends again, on the lossless edge only, what restarted readers asked for since the
+    /// last look. Called before every send; a writer that may go quiet for long calls it
+    /// from its tick too.
+    pub fn serve_replays(&self) -> Result<(), SendError> {
+        let Some(ring) = &self.replay else {
+            return Ok(());
+        };
+        let Some(from) = ring.requested() else {
+            return Ok(());
+        };
+        let records = ring.since(from);
+        tracing::info!(
+            port = %self.name,
+            from,
+            records = records.len(),
+            "a restarted reader asked for a replay"
+        );
+        for chunk in records.chunks(Qos::MAX_BATCH) {
+            self.lossless
+                .send_with(chunk.len(), &|i| chunk[i], |_| {})
+                .map_err(|detail| SendError {
+                    port: self.name.clone(),
+                    detail,
+                })?;
+        }
+        if self.ended.get() {
+            self.lossless.end();
         }
         Ok(())
     }
@@ -392,16 +542,36 @@ impl<T: Record> Output<T> {
 
     /// Tells every reader that the stream has ended.
     pub fn end(&self) {
+        self.ended.set(true);
         self.lossless.end();
         self.public.end();
     }
 
-    /// Waits until every pipeline reader has let go of the stream. A reader maps a writer's
-    /// shared memory only when it next receives; were the writer to exit first, the records
-    /// still queued for that reader would go with the memory. Readers leave once they have
-    /// drained, so this returns when the stream has been consumed (or on SIGINT/SIGTERM).
+    /// Waits until every pipeline reader has let go of the stream, serving replays meanwhile.
+    /// A reader maps a writer's shared memory only when it next receives; were the writer to
+    /// exit first, the records still queued for that reader would go with the memory. Readers
+    /// leave once they have drained, so this returns when the stream has been consumed (or on
+    /// SIGINT/SIGTERM).
     pub fn linger(&self, node: &Node<ipc::Service>) {
-        while self.readers() > 0 && node.wait(LINGER_POLL).is_ok() {}
+        let grace = if self.replay.is_some() {
+            LINGER_GRACE
+        } else {
+            Duration::ZERO
+        };
+        let mut alone_since: Option<Instant> = None;
+        loop {
+            if let Err(e) = self.serve_replays() {
+                tracing::warn!("{e}");
+            }
+            if self.readers() > 0 {
+                alone_since = None;
+            } else if alone_since.get_or_insert_with(Instant::now).elapsed() >= grace {
+                return;
+            }
+            if node.wait(LINGER_POLL).is_err() {
+                return;
+            }
+        }
     }
 
     /// Ends the stream and lingers until it has been consumed.
@@ -433,6 +603,11 @@ pub struct Input<T: Record> {
     subscriber: Subscriber<ipc::Service, [T], ()>,
     listener: Listener<ipc::Service>,
     next_seq: Cell<Option<u64>>,
+    /// Until when records past `next_seq` are set aside for the replay asked for by
+    /// [`Input::resume`] (they come again in it).
+    awaiting_replay: Cell<Option<Instant>>,
+    /// Kept open so that the request stays deliverable until the writer reads it.
+    replay_request: RefCell<Option<Publisher<ipc::Service, u64, ()>>>,
     ended: Cell<bool>,
     counters: Cell<PortCounters>,
     _record: PhantomData<T>,
@@ -487,6 +662,8 @@ impl<T: Record> Input<T> {
             // seq 0; a reader restarted mid-stream thus counts what it missed as lost. A tap
             // joins whenever it likes and counts gaps from its first record on.
             next_seq: Cell::new((flavour == Flavour::Lossless).then_some(0)),
+            awaiting_replay: Cell::new(None),
+            replay_request: RefCell::new(None),
             ended: Cell::new(false),
             counters: Cell::new(PortCounters::default()),
             _record: PhantomData,
@@ -510,6 +687,28 @@ impl<T: Record> Input<T> {
         self.counters.get()
     }
 
+    /// The sequence number of the next record this reader is owed: what a checkpoint keeps.
+    pub fn next_seq(&self) -> Option<u64> {
+        self.next_seq.get()
+    }
+
+    /// Picks the stream up at `seq` after a restart: asks the writer to send again what it
+    /// still has from there on (see [`Qos::replay`]) and drops what it resends twice. What
+    /// the writer no longer has shows as a gap, as it would without the replay.
+    pub fn resume(&self, node: &Node<ipc::Service>, seq: u64) -> Result<(), PortError> {
+        let publisher = replay_service(node, &self.name)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| open_error(&self.name)(&e))?;
+        publisher
+            .send_copy(seq)
+            .map_err(|e| open_error(&self.name)(&e))?;
+        *self.replay_request.borrow_mut() = Some(publisher);
+        self.next_seq.set(Some(seq));
+        self.awaiting_replay.set(Some(Instant::now() + REPLAY_WAIT));
+        Ok(())
+    }
+
     /// Takes the pending notifications, then hands every waiting batch to `batch` with the
     /// number of records lost just before it (0 when the sequence is unbroken).
     pub fn drain(&self, mut batch: impl FnMut(&[T], u64)) -> Result<usize, ReceiveError> {
@@ -525,10 +724,22 @@ impl<T: Record> Input<T> {
             .receive()
             .map_err(|e| self.receive_error(e))?
         {
-            let records: &[T] = sample.payload();
-            // A batch sent again to a reader that had it already (see `Writer::send`).
-            let seen = matches!((records.last(), self.next_seq.get()), (Some(last), Some(next)) if last.seq() < next);
-            if seen && self.counters.get().batches > 0 {
+            let mut records: &[T] = sample.payload();
+            if let Some(next) = self.next_seq.get() {
+                // Records sent again to a reader that had them already: a batch resent after
+                // a reader attached late (see `Writer::send_with`), or a replay.
+                records = &records[records.partition_point(|r| r.seq() < next)..];
+                let Some(first) = records.first() else {
+                    continue;
+                };
+                if let Some(until) = self.awaiting_replay.get() {
+                    if first.seq() > next && Instant::now() < until {
+                        continue;
+                    }
+                    self.awaiting_replay.set(None);
+                }
+            }
+            if records.is_empty() {
                 continue;
             }
             let lost = self.track(records);

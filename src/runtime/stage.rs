@@ -11,6 +11,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::checkpoint::{Checkpoint, RUN_DIR_ENV};
 use super::port::{lossless_name, Flavour, Input, Output, PortCounters, PortError};
 use super::records::{Record, Sample};
 use super::status::{StageStats, StatsWriter};
@@ -172,6 +173,12 @@ impl StageContext {
         let (stage, out_port) = producer.split_once('/').unwrap_or((producer, "samples"));
         let service = lossless_name(&self.spec.pipeline, stage, out_port);
         Ok(Input::open(&self.node, &service, Flavour::Lossless)?)
+    }
+
+    /// This stage's checkpoint in the run directory (see [`Checkpoint`]).
+    pub fn checkpoint<S: Serialize + serde::de::DeserializeOwned>(&self) -> Checkpoint<S> {
+        let run_dir = std::env::var_os(RUN_DIR_ENV).map(std::path::PathBuf::from);
+        Checkpoint::new(run_dir.as_deref(), &self.spec.name)
     }
 
     /// Creates this stage's output `port`.

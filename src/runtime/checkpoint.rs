@@ -1,0 +1,167 @@
+//! A stage's checkpoint: its state and how far it had read each input, saved in the run's
+//! private directory, so that a stage restarted after a crash picks up where its last
+//! checkpoint left off and asks its writers to replay the rest (see [`Input::resume`]).
+//!
+//! The directory belongs to one `calflow run`: a new run starts every stage afresh, and the
+//! launcher removes it when the run ends. State that should outlive a run (the estimator's)
+//! is the stage's own file, named in the pipeline.
+//!
+//! [`Input::resume`]: super::port::Input::resume
+
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+/// Environment variable naming the run's private directory.
+pub const RUN_DIR_ENV: &str = "CALFLOW_RUN_DIR";
+
+/// A checkpoint is saved at least this often while records flow...
+const PERIOD: Duration = Duration::from_millis(500);
+/// ...and after at most this many records, so that what a restart must have replayed stays
+/// within the writers' replay rings even at full speed.
+const RECORDS: usize = 8192;
+
+/// Why a checkpoint could not be read or written. The message names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{0}: cannot read the checkpoint: {1}")]
+    Read(PathBuf, std::io::Error),
+    #[error("{0}: not a checkpoint of this stage: {1}")]
+    Parse(PathBuf, serde_json::Error),
+    #[error("{0}: cannot write the checkpoint: {1}")]
+    Write(PathBuf, std::io::Error),
+}
+
+/// The checkpoint file of one stage. Without a run directory (a stage started by hand) it
+/// keeps nothing.
+pub struct Checkpoint<S> {
+    path: Option<PathBuf>,
+    saved_at: Instant,
+    records_since: usize,
+    _state: PhantomData<S>,
+}
+
+impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
+    pub(crate) fn new(run_dir: Option<&Path>, stage: &str) -> Self {
+        Self {
+            path: run_dir.map(|dir| dir.join(format!("{stage}.checkpoint.json"))),
+            saved_at: Instant::now(),
+            records_since: 0,
+            _state: PhantomData,
+        }
+    }
+
+    /// What this stage's previous process saved in this run, if it crashed.
+    pub fn load(&self) -> Result<Option<S>, CheckpointError> {
+        let Some(path) = self.path.as_ref().filter(|p| p.exists()) else {
+            return Ok(None);
+        };
+        let text = std::fs::read(path).map_err(|e| CheckpointError::Read(path.clone(), e))?;
+        let state =
+            serde_json::from_slice(&text).map_err(|e| CheckpointError::Parse(path.clone(), e))?;
+        Ok(Some(state))
+    }
+
+    /// Counts `records` more as read and saves `state` if a checkpoint is due. Call it after
+    /// the output for those records has been sent: a restart from an older checkpoint sends
+    /// it again (readers drop it by sequence number), never less.
+    pub fn save_if_due(&mut self, records: usize, state: &S) -> Result<(), CheckpointError> {
+        self.records_since += records;
+        if self.records_since == 0
+            || (self.records_since < RECORDS && self.saved_at.elapsed() < PERIOD)
+        {
+            return Ok(());
+        }
+        self.save(state)
+    }
+
+    /// Saves `state` now, atomically: a crash leaves the previous checkpoint whole.
+    pub fn save(&mut self, state: &S) -> Result<(), CheckpointError> {
+        self.saved_at = Instant::now();
+        self.records_since = 0;
+        let Some(path) = &self.path else {
+            return Ok(());
+        };
+        let text = serde_json::to_vec(state).expect("stage states serialise");
+        crate::io::atomic::write_unsynced(path, &text)
+            .map_err(|e| CheckpointError::Write(path.clone(), e))
+    }
+}
+
+/// The launcher's side: creates the run directory, readable by this user only, and removes
+/// it when dropped. Directories of earlier runs whose launcher died are removed too.
+pub struct RunDir {
+    path: PathBuf,
+}
+
+impl RunDir {
+    pub fn create(pipeline: &str) -> std::io::Result<Self> {
+        let base = std::env::temp_dir();
+        let prefix = format!("calflow-{pipeline}-");
+        remove_abandoned(&base, &prefix);
+        let path = base.join(format!("{prefix}{}", std::process::id()));
+        if path.exists() {
+            std::fs::remove_dir_all(&path)?;
+        }
+        std::os::unix::fs::DirBuilderExt::mode(&mut std::fs::DirBuilder::new(), 0o700)
+            .create(&path)?;
+        Ok(Self { path })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for RunDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.path);
+    }
+}
+
+/// Removes `base/<prefix><pid>` for every pid that is no longer running.
+fn remove_abandoned(base: &Path, prefix: &str) {
+    let Ok(entries) = std::fs::read_dir(base) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        let Some(pid) = name.strip_prefix(prefix).and_then(|p| p.parse::<u32>().ok()) else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn saves_when_due_and_loads_what_it_saved() {
+        let dir = std::env::temp_dir().join(format!("calflow-checkpoint-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut checkpoint = Checkpoint::<Vec<u64>>::new(Some(&dir), "stage");
+        assert!(checkpoint.load().unwrap().is_none(), "nothing before the first save");
+        checkpoint.save_if_due(1, &vec![1]).unwrap();
+        assert!(checkpoint.load().unwrap().is_none(), "one record is not yet due");
+        checkpoint.save_if_due(RECORDS, &vec![1, 2]).unwrap();
+        assert_eq!(checkpoint.load().unwrap(), Some(vec![1, 2]));
+        std::fs::write(dir.join("stage.checkpoint.json"), "{").unwrap();
+        let error = checkpoint.load().unwrap_err().to_string();
+        assert!(error.contains("stage.checkpoint.json"), "{error}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn without_a_run_directory_nothing_is_kept() {
+        let mut checkpoint = Checkpoint::<u32>::new(None, "stage");
+        checkpoint.save_if_due(RECORDS, &7).unwrap();
+        assert!(checkpoint.load().unwrap().is_none());
+    }
+}
