@@ -171,13 +171,13 @@ fn killing_rls_and_correct_loses_no_equation() {
     assert_eq!(holes, 1, "correct died once");
 }
 
-/// kill -9 of the detector and of the integrator mid-run: both are restarted, the run drains
-/// and exits 0, the detector's stream goes on in the source's numbering with its one hole
-/// flagged, and the estimator goes on with what the restarted stages send. How many motions
-/// are lost is not bounded: each outage lasts a restart back-off (seconds of session time at
-/// speed 20, often a whole slide), and a slide is lost with any of its samples or segments.
+/// kill -9 of the detector, then of the integrator, then of the detector again, mid-run: each
+/// resumes from its checkpoint and has its writers replay what it had not yet checkpointed,
+/// so the detector's stream has no hole and the final calibration is the fault-free one, with
+/// the same equations: no motion lost, none counted twice.
 #[test]
-fn killing_segment_and_integrate_drains_with_the_gap_flagged() {
+fn killing_segment_and_integrate_loses_nothing() {
+    let clean = std::thread::spawn(fault_free_calibration);
     let dir = tempfile::tempdir().unwrap();
     let text = DEMO.replace(r#"input = "correct""#, r#"input = "segment/samples""#);
     let pipeline = dir.path().join("demo.toml");
@@ -189,32 +189,35 @@ fn killing_segment_and_integrate_drains_with_the_gap_flagged() {
     kill_stage(&run, "segment");
     std::thread::sleep(Duration::from_millis(700));
     kill_stage(&run, "integrate");
-    // What the estimator had from before the restarts (the file is rewritten atomically).
-    let before = equations(&dir.path().join("calibration.json"));
+    std::thread::sleep(Duration::from_millis(700));
+    kill_stage(&run, "segment");
     let log = run_to_end(&mut run);
-    assert_eq!(log.matches("killed by signal 9").count(), 2, "{log}");
+    assert_eq!(log.matches("killed by signal 9").count(), 3, "{log}");
+    assert_eq!(
+        log.matches("resuming from the checkpoint").count(),
+        3,
+        "{log}"
+    );
     assert_clean(&name);
 
     let rows = read_recording(&dir.path().join("corrected.csv"));
-    let gaps: Vec<&Vec<f64>> = rows.iter().filter(|r| r[6] as u32 & 1 == 1).collect();
-    // A dead reader holds its writer back until its successor's node removes it, so killing
-    // integrate costs segment's stream nothing.
-    assert_eq!(gaps.len(), 1, "one hole, where segment died: {gaps:?}");
+    let (seq, flags) = (5, 6);
+    assert_eq!(rows[0][seq], 0.0, "the stream starts at the source's first sample");
     for pair in rows.windows(2) {
-        assert!(pair[1][5] > pair[0][5], "seq only grows");
-        assert_eq!(
-            pair[1][5] > pair[0][5] + 1.0,
-            pair[1][6] as u32 & 1 == 1,
-            "GAP exactly after a hole"
-        );
+        assert_eq!(pair[1][seq], pair[0][seq] + 1.0, "no hole, nothing twice");
+        assert_eq!(pair[1][flags] as u32 & 1, 0, "no GAP");
     }
-    let after = equations(&dir.path().join("calibration.json"));
-    for key in ["motions", "rests"] {
-        assert!(
-            after[key].as_u64() > before[key].as_u64(),
-            "{key}: none after the restarts: {before} then {after}"
-        );
+
+    let (clean_dir, expected) = clean.join().unwrap();
+    let got = parameters(&dir.path().join("calibration.json"));
+    for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
+        assert!((g - e).abs() < 1e-9, "parameter {i}: {g} vs fault-free {e}");
     }
+    assert_eq!(
+        equations(&dir.path().join("calibration.json")),
+        equations(&clean_dir.path().join("calibration.json")),
+        "the same equations, none lost or counted twice"
+    );
 }
 
 /// A fast pipeline (`speed = 0`) with a recorder on the lossless edge of the source.

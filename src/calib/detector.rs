@@ -101,7 +101,7 @@ pub enum Activity {
     Motion,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 enum State {
     Rest,
     /// Above the motion threshold since `since`, not yet for `min_motion`.
@@ -117,7 +117,7 @@ enum State {
 }
 
 /// Running mean and variance per axis (Welford), with the time span.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 struct Accumulator {
     n: usize,
     t0: f64,
@@ -159,7 +159,7 @@ impl Accumulator {
 
 /// Sums over the sliding window; recomputed from the samples once per window length so
 /// that rounding from adding and removing never accumulates.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 struct Window {
     samples: VecDeque<Reading>,
     sum: Vector3<f64>,
@@ -204,7 +204,8 @@ impl Window {
     }
 }
 
-#[derive(Debug, Clone)]
+/// Serialisable, so that the segment stage can checkpoint it mid-stream.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Detector {
     config: DetectorConfig,
     window: Window,

@@ -64,7 +64,8 @@ impl Default for IntegratorConfig {
 /// Buffers the samples of the current motion and integrates it once the rest after it is
 /// known. Feed it every sample and, right after the sample that produced it, every segment of
 /// the detector.
-#[derive(Debug, Clone)]
+/// Serialisable, so that the integrate stage can checkpoint it mid-stream.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Integrator {
     config: IntegratorConfig,
     buffer: VecDeque<Reading>,

@@ -1,13 +1,14 @@
 //! The calibration model `a = T·E + S·(E∘E) + b` (DESIGN §1).
 
 use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
 
 /// Standard gravity, m/s^2: the default `g` of a calibration.
 pub const STANDARD_GRAVITY: f64 = 9.80665;
 
 /// One reading of the sensor: time in seconds and the three axes in source units (m/s^2
 /// after the source's conversion).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Reading {
     pub t: f64,
     pub a: Vector3<f64>,

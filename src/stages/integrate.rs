@@ -1,8 +1,11 @@
 //! `kind = "integrate"`: for every motion, the position and velocity regressors of DESIGN §1
 //! from the rests before and after (in f64, without assuming uniform time steps); rests pass
-//! on for their static equations.
+//! on for their static equations. It checkpoints the integrator, so that after a crash it
+//! carries on from the detector's replay as if it had never stopped.
 
 use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
 
 use super::{KindSpec, PortSpec};
 use crate::calib::detector::{DetectorConfig, Segment};
@@ -39,6 +42,7 @@ pub const SPEC: KindSpec = KindSpec {
 };
 
 /// The integrator with the numbering of what it hands on.
+#[derive(Serialize, Deserialize)]
 struct Regressors {
     integrator: Integrator,
     rests: u32,
@@ -59,16 +63,48 @@ impl Regressors {
     }
 }
 
+/// What a restart needs: the integrator mid-stream and where each stream stands.
+#[derive(Serialize, Deserialize)]
+struct Checkpointed {
+    regressors: Regressors,
+    /// The first sample not yet integrated.
+    samples_next: u64,
+    /// The first segment not yet used (segments wait for the sample that ended them).
+    segments_next: u64,
+    /// The number of the next regressor record.
+    regressors_next: u64,
+}
+
 fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let config = IntegratorConfig::for_detector(&DetectorConfig::default());
-    let mut regressors = Regressors {
-        integrator: Integrator::new(config),
-        rests: 0,
-        motions: 0,
-    };
     let segments_in = ctx.input::<SegmentRecord>("segments")?;
     let samples_in = ctx.input::<Sample>("samples")?;
     let mut output = ctx.output::<RegressorRecord>("regressors")?;
+    let mut checkpoint = ctx.checkpoint::<Checkpointed>();
+    let mut state = match checkpoint.load()? {
+        Some(saved) => {
+            tracing::info!(sample = saved.samples_next, "resuming from the checkpoint");
+            samples_in.resume(ctx.node(), saved.samples_next)?;
+            segments_in.resume(ctx.node(), saved.segments_next)?;
+            output.resume_at(saved.regressors_next);
+            saved
+        }
+        None => {
+            let fresh = Checkpointed {
+                regressors: Regressors {
+                    integrator: Integrator::new(config),
+                    rests: 0,
+                    motions: 0,
+                },
+                samples_next: 0,
+                segments_next: 0,
+                regressors_next: 0,
+            };
+            // A crash before the first periodic checkpoint resumes from the start.
+            checkpoint.save(&fresh)?;
+            fresh
+        }
+    };
     ctx.ready();
     let mut pending: VecDeque<SegmentRecord> = VecDeque::new();
     let mut out = Vec::new();
@@ -78,7 +114,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         // so once that sample is here the segment is too. Drained the other way round, a
         // segment sent between the two drains would come after the samples it needed.
         let mut received = Vec::new();
-        samples_in.drain(|batch, lost| received.push((batch.to_vec(), lost)))?;
+        let samples = samples_in.drain(|batch, lost| received.push((batch.to_vec(), lost)))?;
         let mut hole = false;
         segments_in.drain(|batch, lost| {
             hole |= lost > 0;
@@ -94,13 +130,13 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                     "input gap before t = {:.3} s: the motion in flight, if any, is dropped",
                     batch[0].t
                 );
-                regressors.integrator = Integrator::new(config);
+                state.regressors.integrator = Integrator::new(config);
             }
             for s in &batch {
-                regressors.integrator.push_sample(&Reading::new(s.t, s.a()));
+                state.regressors.integrator.push_sample(&Reading::new(s.t, s.a()));
                 while pending.front().is_some_and(|seg| seg.after_seq <= s.seq) {
                     let segment = pending.pop_front().expect("front exists");
-                    regressors.segment(&segment, &mut out);
+                    state.regressors.segment(&segment, &mut out);
                 }
             }
         }
@@ -108,10 +144,16 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             // The detector's last segments end with the stream.
             segments_in.drain(|batch, _| pending.extend(batch.iter().copied()))?;
             while let Some(segment) = pending.pop_front() {
-                regressors.segment(&segment, &mut out);
+                state.regressors.segment(&segment, &mut out);
             }
         }
         output.send(&mut out)?;
+        state.samples_next = samples_in.next_seq().unwrap_or(0);
+        state.segments_next = pending
+            .front()
+            .map_or(segments_in.next_seq().unwrap_or(0), |s| s.seq);
+        state.regressors_next = output.next_seq();
+        checkpoint.save_if_due(samples, &state)?;
         if wake == Wake::Tick {
             // Hands a restarted estimator the history it missed without waiting for the next
             // regressor, which may be a whole slide away.

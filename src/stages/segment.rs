@@ -1,8 +1,9 @@
 //! `kind = "segment"`: motion-segment detection. Passes every sample on, flagged MOTION while
 //! the carriage moves and numbered by segment, and publishes each rest and each motion as
-//! soon as it has ended.
+//! soon as it has ended. It checkpoints the detector, so that after a crash it carries on
+//! from the source's replay as if it had never stopped.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeySpec, KindSpec, PortSpec};
 use crate::calib::detector::{Activity, Detector, DetectorConfig, Segment};
@@ -94,7 +95,7 @@ impl Config {
 }
 
 /// Numbers segments by kind, as [`SegmentRecord::index`] says.
-#[derive(Default)]
+#[derive(Default, Serialize, Deserialize)]
 struct Counts {
     rests: u32,
     motions: u32,
@@ -112,19 +113,51 @@ impl Counts {
     }
 }
 
+/// What a restart needs: the detector mid-stream and where each stream stands.
+#[derive(Serialize, Deserialize)]
+struct Checkpointed {
+    detector: Detector,
+    counts: Counts,
+    /// The first sample not yet detected.
+    samples_next: u64,
+    /// The number of the next segment record.
+    segments_next: u64,
+}
+
 fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let config: Config = ctx.config()?;
-    let mut detector = Detector::new(config.detector());
     let input = ctx.input::<Sample>("samples")?;
     let mut samples_out = ctx.output::<Sample>("samples")?;
     let mut segments_out = ctx.output::<SegmentRecord>("segments")?;
+    let mut checkpoint = ctx.checkpoint::<Checkpointed>();
+    let mut state = match checkpoint.load()? {
+        Some(saved) => {
+            tracing::info!(sample = saved.samples_next, "resuming from the checkpoint");
+            input.resume(ctx.node(), saved.samples_next)?;
+            segments_out.resume_at(saved.segments_next);
+            saved
+        }
+        None => {
+            let fresh = Checkpointed {
+                detector: Detector::new(config.detector()),
+                counts: Counts::default(),
+                samples_next: 0,
+                segments_next: 0,
+            };
+            // A crash before the first periodic checkpoint resumes from the start.
+            checkpoint.save(&fresh)?;
+            fresh
+        }
+    };
     ctx.ready();
-    let mut counts = Counts::default();
     let mut samples = Vec::new();
     let mut segments = Vec::new();
     let mut failure: Option<anyhow::Error> = None;
     ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
-        input.drain(|batch, lost| {
+        let Checkpointed {
+            detector, counts, ..
+        } = &mut state;
+        let received = input.drain(|batch, lost| {
             if failure.is_some() {
                 return;
             }
@@ -147,8 +180,8 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             }
             // Segments before the samples that ended them: a reader of both that drains the
             // segments first has every segment when it reaches the sample that ended it.
-            // The samples keep the source's numbering (see `Output::send_numbered`), so a
-            // restart of this stage shows downstream as a gap, not as a stream starting over.
+            // The samples keep the source's numbering (see `Output::send_numbered`), so that
+            // after a restart the stream goes on where the source's replay starts.
             let sent = segments_out
                 .send(&mut segments)
                 .and_then(|_| samples_out.send_numbered(&samples));
@@ -159,6 +192,9 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         if let Some(e) = failure.take() {
             return Err(e);
         }
+        state.samples_next = input.next_seq().unwrap_or(0);
+        state.segments_next = segments_out.next_seq();
+        checkpoint.save_if_due(received, &state)?;
         if wake == Wake::Tick {
             ctx.publish_stats(
                 &[input.counters()],
@@ -170,10 +206,11 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     })?;
     // The last segment ends with the stream.
     let last_seq = samples_out.next_seq().saturating_sub(1);
-    let mut rest: Vec<SegmentRecord> = detector
+    let mut rest: Vec<SegmentRecord> = state
+        .detector
         .finish()
         .iter()
-        .map(|s| counts.record(s, last_seq))
+        .map(|s| state.counts.record(s, last_seq))
         .collect();
     segments_out.send(&mut rest)?;
     samples_out.end();
