@@ -103,10 +103,12 @@ const UNDELIVERED_RETRY: Duration = Duration::from_millis(1);
 
 /// How often a finished writer looks whether its readers have drained.
 const LINGER_POLL: Duration = Duration::from_millis(5);
-/// How long a finished writer with a replay ring stays after its last reader went: a reader
+/// How long a finished writer that keeps a replay stays after its last reader went: a reader
 /// that crashed is removed by its successor's node a moment before the successor subscribes
 /// and asks for its replay.
 const LINGER_GRACE: Duration = Duration::from_millis(250);
+/// How often a writer looks for replay requests and for readers that can resume.
+const REPLAY_LOOK: Duration = Duration::from_millis(10);
 /// How long a resumed reader waits for its replay before it takes the stream as it comes.
 /// The writer may be retrying a batch to the dead reader for up to [`UNDELIVERED_TIMEOUT`].
 const REPLAY_WAIT: Duration = Duration::from_secs(6);
@@ -232,9 +234,16 @@ fn replay_service(
 
 /// The last records a writer sent, kept for readers that ask for a replay.
 struct ReplayRing<T: Record> {
-    records: VecDeque<T>,
-    capacity: usize,
+    service: PubSubFactory<ipc::Service, u64, ()>,
     requests: Subscriber<ipc::Service, u64, ()>,
+    capacity: usize,
+    /// When to look next for requests and for readers that can resume: looking costs more
+    /// than sending a batch, so it is done at most every [`REPLAY_LOOK`].
+    next_look: Cell<Instant>,
+    /// `None` until a reader that can resume has subscribed (it opens its request publisher
+    /// at start, see [`Input::resume`]); kept from then on, through that reader's crash. A
+    /// writer whose readers cannot resume pays nothing.
+    records: Option<VecDeque<T>>,
 }
 
 impl<T: Record> ReplayRing<T> {
@@ -243,30 +252,55 @@ impl<T: Record> ReplayRing<T> {
         if capacity == 0 {
             return Ok(None);
         }
-        let requests = replay_service(node, lossless)?
+        let service = replay_service(node, lossless)?;
+        let requests = service
             .subscriber_builder()
             .create()
             .map_err(|e| open_error(lossless)(&e))?;
-        // Touched now, so that the ring filling up does not show as growth later.
-        let mut records = VecDeque::with_capacity(capacity);
-        records.resize(capacity, T::default());
-        records.clear();
         Ok(Some(Self {
-            records,
-            capacity,
+            service,
             requests,
+            capacity,
+            next_look: Cell::new(Instant::now()),
+            records: None,
         }))
     }
 
+    /// Whether it is time to look again (see `next_look`).
+    fn look(&self) -> bool {
+        let now = Instant::now();
+        if now < self.next_look.get() {
+            return false;
+        }
+        self.next_look.set(now + REPLAY_LOOK);
+        true
+    }
+
     fn keep(&mut self, sent: &[T]) {
+        if self.records.is_none() {
+            if !self.look() || self.service.dynamic_config().number_of_publishers() == 0 {
+                return;
+            }
+            // Touched now, so that the ring filling up does not show as growth later.
+            let mut records = VecDeque::with_capacity(self.capacity);
+            records.resize(self.capacity, T::default());
+            records.clear();
+            self.records = Some(records);
+        }
+        let Some(records) = self.records.as_mut() else {
+            return;
+        };
         let sent = &sent[sent.len().saturating_sub(self.capacity)..];
-        let overflow = (self.records.len() + sent.len()).saturating_sub(self.capacity);
-        self.records.drain(..overflow);
-        self.records.extend(sent.iter().copied());
+        let overflow = (records.len() + sent.len()).saturating_sub(self.capacity);
+        records.drain(..overflow);
+        records.extend(sent.iter().copied());
     }
 
     /// The oldest sequence number asked for since the last look, if any.
     fn requested(&self) -> Option<u64> {
+        if self.records.is_none() || !self.look() {
+            return None;
+        }
         let mut from: Option<u64> = None;
         while let Ok(Some(request)) = self.requests.receive() {
             from = Some(from.map_or(*request, |f| f.min(*request)));
@@ -276,8 +310,11 @@ impl<T: Record> ReplayRing<T> {
 
     /// The records kept from `from` on.
     fn since(&self, from: u64) -> Vec<T> {
-        let start = self.records.partition_point(|r| r.seq() < from);
-        self.records.range(start..).copied().collect()
+        let Some(records) = &self.records else {
+            return Vec::new();
+        };
+        let start = records.partition_point(|r| r.seq() < from);
+        records.range(start..).copied().collect()
     }
 }
 
@@ -553,7 +590,7 @@ impl<T: Record> Output<T> {
     /// leave once they have drained, so this returns when the stream has been consumed (or on
     /// SIGINT/SIGTERM).
     pub fn linger(&self, node: &Node<ipc::Service>) {
-        let grace = if self.replay.is_some() {
+        let grace = if self.replay.as_ref().is_some_and(|r| r.records.is_some()) {
             LINGER_GRACE
         } else {
             Duration::ZERO
@@ -606,7 +643,8 @@ pub struct Input<T: Record> {
     /// Until when records past `next_seq` are set aside for the replay asked for by
     /// [`Input::resume`] (they come again in it).
     awaiting_replay: Cell<Option<Instant>>,
-    /// Kept open so that the request stays deliverable until the writer reads it.
+    /// Kept open: it tells the writer to keep a replay ring, and keeps a request deliverable
+    /// until the writer reads it.
     replay_request: RefCell<Option<Publisher<ipc::Service, u64, ()>>>,
     ended: Cell<bool>,
     counters: Cell<PortCounters>,
@@ -692,20 +730,24 @@ impl<T: Record> Input<T> {
         self.next_seq.get()
     }
 
-    /// Picks the stream up at `seq` after a restart: asks the writer to send again what it
-    /// still has from there on (see [`Qos::replay`]) and drops what it resends twice. What
+    /// Makes this reader one that survives a crash: call it at start in a stage that
+    /// checkpoints, before it says it is ready. From then on the writer keeps what it sends
+    /// for a replay (see [`Qos::replay`]). With `Some(seq)`, after a restart, it asks the
+    /// writer to send again what it still has from `seq` on and drops what comes twice; what
     /// the writer no longer has shows as a gap, as it would without the replay.
-    pub fn resume(&self, node: &Node<ipc::Service>, seq: u64) -> Result<(), PortError> {
+    pub fn resume(&self, node: &Node<ipc::Service>, from: Option<u64>) -> Result<(), PortError> {
         let publisher = replay_service(node, &self.name)?
             .publisher_builder()
             .create()
             .map_err(|e| open_error(&self.name)(&e))?;
-        publisher
-            .send_copy(seq)
-            .map_err(|e| open_error(&self.name)(&e))?;
+        if let Some(seq) = from {
+            publisher
+                .send_copy(seq)
+                .map_err(|e| open_error(&self.name)(&e))?;
+            self.next_seq.set(Some(seq));
+            self.awaiting_replay.set(Some(Instant::now() + REPLAY_WAIT));
+        }
         *self.replay_request.borrow_mut() = Some(publisher);
-        self.next_seq.set(Some(seq));
-        self.awaiting_replay.set(Some(Instant::now() + REPLAY_WAIT));
         Ok(())
     }
 
@@ -728,7 +770,9 @@ impl<T: Record> Input<T> {
             if let Some(next) = self.next_seq.get() {
                 // Records sent again to a reader that had them already: a batch resent after
                 // a reader attached late (see `Writer::send_with`), or a replay.
-                records = &records[records.partition_point(|r| r.seq() < next)..];
+                if records.first().is_some_and(|r| r.seq() < next) {
+                    records = &records[records.partition_point(|r| r.seq() < next)..];
+                }
                 let Some(first) = records.first() else {
                     continue;
                 };

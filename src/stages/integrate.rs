@@ -81,11 +81,12 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let samples_in = ctx.input::<Sample>("samples")?;
     let mut output = ctx.output::<RegressorRecord>("regressors")?;
     let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    let mut state = match checkpoint.load()? {
+    let saved = checkpoint.load()?;
+    samples_in.resume(ctx.node(), saved.as_ref().map(|s| s.samples_next))?;
+    segments_in.resume(ctx.node(), saved.as_ref().map(|s| s.segments_next))?;
+    let mut state = match saved {
         Some(saved) => {
             tracing::info!(sample = saved.samples_next, "resuming from the checkpoint");
-            samples_in.resume(ctx.node(), saved.samples_next)?;
-            segments_in.resume(ctx.node(), saved.segments_next)?;
             output.resume_at(saved.regressors_next);
             saved
         }

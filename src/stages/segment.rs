@@ -130,10 +130,11 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let mut samples_out = ctx.output::<Sample>("samples")?;
     let mut segments_out = ctx.output::<SegmentRecord>("segments")?;
     let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    let mut state = match checkpoint.load()? {
+    let saved = checkpoint.load()?;
+    input.resume(ctx.node(), saved.as_ref().map(|s| s.samples_next))?;
+    let mut state = match saved {
         Some(saved) => {
             tracing::info!(sample = saved.samples_next, "resuming from the checkpoint");
-            input.resume(ctx.node(), saved.samples_next)?;
             segments_out.resume_at(saved.segments_next);
             saved
         }
