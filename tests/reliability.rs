@@ -50,25 +50,6 @@ fn write_demo(dir: &Path) -> std::path::PathBuf {
     pipeline
 }
 
-/// Pid of the stage called `stage` among the launcher's children.
-fn stage_pid(launcher: i32, stage: &str) -> Option<i32> {
-    children_of(launcher).into_iter().find(|pid| {
-        std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
-            .is_ok_and(|c| c.split('\0').collect::<Vec<_>>() == [CALFLOW, "stage", stage, ""])
-    })
-}
-
-/// SIGKILL to `stage`; returns once the supervisor has started its successor.
-fn kill_stage(run: &Running, stage: &str) {
-    let pid = stage_pid(run.pid(), stage).unwrap_or_else(|| panic!("{stage} runs"));
-    unsafe { libc::kill(pid, libc::SIGKILL) };
-    assert!(
-        eventually(Duration::from_secs(10), || stage_pid(run.pid(), stage)
-            .is_some_and(|p| p != pid)),
-        "{stage} was not restarted"
-    );
-}
-
 fn run_to_end(run: &mut Running) -> String {
     let status = run
         .wait_timeout(Duration::from_secs(40))
@@ -171,12 +152,13 @@ fn killing_rls_and_correct_loses_no_equation() {
     assert_eq!(holes, 1, "correct died once");
 }
 
-/// kill -9 of the detector, then of the integrator, then of the detector again, mid-run: each
-/// resumes from its checkpoint and has its writers replay what it had not yet checkpointed,
-/// so the detector's stream has no hole and the final calibration is the fault-free one, with
-/// the same equations: no motion lost, none counted twice.
+/// kill -9 of the simulator, then of the detector, of the integrator and of the detector
+/// again, mid-run: the simulator skips what it had sent and goes on from its checkpoint; the
+/// others resume from theirs and have their writers replay what they had not yet
+/// checkpointed. So the detector's stream has no hole and the final calibration is the
+/// fault-free one, with the same equations: no motion lost, none counted twice.
 #[test]
-fn killing_segment_and_integrate_loses_nothing() {
+fn killing_the_source_segment_and_integrate_loses_nothing() {
     let clean = std::thread::spawn(fault_free_calibration);
     let dir = tempfile::tempdir().unwrap();
     let text = DEMO.replace(r#"input = "correct""#, r#"input = "segment/samples""#);
@@ -186,16 +168,20 @@ fn killing_segment_and_integrate_loses_nothing() {
     let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
     let state = dir.path().join("state.json");
     assert!(eventually(Duration::from_secs(10), || state.exists()));
+    kill_stage(&run, "source");
+    // Long enough for the detector to checkpoint past the simulator's restart: a writer
+    // that restarted replays only what it sent since.
+    std::thread::sleep(Duration::from_millis(1000));
     kill_stage(&run, "segment");
     std::thread::sleep(Duration::from_millis(700));
     kill_stage(&run, "integrate");
     std::thread::sleep(Duration::from_millis(700));
     kill_stage(&run, "segment");
     let log = run_to_end(&mut run);
-    assert_eq!(log.matches("killed by signal 9").count(), 3, "{log}");
+    assert_eq!(log.matches("killed by signal 9").count(), 4, "{log}");
     assert_eq!(
         log.matches("resuming from the checkpoint").count(),
-        3,
+        4,
         "{log}"
     );
     assert_clean(&name);

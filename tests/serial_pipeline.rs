@@ -137,3 +137,69 @@ fn serial_lines_are_recorded_whole_and_in_order_and_a_replug_is_flagged() {
     drop(device);
     assert_clean(&name);
 }
+
+/// kill -9 of the serial stage while the device stays plugged: the restarted stage reopens
+/// the port and numbers on past anything its predecessor may have sent, so the recorder
+/// keeps every sample sent after the restart (none is taken for one it already had), and
+/// the first of them is flagged GAP.
+#[test]
+fn a_killed_serial_stage_numbers_on_and_flags_the_hole() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("ttyUSB0");
+    let mut device = Device::plug(&link);
+    let name = unique_name("serialkill");
+    let mut run = Running::start(dir.path(), &pipeline(dir.path(), &link), &name, &[]);
+    wait_listing(dir.path(), &name, "both stages running", |l| {
+        is_running(l, "source") && is_running(l, "session")
+    });
+    let line = |k: u64| {
+        let a = axes(k);
+        format!("{:.3},{},{},{}\n", k as f64 * PERIOD, a[0], a[1], a[2])
+    };
+    let before = 500;
+    let text: String = (0..before).map(line).collect();
+    device.write(format!("t,ax,ay,az\n{text}").as_bytes());
+    let session = dir.path().join("session.csv");
+    wait_rows(&session, before as usize);
+
+    kill_stage(&run, "source");
+    wait_listing(dir.path(), &name, "the serial stage running again", |l| {
+        is_running(l, "source")
+    });
+    // Written until the restarted stage has the port open: lines sent while nobody reads
+    // are the device's to lose.
+    let mut k = before;
+    let rows = loop {
+        device.write(line(k).as_bytes());
+        k += 1;
+        std::thread::sleep(Duration::from_millis(5));
+        let rows = read_recording(&session);
+        if rows.len() > before as usize + 20 {
+            break rows;
+        }
+        assert!(k < before + 4000, "nothing recorded after the restart");
+    };
+    let (seq, flags_column) = (5, 6);
+    let first_new = &rows[before as usize];
+    assert_eq!(
+        first_new[flags_column] as u32 & flags::GAP,
+        flags::GAP,
+        "the hole is flagged: {first_new:?}"
+    );
+    assert!(
+        first_new[seq] > rows[before as usize - 1][seq] + 1.0,
+        "numbered on past the old stream: {first_new:?}"
+    );
+    for pair in rows[before as usize..].windows(2) {
+        assert_eq!(pair[1][seq], pair[0][seq] + 1.0, "every sample after the restart");
+        assert!(
+            (pair[1][0] - pair[0][0] - PERIOD).abs() < 1e-6,
+            "in the order sent: {pair:?}"
+        );
+    }
+    run.signal(libc::SIGINT);
+    let status = run.wait_timeout(Duration::from_secs(10)).expect("stops");
+    assert!(status.success(), "{}", run.stderr());
+    drop(device);
+    assert_clean(&name);
+}

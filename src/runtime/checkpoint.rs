@@ -24,6 +24,11 @@ const PERIOD: Duration = Duration::from_millis(500);
 /// within the writers' replay rings even at full speed.
 const RECORDS: usize = 8192;
 
+/// At most this many records are sent after the last checkpoint. A live source, which cannot
+/// send again what it sent before a crash, numbers on from its checkpoint plus this after a
+/// restart, so that its readers take nothing new for something they already had.
+pub const MAX_UNSAVED: u64 = (RECORDS + super::port::Qos::MAX_BATCH) as u64;
+
 /// Why a checkpoint could not be read or written. The message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {

@@ -8,6 +8,7 @@ use crossbeam_channel::RecvTimeoutError;
 
 use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
 use crate::io::serial::{SerialConfig, SerialSource};
+use crate::runtime::checkpoint::MAX_UNSAVED;
 use crate::runtime::records::{flags, Record, Sample};
 use crate::runtime::stage::{StageContext, STATS_PERIOD};
 
@@ -114,7 +115,13 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         .try_into()
         .map_err(|e: toml::de::Error| anyhow::anyhow!("stage `{}`: {}", ctx.name(), e.message()))?;
     let source = SerialSource::start(config)?;
-    let mut output = ctx.output::<Sample>("samples")?;
+    let (mut output, saved) = super::source::SourceOutput::open(ctx)?;
+    // What the device sent while this stage was down is gone: number on past anything the
+    // crashed process may have sent, and flag the hole.
+    let mut restarted = saved.is_some();
+    if let Some(saved) = saved {
+        output.resume_at(saved.next_seq + MAX_UNSAVED);
+    }
     ctx.ready();
     let mut pending: Vec<Sample> = Vec::with_capacity(batch);
     let mut next_stats = Instant::now() + STATS_PERIOD;
@@ -137,8 +144,10 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                         Err(_) => break,
                     }
                 }
+                if std::mem::take(&mut restarted) {
+                    pending[0].flags |= flags::GAP;
+                }
                 output.send(&mut pending)?;
-                pending.clear();
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
@@ -146,7 +155,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
         if Instant::now() >= next_stats {
             next_stats = Instant::now() + STATS_PERIOD;
             let bad = source.stats().bad.snapshot().total();
-            ctx.publish_stats(&[], &[output.counters()], bad);
+            ctx.publish_stats(&[], &[output.output().counters()], bad);
         }
         if !ctx.sleep(Duration::ZERO) {
             break;
@@ -154,10 +163,10 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     }
     ctx.publish_stats(
         &[],
-        &[output.counters()],
+        &[output.output().counters()],
         source.stats().bad.snapshot().total(),
     );
-    output.finish(ctx.node());
+    output.output().finish(ctx.node());
     source.stop();
     Ok(())
 }

@@ -1,11 +1,63 @@
 //! The loop every source shares: pace readings to their timestamps at a speed factor (or as
 //! fast as the pipeline takes them), publish them in batches, end the stream when done.
+//! Sources checkpoint how far they have sent, so that a restarted one neither starts its
+//! stream over nor reuses sequence numbers its readers already had.
 
 use std::time::{Duration, Instant};
 
+use serde::{Deserialize, Serialize};
+
+use crate::runtime::checkpoint::Checkpoint;
 use crate::runtime::port::{Output, Qos};
 use crate::runtime::records::Sample;
 use crate::runtime::stage::{StageContext, STATS_PERIOD};
+
+/// How far a source has sent.
+#[derive(Serialize, Deserialize)]
+pub struct SourceCheckpoint {
+    pub next_seq: u64,
+}
+
+/// A source's output with its checkpoint: every send is counted towards the next one.
+pub struct SourceOutput {
+    output: Output<Sample>,
+    checkpoint: Checkpoint<SourceCheckpoint>,
+}
+
+impl SourceOutput {
+    /// Opens the output `samples`; returns the checkpoint of a previous process of this
+    /// stage in this run, if it crashed.
+    pub fn open(ctx: &StageContext) -> anyhow::Result<(Self, Option<SourceCheckpoint>)> {
+        let output = ctx.output("samples")?;
+        let mut checkpoint = ctx.checkpoint::<SourceCheckpoint>();
+        let saved = checkpoint.load()?;
+        match &saved {
+            Some(saved) => tracing::info!(sample = saved.next_seq, "resuming from the checkpoint"),
+            // A crash before the first periodic checkpoint resumes from the start.
+            None => checkpoint.save(&SourceCheckpoint { next_seq: 0 })?,
+        }
+        Ok((Self { output, checkpoint }, saved))
+    }
+
+    pub fn output(&self) -> &Output<Sample> {
+        &self.output
+    }
+
+    /// Numbers the next sample `seq`.
+    pub fn resume_at(&mut self, seq: u64) {
+        self.output.resume_at(seq);
+    }
+
+    /// Sends `pending` and empties it.
+    pub fn send(&mut self, pending: &mut Vec<Sample>) -> anyhow::Result<()> {
+        self.output.send(pending)?;
+        let next_seq = self.output.next_seq();
+        self.checkpoint
+            .save_if_due(pending.len(), &SourceCheckpoint { next_seq })?;
+        pending.clear();
+        Ok(())
+    }
+}
 
 /// Maps sample time to wall-clock time: `speed` 1 is real time, 20 twenty times faster,
 /// 0 as fast as possible.
@@ -69,7 +121,9 @@ pub fn check_pacing(ctx: &StageContext, speed: f64, batch: i64) -> anyhow::Resul
 }
 
 /// Publishes `samples` on the output `samples`, paced; returns when they are exhausted (then
-/// the stream is ended) or the process is asked to stop.
+/// the stream is ended) or the process is asked to stop. The samples are the same every time
+/// (a simulation, a file), so a restarted source skips what it had sent and goes on from
+/// there, paced from its restart.
 pub fn run_source(
     ctx: &mut StageContext,
     samples: impl Iterator<Item = Sample>,
@@ -77,12 +131,18 @@ pub fn run_source(
     batch: usize,
     bad_input: impl Fn() -> u64,
 ) -> anyhow::Result<()> {
-    let mut output: Output<Sample> = ctx.output("samples")?;
+    let (mut output, saved) = SourceOutput::open(ctx)?;
+    let mut samples = samples.peekable();
+    if let Some(saved) = saved {
+        output.resume_at(saved.next_seq);
+        if saved.next_seq > 0 {
+            samples.nth(saved.next_seq as usize - 1);
+        }
+    }
     ctx.ready();
     let mut pacer = Pacer::new(speed);
     let mut pending: Vec<Sample> = Vec::with_capacity(batch);
     let mut next_stats = Instant::now() + STATS_PERIOD;
-    let mut samples = samples.peekable();
     let mut stopped = false;
     while let Some(next) = samples.peek() {
         let wait = pacer.wait_for(next.t);
@@ -90,7 +150,6 @@ pub fn run_source(
             // Send what is due before sleeping, so latency stays at one sample period.
             if !pending.is_empty() {
                 output.send(&mut pending)?;
-                pending.clear();
             }
             if !ctx.sleep(wait) {
                 stopped = true;
@@ -101,11 +160,10 @@ pub fn run_source(
         pending.push(samples.next().expect("peeked"));
         if pending.len() >= batch {
             output.send(&mut pending)?;
-            pending.clear();
         }
         if Instant::now() >= next_stats {
             next_stats = Instant::now() + STATS_PERIOD;
-            ctx.publish_stats(&[], &[output.counters()], bad_input());
+            ctx.publish_stats(&[], &[output.output().counters()], bad_input());
             if !ctx.sleep(Duration::ZERO) {
                 stopped = true;
                 break;
@@ -113,6 +171,7 @@ pub fn run_source(
         }
     }
     output.send(&mut pending)?;
+    let output = output.output();
     ctx.publish_stats(&[], &[output.counters()], bad_input());
     output.finish(ctx.node());
     if stopped {

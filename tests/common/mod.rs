@@ -234,6 +234,25 @@ pub fn alive(pid: i32) -> bool {
     }
 }
 
+/// Pid of the stage called `stage` among the launcher's children.
+pub fn stage_pid(launcher: i32, stage: &str) -> Option<i32> {
+    children_of(launcher).into_iter().find(|pid| {
+        std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
+            .is_ok_and(|c| c.split('\0').collect::<Vec<_>>() == [CALFLOW, "stage", stage, ""])
+    })
+}
+
+/// SIGKILL to `stage`; returns once the supervisor has started its successor.
+pub fn kill_stage(run: &Running, stage: &str) {
+    let pid = stage_pid(run.pid(), stage).unwrap_or_else(|| panic!("{stage} runs"));
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    assert!(
+        eventually(Duration::from_secs(10), || stage_pid(run.pid(), stage)
+            .is_some_and(|p| p != pid)),
+        "{stage} was not restarted"
+    );
+}
+
 /// Pids of the processes whose parent is `pid`.
 pub fn children_of(pid: i32) -> Vec<i32> {
     let mut out = Vec::new();
