@@ -97,10 +97,11 @@ fn fault_free_calibration() -> (tempfile::TempDir, Vec<f64>) {
     (dir, values)
 }
 
-/// kill -9 of the estimator (twice) and of the corrector mid-run: the estimator resumes from
-/// its state and the regressors' history, so the final calibration is the fault-free one to
-/// within 1e-9, no equation lost or counted twice; the corrected stream goes on in the
-/// source's numbering with the hole flagged GAP, and is corrected again at once.
+/// kill -9 of the recorder, of the estimator (twice) and of the corrector mid-run: the
+/// estimator resumes from its state and the regressors' history, so the final calibration is
+/// the fault-free one to within 1e-9, no equation lost or counted twice; the corrected stream
+/// goes on in the source's numbering with the corrector's hole flagged GAP, and is corrected
+/// again at once; the recorder's own crash leaves no hole and no row twice in its file.
 #[test]
 fn killing_rls_and_correct_loses_no_equation() {
     let clean = std::thread::spawn(fault_free_calibration);
@@ -113,12 +114,18 @@ fn killing_rls_and_correct_loses_no_equation() {
         eventually(Duration::from_secs(10), || state.exists()),
         "the estimator never saved its state"
     );
+    kill_stage(&run, "sink");
+    std::thread::sleep(Duration::from_millis(700));
     kill_stage(&run, "rls");
     std::thread::sleep(Duration::from_millis(700));
     kill_stage(&run, "rls");
     kill_stage(&run, "correct");
     let log = run_to_end(&mut run);
-    assert_eq!(log.matches("killed by signal 9").count(), 3, "{log}");
+    assert_eq!(log.matches("killed by signal 9").count(), 4, "{log}");
+    assert!(
+        log.contains("stage{name=sink}: resuming from the checkpoint"),
+        "{log}"
+    );
     assert_clean(&name);
 
     let (clean_dir, expected) = clean.join().unwrap();
@@ -134,6 +141,7 @@ fn killing_rls_and_correct_loses_no_equation() {
 
     let rows = read_recording(&dir.path().join("corrected.csv"));
     let (seq, flags) = (5, 6);
+    assert_eq!(rows[0][seq], 0.0, "the recording still starts at the first sample");
     let mut holes = 0;
     for (i, pair) in rows.windows(2).enumerate() {
         let (before, after) = (&pair[0], &pair[1]);

@@ -74,13 +74,17 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
     /// the output for those records has been sent: a restart from an older checkpoint sends
     /// it again (readers drop it by sequence number), never less.
     pub fn save_if_due(&mut self, records: usize, state: &S) -> Result<(), CheckpointError> {
-        self.records_since += records;
-        if self.records_since == 0
-            || (self.records_since < RECORDS && self.saved_at.elapsed() < PERIOD)
-        {
-            return Ok(());
+        if self.due(records) {
+            self.save(state)?;
         }
-        self.save(state)
+        Ok(())
+    }
+
+    /// Counts `records` more as read; whether a checkpoint is due. For a stage that must do
+    /// something first (flush a file) before its state is worth saving.
+    pub fn due(&mut self, records: usize) -> bool {
+        self.records_since += records;
+        self.records_since > 0 && (self.records_since >= RECORDS || self.saved_at.elapsed() >= PERIOD)
     }
 
     /// Saves `state` now, atomically: a crash leaves the previous checkpoint whole.

@@ -1,10 +1,14 @@
 //! `kind = "record"`: writes a stream to a sample CSV without loss (it reads the lossless
 //! edge, so the pipeline waits for the disk rather than drop a sample). The file replays into
-//! the same pipeline with `kind = "replay"`.
+//! the same pipeline with `kind = "replay"`. A restarted recorder cuts the file back to its
+//! last checkpoint and appends from the writer's replay, so a crash costs the recording
+//! nothing.
 
-use std::io::Write;
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Seek, SeekFrom, Write};
+use std::path::Path;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
 use crate::runtime::records::{flags, Record, Sample};
@@ -58,27 +62,69 @@ pub fn push_rows(text: &mut String, batch: &[Sample], lost: u64) {
     }
 }
 
+/// How far the recording is on disk.
+#[derive(Serialize, Deserialize)]
+struct Checkpointed {
+    /// Bytes of the file written and flushed, whole rows only.
+    bytes: u64,
+    /// The first sample not yet in them.
+    next_seq: u64,
+}
+
+/// The recording cut back to `bytes` (rows written after the checkpoint may be partial),
+/// ready to append to.
+fn reopen(path: &Path, bytes: u64) -> std::io::Result<BufWriter<File>> {
+    let mut file = OpenOptions::new().write(true).open(path)?;
+    file.set_len(bytes)?;
+    file.seek(SeekFrom::End(0))?;
+    Ok(BufWriter::new(file))
+}
+
 fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let config: Config = ctx.config()?;
     let path = std::path::PathBuf::from(&config.path);
-    let mut file = crate::io::csv::create_writer(&path)?;
-    writeln!(file, "{HEADER}").map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let input = ctx.input::<Sample>("samples")?;
-    ctx.ready();
     let write_error = |e: std::io::Error| anyhow::anyhow!("{}: cannot write: {e}", path.display());
+    let input = ctx.input::<Sample>("samples")?;
+    let mut checkpoint = ctx.checkpoint::<Checkpointed>();
+    let saved = checkpoint.load()?;
+    input.resume(ctx.node(), saved.as_ref().map(|s| s.next_seq))?;
+    let (mut file, mut state) = match saved {
+        Some(saved) => {
+            tracing::info!(sample = saved.next_seq, "resuming from the checkpoint");
+            (reopen(&path, saved.bytes).map_err(write_error)?, saved)
+        }
+        None => {
+            let mut file = crate::io::csv::create_writer(&path)?;
+            writeln!(file, "{HEADER}").map_err(write_error)?;
+            file.flush().map_err(write_error)?;
+            let fresh = Checkpointed {
+                bytes: HEADER.len() as u64 + 1,
+                next_seq: 0,
+            };
+            // A crash before the first periodic checkpoint resumes from the start.
+            checkpoint.save(&fresh)?;
+            (file, fresh)
+        }
+    };
+    ctx.ready();
     let mut text = String::new();
     ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
-        input.drain(|batch, lost| {
+        let received = input.drain(|batch, lost| {
             if lost > 0 {
                 tracing::warn!(lost, "samples missing before seq {}", batch[0].seq);
             }
             push_rows(&mut text, batch, lost);
         })?;
         file.write_all(text.as_bytes()).map_err(write_error)?;
+        state.bytes += text.len() as u64;
         text.clear();
-        if wake == Wake::Tick {
-            // At most a second of samples is ever only in memory.
+        if checkpoint.due(received) {
+            // At most a checkpoint period of samples is ever only in memory.
             file.flush().map_err(write_error)?;
+            state.next_seq = input.next_seq().unwrap_or(0);
+            checkpoint.save(&state)?;
+        }
+        if wake == Wake::Tick {
             ctx.publish_stats(&[input.counters()], &[], 0);
         }
         Ok(Flow::stop_if(input.ended()))
