@@ -50,6 +50,23 @@ fn write_demo(dir: &Path) -> std::path::PathBuf {
     pipeline
 }
 
+/// SIGKILL to `stage`, a stage that checkpoints, of pipeline `name`; returns once its
+/// successor has resumed and saved a checkpoint of its own (a restart can take longer than
+/// a fixed pause on a loaded machine, and a second kill before it would test less).
+fn kill_and_await_resume(run: &Running, name: &str, stage: &str) {
+    let checkpoint = std::env::temp_dir()
+        .join(format!("calflow-{name}-{}", run.pid()))
+        .join(format!("{stage}.checkpoint.json"));
+    let modified = || std::fs::metadata(&checkpoint).and_then(|m| m.modified()).ok();
+    assert!(modified().is_some(), "{stage} has no checkpoint to resume from yet");
+    kill_stage(run, stage);
+    let killed_at = std::time::SystemTime::now();
+    assert!(
+        eventually(Duration::from_secs(20), || modified().is_some_and(|t| t > killed_at)),
+        "{stage} never checkpointed after its restart"
+    );
+}
+
 fn run_to_end(run: &mut Running) -> String {
     let status = run
         .wait_timeout(Duration::from_secs(40))
@@ -85,10 +102,31 @@ fn equations(path: &Path) -> serde_json::Value {
     json["equations"].clone()
 }
 
+/// The calibration in `dir` is the fault-free one of `clean_dir` (`expected`, its
+/// parameters): every parameter within 1e-9, the same equation counts.
+fn assert_same_calibration(dir: &Path, clean_dir: &Path, expected: &[f64]) {
+    let got = parameters(&dir.join("calibration.json"));
+    for (i, (g, e)) in got.iter().zip(expected).enumerate() {
+        assert!((g - e).abs() < 1e-9, "parameter {i}: {g} vs fault-free {e}");
+    }
+    assert_eq!(
+        equations(&dir.join("calibration.json")),
+        equations(&clean_dir.join("calibration.json")),
+        "the same equations, none lost or counted twice"
+    );
+}
+
 /// The demo run once without faults, in its own directory.
 fn fault_free_calibration() -> (tempfile::TempDir, Vec<f64>) {
+    fault_free_run(DEMO.to_string(), |_| {})
+}
+
+/// `text` run once without faults, in its own directory made ready by `prepare`.
+fn fault_free_run(text: String, prepare: fn(&Path)) -> (tempfile::TempDir, Vec<f64>) {
     let dir = tempfile::tempdir().unwrap();
-    let pipeline = write_demo(dir.path());
+    prepare(dir.path());
+    let pipeline = dir.path().join("pipeline.toml");
+    std::fs::write(&pipeline, text).unwrap();
     let name = unique_name("clean");
     let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
     run_to_end(&mut run);
@@ -114,8 +152,7 @@ fn killing_rls_and_correct_loses_no_equation() {
         eventually(Duration::from_secs(10), || state.exists()),
         "the estimator never saved its state"
     );
-    kill_stage(&run, "sink");
-    std::thread::sleep(Duration::from_millis(700));
+    kill_and_await_resume(&run, &name, "sink");
     kill_stage(&run, "rls");
     std::thread::sleep(Duration::from_millis(700));
     kill_stage(&run, "rls");
@@ -129,15 +166,7 @@ fn killing_rls_and_correct_loses_no_equation() {
     assert_clean(&name);
 
     let (clean_dir, expected) = clean.join().unwrap();
-    let got = parameters(&dir.path().join("calibration.json"));
-    for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
-        assert!((g - e).abs() < 1e-9, "parameter {i}: {g} vs fault-free {e}");
-    }
-    assert_eq!(
-        equations(&dir.path().join("calibration.json")),
-        equations(&clean_dir.path().join("calibration.json")),
-        "the same equations, none lost or counted twice"
-    );
+    assert_same_calibration(dir.path(), clean_dir.path(), &expected);
 
     let rows = read_recording(&dir.path().join("corrected.csv"));
     let (seq, flags) = (5, 6);
@@ -169,22 +198,27 @@ fn killing_rls_and_correct_loses_no_equation() {
 fn killing_the_source_segment_and_integrate_loses_nothing() {
     let clean = std::thread::spawn(fault_free_calibration);
     let dir = tempfile::tempdir().unwrap();
-    let text = DEMO.replace(r#"input = "correct""#, r#"input = "segment/samples""#);
+    // At half the demo's speed, so that the session outlasts the kills.
+    let text = DEMO
+        .replace(r#"input = "correct""#, r#"input = "segment/samples""#)
+        .replace("speed = 20", "speed = 10");
     let pipeline = dir.path().join("demo.toml");
     std::fs::write(&pipeline, text).unwrap();
     let name = unique_name("killseg");
     let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
-    let state = dir.path().join("state.json");
-    assert!(eventually(Duration::from_secs(10), || state.exists()));
-    kill_stage(&run, "source");
-    // Long enough for the detector to checkpoint past the simulator's restart: a writer
-    // that restarted replays only what it sent since.
-    std::thread::sleep(Duration::from_millis(1000));
-    kill_stage(&run, "segment");
-    std::thread::sleep(Duration::from_millis(700));
-    kill_stage(&run, "integrate");
-    std::thread::sleep(Duration::from_millis(700));
-    kill_stage(&run, "segment");
+    // Samples flowing through every stage, so each has a checkpoint.
+    wait_rows(&dir.path().join("corrected.csv"), 2000);
+    // Each stage's reader must have checkpointed past the stage's restart before the next
+    // kill: a writer that restarted can replay only what it has sent since (see
+    // docs/reliability.md).
+    let settle = Duration::from_millis(1000);
+    kill_and_await_resume(&run, &name, "source");
+    std::thread::sleep(settle);
+    kill_and_await_resume(&run, &name, "segment");
+    std::thread::sleep(settle);
+    kill_and_await_resume(&run, &name, "integrate");
+    std::thread::sleep(settle);
+    kill_and_await_resume(&run, &name, "segment");
     let log = run_to_end(&mut run);
     assert_eq!(log.matches("killed by signal 9").count(), 4, "{log}");
     assert_eq!(
@@ -203,15 +237,64 @@ fn killing_the_source_segment_and_integrate_loses_nothing() {
     }
 
     let (clean_dir, expected) = clean.join().unwrap();
-    let got = parameters(&dir.path().join("calibration.json"));
-    for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
-        assert!((g - e).abs() < 1e-9, "parameter {i}: {g} vs fault-free {e}");
-    }
+    assert_same_calibration(dir.path(), clean_dir.path(), &expected);
+}
+
+/// The demo with a recorded session replayed as its source.
+fn replay_demo() -> String {
+    let source = &DEMO[DEMO.find("[stages.source]").unwrap()..DEMO.find("[stages.segment]").unwrap()];
+    DEMO.replace(
+        source,
+        "[stages.source]\nkind = \"replay\"\npath = \"session.csv\"\nspeed = 10\n\n",
+    )
+}
+
+/// The session the replay demo replays, and its references, from `calflow sim`.
+fn record_session(dir: &Path) {
+    let status = std::process::Command::new(CALFLOW)
+        .args(["sim", "rail", "--seed", "3", "--out", "session.csv"])
+        .args(["--refs", "references.toml"])
+        .current_dir(dir)
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+/// kill -9 of a `replay` source, twice, mid-run: it skips what it had sent and goes on from
+/// its checkpoint, so the final calibration is the fault-free replay's and the corrected
+/// stream has every sample once.
+#[test]
+fn killing_a_replay_source_loses_nothing() {
+    let clean = std::thread::spawn(|| fault_free_run(replay_demo(), record_session));
+    let dir = tempfile::tempdir().unwrap();
+    record_session(dir.path());
+    let pipeline = dir.path().join("pipeline.toml");
+    std::fs::write(&pipeline, replay_demo()).unwrap();
+    let name = unique_name("killreplay");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    // Samples flowing, so the source has a checkpoint.
+    wait_rows(&dir.path().join("corrected.csv"), 2000);
+    kill_and_await_resume(&run, &name, "source");
+    kill_and_await_resume(&run, &name, "source");
+    let log = run_to_end(&mut run);
     assert_eq!(
-        equations(&dir.path().join("calibration.json")),
-        equations(&clean_dir.path().join("calibration.json")),
-        "the same equations, none lost or counted twice"
+        log.matches("stage{name=source}: resuming from the checkpoint").count(),
+        2,
+        "{log}"
     );
+    assert_clean(&name);
+
+    let rows = read_recording(&dir.path().join("corrected.csv"));
+    assert_eq!(rows[0][5], 0.0);
+    for pair in rows.windows(2) {
+        assert_eq!(pair[1][5], pair[0][5] + 1.0, "no hole, nothing twice");
+    }
+    let (clean_dir, expected) = clean.join().unwrap();
+    assert_eq!(
+        rows.len(),
+        read_recording(&clean_dir.path().join("corrected.csv")).len()
+    );
+    assert_same_calibration(dir.path(), clean_dir.path(), &expected);
 }
 
 /// A fast pipeline (`speed = 0`) with a recorder on the lossless edge of the source.

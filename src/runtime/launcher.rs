@@ -21,7 +21,7 @@ use signal_hook::consts::{SIGCHLD, SIGINT, SIGTERM};
 
 use super::checkpoint::{RunDir, RUN_DIR_ENV};
 use super::port::{Output, PortError};
-use super::stage::{READY_FD_ENV, SPEC_ENV, STATS_PERIOD as STATUS_PERIOD};
+use super::stage::{FINISHED_ENV, READY_FD_ENV, SPEC_ENV, STATS_PERIOD as STATUS_PERIOD};
 use super::status::{
     fixed_text, LauncherStatus, StageState, StageStatus, LAUNCHER, MAX_STAGES, STATUS_PORT,
 };
@@ -271,6 +271,15 @@ impl Launcher {
             serde_json::to_string(&stage.spec).expect("stage specs serialise"),
         );
         cmd.env(RUN_DIR_ENV, self.run_dir.path());
+        // A stage restarted after a producer of its has finished will never hear that
+        // producer's end of stream: tell it.
+        let finished: Vec<&str> = self
+            .stages
+            .iter()
+            .filter(|s| s.state == StageState::Finished)
+            .map(|s| s.stage.spec.name.as_str())
+            .collect();
+        cmd.env(FINISHED_ENV, finished.join(","));
         cmd
     }
 

@@ -31,6 +31,10 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use super::records::Record;
@@ -164,6 +168,62 @@ enum Presence {
     MustExist,
 }
 
+/// Opens or creates a service through `open_or_create`, and once more after removing it if
+/// a process was killed while creating it. Such a service can be neither opened nor created
+/// again, by anyone, until it is removed, so a restarted stage would fail for ever; and
+/// iceoryx2 says so only after its creation timeout, so no live process is still making it.
+fn open_or_recreate<F, E: core::fmt::Debug>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    pattern: MessagingPattern,
+    hangs_in_creation: impl Fn(&E) -> bool,
+    open_or_create: impl Fn() -> Result<F, E>,
+) -> Result<F, PortError> {
+    match open_or_create() {
+        Err(e) if hangs_in_creation(&e) => {
+            tracing::warn!(service = name, "a process died creating this service; recreating it");
+            remove_unfinished(node, &service_name(name)?, pattern);
+            open_or_create().map_err(|e| open_error(name)(&e))
+        }
+        result => result.map_err(|e| open_error(name)(&e)),
+    }
+}
+
+/// Removes a service whose creation never finished. `Node::force_remove_service` leaves
+/// alone the static config of such a service (it reads as absent), and that file is what
+/// every later open trips over; iceoryx2 writes it, then makes it read-only once complete,
+/// so a file still writable after the creation timeout is the half-made one.
+fn remove_unfinished(node: &Node<ipc::Service>, name: &ServiceName, pattern: MessagingPattern) {
+    use std::os::unix::fs::PermissionsExt;
+    type Hasher = <ipc::Service as iceoryx2::service::Service>::ServiceNameHasher;
+    // SAFETY: a service that hangs in creation cannot have been opened by anyone.
+    let _ = unsafe { node.force_remove_service(name, pattern) };
+    let global = &node.config().global;
+    let hash = iceoryx2::service::service_hash::ServiceHash::new::<Hasher>(name, pattern);
+    let path = format!(
+        "{}/{}{}{}",
+        global.service_dir(),
+        global.prefix,
+        hash.as_str(),
+        global.service.static_config_storage_suffix
+    );
+    let unfinished = std::fs::metadata(&path).is_ok_and(|m| m.permissions().mode() & 0o200 != 0);
+    if unfinished {
+        if let Err(e) = std::fs::remove_file(&path) {
+            tracing::warn!(path, "cannot remove the half-made service: {e}");
+        }
+    }
+}
+
+fn pubsub_hangs(e: &PublishSubscribeOpenOrCreateError) -> bool {
+    use PublishSubscribeOpenOrCreateError as E;
+    matches!(
+        e,
+        E::PublishSubscribeOpenError(PublishSubscribeOpenError::HangsInCreation)
+            | E::PublishSubscribeCreateError(PublishSubscribeCreateError::HangsInCreation)
+    )
+}
+
 /// Opens (or creates) the data service of a stream with calflow's settings.
 fn data_service<T: Record>(
     node: &Node<ipc::Service>,
@@ -171,27 +231,35 @@ fn data_service<T: Record>(
     flavour: Flavour,
     presence: Presence,
 ) -> Result<PubSubFactory<ipc::Service, [T], ()>, PortError> {
-    let err = open_error(name);
-    let builder = node
-        .service_builder(&service_name(name)?)
-        .publish_subscribe::<[T]>()
-        .max_publishers(Qos::MAX_PUBLISHERS)
-        .max_nodes(Qos::MAX_NODES);
-    let builder = match flavour {
-        Flavour::Lossless => builder
-            .enable_safe_overflow(false)
-            .history_size(Qos::history::<T>())
-            .subscriber_max_buffer_size(Qos::LOSSLESS_BUFFER)
-            .max_subscribers(Qos::MAX_PIPELINE_SUBSCRIBERS),
-        Flavour::Public => builder
-            .enable_safe_overflow(true)
-            .history_size(1)
-            .subscriber_max_buffer_size(Qos::TAP_BUFFER)
-            .max_subscribers(Qos::MAX_TAPS),
+    let service = service_name(name)?;
+    let builder = || {
+        let builder = node
+            .service_builder(&service)
+            .publish_subscribe::<[T]>()
+            .max_publishers(Qos::MAX_PUBLISHERS)
+            .max_nodes(Qos::MAX_NODES);
+        match flavour {
+            Flavour::Lossless => builder
+                .enable_safe_overflow(false)
+                .history_size(Qos::history::<T>())
+                .subscriber_max_buffer_size(Qos::LOSSLESS_BUFFER)
+                .max_subscribers(Qos::MAX_PIPELINE_SUBSCRIBERS),
+            Flavour::Public => builder
+                .enable_safe_overflow(true)
+                .history_size(1)
+                .subscriber_max_buffer_size(Qos::TAP_BUFFER)
+                .max_subscribers(Qos::MAX_TAPS),
+        }
     };
     match presence {
-        Presence::OpenOrCreate => builder.open_or_create().map_err(|e| err(&e)),
-        Presence::MustExist => builder.open().map_err(|e| err(&e)),
+        Presence::OpenOrCreate => open_or_recreate(
+            node,
+            name,
+            MessagingPattern::PublishSubscribe,
+            pubsub_hangs,
+            || builder().open_or_create(),
+        ),
+        Presence::MustExist => builder().open().map_err(|e| open_error(name)(&e)),
     }
 }
 
@@ -201,17 +269,29 @@ fn event_service(
     name: &str,
     presence: Presence,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, PortError> {
-    let err = open_error(name);
-    let builder = node
-        .service_builder(&service_name(name)?)
-        .event()
-        .max_notifiers(Qos::MAX_PUBLISHERS)
-        .max_listeners(Qos::MAX_TAPS)
-        .max_nodes(Qos::MAX_NODES)
-        .event_id_max_value(event::MAX);
+    let service = service_name(name)?;
+    let builder = || {
+        node.service_builder(&service)
+            .event()
+            .max_notifiers(Qos::MAX_PUBLISHERS)
+            .max_listeners(Qos::MAX_TAPS)
+            .max_nodes(Qos::MAX_NODES)
+            .event_id_max_value(event::MAX)
+    };
     match presence {
-        Presence::OpenOrCreate => builder.open_or_create().map_err(|e| err(&e)),
-        Presence::MustExist => builder.open().map_err(|e| err(&e)),
+        Presence::OpenOrCreate => open_or_recreate(
+            node,
+            name,
+            MessagingPattern::Event,
+            |e| {
+                matches!(
+                    e,
+                    EventOpenOrCreateError::EventOpenError(EventOpenError::HangsInCreation)
+                )
+            },
+            || builder().open_or_create(),
+        ),
+        Presence::MustExist => builder().open().map_err(|e| open_error(name)(&e)),
     }
 }
 
@@ -222,14 +302,22 @@ fn replay_service(
     lossless: &str,
 ) -> Result<PubSubFactory<ipc::Service, u64, ()>, PortError> {
     let name = replay_name(lossless);
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<u64>()
-        .max_publishers(2 * Qos::MAX_PIPELINE_SUBSCRIBERS)
-        .max_subscribers(Qos::MAX_PUBLISHERS)
-        .subscriber_max_buffer_size(Qos::MAX_PIPELINE_SUBSCRIBERS)
-        .max_nodes(Qos::MAX_NODES)
-        .open_or_create()
-        .map_err(|e| open_error(&name)(&e))
+    let service = service_name(&name)?;
+    open_or_recreate(
+        node,
+        &name,
+        MessagingPattern::PublishSubscribe,
+        pubsub_hangs,
+        || {
+            node.service_builder(&service)
+                .publish_subscribe::<u64>()
+                .max_publishers(2 * Qos::MAX_PIPELINE_SUBSCRIBERS)
+                .max_subscribers(Qos::MAX_PUBLISHERS)
+                .subscriber_max_buffer_size(Qos::MAX_PIPELINE_SUBSCRIBERS)
+                .max_nodes(Qos::MAX_NODES)
+                .open_or_create()
+        },
+    )
 }
 
 /// The last records a writer sent, kept for readers that ask for a replay.
@@ -643,6 +731,8 @@ pub struct Input<T: Record> {
     /// Until when records past `next_seq` are set aside for the replay asked for by
     /// [`Input::resume`] (they come again in it).
     awaiting_replay: Cell<Option<Instant>>,
+    /// Set by [`Input::writer_finished`].
+    writer_gone: Cell<bool>,
     /// Kept open: it tells the writer to keep a replay ring, and keeps a request deliverable
     /// until the writer reads it.
     replay_request: RefCell<Option<Publisher<ipc::Service, u64, ()>>>,
@@ -702,6 +792,7 @@ impl<T: Record> Input<T> {
             next_seq: Cell::new((flavour == Flavour::Lossless).then_some(0)),
             awaiting_replay: Cell::new(None),
             replay_request: RefCell::new(None),
+            writer_gone: Cell::new(false),
             ended: Cell::new(false),
             counters: Cell::new(PortCounters::default()),
             _record: PhantomData,
@@ -751,6 +842,13 @@ impl<T: Record> Input<T> {
         Ok(())
     }
 
+    /// The writer has finished and exited, so its end of stream will not come: the stream
+    /// ends once what is buffered has been drained.
+    pub fn writer_finished(&self) {
+        self.writer_gone.set(true);
+        self.awaiting_replay.set(None);
+    }
+
     /// Takes the pending notifications, then hands every waiting batch to `batch` with the
     /// number of records lost just before it (0 when the sequence is unbroken).
     pub fn drain(&self, mut batch: impl FnMut(&[T], u64)) -> Result<usize, ReceiveError> {
@@ -790,7 +888,7 @@ impl<T: Record> Input<T> {
             received += records.len();
             batch(records, lost);
         }
-        if end_seen {
+        if end_seen || self.writer_gone.get() {
             self.ended.set(true);
         }
         Ok(received)

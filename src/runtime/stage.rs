@@ -20,6 +20,9 @@ use super::status::{StageStats, StatsWriter};
 pub const SPEC_ENV: &str = "CALFLOW_STAGE_SPEC";
 /// Environment variable naming the file descriptor on which a stage says it is ready.
 pub const READY_FD_ENV: &str = "CALFLOW_READY_FD";
+/// Environment variable listing (comma-separated) the stages that had finished when this
+/// one was started.
+pub const FINISHED_ENV: &str = "CALFLOW_FINISHED";
 
 /// How often a stage publishes its counters for `calflow list`.
 pub const STATS_PERIOD: Duration = Duration::from_secs(1);
@@ -172,7 +175,16 @@ impl StageContext {
             })?;
         let (stage, out_port) = producer.split_once('/').unwrap_or((producer, "samples"));
         let service = lossless_name(&self.spec.pipeline, stage, out_port);
-        Ok(Input::open(&self.node, &service, Flavour::Lossless)?)
+        let input = Input::open(&self.node, &service, Flavour::Lossless)?;
+        let finished = std::env::var(FINISHED_ENV).unwrap_or_default();
+        if finished.split(',').any(|name| name == stage) {
+            tracing::warn!(
+                producer = stage,
+                "restarted after its producer finished: what it sent meanwhile is lost"
+            );
+            input.writer_finished();
+        }
+        Ok(input)
     }
 
     /// This stage's checkpoint in the run directory (see [`Checkpoint`]).

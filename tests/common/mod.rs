@@ -244,7 +244,19 @@ pub fn stage_pid(launcher: i32, stage: &str) -> Option<i32> {
 
 /// SIGKILL to `stage`; returns once the supervisor has started its successor.
 pub fn kill_stage(run: &Running, stage: &str) {
-    let pid = stage_pid(run.pid(), stage).unwrap_or_else(|| panic!("{stage} runs"));
+    // It may be between a crash and its restart.
+    let mut pid = None;
+    eventually(Duration::from_secs(10), || {
+        pid = stage_pid(run.pid(), stage);
+        pid.is_some()
+    });
+    let pid = pid.unwrap_or_else(|| {
+        let children: Vec<String> = children_of(run.pid())
+            .iter()
+            .map(|p| std::fs::read_to_string(format!("/proc/{p}/cmdline")).unwrap_or_default())
+            .collect();
+        panic!("{stage} does not run; the launcher's children: {children:?}")
+    });
     unsafe { libc::kill(pid, libc::SIGKILL) };
     assert!(
         eventually(Duration::from_secs(10), || stage_pid(run.pid(), stage)
