@@ -329,3 +329,82 @@ fn a_bad_pipeline_is_one_clear_line() {
         "{err}"
     );
 }
+
+/// kill -9 of a user's filter stage (the lowpass example, which runs through `run_filter`)
+/// mid-run: restarted, it numbers on past its old stream, so the recorder keeps everything it
+/// sends after the restart (renumbered from 0 it would be dropped as already seen), and the
+/// first sample after the hole is flagged GAP.
+#[test]
+fn a_killed_custom_stage_numbers_on_and_flags_the_hole() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 6000;
+    let rate = 200.0;
+    write_csv(&dir.path().join("in.csv"), n, rate, input_signal);
+    let lowpass = example("lowpass");
+    let pipeline = dir.path().join("p.toml");
+    std::fs::write(
+        &pipeline,
+        format!(
+            r#"
+[stages.source]
+kind = "replay"
+path = "in.csv"
+speed = 10
+batch = 10
+
+[stages.smooth]
+kind = "command"
+executable = "{}"
+input = "source"
+alpha = 0.25
+
+[stages.sink]
+kind = "record"
+input = "smooth"
+path = "out.csv"
+"#,
+            lowpass.display()
+        ),
+    )
+    .unwrap();
+    let name = unique_name("killfilter");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    wait_rows(&dir.path().join("out.csv"), 1000);
+    let is_lowpass = |pid: &i32| {
+        std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
+            .is_ok_and(|c| c.starts_with(&*lowpass.to_string_lossy()))
+    };
+    let pid = children_of(run.pid())
+        .into_iter()
+        .find(is_lowpass)
+        .expect("the filter runs");
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("run ends by itself");
+    let log = run.stderr();
+    assert!(status.success(), "{log}");
+    assert!(log.contains("killed by signal 9"), "{log}");
+    assert_clean(&name);
+
+    let rows = read_recording(&dir.path().join("out.csv"));
+    let (t, seq, flags) = (0, 5, 6);
+    let mut gaps = 0;
+    for pair in rows.windows(2) {
+        assert!(pair[1][seq] > pair[0][seq], "seq only grows: {pair:?}");
+        if pair[1][flags] as u32 & calflow::runtime::records::flags::GAP != 0 {
+            gaps += 1;
+        } else {
+            assert!(
+                (pair[1][t] - pair[0][t] - 1.0 / rate).abs() < 1e-6,
+                "no sample missing without a GAP: {pair:?}"
+            );
+        }
+    }
+    assert_eq!(gaps, 1, "one hole, where the filter died");
+    let last_t = (n - 1) as f64 / rate;
+    assert!(
+        (rows.last().unwrap()[t] - last_t).abs() < 1e-6,
+        "the stream reaches the end of the file"
+    );
+}

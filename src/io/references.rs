@@ -61,8 +61,10 @@ pub fn parse_axis(name: &str) -> Result<Vector3<f64>, String> {
         "y" | "Y" => 1,
         "z" | "Z" => 2,
         _ => {
+            // Escaped: the name may hold a newline, and an error is one line.
             return Err(format!(
-                "`{name}` is not an axis (x, y, z, -x, -y, -z, or [ux, uy, uz])"
+                "`{}` is not an axis (x, y, z, -x, -y, -z, or [ux, uy, uz])",
+                name.escape_debug()
             ))
         }
     };

@@ -108,6 +108,19 @@ pub enum PipelineError {
     Invalid(String),
 }
 
+/// An invalid-pipeline error, kept to one line: a value quoted from the file may hold a
+/// newline or another control character, which is shown escaped.
+fn invalid(message: String) -> PipelineError {
+    let line = message
+        .chars()
+        .map(|c| match c.is_control() {
+            true => c.escape_default().to_string(),
+            false => c.to_string(),
+        })
+        .collect();
+    PipelineError::Invalid(line)
+}
+
 type Value = Spanned<toml::Value>;
 type StageTable = BTreeMap<Spanned<String>, Value>;
 
@@ -134,7 +147,7 @@ struct Locator<'a> {
 
 impl Locator<'_> {
     fn at(&self, origin: &Origin, message: impl std::fmt::Display) -> PipelineError {
-        PipelineError::Invalid(match origin {
+        invalid(match origin {
             Origin::Line(line) => format!("{}:{line}: {message}", self.path.display()),
             Origin::Set(set) => format!("--set {set}: {message}"),
         })
@@ -161,7 +174,7 @@ impl Pipeline {
     pub fn parse(path: &Path, text: &str, overrides: &[Override]) -> Result<Self, PipelineError> {
         let loc = Locator { path, text };
         let raw: RawPipeline =
-            toml::from_str(text).map_err(|e| PipelineError::Invalid(one_line(path, text, &e)))?;
+            toml::from_str(text).map_err(|e| invalid(one_line(path, text, &e)))?;
 
         let name = match &raw.name {
             Some(n) => {
@@ -175,7 +188,7 @@ impl Pipeline {
                     .to_string_lossy()
                     .to_string();
                 check_name(&stem).map_err(|m| {
-                    PipelineError::Invalid(format!(
+                    invalid(format!(
                         "{}: the file name gives the pipeline name `{stem}`: {m}; set `name`",
                         path.display()
                     ))
@@ -212,7 +225,7 @@ impl Pipeline {
             overrides::apply(keys, o).map_err(|m| loc.at(&origin, m))?;
         }
         if tables.is_empty() {
-            return Err(PipelineError::Invalid(format!(
+            return Err(invalid(format!(
                 "{}: the pipeline has no stages (add a [stages.NAME] table)",
                 path.display()
             )));
@@ -249,7 +262,7 @@ impl Pipeline {
 
     /// Runs the pipeline under another name (its streams become `calflow/NAME/...`).
     pub fn rename(&mut self, name: &str) -> Result<(), PipelineError> {
-        check_name(name).map_err(|m| PipelineError::Invalid(format!("--name: {m}")))?;
+        check_name(name).map_err(|m| invalid(format!("--name: {m}")))?;
         self.name = name.to_string();
         for stage in &mut self.stages {
             stage.spec.pipeline = name.to_string();
@@ -743,6 +756,8 @@ path = "in.csv"
                 "p.toml:4: stage `a` (replay): unknown key `sped` (known: path, speed, loop, batch)",
             ),
             ("[stages.a]\nkind = \"telepathy\"\n", "p.toml:2: stage `a`: unknown kind `telepathy`"),
+            // A value quoted in the message stays on the message's one line.
+            ("[stages.a]\nkind = \"s\\nt\"\n", "p.toml:2: stage `a`: unknown kind `s\\nt`"),
             ("[stages.a]\npath = \"x\"\n", "p.toml:1: stage `a` has no `kind`"),
             ("[stages.a]\nkind = \"replay\"\n", "p.toml:1: stage `a` (replay) needs `path`"),
             (

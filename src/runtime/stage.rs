@@ -11,7 +11,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{Checkpoint, RUN_DIR_ENV};
+use super::checkpoint::{Checkpoint, MAX_UNSAVED, RUN_DIR_ENV};
 use super::port::{lossless_name, Flavour, Input, Output, PortCounters, PortError};
 use super::records::{Record, Sample};
 use super::status::{StageStats, StatsWriter};
@@ -307,6 +307,18 @@ pub trait Filter {
 pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Result<()> {
     let input = ctx.input::<Sample>("samples")?;
     let mut output = ctx.output::<Sample>("samples")?;
+    // A filter may emit more or fewer samples than it reads, so its output has numbering of
+    // its own: a restarted filter numbers on past anything its predecessor may have sent,
+    // so readers take nothing new for something they already had.
+    let mut checkpoint = ctx.checkpoint::<u64>();
+    let mut restarted = false;
+    match checkpoint.load()? {
+        Some(next_seq) => {
+            output.resume_at(next_seq + MAX_UNSAVED);
+            restarted = true;
+        }
+        None => checkpoint.save(&0)?,
+    }
     ctx.ready();
     let mut buffer = Vec::with_capacity(super::port::Qos::MAX_BATCH);
     // Whether the input ended or the process was asked to stop, the filter then flushes.
@@ -318,12 +330,16 @@ pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Re
                 send_error = Some(e);
                 return;
             }
-            if lost > 0 {
+            if lost > 0 || restarted {
                 if let Some(first) = buffer.first_mut() {
                     first.flags |= super::records::flags::GAP;
+                    restarted = false;
                 }
             }
             if let Err(e) = output.send(&mut buffer) {
+                send_error = Some(e.into());
+            }
+            if let Err(e) = checkpoint.save_if_due(buffer.len(), &output.next_seq()) {
                 send_error = Some(e.into());
             }
         })?;

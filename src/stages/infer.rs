@@ -105,7 +105,9 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             if lost > 0 {
                 out[0].flags |= flags::GAP;
             }
-            if let Err(e) = output.send(&mut out) {
+            // The input's numbering, so that after a restart the stream goes on from where
+            // the input is (renumbered from 0, readers would drop it as already seen).
+            if let Err(e) = output.send_numbered(&out) {
                 failure = Some(e);
             }
         })?;
