@@ -57,12 +57,20 @@ fn kill_and_await_resume(run: &Running, name: &str, stage: &str) {
     let checkpoint = std::env::temp_dir()
         .join(format!("calflow-{name}-{}", run.pid()))
         .join(format!("{stage}.checkpoint.json"));
-    let modified = || std::fs::metadata(&checkpoint).and_then(|m| m.modified()).ok();
-    assert!(modified().is_some(), "{stage} has no checkpoint to resume from yet");
+    let modified = || {
+        std::fs::metadata(&checkpoint)
+            .and_then(|m| m.modified())
+            .ok()
+    };
+    assert!(
+        modified().is_some(),
+        "{stage} has no checkpoint to resume from yet"
+    );
     kill_stage(run, stage);
     let killed_at = std::time::SystemTime::now();
     assert!(
-        eventually(Duration::from_secs(20), || modified().is_some_and(|t| t > killed_at)),
+        eventually(Duration::from_secs(20), || modified()
+            .is_some_and(|t| t > killed_at)),
         "{stage} never checkpointed after its restart"
     );
 }
@@ -170,7 +178,10 @@ fn killing_rls_and_correct_loses_no_equation() {
 
     let rows = read_recording(&dir.path().join("corrected.csv"));
     let (seq, flags) = (5, 6);
-    assert_eq!(rows[0][seq], 0.0, "the recording still starts at the first sample");
+    assert_eq!(
+        rows[0][seq], 0.0,
+        "the recording still starts at the first sample"
+    );
     let mut holes = 0;
     for (i, pair) in rows.windows(2).enumerate() {
         let (before, after) = (&pair[0], &pair[1]);
@@ -230,7 +241,10 @@ fn killing_the_source_segment_and_integrate_loses_nothing() {
 
     let rows = read_recording(&dir.path().join("corrected.csv"));
     let (seq, flags) = (5, 6);
-    assert_eq!(rows[0][seq], 0.0, "the stream starts at the source's first sample");
+    assert_eq!(
+        rows[0][seq], 0.0,
+        "the stream starts at the source's first sample"
+    );
     for pair in rows.windows(2) {
         assert_eq!(pair[1][seq], pair[0][seq] + 1.0, "no hole, nothing twice");
         assert_eq!(pair[1][flags] as u32 & 1, 0, "no GAP");
@@ -242,7 +256,8 @@ fn killing_the_source_segment_and_integrate_loses_nothing() {
 
 /// The demo with a recorded session replayed as its source.
 fn replay_demo() -> String {
-    let source = &DEMO[DEMO.find("[stages.source]").unwrap()..DEMO.find("[stages.segment]").unwrap()];
+    let source =
+        &DEMO[DEMO.find("[stages.source]").unwrap()..DEMO.find("[stages.segment]").unwrap()];
     DEMO.replace(
         source,
         "[stages.source]\nkind = \"replay\"\npath = \"session.csv\"\nspeed = 10\n\n",
@@ -278,7 +293,8 @@ fn killing_a_replay_source_loses_nothing() {
     kill_and_await_resume(&run, &name, "source");
     let log = run_to_end(&mut run);
     assert_eq!(
-        log.matches("stage{name=source}: resuming from the checkpoint").count(),
+        log.matches("stage{name=source}: resuming from the checkpoint")
+            .count(),
         2,
         "{log}"
     );

@@ -191,7 +191,11 @@ fn a_killed_serial_stage_numbers_on_and_flags_the_hole() {
         "numbered on past the old stream: {first_new:?}"
     );
     for pair in rows[before as usize..].windows(2) {
-        assert_eq!(pair[1][seq], pair[0][seq] + 1.0, "every sample after the restart");
+        assert_eq!(
+            pair[1][seq],
+            pair[0][seq] + 1.0,
+            "every sample after the restart"
+        );
         assert!(
             (pair[1][0] - pair[0][0] - PERIOD).abs() < 1e-6,
             "in the order sent: {pair:?}"

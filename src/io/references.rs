@@ -65,7 +65,7 @@ pub fn parse_axis(name: &str) -> Result<Vector3<f64>, String> {
             return Err(format!(
                 "`{}` is not an axis (x, y, z, -x, -y, -z, or [ux, uy, uz])",
                 name.escape_debug()
-            ))
+            ));
         }
     };
     let mut v = Vector3::zeros();

@@ -84,7 +84,8 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
     /// something first (flush a file) before its state is worth saving.
     pub fn due(&mut self, records: usize) -> bool {
         self.records_since += records;
-        self.records_since > 0 && (self.records_since >= RECORDS || self.saved_at.elapsed() >= PERIOD)
+        self.records_since > 0
+            && (self.records_since >= RECORDS || self.saved_at.elapsed() >= PERIOD)
     }
 
     /// Saves `state` now, atomically: a crash leaves the previous checkpoint whole.
@@ -138,7 +139,10 @@ fn remove_abandoned(base: &Path, prefix: &str) {
     };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().to_string();
-        let Some(pid) = name.strip_prefix(prefix).and_then(|p| p.parse::<u32>().ok()) else {
+        let Some(pid) = name
+            .strip_prefix(prefix)
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
             continue;
         };
         if !Path::new(&format!("/proc/{pid}")).exists() {
@@ -153,12 +157,19 @@ mod tests {
 
     #[test]
     fn saves_when_due_and_loads_what_it_saved() {
-        let dir = std::env::temp_dir().join(format!("calflow-checkpoint-test-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("calflow-checkpoint-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let mut checkpoint = Checkpoint::<Vec<u64>>::new(Some(&dir), "stage");
-        assert!(checkpoint.load().unwrap().is_none(), "nothing before the first save");
+        assert!(
+            checkpoint.load().unwrap().is_none(),
+            "nothing before the first save"
+        );
         checkpoint.save_if_due(1, &vec![1]).unwrap();
-        assert!(checkpoint.load().unwrap().is_none(), "one record is not yet due");
+        assert!(
+            checkpoint.load().unwrap().is_none(),
+            "one record is not yet due"
+        );
         checkpoint.save_if_due(RECORDS, &vec![1, 2]).unwrap();
         assert_eq!(checkpoint.load().unwrap(), Some(vec![1, 2]));
         std::fs::write(dir.join("stage.checkpoint.json"), "{").unwrap();

@@ -181,7 +181,10 @@ fn open_or_recreate<F, E: core::fmt::Debug>(
 ) -> Result<F, PortError> {
     match open_or_create() {
         Err(e) if hangs_in_creation(&e) => {
-            tracing::warn!(service = name, "a process died creating this service; recreating it");
+            tracing::warn!(
+                service = name,
+                "a process died creating this service; recreating it"
+            );
             remove_unfinished(node, &service_name(name)?, pattern);
             open_or_create().map_err(|e| open_error(name)(&e))
         }

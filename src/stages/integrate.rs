@@ -134,7 +134,10 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                 state.regressors.integrator = Integrator::new(config);
             }
             for s in &batch {
-                state.regressors.integrator.push_sample(&Reading::new(s.t, s.a()));
+                state
+                    .regressors
+                    .integrator
+                    .push_sample(&Reading::new(s.t, s.a()));
                 while pending.front().is_some_and(|seg| seg.after_seq <= s.seq) {
                     let segment = pending.pop_front().expect("front exists");
                     state.regressors.segment(&segment, &mut out);
