@@ -3,6 +3,7 @@
 
 mod common;
 
+use std::path::Path;
 use std::time::Duration;
 
 use common::*;
@@ -330,55 +331,38 @@ fn a_bad_pipeline_is_one_clear_line() {
     );
 }
 
-/// kill -9 of a user's filter stage (the lowpass example, which runs through `run_filter`)
-/// mid-run: restarted, it numbers on past its old stream, so the recorder keeps everything it
-/// sends after the restart (renumbered from 0 it would be dropped as already seen), and the
-/// first sample after the hole is flagged GAP.
-#[test]
-fn a_killed_custom_stage_numbers_on_and_flags_the_hole() {
+/// replay → the stage `fix` (`stage`, its TOML table, reading `source`) → record, with `fix`
+/// killed once mid-run by `kill`: the run drains, and the recording shows one hole, flagged
+/// GAP, no sample missing anywhere else, seq only growing and the end of the file reached.
+/// Renumbered from 0 after its restart, the stage's stream would be dropped by the recorder
+/// as already seen until the numbers caught up: a jump in time with no GAP.
+fn a_restarted_stage_numbers_on(stage: &str, prepare: fn(&Path), kill: impl Fn(&Running)) {
     let dir = tempfile::tempdir().unwrap();
     let n = 6000;
     let rate = 200.0;
     write_csv(&dir.path().join("in.csv"), n, rate, input_signal);
-    let lowpass = example("lowpass");
+    prepare(dir.path());
     let pipeline = dir.path().join("p.toml");
-    std::fs::write(
-        &pipeline,
-        format!(
-            r#"
+    let text = format!(
+        r#"
 [stages.source]
 kind = "replay"
 path = "in.csv"
 speed = 10
 batch = 10
 
-[stages.smooth]
-kind = "command"
-executable = "{}"
-input = "source"
-alpha = 0.25
-
+{stage}
 [stages.sink]
 kind = "record"
-input = "smooth"
+input = "fix"
 path = "out.csv"
-"#,
-            lowpass.display()
-        ),
-    )
-    .unwrap();
-    let name = unique_name("killfilter");
+"#
+    );
+    std::fs::write(&pipeline, text).unwrap();
+    let name = unique_name("killfix");
     let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
     wait_rows(&dir.path().join("out.csv"), 1000);
-    let is_lowpass = |pid: &i32| {
-        std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
-            .is_ok_and(|c| c.starts_with(&*lowpass.to_string_lossy()))
-    };
-    let pid = children_of(run.pid())
-        .into_iter()
-        .find(is_lowpass)
-        .expect("the filter runs");
-    unsafe { libc::kill(pid, libc::SIGKILL) };
+    kill(&run);
     let status = run
         .wait_timeout(Duration::from_secs(60))
         .expect("run ends by itself");
@@ -401,10 +385,66 @@ path = "out.csv"
             );
         }
     }
-    assert_eq!(gaps, 1, "one hole, where the filter died");
+    assert_eq!(gaps, 1, "one hole, where the stage died");
     let last_t = (n - 1) as f64 / rate;
     assert!(
         (rows.last().unwrap()[t] - last_t).abs() < 1e-6,
         "the stream reaches the end of the file"
     );
+}
+
+/// A user's filter stage (the lowpass example, which runs through `run_filter`): it may
+/// change the sample count, so it numbers on past its old stream after a restart.
+#[test]
+fn a_killed_custom_stage_numbers_on_and_flags_the_hole() {
+    let lowpass = example("lowpass");
+    let stage = format!(
+        "[stages.fix]\nkind = \"command\"\nexecutable = \"{}\"\ninput = \"source\"\nalpha = 0.25\n",
+        lowpass.display()
+    );
+    a_restarted_stage_numbers_on(
+        &stage,
+        |_| {},
+        |run| {
+            let is_lowpass = |pid: &i32| {
+                std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
+                    .is_ok_and(|c| c.starts_with(&*lowpass.to_string_lossy()))
+            };
+            let pid = children_of(run.pid())
+                .into_iter()
+                .find(is_lowpass)
+                .expect("the filter runs");
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        },
+    );
+}
+
+/// The network stage keeps its input's numbering, so its stream goes on after a restart.
+#[test]
+fn a_killed_infer_stage_keeps_the_numbering_and_flags_the_hole() {
+    let stage = "[stages.fix]\nkind = \"infer\"\ninput = \"source\"\nnetwork = \"net.json\"\n";
+    a_restarted_stage_numbers_on(stage, train_a_network, |run| kill_stage(run, "fix"));
+}
+
+/// A small network in `dir/net.json`, trained briefly on a simulated table run.
+fn train_a_network(dir: &Path) {
+    for args in [
+        &["sim", "table-train", "--seed", "1", "--out", "table.csv"][..],
+        &[
+            "train",
+            "--input",
+            "table.csv",
+            "--output",
+            "net.json",
+            "--epochs",
+            "2",
+        ],
+    ] {
+        let out = calflow(dir, args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
 }
