@@ -70,6 +70,22 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         Ok(Some(state))
     }
 
+    /// The state to run with: what this stage's previous process saved in this run (the bool
+    /// is true: a restart, resume the inputs from it), or else `fresh()`, saved at once so
+    /// that a crash before the first periodic checkpoint resumes from the start.
+    pub fn load_or_start(
+        &mut self,
+        fresh: impl FnOnce() -> S,
+    ) -> Result<(S, bool), CheckpointError> {
+        if let Some(saved) = self.load()? {
+            tracing::info!("resuming from the checkpoint");
+            return Ok((saved, true));
+        }
+        let state = fresh();
+        self.save(&state)?;
+        Ok((state, false))
+    }
+
     /// Counts `records` more as read and saves `state` if a checkpoint is due. Call it after
     /// the output for those records has been sent: a restart from an older checkpoint sends
     /// it again (readers drop it by sequence number), never less.
@@ -175,6 +191,19 @@ mod tests {
         std::fs::write(dir.join("stage.checkpoint.json"), "{").unwrap();
         let error = checkpoint.load().unwrap_err().to_string();
         assert!(error.contains("stage.checkpoint.json"), "{error}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn load_or_start_saves_the_fresh_state_and_resumes_what_was_saved() {
+        let dir =
+            std::env::temp_dir().join(format!("calflow-checkpoint-start-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut first = Checkpoint::<u64>::new(Some(&dir), "stage");
+        assert_eq!(first.load_or_start(|| 5).unwrap(), (5, false));
+        // The next process of the stage finds the fresh state, before any periodic save.
+        let mut second = Checkpoint::<u64>::new(Some(&dir), "stage");
+        assert_eq!(second.load_or_start(|| 9).unwrap(), (5, true));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -85,7 +85,7 @@ impl Qos {
     }
 
     /// Records a writer of `T` keeps for readers that restart and ask for a replay. The sample
-    /// streams, which a history cannot cover, keep 4 MiB: at least 16 s at 1 kHz and more than
+    /// streams, which a history cannot cover, keep 4 MiB: 75 s at 1 kHz and more than
     /// a dead reader's full buffer of the largest batches, which is what a reader can have
     /// missed since its last checkpoint (see `stages::checkpoint`). Segments keep thousands,
     /// a whole session. Regressors and calibrations have their history instead; bookkeeping

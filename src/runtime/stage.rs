@@ -311,13 +311,9 @@ pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Re
     // its own: a restarted filter numbers on past anything its predecessor may have sent,
     // so readers take nothing new for something they already had.
     let mut checkpoint = ctx.checkpoint::<u64>();
-    let mut restarted = false;
-    match checkpoint.load()? {
-        Some(next_seq) => {
-            output.resume_at(next_seq + MAX_UNSAVED);
-            restarted = true;
-        }
-        None => checkpoint.save(&0)?,
+    let (next_seq, mut restarted) = checkpoint.load_or_start(|| 0)?;
+    if restarted {
+        output.resume_at(next_seq + MAX_UNSAVED);
     }
     ctx.ready();
     let mut buffer = Vec::with_capacity(super::port::Qos::MAX_BATCH);

@@ -81,31 +81,19 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let samples_in = ctx.input::<Sample>("samples")?;
     let mut output = ctx.output::<RegressorRecord>("regressors")?;
     let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    let saved = checkpoint.load()?;
-    samples_in.resume(ctx.node(), saved.as_ref().map(|s| s.samples_next))?;
-    segments_in.resume(ctx.node(), saved.as_ref().map(|s| s.segments_next))?;
-    let mut state = match saved {
-        Some(saved) => {
-            tracing::info!(sample = saved.samples_next, "resuming from the checkpoint");
-            output.resume_at(saved.regressors_next);
-            saved
-        }
-        None => {
-            let fresh = Checkpointed {
-                regressors: Regressors {
-                    integrator: Integrator::new(config),
-                    rests: 0,
-                    motions: 0,
-                },
-                samples_next: 0,
-                segments_next: 0,
-                regressors_next: 0,
-            };
-            // A crash before the first periodic checkpoint resumes from the start.
-            checkpoint.save(&fresh)?;
-            fresh
-        }
-    };
+    let (mut state, resumed) = checkpoint.load_or_start(|| Checkpointed {
+        regressors: Regressors {
+            integrator: Integrator::new(config),
+            rests: 0,
+            motions: 0,
+        },
+        samples_next: 0,
+        segments_next: 0,
+        regressors_next: 0,
+    })?;
+    samples_in.resume(ctx.node(), resumed.then_some(state.samples_next))?;
+    segments_in.resume(ctx.node(), resumed.then_some(state.segments_next))?;
+    output.resume_at(state.regressors_next);
     ctx.ready();
     let mut pending: VecDeque<SegmentRecord> = VecDeque::new();
     let mut out = Vec::new();

@@ -86,12 +86,16 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let write_error = |e: std::io::Error| anyhow::anyhow!("{}: cannot write: {e}", path.display());
     let input = ctx.input::<Sample>("samples")?;
     let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    let saved = checkpoint.load()?;
-    input.resume(ctx.node(), saved.as_ref().map(|s| s.next_seq))?;
-    let (mut file, mut state) = match saved {
+    // Not `Checkpoint::load_or_start`: a fresh start makes the file before its checkpoint
+    // says the header is there, since a restart appends to it.
+    let (mut file, mut state, resumed) = match checkpoint.load()? {
         Some(saved) => {
-            tracing::info!(sample = saved.next_seq, "resuming from the checkpoint");
-            (reopen(&path, saved.bytes).map_err(write_error)?, saved)
+            tracing::info!("resuming from the checkpoint");
+            (
+                reopen(&path, saved.bytes).map_err(write_error)?,
+                saved,
+                true,
+            )
         }
         None => {
             let mut file = crate::io::csv::create_writer(&path)?;
@@ -101,11 +105,11 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                 bytes: HEADER.len() as u64 + 1,
                 next_seq: 0,
             };
-            // A crash before the first periodic checkpoint resumes from the start.
             checkpoint.save(&fresh)?;
-            (file, fresh)
+            (file, fresh, false)
         }
     };
+    input.resume(ctx.node(), resumed.then_some(state.next_seq))?;
     ctx.ready();
     let mut text = String::new();
     ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {

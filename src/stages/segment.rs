@@ -130,26 +130,14 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     let mut samples_out = ctx.output::<Sample>("samples")?;
     let mut segments_out = ctx.output::<SegmentRecord>("segments")?;
     let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    let saved = checkpoint.load()?;
-    input.resume(ctx.node(), saved.as_ref().map(|s| s.samples_next))?;
-    let mut state = match saved {
-        Some(saved) => {
-            tracing::info!(sample = saved.samples_next, "resuming from the checkpoint");
-            segments_out.resume_at(saved.segments_next);
-            saved
-        }
-        None => {
-            let fresh = Checkpointed {
-                detector: Detector::new(config.detector()),
-                counts: Counts::default(),
-                samples_next: 0,
-                segments_next: 0,
-            };
-            // A crash before the first periodic checkpoint resumes from the start.
-            checkpoint.save(&fresh)?;
-            fresh
-        }
-    };
+    let (mut state, resumed) = checkpoint.load_or_start(|| Checkpointed {
+        detector: Detector::new(config.detector()),
+        counts: Counts::default(),
+        samples_next: 0,
+        segments_next: 0,
+    })?;
+    input.resume(ctx.node(), resumed.then_some(state.samples_next))?;
+    segments_out.resume_at(state.segments_next);
     ctx.ready();
     let mut samples = Vec::new();
     let mut segments = Vec::new();

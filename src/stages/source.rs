@@ -30,13 +30,8 @@ impl SourceOutput {
     pub fn open(ctx: &StageContext) -> anyhow::Result<(Self, Option<SourceCheckpoint>)> {
         let output = ctx.output("samples")?;
         let mut checkpoint = ctx.checkpoint::<SourceCheckpoint>();
-        let saved = checkpoint.load()?;
-        match &saved {
-            Some(saved) => tracing::info!(sample = saved.next_seq, "resuming from the checkpoint"),
-            // A crash before the first periodic checkpoint resumes from the start.
-            None => checkpoint.save(&SourceCheckpoint { next_seq: 0 })?,
-        }
-        Ok((Self { output, checkpoint }, saved))
+        let (saved, resumed) = checkpoint.load_or_start(|| SourceCheckpoint { next_seq: 0 })?;
+        Ok((Self { output, checkpoint }, resumed.then_some(saved)))
     }
 
     pub fn output(&self) -> &Output<Sample> {
