@@ -16,6 +16,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
+use calflow::runtime::driver::pause;
 use calflow::runtime::port::{event, public_name, Flavour, Input, Qos};
 use calflow::runtime::records::Sample;
 use calflow::runtime::stage::StageContext;
@@ -160,6 +161,7 @@ fn publish(
 /// existence starts the run, so that the bench's tap is attached first).
 fn role_source() -> anyhow::Result<()> {
     calflow::runtime::init_logging();
+    calflow::runtime::driver::handle_termination()?;
     let mut ctx = StageContext::from_env()?;
     let config = ctx.spec().config.clone();
     let mode = Mode::parse(
@@ -174,13 +176,13 @@ fn role_source() -> anyhow::Result<()> {
     if let (Some(go), false) = (&go, mode == Mode::Idle) {
         let deadline = Instant::now() + Duration::from_secs(30);
         while !go.exists() {
-            if !ctx.sleep(Duration::from_millis(1)) || Instant::now() > deadline {
+            if pause(Duration::from_millis(1)).is_err() || Instant::now() > deadline {
                 output.end();
                 return Ok(());
             }
         }
     }
-    let sent = publish(mode, |batch| Ok(output.send(batch)?), |d| ctx.sleep(d))?;
+    let sent = publish(mode, |batch| Ok(output.send(batch)?), |d| pause(d).is_ok())?;
     output.end();
     tracing::info!(sent, "bench source ended");
     Ok(())

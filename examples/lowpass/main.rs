@@ -3,8 +3,9 @@
 //! Build it with `cargo build --release --example lowpass`, then wire it into a pipeline as a
 //! `command` stage (see `README.md` beside this file).
 
+use calflow::runtime::filter::{run_filter, Filter};
 use calflow::runtime::records::Sample;
-use calflow::runtime::stage::{run_filter, Filter, StageContext};
+use calflow::stages::{KeyError, Keys};
 use serde::Deserialize;
 
 /// The stage's own keys, from its table in the pipeline file.
@@ -13,6 +14,19 @@ use serde::Deserialize;
 struct Config {
     /// Smoothing factor in (0, 1]: 1 passes the input through unchanged.
     alpha: f64,
+}
+
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        if self.alpha > 0.0 && self.alpha <= 1.0 {
+            Ok(())
+        } else {
+            Err(KeyError::new(
+                "alpha",
+                format!("must be in (0, 1], not {}", self.alpha),
+            ))
+        }
+    }
 }
 
 struct LowPass {
@@ -46,22 +60,16 @@ impl Filter for LowPass {
     }
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     calflow::runtime::init_logging();
-    let mut ctx = StageContext::from_env()?;
-    let config: Config = ctx.config()?;
-    if !(config.alpha > 0.0 && config.alpha <= 1.0) {
-        anyhow::bail!(
-            "stage `{}`: `alpha` must be in (0, 1], not {}",
-            ctx.name(),
-            config.alpha
-        );
-    }
-    run_filter(
-        &mut ctx,
-        &mut LowPass {
+    // The runtime does the rest: readiness, waiting, checkpoints, end of stream, SIGTERM,
+    // and the exit code that tells the launcher how the stage ended.
+    calflow::runtime::stage::main(|ctx| {
+        let config: Config = ctx.config()?;
+        let filter = LowPass {
             alpha: config.alpha,
             state: None,
-        },
-    )
+        };
+        run_filter(ctx, filter)
+    })
 }

@@ -49,19 +49,24 @@ pub struct DetectorConfig {
     pub noise_floor: f64,
 }
 
+impl DetectorConfig {
+    /// The defaults, also those of the `segment` stage's keys.
+    pub const DEFAULT: Self = Self {
+        window: 0.2,
+        learn: 2.0,
+        motion_ratio: 4.0,
+        rest_ratio: 2.0,
+        shift_ratio: 16.0,
+        min_motion: 0.3,
+        min_rest: 1.0,
+        guard: 0.1,
+        noise_floor: 1e-4,
+    };
+}
+
 impl Default for DetectorConfig {
     fn default() -> Self {
-        Self {
-            window: 0.2,
-            learn: 2.0,
-            motion_ratio: 4.0,
-            rest_ratio: 2.0,
-            shift_ratio: 16.0,
-            min_motion: 0.3,
-            min_rest: 1.0,
-            guard: 0.1,
-            noise_floor: 1e-4,
-        }
+        Self::DEFAULT
     }
 }
 

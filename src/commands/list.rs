@@ -3,8 +3,8 @@
 use std::fmt::Write as _;
 
 use super::discover::{self, Stream};
+use crate::runtime::driver::STATS_PERIOD;
 use crate::runtime::port::public_name;
-use crate::runtime::stage::STATS_PERIOD;
 use crate::runtime::status::{latest_of_each, text_of, StageState, StageStats, STATS_PORT};
 
 #[derive(clap::Args, Debug)]

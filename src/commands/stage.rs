@@ -1,6 +1,6 @@
 //! `calflow stage NAME`: the body of one built-in stage process.
 
-use crate::runtime::stage::StageContext;
+use crate::runtime::stage;
 
 #[derive(clap::Args, Debug)]
 pub struct StageArgs {
@@ -8,14 +8,18 @@ pub struct StageArgs {
     pub name: String,
 }
 
-pub fn run(args: &StageArgs) -> anyhow::Result<()> {
-    let mut ctx = StageContext::from_env()?;
+/// Runs the stage and exits with the code that tells the launcher how it ended.
+pub fn run(args: &StageArgs) -> ! {
     let span = tracing::info_span!("stage", name = %args.name);
     let _enter = span.enter();
-    let kind = crate::stages::kind(&ctx.spec().kind)
-        .ok_or_else(|| anyhow::anyhow!("unknown stage kind `{}`", ctx.spec().kind))?;
-    let body = kind
-        .run
-        .ok_or_else(|| anyhow::anyhow!("stage kind `{}` runs its own executable", kind.kind))?;
-    body(&mut ctx)
+    let code = stage::exit_code(|ctx| {
+        let kind = crate::stages::kind(&ctx.spec().kind)
+            .ok_or_else(|| anyhow::anyhow!("unknown stage kind `{}`", ctx.spec().kind))?;
+        let body = kind
+            .run
+            .ok_or_else(|| anyhow::anyhow!("stage kind `{}` runs its own executable", kind.kind))?;
+        body(ctx)
+    });
+    drop(_enter);
+    std::process::exit(code)
 }

@@ -8,3 +8,14 @@ pub mod line;
 pub mod references;
 pub mod serial;
 pub mod toml_error;
+
+/// `text` kept to one line: a value quoted from a file may hold a newline or another control
+/// character, which is shown escaped.
+pub fn one_line(text: &str) -> String {
+    text.chars()
+        .map(|c| match c.is_control() {
+            true => c.escape_default().to_string(),
+            false => c.to_string(),
+        })
+        .collect()
+}

@@ -26,6 +26,7 @@ use serde::Deserialize;
 use toml::Spanned;
 
 use crate::io::toml_error::{line_of, one_line};
+use crate::runtime::port::Qos;
 use crate::runtime::records::Record as _;
 use crate::runtime::stage::StageSpec;
 use crate::stages::{self, ValueType};
@@ -111,14 +112,7 @@ pub enum PipelineError {
 /// An invalid-pipeline error, kept to one line: a value quoted from the file may hold a
 /// newline or another control character, which is shown escaped.
 fn invalid(message: String) -> PipelineError {
-    let line = message
-        .chars()
-        .map(|c| match c.is_control() {
-            true => c.escape_default().to_string(),
-            false => c.to_string(),
-        })
-        .collect();
-    PipelineError::Invalid(line)
+    PipelineError::Invalid(crate::io::one_line(&message))
 }
 
 type Value = Spanned<toml::Value>;
@@ -244,6 +238,21 @@ impl Pipeline {
         }
         check_wiring(&loc, &tables, &stages)?;
         let order = start_order(&loc, &tables, &stages)?;
+        let configs: BTreeMap<String, toml::Table> = stages
+            .iter()
+            .map(|s| (s.spec.name.clone(), s.spec.config.clone()))
+            .collect();
+        for stage in &mut stages {
+            stage.spec.upstream = stage
+                .spec
+                .inputs
+                .iter()
+                .filter_map(|(port, producer)| {
+                    let producer = producer.split_once('/').map_or(producer.as_str(), |p| p.0);
+                    Some((port.clone(), configs.get(producer)?.clone()))
+                })
+                .collect();
+        }
         let mut by_name: BTreeMap<String, Stage> = stages
             .into_iter()
             .map(|s| (s.spec.name.clone(), s))
@@ -367,7 +376,17 @@ fn validate_stage(
 
     // A command stage's remaining keys belong to the user's program; it checks them itself.
     let mut config = toml::Table::new();
+    let origins: BTreeMap<String, Origin> = keys
+        .iter()
+        .map(|(k, (_, o))| (k.clone(), o.clone()))
+        .collect();
     for (key, (value, origin)) in keys {
+        if let Some(bad) = non_finite(&value) {
+            return Err(loc.at(
+                &origin,
+                format!("stage `{name}`: `{key}` must be a finite number, not {bad}"),
+            ));
+        }
         if is_command {
             config.insert(key, value);
             continue;
@@ -428,6 +447,13 @@ fn validate_stage(
         }
     }
 
+    if !is_command {
+        (kind.check)(&config).map_err(|e| {
+            let origin = origins.get(&e.key).unwrap_or(&table_origin);
+            loc.at(origin, format!("stage `{name}` ({kind_name}): {e}"))
+        })?;
+    }
+
     Ok(Stage {
         spec: StageSpec {
             pipeline: pipeline.to_string(),
@@ -435,10 +461,22 @@ fn validate_stage(
             kind: kind_name,
             inputs: inputs.into_iter().map(|(k, (v, _))| (k, v)).collect(),
             config,
+            upstream: BTreeMap::new(),
         },
         command,
         outputs,
     })
+}
+
+/// The first float in `value` (or in its arrays and tables) that is NaN or infinite: no
+/// stage can run with one, and JSON, which hands the keys to a stage, has none.
+fn non_finite(value: &toml::Value) -> Option<f64> {
+    match value {
+        toml::Value::Float(f) if !f.is_finite() => Some(*f),
+        toml::Value::Array(items) => items.iter().find_map(non_finite),
+        toml::Value::Table(table) => table.values().find_map(non_finite),
+        _ => None,
+    }
 }
 
 /// `input = "stage[/port]"` (the input `first_port`) or `inputs = { port = "stage[/port]" }`.
@@ -588,11 +626,24 @@ fn check_wiring(
                 .map(move |(port, record)| (format!("{}/{port}", s.spec.name), record.as_str()))
         })
         .collect();
+    let mut readers: BTreeMap<&str, usize> = BTreeMap::new();
     for stage in stages {
         let kind = stages::kind(&stage.spec.kind).expect("validated kind");
         let is_command = kind.run.is_none();
         for (port, producer) in &stage.spec.inputs {
             let origin = origin_of(&stage.spec.name);
+            let count = readers.entry(producer.as_str()).or_default();
+            *count += 1;
+            if *count > Qos::MAX_PIPELINE_SUBSCRIBERS {
+                return Err(loc.at(
+                    &origin,
+                    format!(
+                        "stage `{}`: `{producer}` has more than {} readers in the pipeline (a tap reads it without limit)",
+                        stage.spec.name,
+                        Qos::MAX_PIPELINE_SUBSCRIBERS
+                    ),
+                ));
+            }
             let expected = match kind.inputs.iter().find(|p| p.name == port) {
                 Some(p) => p.record,
                 None if is_command => crate::runtime::records::Sample::TYPE_NAME,

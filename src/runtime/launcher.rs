@@ -20,8 +20,9 @@ use iceoryx2::prelude::*;
 use signal_hook::consts::{SIGCHLD, SIGINT, SIGTERM};
 
 use super::checkpoint::{RunDir, RUN_DIR_ENV};
+use super::driver::{exit, STATS_PERIOD as STATUS_PERIOD};
 use super::port::{Output, PortError};
-use super::stage::{FINISHED_ENV, READY_FD_ENV, SPEC_ENV, STATS_PERIOD as STATUS_PERIOD};
+use super::stage::{FINISHED_ENV, READY_FD_ENV, SPEC_ENV};
 use super::status::{
     fixed_text, LauncherStatus, StageState, StageStatus, LAUNCHER, MAX_STAGES, STATUS_PORT,
 };
@@ -39,6 +40,8 @@ pub enum RunError {
     Port(#[from] PortError),
     #[error("stage `{stage}` did not start: {reason}")]
     Start { stage: String, reason: String },
+    #[error("stage `{stage}` stopped the run: {reason} (its error is above)")]
+    Fatal { stage: String, reason: String },
     #[error("stage `{stage}` failed {crashes} times in a row (last: {last}); giving up")]
     GaveUp {
         stage: String,
@@ -67,6 +70,35 @@ struct Supervised {
     crashes_in_a_row: u32,
     last_exit: i32,
     restart_at: Option<Instant>,
+    /// When it last said it was ready: once up this long it is healthy again.
+    ready_at: Option<Instant>,
+}
+
+/// A stage up this long since it was ready is healthy: its crashes in a row start over.
+const HEALTHY_AFTER: Duration = Duration::from_secs(2);
+
+/// How a stage process ended, from its exit status (see [`exit`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Exit {
+    /// Its inputs ended and its streams were drained.
+    Finished,
+    /// It stopped on SIGTERM, or was killed by it (a program without a handler).
+    Terminated,
+    /// It cannot run, and a restart cannot help.
+    Fatal,
+    /// It crashed: restart it.
+    Crashed,
+}
+
+impl Exit {
+    fn of(status: ExitStatus) -> Self {
+        match (status.code(), status.signal()) {
+            (Some(exit::FINISHED), _) => Exit::Finished,
+            (Some(exit::TERMINATED), _) | (None, Some(libc::SIGTERM)) => Exit::Terminated,
+            (Some(exit::FATAL), _) => Exit::Fatal,
+            _ => Exit::Crashed,
+        }
+    }
 }
 
 /// Options of a run besides the pipeline file.
@@ -91,6 +123,8 @@ pub struct Launcher {
 
 fn describe(status: ExitStatus) -> (String, i32) {
     match (status.code(), status.signal()) {
+        (Some(exit::TERMINATED), _) => ("stopped by SIGTERM".into(), exit::TERMINATED),
+        (Some(exit::FATAL), _) => ("an error a restart cannot mend".into(), exit::FATAL),
         (Some(code), _) => (format!("exit status {code}"), code),
         (None, Some(sig)) => (format!("killed by signal {sig}"), -sig),
         _ => ("unknown exit".into(), -1),
@@ -157,6 +191,7 @@ impl Launcher {
                 crashes_in_a_row: 0,
                 last_exit: 0,
                 restart_at: None,
+                ready_at: None,
             })
             .collect();
         Ok(Self {
@@ -187,6 +222,10 @@ impl Launcher {
                 self.shutdown();
                 return Err(e);
             }
+        }
+        // Crashes before ready count towards giving up at start, not afterwards.
+        for s in &mut self.stages {
+            s.crashes_in_a_row = 0;
         }
         tracing::info!(
             pipeline = %self.pipeline.name,
@@ -283,8 +322,78 @@ impl Launcher {
         cmd
     }
 
-    /// Spawns stage `index` and waits until it is ready.
+    /// Starts stage `index` and waits until it is ready. A stage that crashes before it is
+    /// ready is started again (its producers wait), up to `max_restarts` in a row; one that
+    /// exits otherwise before it is ready ends the run.
     fn start(&mut self, index: usize) -> Result<(), RunError> {
+        loop {
+            let status = match self.spawn(index)? {
+                Ready::Yes => return Ok(()),
+                Ready::Exited(status) => status,
+                Ready::TimedOut => {
+                    let s = &mut self.stages[index];
+                    let pid = s.child.as_ref().map_or(0, |c| c.id());
+                    return Err(RunError::Start {
+                        stage: s.stage.spec.name.clone(),
+                        reason: format!(
+                            "not ready after {} ms (pid {pid})",
+                            self.pipeline.supervisor.ready_timeout_ms
+                        ),
+                    });
+                }
+            };
+            let s = &mut self.stages[index];
+            let (text, code) = describe(status);
+            s.last_exit = code;
+            let name = s.stage.spec.name.clone();
+            match Exit::of(status) {
+                Exit::Crashed if s.crashes_in_a_row < self.pipeline.supervisor.max_restarts => {
+                    s.crashes_in_a_row += 1;
+                    s.restarts += 1;
+                    let crashes = s.crashes_in_a_row;
+                    let backoff = self.backoff(crashes);
+                    tracing::warn!(stage = %name, "stage crashed before it was ready ({text}); starting it again in {backoff:?}");
+                    std::thread::sleep(backoff);
+                }
+                Exit::Crashed => {
+                    return Err(RunError::GaveUp {
+                        stage: name,
+                        crashes: s.crashes_in_a_row + 1,
+                        last: text,
+                    })
+                }
+                Exit::Fatal => {
+                    return Err(RunError::Fatal {
+                        stage: name,
+                        reason: text,
+                    })
+                }
+                Exit::Finished | Exit::Terminated => {
+                    return Err(RunError::Start {
+                        stage: name,
+                        reason: format!(
+                            "it exited before it was ready ({text}), so its ports never existed"
+                        ),
+                    })
+                }
+            }
+        }
+    }
+
+    /// The pause before restarting a stage after its `crashes`-th crash in a row.
+    fn backoff(&self, crashes: u32) -> Duration {
+        let supervisor = &self.pipeline.supervisor;
+        Duration::from_millis(
+            supervisor
+                .restart_backoff_ms
+                .saturating_mul(1 << crashes.saturating_sub(1).min(16))
+                .min(supervisor.restart_backoff_max_ms),
+        )
+    }
+
+    /// Spawns stage `index` in a process group of its own (stopped as a group, so a
+    /// command stage's children go with it) and waits until it says it is ready.
+    fn spawn(&mut self, index: usize) -> Result<Ready, RunError> {
         let stage = self.stages[index].stage.clone();
         let start_error = |reason: String| RunError::Start {
             stage: stage.spec.name.clone(),
@@ -293,6 +402,7 @@ impl Launcher {
         let mut cmd = self.command_for(&stage);
         let (read_fd, write_fd) = ready_pipe().map_err(|e| start_error(e.to_string()))?;
         cmd.env(READY_FD_ENV, write_fd.to_string());
+        cmd.process_group(0);
         let parent = std::process::id() as i32;
         // SAFETY: only async-signal-safe calls between fork and exec.
         unsafe {
@@ -309,7 +419,7 @@ impl Launcher {
         let spawned = cmd.spawn();
         // SAFETY: our copy of the write end; the child has its own.
         unsafe { libc::close(write_fd) };
-        let child = match spawned {
+        let mut child = match spawned {
             Ok(child) => child,
             Err(e) => {
                 unsafe { libc::close(read_fd) };
@@ -318,70 +428,80 @@ impl Launcher {
             }
         };
         let pid = child.id();
-        let supervised = &mut self.stages[index];
-        supervised.child = Some(child);
-        supervised.state = StageState::Starting;
         let timeout = Duration::from_millis(self.pipeline.supervisor.ready_timeout_ms);
         let ready = wait_ready(read_fd, timeout);
         unsafe { libc::close(read_fd) };
+        let supervised = &mut self.stages[index];
         match ready {
-            Ready::Yes => {
+            ReadyByte::Yes => {
+                supervised.child = Some(child);
                 supervised.state = StageState::Running;
+                supervised.ready_at = Some(Instant::now());
                 tracing::info!(stage = %stage.spec.name, pid, "stage ready");
-                Ok(())
+                Ok(Ready::Yes)
             }
-            Ready::Exited => {
-                // It may have exited 0 at once (nothing to do) or crashed; `reap` decides.
-                supervised.state = StageState::Running;
-                Ok(())
+            ReadyByte::Exited => {
+                // The pipe closed: it exited (or closed the fd and will not say ready).
+                let status = child.wait().map_err(|e| start_error(e.to_string()))?;
+                stop_group(pid);
+                Ok(Ready::Exited(status))
             }
-            Ready::TimedOut => Err(start_error(format!(
-                "not ready after {} ms (pid {pid})",
-                timeout.as_millis()
-            ))),
+            ReadyByte::TimedOut => {
+                supervised.child = Some(child);
+                Ok(Ready::TimedOut)
+            }
         }
     }
 
     /// Collects exited stages; returns the end of the run once every stage has finished.
     fn reap(&mut self) -> Result<Option<RunEnd>, RunError> {
-        let supervisor = self.pipeline.supervisor.clone();
-        for s in &mut self.stages {
+        for index in 0..self.stages.len() {
+            let s = &mut self.stages[index];
             let Some(child) = s.child.as_mut() else {
                 continue;
             };
             let Ok(Some(status)) = child.try_wait() else {
                 continue;
             };
+            stop_group(child.id());
             s.child = None;
             let (text, code) = describe(status);
             s.last_exit = code;
-            if status.success() {
-                s.state = StageState::Finished;
-                tracing::info!(stage = %s.stage.spec.name, "stage finished");
-                continue;
+            let name = s.stage.spec.name.clone();
+            match Exit::of(status) {
+                Exit::Finished => {
+                    s.state = StageState::Finished;
+                    tracing::info!(stage = %name, "stage finished");
+                    continue;
+                }
+                Exit::Fatal => {
+                    s.state = StageState::Failed;
+                    let err = RunError::Fatal {
+                        stage: name,
+                        reason: text,
+                    };
+                    self.shutdown();
+                    return Err(err);
+                }
+                // Stopped by someone else: it did not finish, so it must go on.
+                Exit::Terminated | Exit::Crashed => {}
             }
             s.crashes_in_a_row += 1;
-            if s.crashes_in_a_row > supervisor.max_restarts {
+            if s.crashes_in_a_row > self.pipeline.supervisor.max_restarts {
                 s.state = StageState::Failed;
                 let err = RunError::GaveUp {
-                    stage: s.stage.spec.name.clone(),
+                    stage: name,
                     crashes: s.crashes_in_a_row,
                     last: text,
                 };
-                tracing::error!("{err}");
                 self.shutdown();
                 return Err(err);
             }
-            let backoff = supervisor
-                .restart_backoff_ms
-                .saturating_mul(1 << (s.crashes_in_a_row - 1).min(16))
-                .min(supervisor.restart_backoff_max_ms);
-            tracing::warn!(
-                stage = %s.stage.spec.name,
-                "stage crashed ({text}); restarting in {backoff} ms"
-            );
+            let backoff = self.backoff(self.stages[index].crashes_in_a_row);
+            tracing::warn!(stage = %name, "stage ended ({text}) before its input did; restarting it in {backoff:?}");
+            let s = &mut self.stages[index];
             s.state = StageState::Restarting;
-            s.restart_at = Some(Instant::now() + Duration::from_millis(backoff));
+            s.restart_at = Some(Instant::now() + backoff);
         }
         let all_finished = self.stages.iter().all(|s| s.state == StageState::Finished);
         Ok(all_finished.then_some(RunEnd::Drained))
@@ -394,39 +514,31 @@ impl Launcher {
                 self.stages[index].restart_at = None;
                 self.stages[index].restarts += 1;
                 if let Err(e) = self.start(index) {
-                    tracing::warn!("{e}");
-                    // Counts as another crash in a row; `reap` schedules the next try.
-                    self.stages[index].crashes_in_a_row += 1;
-                    self.stages[index].state = StageState::Restarting;
-                    self.stages[index].restart_at = Some(
-                        Instant::now()
-                            + Duration::from_millis(
-                                self.pipeline.supervisor.restart_backoff_max_ms,
-                            ),
-                    );
-                    if self.stages[index].crashes_in_a_row > self.pipeline.supervisor.max_restarts {
-                        self.shutdown();
-                        return Err(e);
-                    }
+                    self.shutdown();
+                    return Err(e);
                 }
             }
         }
         // A stage that stays up for a while is healthy again.
         for s in &mut self.stages {
-            if s.state == StageState::Running && s.restart_at.is_none() {
-                s.crashes_in_a_row = s.crashes_in_a_row.min(s.restarts);
+            if s.state == StageState::Running
+                && s.ready_at.is_some_and(|t| t.elapsed() >= HEALTHY_AFTER)
+            {
+                s.crashes_in_a_row = 0;
             }
         }
         Ok(())
     }
 
-    /// SIGTERM to every stage, wait for them to flush, kill what is left.
+    /// SIGTERM to every stage's process group, wait for them to save and exit, kill what is
+    /// left. Bounded by the grace period.
     fn shutdown(&mut self) -> Vec<String> {
         for s in &mut self.stages {
             s.restart_at = None;
             if let Some(child) = &s.child {
                 s.state = StageState::Stopping;
-                unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+                // SAFETY: plain kill(2) to the stage's group.
+                unsafe { libc::kill(-(child.id() as i32), libc::SIGTERM) };
             }
         }
         let deadline =
@@ -445,11 +557,12 @@ impl Launcher {
                     _ => break None,
                 }
             };
-            match status {
-                Some(status) if status.success() => s.state = StageState::Finished,
-                Some(status) => {
+            match status.map(Exit::of) {
+                Some(Exit::Finished | Exit::Terminated) => s.state = StageState::Finished,
+                Some(_) => {
                     s.state = StageState::Failed;
-                    unclean.push(format!("{} ({})", s.stage.spec.name, describe(status).0));
+                    let text = describe(status.expect("some")).0;
+                    unclean.push(format!("{} ({text})", s.stage.spec.name));
                 }
                 None => {
                     let _ = child.kill();
@@ -461,6 +574,7 @@ impl Launcher {
                     ));
                 }
             }
+            stop_group(child.id());
         }
         unclean
     }
@@ -511,19 +625,34 @@ fn ready_pipe() -> std::io::Result<(i32, i32)> {
     Ok((fds[0], fds[1]))
 }
 
+/// What came of starting a stage.
 enum Ready {
+    Yes,
+    /// It exited before it was ready.
+    Exited(ExitStatus),
+    TimedOut,
+}
+
+/// What the ready pipe said.
+enum ReadyByte {
     Yes,
     Exited,
     TimedOut,
 }
 
+/// Kills whatever is left of a stage's process group (a command stage's children).
+fn stop_group(pid: u32) {
+    // SAFETY: plain kill(2); the group may be gone already.
+    unsafe { libc::kill(-(pid as i32), libc::SIGKILL) };
+}
+
 /// Waits for the stage's one byte on the ready pipe; EOF means it exited first.
-fn wait_ready(fd: i32, timeout: Duration) -> Ready {
+fn wait_ready(fd: i32, timeout: Duration) -> ReadyByte {
     let deadline = Instant::now() + timeout;
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
-            return Ready::TimedOut;
+            return ReadyByte::TimedOut;
         }
         let mut pfd = libc::pollfd {
             fd,
@@ -536,14 +665,18 @@ fn wait_ready(fd: i32, timeout: Duration) -> Ready {
             if std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
                 continue;
             }
-            return Ready::Exited;
+            return ReadyByte::Exited;
         }
         if n == 0 {
-            return Ready::TimedOut;
+            return ReadyByte::TimedOut;
         }
         let mut byte = 0u8;
         // SAFETY: reading one byte into a local.
         let read = unsafe { libc::read(fd, (&mut byte as *mut u8).cast(), 1) };
-        return if read == 1 { Ready::Yes } else { Ready::Exited };
+        return if read == 1 {
+            ReadyByte::Yes
+        } else {
+            ReadyByte::Exited
+        };
     }
 }

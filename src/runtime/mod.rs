@@ -1,7 +1,10 @@
 //! The runtime: record types, ports over iceoryx2, the stage process loop, the launcher and
-//! its supervisor. Stages (in `crate::stages`) are thin loops built on it.
+//! its supervisor, and the driver that runs every stage's life. Stages (in `crate::stages`)
+//! are small implementations of [`driver::Stage`].
 
 pub mod checkpoint;
+pub mod driver;
+pub mod filter;
 pub mod launcher;
 pub mod port;
 pub mod records;

@@ -24,6 +24,7 @@
 use std::cell::{Cell, RefCell};
 use std::collections::VecDeque;
 use std::marker::PhantomData;
+use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::Listener;
@@ -105,8 +106,6 @@ const UNDELIVERED_TIMEOUT: Duration = Duration::from_secs(5);
 /// Pause between those resends.
 const UNDELIVERED_RETRY: Duration = Duration::from_millis(1);
 
-/// How often a finished writer looks whether its readers have drained.
-const LINGER_POLL: Duration = Duration::from_millis(5);
 /// How long a finished writer that keeps a replay stays after its last reader went: a reader
 /// that crashed is removed by its successor's node a moment before the successor subscribes
 /// and asks for its replay.
@@ -467,22 +466,33 @@ impl<T: Record> Writer<T> {
         len: usize,
         make: &impl Fn(usize) -> T,
         mut sent: impl FnMut(&[T]),
-    ) -> Result<(), String> {
+    ) -> Result<(), WriteError> {
         let deadline = Instant::now() + UNDELIVERED_TIMEOUT;
         let mut first = true;
         loop {
             let sample = self
                 .publisher
                 .loan_slice_uninit(len)
-                .map_err(|e| format!("{e:?}"))?
+                .map_err(|e| WriteError::Failed(format!("{e:?}")))?
                 .write_from_fn(make);
             if std::mem::take(&mut first) {
                 sent(sample.payload());
             }
-            let delivered = sample.send().map_err(|e| format!("{e:?}"))?;
+            let delivered = match sample.send() {
+                Ok(delivered) => delivered,
+                // A lossless send that waits for a full reader fails when a signal cuts its
+                // sleep short (iceoryx2 says InternalError; the batch reached only some
+                // readers). SIGTERM ends the send; anything else (SIGCONT after SIGSTOP, a
+                // debugger) sends it again, and readers that had it drop the copy.
+                Err(_) if crate::runtime::driver::terminated() => {
+                    return Err(WriteError::Terminated)
+                }
+                Err(iceoryx2::port::SendError::InternalError) => continue,
+                Err(e) => return Err(WriteError::Failed(format!("{e:?}"))),
+            };
             self.notifier
                 .notify_with_custom_event_id(EventId::new(event::DATA))
-                .map_err(|e| format!("{e:?}"))?;
+                .map_err(|e| WriteError::Failed(format!("{e:?}")))?;
             let readers = self.service.dynamic_config().number_of_subscribers();
             if self.flavour == Flavour::Public || delivered >= readers {
                 return Ok(());
@@ -500,7 +510,9 @@ impl<T: Record> Writer<T> {
                 );
                 return Ok(());
             }
-            std::thread::sleep(UNDELIVERED_RETRY);
+            if crate::runtime::driver::pause(UNDELIVERED_RETRY).is_err() {
+                return Err(WriteError::Terminated);
+            }
         }
     }
 
@@ -601,10 +613,8 @@ impl<T: Record> Output<T> {
         make: impl Fn(usize, &S) -> T,
     ) -> Result<(), SendError> {
         self.serve_replays()?;
-        let failed = |detail| SendError {
-            port: self.name.clone(),
-            detail,
-        };
+        let port = &self.name;
+        let failed = |e| send_error(port, e);
         for (n, chunk) in input.chunks(Qos::MAX_BATCH).enumerate() {
             let item = |i: usize| make(n * Qos::MAX_BATCH + i, &chunk[i]);
             let replay = &mut self.replay;
@@ -650,10 +660,7 @@ impl<T: Record> Output<T> {
         for chunk in records.chunks(Qos::MAX_BATCH) {
             self.lossless
                 .send_with(chunk.len(), &|i| chunk[i], |_| {})
-                .map_err(|detail| SendError {
-                    port: self.name.clone(),
-                    detail,
-                })?;
+                .map_err(|e| send_error(&self.name, e))?;
         }
         if self.ended.get() {
             self.lossless.end();
@@ -675,45 +682,73 @@ impl<T: Record> Output<T> {
         self.public.end();
     }
 
-    /// Waits until every pipeline reader has let go of the stream, serving replays meanwhile.
-    /// A reader maps a writer's shared memory only when it next receives; were the writer to
-    /// exit first, the records still queued for that reader would go with the memory. Readers
-    /// leave once they have drained, so this returns when the stream has been consumed (or on
-    /// SIGINT/SIGTERM).
-    pub fn linger(&self, node: &Node<ipc::Service>) {
-        let grace = if self.replay.as_ref().is_some_and(|r| r.records.is_some()) {
+    /// How long a finished writer stays after its last reader went: one that keeps a replay
+    /// waits for a crashed reader's successor, whose node removes the dead reader a moment
+    /// before it subscribes and asks for its replay.
+    pub fn linger_grace(&self) -> Duration {
+        if self.replay.as_ref().is_some_and(|r| r.records.is_some()) {
             LINGER_GRACE
         } else {
             Duration::ZERO
-        };
-        let mut alone_since: Option<Instant> = None;
-        loop {
-            if let Err(e) = self.serve_replays() {
-                tracing::warn!("{e}");
-            }
-            if self.readers() > 0 {
-                alone_since = None;
-            } else if alone_since.get_or_insert_with(Instant::now).elapsed() >= grace {
-                return;
-            }
-            if node.wait(LINGER_POLL).is_err() {
-                return;
-            }
         }
     }
+}
 
-    /// Ends the stream and lingers until it has been consumed.
-    pub fn finish(&self, node: &Node<ipc::Service>) {
-        self.end();
-        self.linger(node);
+/// What the stage driver does with any output, whatever its records: serve it, end it, and
+/// linger until its readers have drained it.
+pub trait OutputPort {
+    fn counters(&self) -> PortCounters;
+    fn serve_replays(&self) -> Result<(), SendError>;
+    fn update_connections(&self);
+    fn end(&self);
+    fn readers(&self) -> usize;
+    fn linger_grace(&self) -> Duration;
+}
+
+impl<T: Record> OutputPort for Output<T> {
+    fn counters(&self) -> PortCounters {
+        Output::counters(self)
+    }
+    fn serve_replays(&self) -> Result<(), SendError> {
+        Output::serve_replays(self)
+    }
+    fn update_connections(&self) {
+        Output::update_connections(self)
+    }
+    fn end(&self) {
+        Output::end(self)
+    }
+    fn readers(&self) -> usize {
+        Output::readers(self)
+    }
+    fn linger_grace(&self) -> Duration {
+        Output::linger_grace(self)
     }
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("cannot send on `{port}`: {detail}")]
-pub struct SendError {
-    pub port: String,
-    pub detail: String,
+pub enum SendError {
+    #[error("cannot send on `{port}`: {detail}")]
+    Failed { port: String, detail: String },
+    /// SIGTERM or SIGINT came while the send waited for a reader.
+    #[error("stopped while sending")]
+    Terminated,
+}
+
+fn send_error(port: &str, e: WriteError) -> SendError {
+    match e {
+        WriteError::Failed(detail) => SendError::Failed {
+            port: port.to_string(),
+            detail,
+        },
+        WriteError::Terminated => SendError::Terminated,
+    }
+}
+
+/// Why [`Writer::send_with`] gave up.
+enum WriteError {
+    Failed(String),
+    Terminated,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -729,7 +764,8 @@ pub struct ReceiveError {
 pub struct Input<T: Record> {
     name: String,
     subscriber: Subscriber<ipc::Service, [T], ()>,
-    listener: Listener<ipc::Service>,
+    /// Shared with the stage driver, which waits on it while the stage owns the port.
+    listener: Rc<Listener<ipc::Service>>,
     next_seq: Cell<Option<u64>>,
     /// Until when records past `next_seq` are set aside for the replay asked for by
     /// [`Input::resume`] (they come again in it).
@@ -788,7 +824,7 @@ impl<T: Record> Input<T> {
         Ok(Self {
             name: service.to_string(),
             subscriber,
-            listener,
+            listener: Rc::new(listener),
             // A pipeline reader starts before its writer, so the first record it is owed is
             // seq 0; a reader restarted mid-stream thus counts what it missed as lost. A tap
             // joins whenever it likes and counts gaps from its first record on.
@@ -804,6 +840,11 @@ impl<T: Record> Input<T> {
 
     pub fn listener(&self) -> &Listener<ipc::Service> {
         &self.listener
+    }
+
+    /// The listener, for the driver to wait on while the stage keeps the port.
+    pub fn listener_handle(&self) -> Rc<Listener<ipc::Service>> {
+        Rc::clone(&self.listener)
     }
 
     pub fn name(&self) -> &str {

@@ -99,6 +99,14 @@ impl Sample {
     pub fn set_a(&mut self, a: [f64; 3]) {
         [self.ax, self.ay, self.az] = a;
     }
+
+    /// The one GAP rule: the first sample after a hole in a stream (records lost upstream, a
+    /// restarted stage) carries the flag.
+    pub fn flag_gap(samples: &mut [Sample], gap: bool) {
+        if let (true, Some(first)) = (gap, samples.first_mut()) {
+            first.flags |= flags::GAP;
+        }
+    }
 }
 
 impl Record for Sample {

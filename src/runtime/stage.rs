@@ -1,19 +1,19 @@
-//! The stage process: what the launcher tells a stage, its ports, and the loop that blocks on
-//! its inputs. Built-in stages and users' own executables (`kind = "command"`) use the same
-//! [`StageContext`], so a custom stage is an ordinary Rust program (see
+//! The stage process: what the launcher tells a stage and its ports. Built-in stages and
+//! users' own executables (`kind = "command"`) use the same [`StageContext`] and the same
+//! driver ([`super::driver`]), so a custom stage is an ordinary Rust program (see
 //! `examples/lowpass`).
 
 use std::cell::RefCell;
 use std::collections::BTreeMap;
-use std::time::Duration;
+use std::process::ExitCode;
 
-use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{Checkpoint, MAX_UNSAVED, RUN_DIR_ENV};
-use super::port::{lossless_name, Flavour, Input, Output, PortCounters, PortError};
-use super::records::{Record, Sample};
+use super::checkpoint::{Checkpoint, RUN_DIR_ENV};
+use super::driver::{exit, Ending};
+use super::port::{lossless_name, Flavour, Input, Output, PortError};
+use super::records::Record;
 use super::status::{StageStats, StatsWriter};
 
 /// Environment variable carrying the [`StageSpec`] as JSON.
@@ -23,9 +23,6 @@ pub const READY_FD_ENV: &str = "CALFLOW_READY_FD";
 /// Environment variable listing (comma-separated) the stages that had finished when this
 /// one was started.
 pub const FINISHED_ENV: &str = "CALFLOW_FINISHED";
-
-/// How often a stage publishes its counters for `calflow list`.
-pub const STATS_PERIOD: Duration = Duration::from_secs(1);
 
 /// Everything a stage process needs to know, handed over by the launcher.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -37,6 +34,10 @@ pub struct StageSpec {
     pub inputs: BTreeMap<String, String>,
     /// The stage's own keys from the pipeline file (after `--set`), minus kind and inputs.
     pub config: toml::Table,
+    /// Input port name → the keys of the stage producing it (a stage may depend on its
+    /// producer's settings: `integrate` on the detector's latency).
+    #[serde(default)]
+    pub upstream: BTreeMap<String, toml::Table>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -57,47 +58,12 @@ pub enum StageError {
     Wait { stage: String, detail: String },
 }
 
-/// Why a stage's wait loop returned.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Ending {
-    /// The handler said it is done (its inputs ended).
-    Finished,
-    /// SIGINT or SIGTERM: flush and exit.
-    Terminated,
-}
-
-/// What woke the loop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Wake {
-    /// Input `i` (index into the listeners passed to [`StageContext::wait_loop`]) has news.
-    Input(usize),
-    /// The periodic tick.
-    Tick,
-}
-
-/// Whether to keep waiting.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Flow {
-    Continue,
-    Stop,
-}
-
-impl Flow {
-    /// Stop once the stream a stage follows has ended.
-    pub fn stop_if(ended: bool) -> Self {
-        if ended {
-            Flow::Stop
-        } else {
-            Flow::Continue
-        }
-    }
-}
-
 /// A stage's view of the pipeline: its spec, its iceoryx2 node, its ports.
 pub struct StageContext {
     spec: StageSpec,
     node: Node<ipc::Service>,
     ready_fd: Option<i32>,
+    ready: bool,
     stats: RefCell<StatsWriter>,
 }
 
@@ -122,7 +88,8 @@ impl StageContext {
             .map_err(|e| node_error(format!("{e:?}")))?;
         let node = NodeBuilder::new()
             .name(&node_name)
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            // The driver handles SIGTERM itself (see `driver::terminated`).
+            .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| node_error(format!("{e:?}")))?;
         let stats = StatsWriter::open(&node, &spec.pipeline, &spec.name)?;
@@ -130,6 +97,7 @@ impl StageContext {
             spec,
             node,
             ready_fd,
+            ready: false,
             stats: RefCell::new(stats),
         })
     }
@@ -146,16 +114,12 @@ impl StageContext {
         &self.node
     }
 
-    /// The stage's keys, deserialised into its configuration type.
-    pub fn config<T: serde::de::DeserializeOwned>(&self) -> Result<T, StageError> {
-        self.spec
-            .config
-            .clone()
-            .try_into()
-            .map_err(|e: toml::de::Error| StageError::Config {
-                stage: self.spec.name.clone(),
-                message: e.message().to_string(),
-            })
+    /// The stage's keys, deserialised into its configuration type and checked.
+    pub fn config<K: crate::stages::Keys>(&self) -> Result<K, StageError> {
+        K::parse(&self.spec.config).map_err(|e| StageError::Config {
+            stage: self.spec.name.clone(),
+            message: e.to_string(),
+        })
     }
 
     /// Whether input `port` is wired in the pipeline.
@@ -205,6 +169,7 @@ impl StageContext {
 
     /// Tells the launcher that every port exists, so the stages upstream may start sending.
     pub fn ready(&mut self) {
+        self.ready = true;
         if let Some(fd) = self.ready_fd.take() {
             // SAFETY: the fd was handed to us by the launcher for exactly this one write.
             unsafe {
@@ -214,143 +179,46 @@ impl StageContext {
         }
     }
 
+    /// Whether [`StageContext::ready`] was called.
+    pub fn is_ready(&self) -> bool {
+        self.ready
+    }
+
     /// Publishes the stage's counters for `calflow list`.
-    pub fn publish_stats(&self, inputs: &[PortCounters], outputs: &[PortCounters], bad_input: u64) {
-        self.stats
-            .borrow_mut()
-            .publish(StageStats::collect(inputs, outputs, bad_input));
-    }
-
-    /// Sleeps for `duration` unless a termination request arrives (then returns false).
-    pub fn sleep(&self, duration: Duration) -> bool {
-        self.node.wait(duration).is_ok()
-    }
-
-    /// Blocks until one of `listeners` fires or `tick` passes, and calls `on_wake` for each.
-    /// Nothing spins: an idle stage sleeps in the WaitSet.
-    pub fn wait_loop(
-        &self,
-        listeners: &[&Listener<ipc::Service>],
-        tick: Duration,
-        mut on_wake: impl FnMut(Wake) -> anyhow::Result<Flow>,
-    ) -> anyhow::Result<Ending> {
-        let wait_error = |detail: String| StageError::Wait {
-            stage: self.spec.name.clone(),
-            detail,
-        };
-        let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-            .create::<ipc::Service>()
-            .map_err(|e| wait_error(format!("{e:?}")))?;
-        let guards = listeners
-            .iter()
-            .map(|l| waitset.attach_notification(*l))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| wait_error(format!("{e:?}")))?;
-        let tick_guard = waitset
-            .attach_interval(tick)
-            .map_err(|e| wait_error(format!("{e:?}")))?;
-        let mut failure = None;
-        let mut finished = false;
-        let result = waitset
-            .wait_and_process(|id| {
-                let wake = if id.has_event_from(&tick_guard) {
-                    Some(Wake::Tick)
-                } else {
-                    guards
-                        .iter()
-                        .position(|g| id.has_event_from(g))
-                        .map(Wake::Input)
-                };
-                let Some(wake) = wake else {
-                    return CallbackProgression::Continue;
-                };
-                match on_wake(wake) {
-                    Ok(Flow::Continue) => CallbackProgression::Continue,
-                    Ok(Flow::Stop) => {
-                        finished = true;
-                        CallbackProgression::Stop
-                    }
-                    Err(e) => {
-                        failure = Some(e);
-                        CallbackProgression::Stop
-                    }
-                }
-            })
-            .map_err(|e| wait_error(format!("{e:?}")))?;
-        if let Some(e) = failure {
-            return Err(e);
-        }
-        Ok(match result {
-            _ if finished => Ending::Finished,
-            _ => Ending::Terminated,
-        })
+    pub fn publish_stats(&self, stats: StageStats) {
+        self.stats.borrow_mut().publish(stats);
     }
 }
 
-/// A stage that turns a stream of samples into another, one batch at a time: the small trait
-/// a custom stage implements (see `examples/lowpass`).
-pub trait Filter {
-    /// Appends the output for `batch` to `out`. `lost` counts samples missing just before the
-    /// batch (a gap upstream); a filter usually resets its state then.
-    fn process(&mut self, batch: &[Sample], lost: u64, out: &mut Vec<Sample>)
-        -> anyhow::Result<()>;
-
-    /// Called once when the input has ended, to emit anything still held.
-    fn finish(&mut self, _out: &mut Vec<Sample>) -> anyhow::Result<()> {
-        Ok(())
-    }
+/// The main function of a stage process, built-in or a user's: reads what the launcher
+/// handed over, runs `body` (usually [`super::driver::drive`]) and exits with the code that
+/// tells the launcher how it ended (see [`exit`]). Errors are logged in one line.
+pub fn main(body: impl FnOnce(&mut StageContext) -> anyhow::Result<Ending>) -> ExitCode {
+    ExitCode::from(exit_code(body) as u8)
 }
 
-/// Runs `filter` between the input `samples` and the output `samples` until the input ends
-/// or the process is asked to stop.
-pub fn run_filter(ctx: &mut StageContext, filter: &mut dyn Filter) -> anyhow::Result<()> {
-    let input = ctx.input::<Sample>("samples")?;
-    let mut output = ctx.output::<Sample>("samples")?;
-    // A filter may emit more or fewer samples than it reads, so its output has numbering of
-    // its own: a restarted filter numbers on past anything its predecessor may have sent,
-    // so readers take nothing new for something they already had.
-    let mut checkpoint = ctx.checkpoint::<u64>();
-    let (next_seq, mut restarted) = checkpoint.load_or_start(|| 0)?;
-    if restarted {
-        output.resume_at(next_seq + MAX_UNSAVED);
+/// What [`main`] does, returning the exit code.
+pub fn exit_code(body: impl FnOnce(&mut StageContext) -> anyhow::Result<Ending>) -> i32 {
+    let code = |c: i32| c;
+    if let Err(e) = super::driver::handle_termination() {
+        tracing::error!("cannot handle signals: {e}");
+        return code(exit::FATAL);
     }
-    ctx.ready();
-    let mut buffer = Vec::with_capacity(super::port::Qos::MAX_BATCH);
-    // Whether the input ended or the process was asked to stop, the filter then flushes.
-    ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
-        let mut send_error = None;
-        input.drain(|batch, lost| {
-            buffer.clear();
-            if let Err(e) = filter.process(batch, lost, &mut buffer) {
-                send_error = Some(e);
-                return;
-            }
-            if lost > 0 || restarted {
-                if let Some(first) = buffer.first_mut() {
-                    first.flags |= super::records::flags::GAP;
-                    restarted = false;
-                }
-            }
-            if let Err(e) = output.send(&mut buffer) {
-                send_error = Some(e.into());
-            }
-            if let Err(e) = checkpoint.save_if_due(buffer.len(), &output.next_seq()) {
-                send_error = Some(e.into());
-            }
-        })?;
-        if let Some(e) = send_error {
-            return Err(e);
+    let mut ctx = match StageContext::from_env() {
+        Ok(ctx) => ctx,
+        Err(e) => {
+            tracing::error!("{e}");
+            return code(exit::FATAL);
         }
-        if wake == Wake::Tick {
-            ctx.publish_stats(&[input.counters()], &[output.counters()], 0);
+    };
+    match body(&mut ctx) {
+        Ok(Ending::Finished) => code(exit::FINISHED),
+        Ok(Ending::Terminated) => code(exit::TERMINATED),
+        Err(e) => {
+            tracing::error!("{}", crate::io::one_line(&format!("{e:#}")));
+            // What fails before the ports are up fails again on a restart.
+            let fatal = !ctx.is_ready() || e.chain().any(|c| c.is::<super::driver::Fatal>());
+            code(if fatal { exit::FATAL } else { exit::FAILED })
         }
-        Ok(Flow::stop_if(input.ended()))
-    })?;
-    buffer.clear();
-    filter.finish(&mut buffer)?;
-    output.send(&mut buffer)?;
-    ctx.publish_stats(&[input.counters()], &[output.counters()], 0);
-    output.finish(ctx.node());
-    Ok(())
+    }
 }

@@ -27,5 +27,6 @@ pub const SPEC: KindSpec = KindSpec {
             help: "its output port names (default [\"samples\"])",
         },
     ],
+    check: super::no_check,
     run: None,
 };

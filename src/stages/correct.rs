@@ -1,13 +1,20 @@
 //! `kind = "correct"`: applies a calibration to a stream: a file given in `calibration`, then
 //! whatever the estimator publishes on the `calibration` input as it improves.
 
+use std::rc::Rc;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
 use serde::Deserialize;
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
+use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::port::{Input, Output, OutputPort};
 use crate::runtime::records::{flags, CalibrationRecord, Record, Sample};
-use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "correct",
@@ -37,6 +44,7 @@ pub const SPEC: KindSpec = KindSpec {
         default: KeyDefault::Optional(ValueType::String),
         help: "a calibration JSON to start with (identity if absent)",
     }],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
@@ -44,6 +52,17 @@ pub const SPEC: KindSpec = KindSpec {
 #[serde(deny_unknown_fields)]
 struct Config {
     calibration: Option<String>,
+}
+
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        match &self.calibration {
+            Some(path) => CalibrationFile::load(std::path::Path::new(path))
+                .map(|_| ())
+                .map_err(|e| KeyError::new("calibration", e.to_string())),
+            None => Ok(()),
+        }
+    }
 }
 
 /// `sample` corrected by `model`.
@@ -55,57 +74,91 @@ pub fn corrected(model: &Model, sample: &Sample) -> Sample {
     out
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
-    let config: Config = ctx.config()?;
-    let mut model: Option<Model> = match &config.calibration {
-        Some(path) => Some(CalibrationFile::load(std::path::Path::new(path))?.model()),
-        None => None,
-    };
-    let samples = ctx.input::<Sample>("samples")?;
-    let calibrations = match ctx.has_input("calibration") {
-        true => Some(ctx.input::<CalibrationRecord>("calibration")?),
-        false => None,
-    };
-    let mut output = ctx.output::<Sample>("samples")?;
-    ctx.ready();
-    let mut listeners = vec![samples.listener()];
-    listeners.extend(calibrations.as_ref().map(|c| c.listener()));
-    ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
-        if let Some(calibrations) = &calibrations {
+struct Correct {
+    samples: Input<Sample>,
+    calibrations: Option<Input<CalibrationRecord>>,
+    output: Output<Sample>,
+    model: Option<Model>,
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Correct::open)
+}
+
+impl Correct {
+    fn open(ctx: &StageContext, _: Option<()>) -> anyhow::Result<Self> {
+        let config: Config = ctx.config()?;
+        let model = match &config.calibration {
+            Some(path) => Some(CalibrationFile::load(std::path::Path::new(path))?.model()),
+            None => None,
+        };
+        let calibrations = match ctx.has_input("calibration") {
+            true => Some(ctx.input::<CalibrationRecord>("calibration")?),
+            false => None,
+        };
+        Ok(Self {
+            samples: ctx.input::<Sample>("samples")?,
+            calibrations,
+            output: ctx.output::<Sample>("samples")?,
+            model,
+        })
+    }
+}
+
+impl Stage for Correct {
+    type State = ();
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        let mut listeners = vec![self.samples.listener_handle()];
+        listeners.extend(self.calibrations.as_ref().map(|c| c.listener_handle()));
+        listeners
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let Self {
+            samples,
+            calibrations,
+            output,
+            model,
+        } = self;
+        if let Some(calibrations) = calibrations {
             calibrations.drain(|batch, _| {
                 if let Some(latest) = batch.last() {
-                    model = Some(latest.model());
+                    *model = Some(latest.model());
                 }
             })?;
         }
         let mut failure = None;
         samples.drain(|batch, lost| {
-            // One out for one in, numbered as the input: after a restart the stream goes on
-            // at the source's numbering and its readers see the samples missed as a gap.
             let sent = output.send_map(batch, |i, s| {
                 let mut out = match &model {
                     Some(model) => corrected(model, s),
                     None => *s,
                 };
-                if i == 0 && lost > 0 {
-                    out.flags |= flags::GAP;
-                }
+                Sample::flag_gap(std::slice::from_mut(&mut out), i == 0 && lost > 0);
                 out
             });
             if let Err(e) = sent {
                 failure = Some(e);
             }
         })?;
-        if let Some(e) = failure {
-            return Err(e.into());
+        match failure {
+            Some(e) => Err(e.into()),
+            None => Ok(Step::done_if(samples.ended())),
         }
-        if wake == Wake::Tick {
-            let mut inputs = vec![samples.counters()];
-            inputs.extend(calibrations.as_ref().map(|c| c.counters()));
-            ctx.publish_stats(&inputs, &[output.counters()], 0);
-        }
-        Ok(Flow::stop_if(samples.ended()))
-    })?;
-    output.finish(ctx.node());
-    Ok(())
+    }
+
+    fn state(&mut self) -> anyhow::Result<&()> {
+        Ok(&())
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        vec![&self.output]
+    }
+
+    fn stats(&self) -> StageStats {
+        let mut inputs = vec![self.samples.counters()];
+        inputs.extend(self.calibrations.as_ref().map(|c| c.counters()));
+        stats(&inputs, &[self.output.counters()], 0)
+    }
 }

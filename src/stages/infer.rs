@@ -2,14 +2,20 @@
 //! batch, and picks up a new network file when it is replaced on disk.
 
 use std::path::PathBuf;
+use std::rc::Rc;
 use std::time::SystemTime;
 
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
 use serde::Deserialize;
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::nn::network::Network;
+use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::port::{Input, Output, OutputPort};
 use crate::runtime::records::{flags, Record, Sample};
-use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "infer",
@@ -31,6 +37,7 @@ pub const SPEC: KindSpec = KindSpec {
         default: KeyDefault::Required(ValueType::String),
         help: "the network JSON; replace it atomically (as `calflow train` does) to switch",
     }],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
@@ -38,6 +45,14 @@ pub const SPEC: KindSpec = KindSpec {
 #[serde(deny_unknown_fields)]
 struct Config {
     network: String,
+}
+
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        crate::nn::file::load(std::path::Path::new(&self.network))
+            .map(|_| ())
+            .map_err(|e| KeyError::new("network", e.to_string()))
+    }
 }
 
 /// The network file and the version of it in use.
@@ -77,45 +92,89 @@ impl Watched {
     }
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
-    let config: Config = ctx.config()?;
-    let mut watched = Watched::load(PathBuf::from(&config.network))?;
-    let input = ctx.input::<Sample>("samples")?;
-    let mut output = ctx.output::<Sample>("samples")?;
-    ctx.ready();
-    let (mut raw, mut corrected, mut out) = (Vec::new(), Vec::new(), Vec::new());
-    ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
-        if wake == Wake::Tick {
-            watched.refresh();
-            ctx.publish_stats(&[input.counters()], &[output.counters()], 0);
-        }
+struct Infer {
+    input: Input<Sample>,
+    output: Output<Sample>,
+    watched: Watched,
+    raw: Vec<[f64; 3]>,
+    corrected: Vec<[f64; 3]>,
+    out: Vec<Sample>,
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Infer::open)
+}
+
+impl Infer {
+    fn open(ctx: &StageContext, _: Option<()>) -> anyhow::Result<Self> {
+        let config: Config = ctx.config()?;
+        Ok(Self {
+            watched: Watched::load(PathBuf::from(&config.network))?,
+            input: ctx.input::<Sample>("samples")?,
+            output: ctx.output::<Sample>("samples")?,
+            raw: Vec::new(),
+            corrected: Vec::new(),
+            out: Vec::new(),
+        })
+    }
+}
+
+impl Stage for Infer {
+    type State = ();
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        vec![self.input.listener_handle()]
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let Self {
+            input,
+            output,
+            watched,
+            raw,
+            corrected,
+            out,
+        } = self;
         let mut failure = None;
         input.drain(|batch, lost| {
             raw.clear();
             raw.extend(batch.iter().map(Sample::a));
             corrected.resize(raw.len(), [0.0; 3]);
-            watched.network.infer_batch(&raw, &mut corrected);
+            watched.network.infer_batch(raw, corrected);
             out.clear();
-            out.extend(batch.iter().zip(&corrected).map(|(s, a)| {
+            out.extend(batch.iter().zip(corrected.iter()).map(|(s, a)| {
                 let mut s = *s;
                 s.set_a(*a);
                 s.flags |= flags::CORRECTED;
                 s
             }));
-            if lost > 0 {
-                out[0].flags |= flags::GAP;
-            }
+            Sample::flag_gap(out, lost > 0);
             // The input's numbering, so that after a restart the stream goes on from where
             // the input is (renumbered from 0, readers would drop it as already seen).
-            if let Err(e) = output.send_numbered(&out) {
+            if let Err(e) = output.send_numbered(out) {
                 failure = Some(e);
             }
         })?;
-        if let Some(e) = failure {
-            return Err(e.into());
+        match failure {
+            Some(e) => Err(e.into()),
+            None => Ok(Step::done_if(input.ended())),
         }
-        Ok(Flow::stop_if(input.ended()))
-    })?;
-    output.finish(ctx.node());
-    Ok(())
+    }
+
+    fn tick(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        self.watched.refresh();
+        Ok(())
+    }
+
+    fn state(&mut self) -> anyhow::Result<&()> {
+        Ok(&())
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        vec![&self.output]
+    }
+
+    fn stats(&self) -> StageStats {
+        stats(&[self.input.counters()], &[self.output.counters()], 0)
+    }
 }

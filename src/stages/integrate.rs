@@ -4,15 +4,21 @@
 //! carries on from the detector's replay as if it had never stopped.
 
 use std::collections::VecDeque;
+use std::rc::Rc;
 
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KindSpec, PortSpec};
 use crate::calib::detector::{DetectorConfig, Segment};
 use crate::calib::integrate::{Integrator, IntegratorConfig};
 use crate::calib::model::Reading;
+use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::port::{Input, Output, OutputPort};
 use crate::runtime::records::{Record, RegressorRecord, Sample, SegmentRecord};
-use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "integrate",
@@ -38,6 +44,7 @@ pub const SPEC: KindSpec = KindSpec {
         help: "each rest, and each motion's regressors once the rest after it is known",
     }],
     keys: &[],
+    check: super::no_check,
     run: Some(run),
 };
 
@@ -75,42 +82,92 @@ struct Checkpointed {
     regressors_next: u64,
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
-    let config = IntegratorConfig::for_detector(&DetectorConfig::default());
-    let segments_in = ctx.input::<SegmentRecord>("segments")?;
-    let samples_in = ctx.input::<Sample>("samples")?;
-    let mut output = ctx.output::<RegressorRecord>("regressors")?;
-    let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    let (mut state, resumed) = checkpoint.load_or_start(|| Checkpointed {
-        regressors: Regressors {
-            integrator: Integrator::new(config),
-            rests: 0,
-            motions: 0,
-        },
-        samples_next: 0,
-        segments_next: 0,
-        regressors_next: 0,
-    })?;
-    samples_in.resume(ctx.node(), resumed.then_some(state.samples_next))?;
-    segments_in.resume(ctx.node(), resumed.then_some(state.segments_next))?;
-    output.resume_at(state.regressors_next);
-    ctx.ready();
-    let mut pending: VecDeque<SegmentRecord> = VecDeque::new();
-    let mut out = Vec::new();
-    let listeners = [segments_in.listener(), samples_in.listener()];
-    ctx.wait_loop(&listeners, STATS_PERIOD, |wake| {
+struct Integrate {
+    samples_in: Input<Sample>,
+    segments_in: Input<SegmentRecord>,
+    output: Output<RegressorRecord>,
+    config: IntegratorConfig,
+    state: Checkpointed,
+    /// Segments waiting for the sample that ended them.
+    pending: VecDeque<SegmentRecord>,
+    received: Vec<(Vec<Sample>, u64)>,
+    out: Vec<RegressorRecord>,
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Integrate::open)
+}
+
+impl Integrate {
+    fn open(ctx: &StageContext, resumed: Option<Checkpointed>) -> anyhow::Result<Self> {
+        // The lookback must cover the detector's latency: its settings are the producer's.
+        let detector = match ctx.spec().upstream.get("segments") {
+            Some(keys) => super::segment::detector_config(keys)?,
+            None => DetectorConfig::default(),
+        };
+        let config = IntegratorConfig::for_detector(&detector);
+        let segments_in = ctx.input::<SegmentRecord>("segments")?;
+        let samples_in = ctx.input::<Sample>("samples")?;
+        let mut output = ctx.output::<RegressorRecord>("regressors")?;
+        samples_in.resume(ctx.node(), resumed.as_ref().map(|s| s.samples_next))?;
+        segments_in.resume(ctx.node(), resumed.as_ref().map(|s| s.segments_next))?;
+        let state = resumed.unwrap_or_else(|| Checkpointed {
+            regressors: Regressors {
+                integrator: Integrator::new(config),
+                rests: 0,
+                motions: 0,
+            },
+            samples_next: 0,
+            segments_next: 0,
+            regressors_next: 0,
+        });
+        output.resume_at(state.regressors_next);
+        Ok(Self {
+            samples_in,
+            segments_in,
+            output,
+            config,
+            state,
+            pending: VecDeque::new(),
+            received: Vec::new(),
+            out: Vec::new(),
+        })
+    }
+}
+
+impl Stage for Integrate {
+    type State = Checkpointed;
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        vec![
+            self.segments_in.listener_handle(),
+            self.samples_in.listener_handle(),
+        ]
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let Self {
+            samples_in,
+            segments_in,
+            output,
+            config,
+            state,
+            pending,
+            received,
+            out,
+        } = self;
         // Samples before segments: the detector sends a segment before the sample ending it,
         // so once that sample is here the segment is too. Drained the other way round, a
         // segment sent between the two drains would come after the samples it needed.
-        let mut received = Vec::new();
-        let samples = samples_in.drain(|batch, lost| received.push((batch.to_vec(), lost)))?;
+        received.clear();
+        samples_in.drain(|batch, lost| received.push((batch.to_vec(), lost)))?;
         let mut hole = false;
         segments_in.drain(|batch, lost| {
             hole |= lost > 0;
             pending.extend(batch.iter().copied());
         })?;
         out.clear();
-        for (batch, lost) in received {
+        for (batch, lost) in received.drain(..) {
             // A motion whose samples or rests are not all here (the detector or this stage
             // restarted, a device reconnected) would give a wrong equation: drop it.
             if hole || lost > 0 {
@@ -119,7 +176,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                     "input gap before t = {:.3} s: the motion in flight, if any, is dropped",
                     batch[0].t
                 );
-                state.regressors.integrator = Integrator::new(config);
+                state.regressors.integrator = Integrator::new(*config);
             }
             for s in &batch {
                 state
@@ -128,7 +185,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                     .push_sample(&Reading::new(s.t, s.a()));
                 while pending.front().is_some_and(|seg| seg.after_seq <= s.seq) {
                     let segment = pending.pop_front().expect("front exists");
-                    state.regressors.segment(&segment, &mut out);
+                    state.regressors.segment(&segment, out);
                 }
             }
         }
@@ -136,28 +193,35 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             // The detector's last segments end with the stream.
             segments_in.drain(|batch, _| pending.extend(batch.iter().copied()))?;
             while let Some(segment) = pending.pop_front() {
-                state.regressors.segment(&segment, &mut out);
+                state.regressors.segment(&segment, out);
             }
         }
-        output.send(&mut out)?;
-        state.samples_next = samples_in.next_seq().unwrap_or(0);
-        state.segments_next = pending
+        output.send(out)?;
+        Ok(Step::done_if(samples_in.ended()))
+    }
+
+    fn state(&mut self) -> anyhow::Result<&Checkpointed> {
+        let state = &mut self.state;
+        state.samples_next = self.samples_in.next_seq().unwrap_or(0);
+        state.segments_next = self
+            .pending
             .front()
-            .map_or(segments_in.next_seq().unwrap_or(0), |s| s.seq);
-        state.regressors_next = output.next_seq();
-        checkpoint.save_if_due(samples, &state)?;
-        if wake == Wake::Tick {
-            // Hands a restarted estimator the history it missed without waiting for the next
-            // regressor, which may be a whole slide away.
-            output.update_connections();
-            ctx.publish_stats(
-                &[samples_in.counters(), segments_in.counters()],
-                &[output.counters()],
-                0,
-            );
-        }
-        Ok(Flow::stop_if(samples_in.ended()))
-    })?;
-    output.finish(ctx.node());
-    Ok(())
+            .map_or(self.segments_in.next_seq().unwrap_or(0), |s| s.seq);
+        state.regressors_next = self.output.next_seq();
+        Ok(state)
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        // The driver connects new readers every tick, which hands a restarted estimator the
+        // history it missed without waiting for the next regressor, a whole slide away.
+        vec![&self.output]
+    }
+
+    fn stats(&self) -> StageStats {
+        stats(
+            &[self.samples_in.counters(), self.segments_in.counters()],
+            &[self.output.counters()],
+            0,
+        )
+    }
 }

@@ -13,6 +13,7 @@ pub mod serial;
 pub mod sim;
 pub mod source;
 
+use crate::runtime::driver::Ending;
 use crate::runtime::stage::StageContext;
 
 /// A port of a stage kind.
@@ -115,8 +116,127 @@ pub struct KindSpec {
     pub inputs: &'static [PortSpec],
     pub outputs: &'static [PortSpec],
     pub keys: &'static [KeySpec],
+    /// Checks the stage's keys (defaults filled in) when the pipeline loads: every value the
+    /// stage would refuse is refused there, naming its key, before any stage starts.
+    pub check: fn(&toml::Table) -> Result<(), KeyError>,
     /// The stage's process body; `None` for `command`, which runs the user's executable.
-    pub run: Option<fn(&mut StageContext) -> anyhow::Result<()>>,
+    pub run: Option<fn(&mut StageContext) -> anyhow::Result<Ending>>,
+}
+
+/// A value a stage kind refuses: its key and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}{message}", if key.is_empty() { String::new() } else { format!("`{key}` ") })]
+pub struct KeyError {
+    pub key: String,
+    pub message: String,
+}
+
+impl KeyError {
+    pub fn new(key: &str, message: impl Into<String>) -> Self {
+        Self {
+            key: key.to_string(),
+            message: message.into(),
+        }
+    }
+}
+
+/// A stage kind's keys as one typed struct: deserialised from the stage's table (defaults
+/// filled in from its [`KeySpec`]s) and checked, the same way when the pipeline loads and when
+/// the stage starts.
+pub trait Keys: serde::de::DeserializeOwned {
+    /// Refuses values the stage cannot run with.
+    fn check(&self) -> Result<(), KeyError> {
+        Ok(())
+    }
+
+    fn parse(table: &toml::Table) -> Result<Self, KeyError> {
+        let keys: Self = toml::Value::Table(table.clone())
+            .try_into()
+            .map_err(|e: toml::de::Error| KeyError::new("", e.message().to_string()))?;
+        keys.check()?;
+        Ok(keys)
+    }
+}
+
+/// [`KindSpec::check`] of a kind whose keys are `K`.
+pub fn check<K: Keys>(table: &toml::Table) -> Result<(), KeyError> {
+    K::parse(table).map(|_| ())
+}
+
+/// [`KindSpec::check`] of a kind that has nothing to check.
+pub fn no_check(_: &toml::Table) -> Result<(), KeyError> {
+    Ok(())
+}
+
+/// `value` lies in `[min, max]`.
+pub fn in_range(key: &str, value: f64, min: f64, max: f64) -> Result<(), KeyError> {
+    if value >= min && value <= max {
+        Ok(())
+    } else {
+        Err(KeyError::new(
+            key,
+            format!("must be between {min} and {max}, not {value}"),
+        ))
+    }
+}
+
+/// `value` is above zero and at most `max`.
+pub fn positive(key: &str, value: f64, max: f64) -> Result<(), KeyError> {
+    if value > 0.0 && value <= max {
+        Ok(())
+    } else {
+        Err(KeyError::new(
+            key,
+            format!("must be above 0 and at most {max}, not {value}"),
+        ))
+    }
+}
+
+/// `value` is one of `choices`.
+pub fn one_of(key: &str, value: &str, choices: &[&str]) -> Result<(), KeyError> {
+    if choices.contains(&value) {
+        Ok(())
+    } else {
+        Err(KeyError::new(
+            key,
+            format!("must be one of {}, not `{value}`", choices.join(", ")),
+        ))
+    }
+}
+
+/// A file the stage will write: its directory must exist and be writable by this user.
+pub fn writable(key: &str, path: &str) -> Result<(), KeyError> {
+    let path = std::path::Path::new(path);
+    if path.is_dir() {
+        return Err(KeyError::new(
+            key,
+            format!("`{}` is a directory", path.display()),
+        ));
+    }
+    let dir = match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir,
+        _ => std::path::Path::new("."),
+    };
+    if !dir.is_dir() {
+        return Err(KeyError::new(
+            key,
+            format!("`{}`: no directory `{}`", path.display(), dir.display()),
+        ));
+    }
+    let c_dir = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes())
+        .map_err(|_| KeyError::new(key, "holds a NUL byte"))?;
+    // SAFETY: a valid C string.
+    if unsafe { libc::access(c_dir.as_ptr(), libc::W_OK) } != 0 {
+        return Err(KeyError::new(
+            key,
+            format!(
+                "`{}`: directory `{}` is not writable",
+                path.display(),
+                dir.display()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 impl KindSpec {

@@ -8,11 +8,18 @@ use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
 
+use std::rc::Rc;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
-use crate::runtime::records::{flags, Record, Sample};
-use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
+use crate::runtime::port::{Input, OutputPort};
+use crate::runtime::records::{Record, Sample};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "record",
@@ -29,6 +36,7 @@ pub const SPEC: KindSpec = KindSpec {
         default: KeyDefault::Required(ValueType::String),
         help: "the CSV file to write (replaced if it exists)",
     }],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
@@ -36,6 +44,12 @@ pub const SPEC: KindSpec = KindSpec {
 #[serde(deny_unknown_fields)]
 struct Config {
     path: String,
+}
+
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        super::writable("path", &self.path)
+    }
 }
 
 /// Header of a recording: replayable (`t,ax,ay,az` first), with what the stream said of each
@@ -54,9 +68,7 @@ pub fn row(s: &Sample) -> String {
 pub fn push_rows(text: &mut String, batch: &[Sample], lost: u64) {
     for (i, s) in batch.iter().enumerate() {
         let mut s = *s;
-        if i == 0 && lost > 0 {
-            s.flags |= flags::GAP;
-        }
+        Sample::flag_gap(std::slice::from_mut(&mut s), i == 0 && lost > 0);
         text.push_str(&row(&s));
         text.push('\n');
     }
@@ -80,62 +92,102 @@ fn reopen(path: &Path, bytes: u64) -> std::io::Result<BufWriter<File>> {
     Ok(BufWriter::new(file))
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
-    let config: Config = ctx.config()?;
-    let path = std::path::PathBuf::from(&config.path);
-    let write_error = |e: std::io::Error| anyhow::anyhow!("{}: cannot write: {e}", path.display());
-    let input = ctx.input::<Sample>("samples")?;
-    let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    // Not `Checkpoint::load_or_start`: a fresh start makes the file before its checkpoint
-    // says the header is there, since a restart appends to it.
-    let (mut file, mut state, resumed) = match checkpoint.load()? {
-        Some(saved) => {
-            tracing::info!("resuming from the checkpoint");
-            (
-                reopen(&path, saved.bytes).map_err(write_error)?,
+struct Recorder {
+    path: std::path::PathBuf,
+    input: Input<Sample>,
+    file: BufWriter<File>,
+    state: Checkpointed,
+    text: String,
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Recorder::open)
+}
+
+impl Recorder {
+    fn open(ctx: &StageContext, resumed: Option<Checkpointed>) -> anyhow::Result<Self> {
+        let config: Config = ctx.config()?;
+        let path = std::path::PathBuf::from(&config.path);
+        let input = ctx.input::<Sample>("samples")?;
+        input.resume(ctx.node(), resumed.as_ref().map(|s| s.next_seq))?;
+        let (file, state) = match resumed {
+            // A restart appends to the file its predecessor made.
+            Some(saved) => (
+                reopen(&path, saved.bytes).map_err(|e| write_error(&path, e))?,
                 saved,
-                true,
-            )
-        }
-        None => {
-            let mut file = crate::io::csv::create_writer(&path)?;
-            writeln!(file, "{HEADER}").map_err(write_error)?;
-            file.flush().map_err(write_error)?;
-            let fresh = Checkpointed {
-                bytes: HEADER.len() as u64 + 1,
-                next_seq: 0,
-            };
-            checkpoint.save(&fresh)?;
-            (file, fresh, false)
-        }
-    };
-    input.resume(ctx.node(), resumed.then_some(state.next_seq))?;
-    ctx.ready();
-    let mut text = String::new();
-    ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
-        let received = input.drain(|batch, lost| {
+            ),
+            None => {
+                let mut file = crate::io::csv::create_writer(&path)?;
+                writeln!(file, "{HEADER}").map_err(|e| write_error(&path, e))?;
+                file.flush().map_err(|e| write_error(&path, e))?;
+                let fresh = Checkpointed {
+                    bytes: HEADER.len() as u64 + 1,
+                    next_seq: 0,
+                };
+                (file, fresh)
+            }
+        };
+        Ok(Self {
+            path,
+            input,
+            file,
+            state,
+            text: String::new(),
+        })
+    }
+}
+
+/// A recording that cannot be written ends the run: a restart would meet the same disk.
+fn write_error(path: &Path, e: std::io::Error) -> anyhow::Error {
+    Fatal(anyhow::anyhow!("{}: cannot write: {e}", path.display())).into()
+}
+
+impl Stage for Recorder {
+    type State = Checkpointed;
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        vec![self.input.listener_handle()]
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let text = &mut self.text;
+        self.input.drain(|batch, lost| {
             if lost > 0 {
                 tracing::warn!(lost, "samples missing before seq {}", batch[0].seq);
             }
-            push_rows(&mut text, batch, lost);
+            push_rows(text, batch, lost);
         })?;
-        file.write_all(text.as_bytes()).map_err(write_error)?;
-        state.bytes += text.len() as u64;
-        text.clear();
-        if checkpoint.due(received) {
-            // At most a checkpoint period of samples is ever only in memory.
-            file.flush().map_err(write_error)?;
-            state.next_seq = input.next_seq().unwrap_or(0);
-            checkpoint.save(&state)?;
-        }
-        if wake == Wake::Tick {
-            ctx.publish_stats(&[input.counters()], &[], 0);
-        }
-        Ok(Flow::stop_if(input.ended()))
-    })?;
-    file.flush().map_err(write_error)?;
-    file.get_ref().sync_all().map_err(write_error)?;
-    ctx.publish_stats(&[input.counters()], &[], 0);
-    tracing::info!(records = input.counters().records, path = %path.display(), "recording closed");
-    Ok(())
+        self.file
+            .write_all(self.text.as_bytes())
+            .map_err(|e| write_error(&self.path, e))?;
+        self.state.bytes += self.text.len() as u64;
+        self.text.clear();
+        Ok(Step::done_if(self.input.ended()))
+    }
+
+    fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        let path = &self.path;
+        self.file.flush().map_err(|e| write_error(path, e))?;
+        self.file
+            .get_ref()
+            .sync_all()
+            .map_err(|e| write_error(path, e))?;
+        tracing::info!(records = self.input.counters().records, path = %path.display(), "recording closed");
+        Ok(())
+    }
+
+    fn state(&mut self) -> anyhow::Result<&Checkpointed> {
+        // At most a checkpoint period of samples is ever only in memory.
+        self.file.flush().map_err(|e| write_error(&self.path, e))?;
+        self.state.next_seq = self.input.next_seq().unwrap_or(0);
+        Ok(&self.state)
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        Vec::new()
+    }
+
+    fn stats(&self) -> StageStats {
+        stats(&[self.input.counters()], &[], 0)
+    }
 }

@@ -3,8 +3,9 @@
 
 use serde::Deserialize;
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::csv::{read_samples, Units};
+use crate::runtime::driver::Ending;
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 
@@ -40,6 +41,7 @@ pub const SPEC: KindSpec = KindSpec {
             help: "most samples per published batch",
         },
     ],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
@@ -53,9 +55,21 @@ struct Config {
     batch: i64,
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        super::source::check_pacing(self.speed, self.batch)?;
+        if !std::path::Path::new(&self.path).is_file() {
+            return Err(KeyError::new(
+                "path",
+                format!("`{}`: no such file", self.path),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
     let config: Config = ctx.config()?;
-    let batch = super::source::check_pacing(ctx, config.speed, config.batch)?;
     let readings = read_samples(std::path::Path::new(&config.path), Units::MetresPerSecond2)?;
     let samples: Vec<Sample> = readings
         .iter()
@@ -64,5 +78,5 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
     // One mean sample period between the end of one pass and the start of the next.
     let period = (samples[samples.len() - 1].t - samples[0].t) / (samples.len().max(2) - 1) as f64;
     let stream = super::source::passes(samples, period, config.repeat);
-    super::source::run_source(ctx, stream, config.speed, batch, || 0)
+    super::source::play(ctx, stream, config.speed, config.batch as usize)
 }

@@ -3,20 +3,27 @@
 //! per equation, and after each update publishes it, rewrites the calibration JSON and saves
 //! its state, all atomically, so a restart resumes where it stopped.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::calib::calibrator::{Calibrator, CalibratorConfig};
 use crate::calib::params::ModelKind;
 use crate::io::references::{self, Reference};
-use crate::runtime::port::{Flavour, Input};
+use std::rc::Rc;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+
+use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::port::{Flavour, Input, Output, OutputPort};
 use crate::runtime::records::{
     segment_kind, CalibrationRecord, Record, ReferenceRecord, RegressorRecord,
 };
-use crate::runtime::stage::{Flow, StageContext, Wake};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 /// How often new readers of the calibration are connected (and the counters published).
 const CONNECT_PERIOD: std::time::Duration = std::time::Duration::from_millis(100);
@@ -50,7 +57,12 @@ pub const SPEC: KindSpec = KindSpec {
         KeySpec {
             name: "state",
             default: KeyDefault::Optional(ValueType::String),
-            help: "the estimator's saved state; resumed from at start when it exists",
+            help: "where the estimate is saved for a later session (the one it replaces is kept as NAME.prev)",
+        },
+        KeySpec {
+            name: "resume",
+            default: KeyDefault::Bool(false),
+            help: "start from the estimate saved in `state` (made under the same model, gravity, forgetting and rail_up) instead of afresh",
         },
         KeySpec {
             name: "model",
@@ -73,6 +85,7 @@ pub const SPEC: KindSpec = KindSpec {
             help: "the face up at the rests of the rail, or `unknown`",
         },
     ],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
@@ -82,10 +95,43 @@ struct Config {
     references: String,
     output: Option<String>,
     state: Option<String>,
+    resume: bool,
     model: String,
     gravity: f64,
     forgetting: f64,
     rail_up: String,
+}
+
+impl Config {
+    fn source(&self) -> Source {
+        match self.references.as_str() {
+            "live" => Source::Live,
+            "none" => Source::None,
+            path => Source::File(PathBuf::from(path)),
+        }
+    }
+}
+
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        calibrator_config(self, &self.source())?;
+        for (key, path) in [("output", &self.output), ("state", &self.state)] {
+            if let Some(path) = path {
+                super::writable(key, path)?;
+            }
+        }
+        match (&self.state, self.resume) {
+            (None, true) => Err(KeyError::new(
+                "resume",
+                "needs `state`, the file to resume from",
+            )),
+            (Some(path), true) if !std::path::Path::new(path).is_file() => Err(KeyError::new(
+                "resume",
+                format!("`state` file `{path}` does not exist: nothing to resume from"),
+            )),
+            _ => Ok(()),
+        }
+    }
 }
 
 /// Where references come from.
@@ -105,6 +151,8 @@ struct State {
     references_used: usize,
     /// Sequence number of the next calibration record, so a restart continues the stream.
     next_calibration: u64,
+    /// Whether the files this session replaces were kept as `NAME.prev`.
+    kept_previous: bool,
 }
 
 /// A regressor record's place in the session: the end of the rest that closed it (a motion is
@@ -123,12 +171,8 @@ pub fn marks_service(pipeline: &str) -> String {
     crate::runtime::port::lossless_name(pipeline, "_operator", "marks")
 }
 
-fn calibrator_config(
-    config: &Config,
-    source: &Source,
-    stage: &str,
-) -> anyhow::Result<CalibratorConfig> {
-    let bad = |key: &str, m: String| anyhow::anyhow!("stage `{stage}`: `{key}`: {m}");
+fn calibrator_config(config: &Config, source: &Source) -> Result<CalibratorConfig, KeyError> {
+    let bad = KeyError::new;
     let model: ModelKind = config.model.parse().map_err(|e: String| bad("model", e))?;
     if !(config.gravity.is_finite() && config.gravity > 0.0) {
         return Err(bad(
@@ -211,67 +255,136 @@ fn record(state: &State, t: f64) -> CalibrationRecord {
     r
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
-    let config: Config = ctx.config()?;
-    let source = match config.references.as_str() {
-        "live" => Source::Live,
-        "none" => Source::None,
-        path => Source::File(PathBuf::from(path)),
-    };
-    let state_path = config.state.as_ref().map(PathBuf::from);
-    let mut state = match state_path.as_deref().filter(|p| p.exists()) {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
-            let state: State = serde_json::from_str(&text)
-                .map_err(|e| anyhow::anyhow!("{}: not an estimator state: {e}", path.display()))?;
-            tracing::info!(path = %path.display(), references = state.references_used, "resuming");
-            state
-        }
-        None => State {
-            calibrator: Calibrator::new(calibrator_config(&config, &source, ctx.name())?),
-            last_regressor: None,
-            references_used: 0,
-            next_calibration: 0,
-        },
-    };
-    let mut file = match &source {
-        Source::File(path) => Some(ReferenceFile {
-            path: path.clone(),
-            seen: None,
-        }),
-        _ => None,
-    };
-    let regressors = ctx.input::<RegressorRecord>("regressors")?;
-    let marks = match source {
-        Source::Live => Some(Input::<ReferenceRecord>::open(
-            ctx.node(),
-            &marks_service(&ctx.spec().pipeline),
-            Flavour::Lossless,
-        )?),
-        _ => None,
-    };
-    let mut output = ctx.output::<CalibrationRecord>("calibration")?;
-    output.resume_at(state.next_calibration);
-    ctx.ready();
+struct Rls {
+    regressors: Input<RegressorRecord>,
+    marks: Option<Input<ReferenceRecord>>,
+    output: Output<CalibrationRecord>,
+    file: Option<ReferenceFile>,
+    output_path: Option<PathBuf>,
+    state_path: Option<PathBuf>,
+    state: State,
+    keys: SessionKeys,
+    last_t: f64,
+    last_hints: Vec<String>,
+}
 
-    let output_path = config.output.as_ref().map(PathBuf::from);
-    let mut last_t = 0.0;
-    let mut last_hints: Vec<String> = Vec::new();
-    let mut listeners = vec![regressors.listener()];
-    listeners.extend(marks.as_ref().map(|m| m.listener()));
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Rls::open)
+}
+
+impl Rls {
+    fn open(ctx: &StageContext, resumed: Option<State>) -> anyhow::Result<Self> {
+        let config: Config = ctx.config()?;
+        let source = config.source();
+        let state_path = config.state.as_ref().map(PathBuf::from);
+        let keys = SessionKeys::of(&config);
+        let state = match resumed {
+            // A restart in this run: the checkpoint has everything.
+            Some(state) => state,
+            None => {
+                let calibrator = match (&state_path, config.resume) {
+                    (Some(path), true) => saved::resume(path, &keys)?,
+                    (path, _) => {
+                        if let Some(path) = path.as_ref().filter(|p| p.exists()) {
+                            tracing::info!(
+                                "{}: a saved estimate, not resumed (set `resume = true` to add this session to it); it is kept as {} once this session has its own",
+                                path.display(),
+                                saved::previous(path).display()
+                            );
+                        }
+                        Calibrator::new(calibrator_config(&config, &source)?)
+                    }
+                };
+                State {
+                    calibrator,
+                    last_regressor: None,
+                    references_used: 0,
+                    next_calibration: 0,
+                    kept_previous: false,
+                }
+            }
+        };
+        let file = match &source {
+            Source::File(path) => Some(ReferenceFile {
+                path: path.clone(),
+                seen: None,
+            }),
+            _ => None,
+        };
+        let regressors = ctx.input::<RegressorRecord>("regressors")?;
+        let marks = match source {
+            Source::Live => Some(Input::<ReferenceRecord>::open(
+                ctx.node(),
+                &marks_service(&ctx.spec().pipeline),
+                Flavour::Lossless,
+            )?),
+            _ => None,
+        };
+        let mut output = ctx.output::<CalibrationRecord>("calibration")?;
+        output.resume_at(state.next_calibration);
+        Ok(Self {
+            regressors,
+            marks,
+            output,
+            file,
+            output_path: config.output.as_ref().map(PathBuf::from),
+            state_path,
+            state,
+            keys,
+            last_t: 0.0,
+            last_hints: Vec::new(),
+        })
+    }
+
+    /// Publishes the estimate and rewrites the calibration and state files, each atomically.
+    /// A file is replaced only by an estimate that rests on data, and the first time in a
+    /// session the file it replaces is kept as `NAME.prev`.
+    fn publish(&mut self) -> anyhow::Result<()> {
+        let state = &mut self.state;
+        self.output.send(&mut [record(state, self.last_t)])?;
+        state.next_calibration = self.output.next_seq();
+        if state.calibrator.rows().count() == 0 {
+            return Ok(());
+        }
+        if !state.kept_previous {
+            for path in self.output_path.iter().chain(&self.state_path) {
+                saved::keep_previous(path)?;
+            }
+            state.kept_previous = true;
+        }
+        if let Some(path) = &self.output_path {
+            state.calibrator.calibration_file().save(path)?;
+        }
+        if let Some(path) = &self.state_path {
+            saved::save(path, &self.keys, &state.calibrator)?;
+        }
+        Ok(())
+    }
+}
+
+impl Stage for Rls {
+    type State = State;
     // The calibration edge hands its history to a restarted corrector only when this side
     // updates its connections, so tick often: a restarted `correct` is correcting again
     // within a tick.
-    ctx.wait_loop(&listeners, CONNECT_PERIOD, |wake| {
+    const TICK: std::time::Duration = CONNECT_PERIOD;
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        let mut listeners = vec![self.regressors.listener_handle()];
+        listeners.extend(self.marks.as_ref().map(|m| m.listener_handle()));
+        listeners
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let state = &mut self.state;
         let before = (state.calibrator.rows().count(), state.references_used);
         let mut new_references = Vec::new();
-        if let Some(file) = file.as_mut() {
+        if let Some(file) = self.file.as_mut() {
             if let Some(all) = file.changed()? {
                 new_references.extend(all.into_iter().skip(state.references_used));
             }
         }
-        if let Some(marks) = &marks {
+        if let Some(marks) = &self.marks {
             marks.drain(|batch, _| {
                 new_references.extend(batch.iter().filter_map(|m| m.reference()))
             })?;
@@ -281,7 +394,8 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
             state.calibrator.push_reference(reference)?;
         }
         let mut failure = None;
-        regressors.drain(|batch, _| {
+        let last_t = &mut self.last_t;
+        self.regressors.drain(|batch, _| {
             for r in batch {
                 let at = position(r);
                 if failure.is_some() || state.last_regressor.is_some_and(|last| at <= last) {
@@ -295,83 +409,179 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                     failure = Some(e);
                 }
                 state.last_regressor = Some(at);
-                last_t = r.t1;
+                *last_t = r.t1;
             }
         })?;
         if let Some(e) = failure {
             return Err(e.into());
         }
-        if regressors.ended() {
+        let ended = self.regressors.ended();
+        if ended {
             state.calibrator.finish()?;
         }
         // A new reference is published even before it gives an equation: `calflow mark`
         // waits for it to be counted.
         if (state.calibrator.rows().count(), state.references_used) != before {
-            publish(
-                &mut state,
-                &mut output,
-                output_path.as_deref(),
-                state_path.as_deref(),
-                last_t,
-            )?;
-            let status = state.calibrator.status();
-            tracing::debug!(
-                equations = state.calibrator.rows().count(),
-                "estimate updated"
-            );
+            self.publish()?;
+            let status = self.state.calibrator.status();
             // Say what is still missing when that changes, not at every update.
-            if status.hints != last_hints {
+            if status.hints != self.last_hints {
                 for hint in &status.hints {
                     tracing::info!("poorly determined: {hint}");
                 }
                 if status.hints.is_empty() {
                     tracing::info!("every parameter is determined");
                 }
-                last_hints = status.hints;
+                self.last_hints = status.hints;
             }
         }
-        if wake == Wake::Tick {
-            output.update_connections();
-            let mut inputs = vec![regressors.counters()];
-            inputs.extend(marks.as_ref().map(|m| m.counters()));
-            ctx.publish_stats(&inputs, &[output.counters()], 0);
-        }
-        Ok(Flow::stop_if(regressors.ended()))
-    })?;
-    // Whether the input ended or the run was stopped, the files say where the estimate is.
-    publish(
-        &mut state,
-        &mut output,
-        output_path.as_deref(),
-        state_path.as_deref(),
-        last_t,
-    )?;
-    if output_path.is_some() {
-        eprint!("{}", state.calibrator.summary());
+        Ok(Step::done_if(ended))
     }
-    output.finish(ctx.node());
-    Ok(())
+
+    fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        self.publish()?;
+        if self.output_path.is_some() {
+            eprint!("{}", self.state.calibrator.summary());
+        }
+        Ok(())
+    }
+
+    fn state(&mut self) -> anyhow::Result<&State> {
+        Ok(&self.state)
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        vec![&self.output]
+    }
+
+    fn stats(&self) -> StageStats {
+        let mut inputs = vec![self.regressors.counters()];
+        inputs.extend(self.marks.as_ref().map(|m| m.counters()));
+        stats(&inputs, &[self.output.counters()], 0)
+    }
 }
 
-/// Publishes the estimate and rewrites the calibration and state files, each atomically.
-/// The state goes last: a crash in between leaves it behind the calibration file, and the
-/// restart redoes the update from the regressors' history.
-fn publish(
-    state: &mut State,
-    output: &mut crate::runtime::port::Output<CalibrationRecord>,
-    output_path: Option<&Path>,
-    state_path: Option<&Path>,
-    t: f64,
-) -> anyhow::Result<()> {
-    output.send(&mut [record(state, t)])?;
-    state.next_calibration = output.next_seq();
-    if let Some(path) = output_path {
-        state.calibrator.calibration_file().save(path)?;
+/// The keys an estimate depends on: a saved estimate resumes only under the same ones.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct SessionKeys {
+    model: String,
+    gravity: f64,
+    forgetting: f64,
+    rail_up: String,
+}
+
+impl SessionKeys {
+    fn of(config: &Config) -> Self {
+        Self {
+            model: config.model.clone(),
+            gravity: config.gravity,
+            forgetting: config.forgetting,
+            rail_up: config.rail_up.clone(),
+        }
     }
-    if let Some(path) = state_path {
-        let text = serde_json::to_vec(state).expect("the estimator state serialises");
+}
+
+/// The estimator's file named by `state`: what a later session resumes from, explicitly.
+mod saved {
+    use std::path::{Path, PathBuf};
+
+    use serde::{Deserialize, Serialize};
+
+    use super::SessionKeys;
+    use crate::calib::calibrator::Calibrator;
+
+    /// Version of the file's layout.
+    const FORMAT: u32 = 2;
+
+    #[derive(Serialize, Deserialize)]
+    struct SavedEstimate {
+        format: u32,
+        /// When it was saved, seconds since 1970 (UTC).
+        saved_at: f64,
+        keys: SessionKeys,
+        calibrator: Calibrator,
+    }
+
+    /// `NAME.prev` beside `path`.
+    pub fn previous(path: &Path) -> PathBuf {
+        let mut name = path.file_name().unwrap_or_default().to_os_string();
+        name.push(".prev");
+        path.with_file_name(name)
+    }
+
+    /// Renames `path`, if it exists, to `NAME.prev`, replacing an older one.
+    pub fn keep_previous(path: &Path) -> anyhow::Result<()> {
+        match std::fs::rename(path, previous(path)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(anyhow::anyhow!(
+                "{}: cannot keep it as {}: {e}",
+                path.display(),
+                previous(path).display()
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    pub fn save(path: &Path, keys: &SessionKeys, calibrator: &Calibrator) -> anyhow::Result<()> {
+        let saved_at = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        let file = SavedEstimate {
+            format: FORMAT,
+            saved_at,
+            keys: keys.clone(),
+            calibrator: calibrator.clone(),
+        };
+        let text = serde_json::to_vec(&file).expect("the estimator state serialises");
         crate::io::atomic::write(path, &text)
-            .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))?;
+            .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))
     }
-    Ok(())
+
+    /// The estimate saved in `path`, to which this session's equations are added: refused
+    /// when it was made under other keys.
+    pub fn resume(path: &Path, keys: &SessionKeys) -> anyhow::Result<Calibrator> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: cannot resume from it (`resume = true`): {e}",
+                path.display()
+            )
+        })?;
+        let saved: SavedEstimate = serde_json::from_str(&text).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: not a saved estimate of this calflow: {e}",
+                path.display()
+            )
+        })?;
+        let differ = |key: &str, saved: String, now: String| {
+            anyhow::anyhow!(
+                "{}: saved with `{key}` = {saved}, this stage has {now}: resume only under the keys it was made with",
+                path.display()
+            )
+        };
+        if saved.keys.model != keys.model {
+            return Err(differ("model", saved.keys.model, keys.model.clone()));
+        }
+        if saved.keys.gravity != keys.gravity {
+            return Err(differ(
+                "gravity",
+                saved.keys.gravity.to_string(),
+                keys.gravity.to_string(),
+            ));
+        }
+        if saved.keys.forgetting != keys.forgetting {
+            return Err(differ(
+                "forgetting",
+                saved.keys.forgetting.to_string(),
+                keys.forgetting.to_string(),
+            ));
+        }
+        if saved.keys.rail_up != keys.rail_up {
+            return Err(differ("rail_up", saved.keys.rail_up, keys.rail_up.clone()));
+        }
+        tracing::info!(
+            "resuming the estimate saved in {} ({} equations): this session's add to it",
+            path.display(),
+            saved.calibrator.rows().count()
+        );
+        Ok(saved.calibrator)
+    }
 }

@@ -5,11 +5,19 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec};
+use std::rc::Rc;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+
+use super::{in_range, positive, KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec};
 use crate::calib::detector::{Activity, Detector, DetectorConfig, Segment};
 use crate::calib::model::Reading;
+use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::port::{Input, Output, OutputPort};
 use crate::runtime::records::{flags, Record, Sample, SegmentRecord};
-use crate::runtime::stage::{Flow, StageContext, Wake, STATS_PERIOD};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "segment",
@@ -37,35 +45,36 @@ pub const SPEC: KindSpec = KindSpec {
     keys: &[
         KeySpec {
             name: "window",
-            default: KeyDefault::Float(0.2),
+            default: KeyDefault::Float(DetectorConfig::DEFAULT.window),
             help: "variance window, s",
         },
         KeySpec {
             name: "learn",
-            default: KeyDefault::Float(2.0),
+            default: KeyDefault::Float(DetectorConfig::DEFAULT.learn),
             help: "initial rest over which the noise is learned, s",
         },
         KeySpec {
             name: "motion_ratio",
-            default: KeyDefault::Float(4.0),
+            default: KeyDefault::Float(DetectorConfig::DEFAULT.motion_ratio),
             help: "window variance over noise variance that starts a motion",
         },
         KeySpec {
             name: "rest_ratio",
-            default: KeyDefault::Float(2.0),
+            default: KeyDefault::Float(DetectorConfig::DEFAULT.rest_ratio),
             help: "ratio below which a rest may begin (hysteresis)",
         },
         KeySpec {
             name: "min_rest",
-            default: KeyDefault::Float(1.0),
+            default: KeyDefault::Float(DetectorConfig::DEFAULT.min_rest),
             help: "shortest rest, s",
         },
         KeySpec {
             name: "min_motion",
-            default: KeyDefault::Float(0.3),
+            default: KeyDefault::Float(DetectorConfig::DEFAULT.min_motion),
             help: "shortest motion, s (shorter disturbances stay part of the rest)",
         },
     ],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
@@ -78,6 +87,42 @@ struct Config {
     rest_ratio: f64,
     min_rest: f64,
     min_motion: f64,
+}
+
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        positive("window", self.window, 60.0)?;
+        positive("learn", self.learn, 3600.0)?;
+        positive("min_rest", self.min_rest, 3600.0)?;
+        positive("min_motion", self.min_motion, 3600.0)?;
+        in_range("rest_ratio", self.rest_ratio, 1.0, 1e6)?;
+        in_range("motion_ratio", self.motion_ratio, self.rest_ratio, 1e6).map_err(|e| {
+            KeyError::new(
+                "motion_ratio",
+                format!(
+                    "{} (rest_ratio {} is its lower end)",
+                    e.message, self.rest_ratio
+                ),
+            )
+        })?;
+        if self.learn < self.window {
+            return Err(KeyError::new(
+                "learn",
+                format!(
+                    "must be at least `window` ({} s), not {} s",
+                    self.window, self.learn
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The detector settings of a `segment` stage's keys (for a stage downstream of it).
+pub fn detector_config(keys: &toml::Table) -> anyhow::Result<DetectorConfig> {
+    Ok(Config::parse(keys)
+        .map_err(|e| anyhow::anyhow!("the detector's {e}"))?
+        .detector())
 }
 
 impl Config {
@@ -124,35 +169,71 @@ struct Checkpointed {
     segments_next: u64,
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
-    let config: Config = ctx.config()?;
-    let input = ctx.input::<Sample>("samples")?;
-    let mut samples_out = ctx.output::<Sample>("samples")?;
-    let mut segments_out = ctx.output::<SegmentRecord>("segments")?;
-    let mut checkpoint = ctx.checkpoint::<Checkpointed>();
-    let (mut state, resumed) = checkpoint.load_or_start(|| Checkpointed {
-        detector: Detector::new(config.detector()),
-        counts: Counts::default(),
-        samples_next: 0,
-        segments_next: 0,
-    })?;
-    input.resume(ctx.node(), resumed.then_some(state.samples_next))?;
-    segments_out.resume_at(state.segments_next);
-    ctx.ready();
-    let mut samples = Vec::new();
-    let mut segments = Vec::new();
-    let mut failure: Option<anyhow::Error> = None;
-    ctx.wait_loop(&[input.listener()], STATS_PERIOD, |wake| {
+struct Segmenter {
+    input: Input<Sample>,
+    samples_out: Output<Sample>,
+    segments_out: Output<SegmentRecord>,
+    state: Checkpointed,
+    samples: Vec<Sample>,
+    segments: Vec<SegmentRecord>,
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Segmenter::open)
+}
+
+impl Segmenter {
+    fn open(ctx: &StageContext, resumed: Option<Checkpointed>) -> anyhow::Result<Self> {
+        let config: Config = ctx.config()?;
+        let input = ctx.input::<Sample>("samples")?;
+        let samples_out = ctx.output::<Sample>("samples")?;
+        let mut segments_out = ctx.output::<SegmentRecord>("segments")?;
+        input.resume(ctx.node(), resumed.as_ref().map(|s| s.samples_next))?;
+        let state = resumed.unwrap_or_else(|| Checkpointed {
+            detector: Detector::new(config.detector()),
+            counts: Counts::default(),
+            samples_next: 0,
+            segments_next: 0,
+        });
+        segments_out.resume_at(state.segments_next);
+        Ok(Self {
+            input,
+            samples_out,
+            segments_out,
+            state,
+            samples: Vec::new(),
+            segments: Vec::new(),
+        })
+    }
+}
+
+impl Stage for Segmenter {
+    type State = Checkpointed;
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        vec![self.input.listener_handle()]
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let Self {
+            input,
+            samples_out,
+            segments_out,
+            state,
+            samples,
+            segments,
+        } = self;
         let Checkpointed {
             detector, counts, ..
-        } = &mut state;
-        let received = input.drain(|batch, lost| {
+        } = state;
+        let mut failure: Option<anyhow::Error> = None;
+        input.drain(|batch, lost| {
             if failure.is_some() {
                 return;
             }
             samples.clear();
             segments.clear();
-            for (i, s) in batch.iter().enumerate() {
+            for s in batch {
                 let reading = Reading::new(s.t, s.a());
                 if let Some(segment) = detector.push(&reading) {
                     segments.push(counts.record(&segment, s.seq));
@@ -161,50 +242,55 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
                 if detector.activity() == Activity::Motion {
                     out.flags |= flags::MOTION;
                 }
-                if i == 0 && lost > 0 {
-                    out.flags |= flags::GAP;
-                }
                 out.segment = counts.rests + counts.motions;
                 samples.push(out);
             }
+            Sample::flag_gap(samples, lost > 0);
             // Segments before the samples that ended them: a reader of both that drains the
             // segments first has every segment when it reaches the sample that ended it.
             // The samples keep the source's numbering (see `Output::send_numbered`), so that
             // after a restart the stream goes on where the source's replay starts.
             let sent = segments_out
-                .send(&mut segments)
-                .and_then(|_| samples_out.send_numbered(&samples));
+                .send(segments)
+                .and_then(|_| samples_out.send_numbered(samples));
             if let Err(e) = sent {
                 failure = Some(e.into());
             }
         })?;
-        if let Some(e) = failure.take() {
+        if let Some(e) = failure {
             return Err(e);
         }
-        state.samples_next = input.next_seq().unwrap_or(0);
-        state.segments_next = segments_out.next_seq();
-        checkpoint.save_if_due(received, &state)?;
-        if wake == Wake::Tick {
-            ctx.publish_stats(
-                &[input.counters()],
-                &[samples_out.counters(), segments_out.counters()],
-                0,
-            );
-        }
-        Ok(Flow::stop_if(input.ended()))
-    })?;
-    // The last segment ends with the stream.
-    let last_seq = samples_out.next_seq().saturating_sub(1);
-    let mut rest: Vec<SegmentRecord> = state
-        .detector
-        .finish()
-        .iter()
-        .map(|s| state.counts.record(s, last_seq))
-        .collect();
-    segments_out.send(&mut rest)?;
-    samples_out.end();
-    segments_out.end();
-    samples_out.linger(ctx.node());
-    segments_out.linger(ctx.node());
-    Ok(())
+        Ok(Step::done_if(input.ended()))
+    }
+
+    fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        // The last segment ends with the stream.
+        let last_seq = self.samples_out.next_seq().saturating_sub(1);
+        let state = &mut self.state;
+        let mut rest: Vec<SegmentRecord> = state
+            .detector
+            .finish()
+            .iter()
+            .map(|s| state.counts.record(s, last_seq))
+            .collect();
+        Ok(self.segments_out.send(&mut rest)?)
+    }
+
+    fn state(&mut self) -> anyhow::Result<&Checkpointed> {
+        self.state.samples_next = self.input.next_seq().unwrap_or(0);
+        self.state.segments_next = self.segments_out.next_seq();
+        Ok(&self.state)
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        vec![&self.samples_out, &self.segments_out]
+    }
+
+    fn stats(&self) -> StageStats {
+        stats(
+            &[self.input.counters()],
+            &[self.samples_out.counters(), self.segments_out.counters()],
+            0,
+        )
+    }
 }

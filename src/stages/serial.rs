@@ -2,15 +2,22 @@
 //! counted by kind and dropped; a vanished device is reopened and the gap flagged. The keys
 //! are those of [`crate::io::serial::SerialConfig`] (see `docs/serial.md`) plus `batch`.
 
-use std::time::{Duration, Instant};
+use std::rc::Rc;
+use std::time::Duration;
 
 use crossbeam_channel::RecvTimeoutError;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use super::source::SourceCheckpoint;
+use super::{KeyDefault, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::serial::{SerialConfig, SerialSource};
 use crate::runtime::checkpoint::MAX_UNSAVED;
-use crate::runtime::records::{flags, Record, Sample};
-use crate::runtime::stage::{StageContext, STATS_PERIOD};
+use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::port::{Output, OutputPort};
+use crate::runtime::records::{Record, Sample};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 const fn optional(name: &'static str, value: ValueType, help: &'static str) -> KeySpec {
     KeySpec {
@@ -98,75 +105,124 @@ pub const SPEC: KindSpec = KindSpec {
             help: "most samples per published batch",
         },
     ],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
-/// How long the stage blocks on the device before checking for a stop request.
+/// How long the stage blocks on the device before the driver looks for a stop request.
 const POLL: Duration = Duration::from_millis(200);
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
-    let mut keys = ctx.spec().config.clone();
-    let batch = keys
-        .remove("batch")
-        .and_then(|v| v.as_integer())
-        .unwrap_or(64);
-    let batch = super::source::check_pacing(ctx, 0.0, batch)?;
-    let config: SerialConfig = keys
-        .try_into()
-        .map_err(|e: toml::de::Error| anyhow::anyhow!("stage `{}`: {}", ctx.name(), e.message()))?;
-    let source = SerialSource::start(config)?;
-    let (mut output, saved) = super::source::SourceOutput::open(ctx)?;
-    // What the device sent while this stage was down is gone: number on past anything the
-    // crashed process may have sent, and flag the hole.
-    let mut restarted = saved.is_some();
-    if let Some(saved) = saved {
-        output.resume_at(saved.next_seq + MAX_UNSAVED);
+/// The keys: `batch` and those of the serial port.
+#[derive(serde::Deserialize)]
+#[serde(try_from = "toml::Table")]
+struct Config {
+    batch: usize,
+    serial: SerialConfig,
+}
+
+impl TryFrom<toml::Table> for Config {
+    type Error = String;
+
+    fn try_from(mut keys: toml::Table) -> Result<Self, String> {
+        let batch = keys
+            .remove("batch")
+            .and_then(|v| v.as_integer())
+            .unwrap_or(64);
+        super::source::check_pacing(0.0, batch).map_err(|e| e.to_string())?;
+        let serial: SerialConfig = keys
+            .try_into()
+            .map_err(|e: toml::de::Error| e.message().to_string())?;
+        Ok(Self {
+            batch: batch as usize,
+            serial,
+        })
     }
-    ctx.ready();
-    let mut pending: Vec<Sample> = Vec::with_capacity(batch);
-    let mut next_stats = Instant::now() + STATS_PERIOD;
-    let to_sample = |s: crate::io::line::SourceSample| {
-        let mut sample = Sample::new(s.t, s.a);
-        sample.temp = s.temp;
-        if s.gap_before {
-            sample.flags |= flags::GAP;
+}
+
+impl Keys for Config {}
+
+struct Serial {
+    source: SerialSource,
+    output: Output<Sample>,
+    batch: usize,
+    pending: Vec<Sample>,
+    /// What the device sent while this stage was down is gone: the first batch after a
+    /// restart is flagged.
+    restarted: bool,
+    state: SourceCheckpoint,
+}
+
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Serial::open)
+}
+
+impl Serial {
+    fn open(ctx: &StageContext, resumed: Option<SourceCheckpoint>) -> anyhow::Result<Self> {
+        let config: Config = ctx.config()?;
+        let source = SerialSource::start(config.serial)?;
+        let mut output = ctx.output::<Sample>("samples")?;
+        // Number on past anything the crashed process may have sent.
+        if let Some(saved) = &resumed {
+            output.resume_at(saved.next_seq + MAX_UNSAVED);
         }
-        sample
-    };
-    loop {
-        match source.samples().recv_timeout(POLL) {
+        Ok(Self {
+            source,
+            output,
+            batch: config.batch,
+            pending: Vec::with_capacity(config.batch),
+            restarted: resumed.is_some(),
+            state: SourceCheckpoint { next_seq: 0 },
+        })
+    }
+}
+
+fn to_sample(s: crate::io::line::SourceSample) -> Sample {
+    let mut sample = Sample::new(s.t, s.a);
+    sample.temp = s.temp;
+    Sample::flag_gap(std::slice::from_mut(&mut sample), s.gap_before);
+    sample
+}
+
+impl Stage for Serial {
+    type State = SourceCheckpoint;
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        Vec::new()
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let samples = self.source.samples();
+        match samples.recv_timeout(POLL) {
             Ok(first) => {
-                pending.push(to_sample(first));
+                self.pending.push(to_sample(first));
                 // Whatever else has arrived goes in the same batch.
-                while pending.len() < batch {
-                    match source.samples().try_recv() {
-                        Ok(s) => pending.push(to_sample(s)),
+                while self.pending.len() < self.batch {
+                    match samples.try_recv() {
+                        Ok(s) => self.pending.push(to_sample(s)),
                         Err(_) => break,
                     }
                 }
-                if std::mem::take(&mut restarted) {
-                    pending[0].flags |= flags::GAP;
-                }
-                output.send(&mut pending)?;
+                Sample::flag_gap(&mut self.pending, std::mem::take(&mut self.restarted));
+                self.output.send(&mut self.pending)?;
+                self.pending.clear();
+                Ok(Step::Within(Duration::ZERO))
             }
-            Err(RecvTimeoutError::Timeout) => {}
-            Err(RecvTimeoutError::Disconnected) => break,
-        }
-        if Instant::now() >= next_stats {
-            next_stats = Instant::now() + STATS_PERIOD;
-            let bad = source.stats().bad.snapshot().total();
-            ctx.publish_stats(&[], &[output.output().counters()], bad);
-        }
-        if !ctx.sleep(Duration::ZERO) {
-            break;
+            Err(RecvTimeoutError::Timeout) => Ok(Step::Within(Duration::ZERO)),
+            Err(RecvTimeoutError::Disconnected) => Ok(Step::Done),
         }
     }
-    ctx.publish_stats(
-        &[],
-        &[output.output().counters()],
-        source.stats().bad.snapshot().total(),
-    );
-    output.output().finish(ctx.node());
-    source.stop();
-    Ok(())
+
+    fn state(&mut self) -> anyhow::Result<&SourceCheckpoint> {
+        self.state.next_seq = self.output.next_seq();
+        Ok(&self.state)
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        vec![&self.output]
+    }
+
+    fn stats(&self) -> StageStats {
+        let bad = self.source.stats().bad.snapshot().total();
+        stats(&[], &[self.output.counters()], bad)
+    }
 }

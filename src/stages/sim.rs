@@ -3,9 +3,12 @@
 
 use serde::Deserialize;
 
-use super::{KeyDefault, KeySpec, KindSpec, PortSpec, ValueType};
+use super::{
+    in_range, one_of, positive, KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType,
+};
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::references;
+use crate::runtime::driver::Ending;
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::sim::{self, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
@@ -72,6 +75,7 @@ pub const SPEC: KindSpec = KindSpec {
             help: "rail: write the references of every motion here (references TOML)",
         },
     ],
+    check: super::check::<Config>,
     run: Some(run),
 };
 
@@ -92,6 +96,31 @@ struct Config {
 }
 
 /// The readings and truth of the configured run.
+impl Keys for Config {
+    fn check(&self) -> Result<(), KeyError> {
+        one_of(
+            "scenario",
+            &self.scenario,
+            &["rail", "table-train", "table-verify"],
+        )?;
+        if self.seed < 0 {
+            return Err(KeyError::new(
+                "seed",
+                format!("must not be negative, not {}", self.seed),
+            ));
+        }
+        positive("rate", self.rate, 100_000.0)?;
+        in_range("noise", self.noise, 0.0, 100.0)?;
+        super::source::check_pacing(self.speed, self.batch)?;
+        for (key, path) in [("truth", &self.truth), ("references", &self.references)] {
+            if let Some(path) = path {
+                super::writable(key, path)?;
+            }
+        }
+        Ok(())
+    }
+}
+
 fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)> {
     let seed = u64::try_from(config.seed)
         .map_err(|_| anyhow::anyhow!("stage `{stage}`: `seed` must not be negative"))?;
@@ -158,13 +187,12 @@ fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)
     }
 }
 
-fn run(ctx: &mut StageContext) -> anyhow::Result<()> {
+fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
     let config: Config = ctx.config()?;
-    let batch = super::source::check_pacing(ctx, config.speed, config.batch)?;
     let (samples, truth) = generate(&config, ctx.name())?;
     if let Some(path) = &config.truth {
         truth.save(std::path::Path::new(path))?;
     }
     let stream = super::source::passes(samples, 1.0 / config.rate, config.repeat);
-    super::source::run_source(ctx, stream, config.speed, batch, || 0)
+    super::source::play(ctx, stream, config.speed, config.batch as usize)
 }

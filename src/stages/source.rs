@@ -1,57 +1,26 @@
-//! The loop every source shares: pace readings to their timestamps at a speed factor (or as
-//! fast as the pipeline takes them), publish them in batches, end the stream when done.
-//! Sources checkpoint how far they have sent, so that a restarted one neither starts its
-//! stream over nor reuses sequence numbers its readers already had.
+//! What every source shares: pace readings to their timestamps at a speed factor (or as fast
+//! as the pipeline takes them), publish them in batches, end the stream when done. Sources
+//! checkpoint how far they have sent, so that a restarted one neither starts its stream over
+//! nor reuses sequence numbers its readers already had.
 
+use std::rc::Rc;
 use std::time::{Duration, Instant};
 
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::runtime::checkpoint::Checkpoint;
-use crate::runtime::port::{Output, Qos};
+use super::KeyError;
+use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::port::{Output, OutputPort, Qos};
 use crate::runtime::records::Sample;
-use crate::runtime::stage::{StageContext, STATS_PERIOD};
+use crate::runtime::stage::StageContext;
+use crate::runtime::status::StageStats;
 
 /// How far a source has sent.
 #[derive(Serialize, Deserialize)]
 pub struct SourceCheckpoint {
     pub next_seq: u64,
-}
-
-/// A source's output with its checkpoint: every send is counted towards the next one.
-pub struct SourceOutput {
-    output: Output<Sample>,
-    checkpoint: Checkpoint<SourceCheckpoint>,
-}
-
-impl SourceOutput {
-    /// Opens the output `samples`; returns the checkpoint of a previous process of this
-    /// stage in this run, if it crashed.
-    pub fn open(ctx: &StageContext) -> anyhow::Result<(Self, Option<SourceCheckpoint>)> {
-        let output = ctx.output("samples")?;
-        let mut checkpoint = ctx.checkpoint::<SourceCheckpoint>();
-        let (saved, resumed) = checkpoint.load_or_start(|| SourceCheckpoint { next_seq: 0 })?;
-        Ok((Self { output, checkpoint }, resumed.then_some(saved)))
-    }
-
-    pub fn output(&self) -> &Output<Sample> {
-        &self.output
-    }
-
-    /// Numbers the next sample `seq`.
-    pub fn resume_at(&mut self, seq: u64) {
-        self.output.resume_at(seq);
-    }
-
-    /// Sends `pending` and empties it.
-    pub fn send(&mut self, pending: &mut Vec<Sample>) -> anyhow::Result<()> {
-        self.output.send(pending)?;
-        let next_seq = self.output.next_seq();
-        self.checkpoint
-            .save_if_due(pending.len(), &SourceCheckpoint { next_seq })?;
-        pending.clear();
-        Ok(())
-    }
 }
 
 /// Maps sample time to wall-clock time: `speed` 1 is real time, 20 twenty times faster,
@@ -98,81 +67,118 @@ pub fn passes(samples: Vec<Sample>, period: f64, repeat: bool) -> impl Iterator<
 }
 
 /// Checks a source's `speed` and `batch` keys.
-pub fn check_pacing(ctx: &StageContext, speed: f64, batch: i64) -> anyhow::Result<usize> {
-    if !(speed.is_finite() && speed >= 0.0) {
-        anyhow::bail!(
-            "stage `{}`: `speed` must be 0 (as fast as possible) or more, not {speed}",
-            ctx.name()
-        );
+pub fn check_pacing(speed: f64, batch: i64) -> Result<(), KeyError> {
+    if !(speed.is_finite() && (0.0..=1e6).contains(&speed)) {
+        return Err(KeyError::new(
+            "speed",
+            format!("must be 0 (as fast as possible) or up to 1e6 times real time, not {speed}"),
+        ));
     }
     if batch < 1 || batch as usize > Qos::MAX_BATCH {
-        anyhow::bail!(
-            "stage `{}`: `batch` must be between 1 and {}, not {batch}",
-            ctx.name(),
-            Qos::MAX_BATCH
-        );
+        return Err(KeyError::new(
+            "batch",
+            format!("must be between 1 and {}, not {batch}", Qos::MAX_BATCH),
+        ));
     }
-    Ok(batch as usize)
+    Ok(())
 }
 
-/// Publishes `samples` on the output `samples`, paced; returns when they are exhausted (then
-/// the stream is ended) or the process is asked to stop. The samples are the same every time
-/// (a simulation, a file), so a restarted source skips what it had sent and goes on from
-/// there, paced from its restart.
-pub fn run_source(
+/// A source of samples known in advance (a simulation, a file): the same every time, so a
+/// restarted one skips what it had sent and goes on from there, paced from its restart.
+pub struct Playback<I: Iterator<Item = Sample>> {
+    samples: std::iter::Peekable<I>,
+    output: Output<Sample>,
+    pacer: Pacer,
+    batch: usize,
+    pending: Vec<Sample>,
+    state: SourceCheckpoint,
+}
+
+impl<I: Iterator<Item = Sample>> Playback<I> {
+    pub fn open(
+        ctx: &StageContext,
+        samples: I,
+        speed: f64,
+        batch: usize,
+        resumed: Option<SourceCheckpoint>,
+    ) -> anyhow::Result<Self> {
+        let mut output = ctx.output("samples")?;
+        let mut samples = samples.peekable();
+        if let Some(saved) = &resumed {
+            output.resume_at(saved.next_seq);
+            if saved.next_seq > 0 {
+                samples.nth(saved.next_seq as usize - 1);
+            }
+        }
+        Ok(Self {
+            samples,
+            output,
+            pacer: Pacer::new(speed),
+            batch,
+            pending: Vec::with_capacity(batch),
+            state: SourceCheckpoint {
+                next_seq: resumed.map_or(0, |s| s.next_seq),
+            },
+        })
+    }
+}
+
+/// Runs a playback source until its samples are exhausted or the process is stopped.
+pub fn play(
     ctx: &mut StageContext,
     samples: impl Iterator<Item = Sample>,
     speed: f64,
     batch: usize,
-    bad_input: impl Fn() -> u64,
-) -> anyhow::Result<()> {
-    let (mut output, saved) = SourceOutput::open(ctx)?;
-    let mut samples = samples.peekable();
-    if let Some(saved) = saved {
-        output.resume_at(saved.next_seq);
-        if saved.next_seq > 0 {
-            samples.nth(saved.next_seq as usize - 1);
-        }
+) -> anyhow::Result<Ending> {
+    drive(ctx, |ctx, resumed| {
+        Playback::open(ctx, samples, speed, batch, resumed)
+    })
+}
+
+impl<I: Iterator<Item = Sample>> Stage for Playback<I> {
+    type State = SourceCheckpoint;
+
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+        Vec::new()
     }
-    ctx.ready();
-    let mut pacer = Pacer::new(speed);
-    let mut pending: Vec<Sample> = Vec::with_capacity(batch);
-    let mut next_stats = Instant::now() + STATS_PERIOD;
-    let mut stopped = false;
-    while let Some(next) = samples.peek() {
-        let wait = pacer.wait_for(next.t);
-        if !wait.is_zero() {
-            // Send what is due before sleeping, so latency stays at one sample period.
-            if !pending.is_empty() {
-                output.send(&mut pending)?;
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        while let Some(next) = self.samples.peek() {
+            let wait = self.pacer.wait_for(next.t);
+            if !wait.is_zero() {
+                // Send what is due before sleeping, so latency stays at one sample period.
+                self.output.send(&mut self.pending)?;
+                self.pending.clear();
+                return Ok(Step::Within(wait));
             }
-            if !ctx.sleep(wait) {
-                stopped = true;
-                break;
-            }
-            continue;
-        }
-        pending.push(samples.next().expect("peeked"));
-        if pending.len() >= batch {
-            output.send(&mut pending)?;
-        }
-        if Instant::now() >= next_stats {
-            next_stats = Instant::now() + STATS_PERIOD;
-            ctx.publish_stats(&[], &[output.output().counters()], bad_input());
-            if !ctx.sleep(Duration::ZERO) {
-                stopped = true;
-                break;
+            self.pending.push(self.samples.next().expect("peeked"));
+            if self.pending.len() >= self.batch {
+                self.output.send(&mut self.pending)?;
+                self.pending.clear();
+                // Back to the driver between batches: statistics, checkpoints, SIGTERM.
+                return Ok(Step::Within(Duration::ZERO));
             }
         }
+        Ok(Step::Done)
     }
-    output.send(&mut pending)?;
-    let output = output.output();
-    ctx.publish_stats(&[], &[output.counters()], bad_input());
-    output.finish(ctx.node());
-    if stopped {
-        tracing::info!("stopped");
-    } else {
-        tracing::info!(records = output.counters().records, "source ended");
+
+    fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        self.output.send(&mut self.pending)?;
+        self.pending.clear();
+        tracing::info!(records = self.output.counters().records, "source ended");
+        Ok(())
     }
-    Ok(())
+
+    fn state(&mut self) -> anyhow::Result<&SourceCheckpoint> {
+        self.state.next_seq = self.output.next_seq();
+        Ok(&self.state)
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        vec![&self.output]
+    }
+
+    fn stats(&self) -> StageStats {
+        stats(&[], &[self.output.counters()], 0)
+    }
 }

@@ -1,0 +1,348 @@
+//! The one loop every stage process runs. A stage kind is a small [`Stage`]: it opens its
+//! ports, does what is due when woken, and says what a restart needs; the driver owns the
+//! rest of its life:
+//!
+//! - readiness: the launcher is told the ports exist only once [`Stage::open`] succeeded;
+//! - waiting: on the inputs' listeners, or a source's own deadline, and a periodic tick;
+//!   a wait interrupted by a signal (SIGSTOP then SIGCONT, a debugger attaching) is no ending;
+//! - statistics for `calflow list`, every [`STATS_PERIOD`];
+//! - checkpoints of [`Stage::State`] in the run directory, and handing them back to a
+//!   restarted process;
+//! - the end: once the stage is done, its streams are ended and it lingers until its readers
+//!   have drained them; on SIGTERM it saves its state and leaves at once, never waiting for
+//!   readers (which may be waiting for its writers in turn);
+//! - the exit code, which tells the launcher which of these happened ([`exit`]).
+
+use std::rc::Rc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use super::port::{OutputPort, PortCounters, SendError};
+use super::stage::{StageContext, StageError};
+use super::status::StageStats;
+
+/// How often a stage publishes its counters for `calflow list`.
+pub const STATS_PERIOD: Duration = Duration::from_secs(1);
+
+/// How often a finished writer looks whether its readers have drained.
+const LINGER_POLL: Duration = Duration::from_millis(5);
+
+/// Exit codes of a stage process: how the launcher tells a stage that finished from one that
+/// was stopped or could not start.
+pub mod exit {
+    /// Its inputs ended (or its source was exhausted) and its streams were drained.
+    pub const FINISHED: i32 = 0;
+    /// It failed while running; the launcher restarts it.
+    pub const FAILED: i32 = 1;
+    /// It stopped on SIGTERM or SIGINT, with its state saved. Unless the launcher asked for
+    /// it, the stage did not finish, and is restarted.
+    pub const TERMINATED: i32 = 3;
+    /// It could not start (its configuration, a file it needs), or met an error a restart
+    /// would meet again (a full disk): the run ends.
+    pub const FATAL: i32 = 78;
+}
+
+/// Why a stage's loop ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    /// The stage said it is done and its streams were drained.
+    Finished,
+    /// SIGINT or SIGTERM.
+    Terminated,
+}
+
+/// What a stage wants after a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    /// Wake me when an input has news (or at the next tick).
+    Wait,
+    /// Call me again within this long even if no input has news (a source's next sample).
+    Within(Duration),
+    /// Done: my inputs ended, or my source is exhausted.
+    Done,
+}
+
+impl Step {
+    /// Done once the stream a stage follows has ended, else wait for it.
+    pub fn done_if(ended: bool) -> Self {
+        if ended {
+            Step::Done
+        } else {
+            Step::Wait
+        }
+    }
+}
+
+/// A stage kind: what the driver calls. The stage is made by an opener handed to [`drive`]
+/// with what this stage's crashed predecessor in the same run saved (resume the inputs from
+/// it, see [`super::port::Input::resume`]); an error there means the stage cannot start,
+/// and ends the run. Ports live in the stage; the driver only shares their listeners.
+pub trait Stage: Sized {
+    /// What a restarted process needs to carry on where this one stopped; `()` for a stage
+    /// that needs nothing. Saved by the driver in the run directory.
+    type State: Serialize + DeserializeOwned;
+
+    /// How often [`Stage::tick`] runs and new readers of the outputs are connected.
+    const TICK: Duration = STATS_PERIOD;
+
+    /// The listeners of the inputs to wait on; none for a source.
+    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>>;
+
+    /// Does what is due: drains the inputs (or produces what is due), sends.
+    fn step(&mut self, ctx: &StageContext) -> anyhow::Result<Step>;
+
+    /// Called every [`Stage::TICK`], after the outputs were served.
+    fn tick(&mut self, _ctx: &StageContext) -> anyhow::Result<()> {
+        Ok(())
+    }
+
+    /// Called once after [`Step::Done`], before the streams are ended: send what is held.
+    fn finish(&mut self, _ctx: &StageContext) -> anyhow::Result<()> {
+        Ok(())
+    }
+
+    /// The state to save now, everything sent so far accounted for (a stage that writes a
+    /// file flushes it here).
+    fn state(&mut self) -> anyhow::Result<&Self::State>;
+
+    /// The outputs, for the driver to serve, end and linger on.
+    fn outputs(&self) -> Vec<&dyn OutputPort>;
+
+    /// Counters for `calflow list`.
+    fn stats(&self) -> StageStats;
+}
+
+/// Counters of a stage from its ports' counters.
+pub fn stats(inputs: &[PortCounters], outputs: &[PortCounters], bad_input: u64) -> StageStats {
+    StageStats::collect(inputs, outputs, bad_input)
+}
+
+/// Set by SIGTERM or SIGINT. The flag is calflow's own (iceoryx2's signal handling is off in
+/// stage processes, as its flag is cleared by whoever reads it first).
+fn termination_flag() -> &'static Arc<AtomicBool> {
+    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)))
+}
+
+/// Installs the SIGTERM and SIGINT handlers of a stage process.
+pub fn handle_termination() -> std::io::Result<()> {
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(signal, Arc::clone(termination_flag()))?;
+    }
+    Ok(())
+}
+
+/// Whether this process was asked to stop.
+pub fn terminated() -> bool {
+    termination_flag().load(Ordering::Relaxed)
+}
+
+/// An error a restart would meet again (a full disk): the stage exits [`exit::FATAL`].
+#[derive(Debug, thiserror::Error)]
+#[error("{0:#}")]
+pub struct Fatal(pub anyhow::Error);
+
+/// A send or a wait gave up because the process was asked to stop.
+#[derive(Debug, thiserror::Error)]
+#[error("stopped by a termination request")]
+pub struct Terminated;
+
+/// Whether `e` is a send or wait given up for a termination request.
+pub fn is_termination(e: &anyhow::Error) -> bool {
+    e.is::<Terminated>() || matches!(e.downcast_ref::<SendError>(), Some(SendError::Terminated))
+}
+
+/// Sleeps for `duration`, through interruptions; `Err` once a stop is requested.
+pub fn pause(duration: Duration) -> Result<(), Terminated> {
+    let until = Instant::now() + duration;
+    loop {
+        if terminated() {
+            return Err(Terminated);
+        }
+        let left = until.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(());
+        }
+        // A signal cuts the sleep short; the loop sleeps what is left.
+        std::thread::sleep(left);
+    }
+}
+
+/// Runs the stage made by `open` until it is done or stopped.
+pub fn drive<S: Stage>(
+    ctx: &mut StageContext,
+    open: impl FnOnce(&StageContext, Option<S::State>) -> anyhow::Result<S>,
+) -> anyhow::Result<Ending> {
+    let mut checkpoint = ctx.checkpoint::<S::State>();
+    let resumed = checkpoint.load()?;
+    let restarted = resumed.is_some();
+    if restarted {
+        tracing::info!("resuming from the checkpoint");
+    }
+    let mut stage = open(ctx, resumed)?;
+    // A crash before the first periodic checkpoint then resumes from the start, asking the
+    // writers for everything (a fresh process would count it as lost).
+    checkpoint.save(stage.state()?)?;
+    let listeners = stage.listeners();
+    let waitset = waitset(ctx, &listeners)?;
+    let _attached = match &waitset {
+        Some(waitset) => listeners
+            .iter()
+            .map(|l| waitset.attach_notification(l.as_ref()))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| wait_error(ctx.name(), e))?,
+        None => Vec::new(),
+    };
+    ctx.ready();
+
+    let mut next_tick = Instant::now() + S::TICK;
+    let mut next_stats = Instant::now();
+    let mut processed = 0;
+    let mut step = Step::Wait;
+    loop {
+        let now = Instant::now();
+        let mut until = next_tick;
+        if let Step::Within(d) = step {
+            until = until.min(now + d);
+        }
+        if !matches!(step, Step::Within(Duration::ZERO)) {
+            wait(ctx, &waitset, until.saturating_duration_since(now))?;
+        }
+        if terminated() {
+            return terminate(ctx, &mut stage, &mut checkpoint, true);
+        }
+        step = match stage.step(ctx) {
+            Ok(step) => step,
+            Err(e) if is_termination(&e) => {
+                // Stopped in the middle of a send: the state is not that of a step's end, so
+                // the last checkpoint stands.
+                return terminate(ctx, &mut stage, &mut checkpoint, false);
+            }
+            Err(e) => return Err(e),
+        };
+        let stats = stage.stats();
+        let total = stats.records_in + stats.records_out;
+        if checkpoint.due((total - processed) as usize) {
+            checkpoint.save(stage.state()?)?;
+        }
+        processed = total;
+        let now = Instant::now();
+        if now >= next_tick {
+            next_tick = now + S::TICK;
+            for output in stage.outputs() {
+                output.serve_replays()?;
+                output.update_connections();
+            }
+            stage.tick(ctx)?;
+        }
+        if now >= next_stats {
+            next_stats = now + STATS_PERIOD;
+            ctx.publish_stats(stats);
+        }
+        if step == Step::Done {
+            break;
+        }
+    }
+    match stage.finish(ctx) {
+        Err(e) if is_termination(&e) => return terminate(ctx, &mut stage, &mut checkpoint, false),
+        result => result?,
+    }
+    checkpoint.save(stage.state()?)?;
+    ctx.publish_stats(stage.stats());
+    let outputs = stage.outputs();
+    for output in &outputs {
+        output.end();
+    }
+    if linger(&outputs) == Ending::Terminated {
+        return Ok(Ending::Terminated);
+    }
+    Ok(Ending::Finished)
+}
+
+fn terminate<S: Stage>(
+    ctx: &StageContext,
+    stage: &mut S,
+    checkpoint: &mut super::checkpoint::Checkpoint<S::State>,
+    save: bool,
+) -> anyhow::Result<Ending> {
+    if save {
+        checkpoint.save(stage.state()?)?;
+    }
+    ctx.publish_stats(stage.stats());
+    tracing::info!("stopped");
+    Ok(Ending::Terminated)
+}
+
+/// Waits until every pipeline reader has let go of the streams, serving replays meanwhile.
+/// A reader maps a writer's shared memory only when it next receives; were the writer to
+/// exit first, the records still queued for that reader would go with the memory. Readers
+/// leave once they have drained, so this returns when the streams have been consumed, or on
+/// SIGTERM.
+fn linger(outputs: &[&dyn OutputPort]) -> Ending {
+    let mut alone_since: Vec<Option<Instant>> = vec![None; outputs.len()];
+    loop {
+        let mut all_alone = true;
+        for (output, alone) in outputs.iter().zip(&mut alone_since) {
+            if let Err(e) = output.serve_replays() {
+                tracing::warn!("{e}");
+            }
+            if output.readers() > 0 {
+                *alone = None;
+                all_alone = false;
+            } else if alone.get_or_insert_with(Instant::now).elapsed() < output.linger_grace() {
+                all_alone = false;
+            }
+        }
+        if all_alone {
+            return Ending::Finished;
+        }
+        if pause(LINGER_POLL).is_err() {
+            return Ending::Terminated;
+        }
+    }
+}
+
+/// The WaitSet on a stage's inputs; `None` for a source, which sleeps instead.
+fn waitset(
+    ctx: &StageContext,
+    listeners: &[Rc<Listener<ipc::Service>>],
+) -> Result<Option<WaitSet<ipc::Service>>, StageError> {
+    if listeners.is_empty() {
+        return Ok(None);
+    }
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map(Some)
+        .map_err(|e| wait_error(ctx.name(), e))
+}
+
+/// Blocks until an input has news or `timeout` passes. Returns early on a signal; the caller
+/// looks whether it was a stop request.
+fn wait(
+    ctx: &StageContext,
+    waitset: &Option<WaitSet<ipc::Service>>,
+    timeout: Duration,
+) -> Result<(), StageError> {
+    let Some(waitset) = waitset else {
+        let _ = pause(timeout);
+        return Ok(());
+    };
+    waitset
+        .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+        .map_err(|e| wait_error(ctx.name(), e))?;
+    Ok(())
+}
+
+fn wait_error(stage: &str, e: impl core::fmt::Debug) -> StageError {
+    StageError::Wait {
+        stage: stage.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
