@@ -58,6 +58,16 @@ impl Filter for LowPass {
         }
         Ok(())
     }
+
+    // Saved with the stage's checkpoint, so that a restarted filter goes on smoothly.
+    fn save(&self) -> serde_json::Value {
+        serde_json::json!(self.state)
+    }
+
+    fn restore(&mut self, saved: serde_json::Value) -> anyhow::Result<()> {
+        self.state = serde_json::from_value(saved)?;
+        Ok(())
+    }
 }
 
 fn main() -> std::process::ExitCode {

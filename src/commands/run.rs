@@ -59,6 +59,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         anyhow::bail!("--status-every must be a number of seconds >= 0, not {status_every}");
     }
     let mut pipeline = Pipeline::load(&path, &args.overrides)?;
+    pipeline.check_files()?;
     if let Some(name) = &args.name {
         pipeline.rename(name)?;
     }

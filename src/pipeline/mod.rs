@@ -86,6 +86,8 @@ pub struct Stage {
     pub command: Option<(PathBuf, Vec<String>)>,
     /// Output ports and their record types.
     pub outputs: Vec<(String, String)>,
+    /// Key → where it was set (`FILE:LINE` or `--set ...`); "" → the stage's table.
+    pub locations: BTreeMap<String, String>,
 }
 
 /// A validated pipeline, stages in start order (every stage after those it reads from).
@@ -141,10 +143,15 @@ struct Locator<'a> {
 
 impl Locator<'_> {
     fn at(&self, origin: &Origin, message: impl std::fmt::Display) -> PipelineError {
-        invalid(match origin {
-            Origin::Line(line) => format!("{}:{line}: {message}", self.path.display()),
-            Origin::Set(set) => format!("--set {set}: {message}"),
-        })
+        invalid(format!("{}: {message}", self.prefix(origin)))
+    }
+
+    /// `FILE:LINE` or `--set ...`.
+    fn prefix(&self, origin: &Origin) -> String {
+        match origin {
+            Origin::Line(line) => format!("{}:{line}", self.path.display()),
+            Origin::Set(set) => format!("--set {set}"),
+        }
     }
 
     fn line<T>(&self, spanned: &Spanned<T>) -> Origin {
@@ -275,6 +282,30 @@ impl Pipeline {
         self.name = name.to_string();
         for stage in &mut self.stages {
             stage.spec.pipeline = name.to_string();
+        }
+        Ok(())
+    }
+
+    /// Checks the files the stages' keys name, from the working directory: one to read that
+    /// is missing or invalid, one to write where it cannot be written. `calflow run` does
+    /// this before it starts any stage.
+    pub fn check_files(&self) -> Result<(), PipelineError> {
+        for stage in &self.stages {
+            let Some(kind) = stages::kind(&stage.spec.kind) else {
+                continue;
+            };
+            (kind.check)(&stage.spec.config, stages::Checks::Files).map_err(|e| {
+                let at = stage
+                    .locations
+                    .get(&e.key)
+                    .or_else(|| stage.locations.get(""))
+                    .cloned()
+                    .unwrap_or_default();
+                invalid(format!(
+                    "{at}: stage `{}` ({}): {e}",
+                    stage.spec.name, kind.kind
+                ))
+            })?;
         }
         Ok(())
     }
@@ -447,8 +478,13 @@ fn validate_stage(
         }
     }
 
+    let locations: BTreeMap<String, String> = origins
+        .iter()
+        .map(|(key, origin)| (key.clone(), loc.prefix(origin)))
+        .chain([(String::new(), loc.prefix(&table_origin))])
+        .collect();
     if !is_command {
-        (kind.check)(&config).map_err(|e| {
+        (kind.check)(&config, stages::Checks::Values).map_err(|e| {
             let origin = origins.get(&e.key).unwrap_or(&table_origin);
             loc.at(origin, format!("stage `{name}` ({kind_name}): {e}"))
         })?;
@@ -465,6 +501,7 @@ fn validate_stage(
         },
         command,
         outputs,
+        locations,
     })
 }
 

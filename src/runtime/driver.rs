@@ -10,7 +10,8 @@
 //!   restarted process;
 //! - the end: once the stage is done, its streams are ended and it lingers until its readers
 //!   have drained them; on SIGTERM it saves its state and leaves at once, never waiting for
-//!   readers (which may be waiting for its writers in turn);
+//!   readers (which may be waiting for its writers in turn), and is restarted; on SIGINT,
+//!   which the launcher sends when the run stops, it also tells its taps the streams end;
 //! - the exit code, which tells the launcher which of these happened ([`exit`]).
 
 use std::rc::Rc;
@@ -123,24 +124,39 @@ pub fn stats(inputs: &[PortCounters], outputs: &[PortCounters], bad_input: u64) 
     StageStats::collect(inputs, outputs, bad_input)
 }
 
-/// Set by SIGTERM or SIGINT. The flag is calflow's own (iceoryx2's signal handling is off in
-/// stage processes, as its flag is cleared by whoever reads it first).
+/// Set by SIGTERM and by SIGINT: this process is to stop. The flags are calflow's own
+/// (iceoryx2's signal handling is off in stage processes, as its flag is cleared by whoever
+/// reads it first).
 fn termination_flag() -> &'static Arc<AtomicBool> {
+    static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+    FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)))
+}
+
+/// Set by SIGINT alone, which the launcher sends when the whole run stops (Ctrl-C): taps are
+/// then told the streams end. SIGTERM from anyone else stops just this process, which the
+/// launcher restarts, so its streams go on.
+fn run_stop_flag() -> &'static Arc<AtomicBool> {
     static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
     FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)))
 }
 
 /// Installs the SIGTERM and SIGINT handlers of a stage process.
 pub fn handle_termination() -> std::io::Result<()> {
-    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(signal, Arc::clone(termination_flag()))?;
-    }
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    signal_hook::flag::register(SIGTERM, Arc::clone(termination_flag()))?;
+    signal_hook::flag::register(SIGINT, Arc::clone(termination_flag()))?;
+    signal_hook::flag::register(SIGINT, Arc::clone(run_stop_flag()))?;
     Ok(())
 }
 
 /// Whether this process was asked to stop.
 pub fn terminated() -> bool {
     termination_flag().load(Ordering::Relaxed)
+}
+
+/// Whether the whole run is stopping (SIGINT), not just this process.
+fn run_stopping() -> bool {
+    run_stop_flag().load(Ordering::Relaxed)
 }
 
 /// An error a restart would meet again (a full disk): the stage exits [`exit::FATAL`].
@@ -275,6 +291,11 @@ fn terminate<S: Stage>(
         checkpoint.save(stage.state()?)?;
     }
     ctx.publish_stats(stage.stats());
+    if run_stopping() {
+        for output in stage.outputs() {
+            output.end_public();
+        }
+    }
     tracing::info!("stopped");
     Ok(Ending::Terminated)
 }

@@ -7,7 +7,6 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::MAX_UNSAVED;
 use super::driver::{stats, Stage, Step};
 use super::port::{Input, Output, OutputPort, Qos};
 use super::records::Sample;
@@ -25,12 +24,28 @@ pub trait Filter {
     fn finish(&mut self, _out: &mut Vec<Sample>) -> anyhow::Result<()> {
         Ok(())
     }
+
+    /// The filter's state, saved with the stage's checkpoint. A filter that returns it (and
+    /// takes it back in [`Filter::restore`]) carries on after a crash as if it had never
+    /// stopped; one that does not starts afresh at the first sample after its checkpoint.
+    fn save(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+
+    /// Takes back what [`Filter::save`] returned, after a restart.
+    fn restore(&mut self, _saved: serde_json::Value) -> anyhow::Result<()> {
+        Ok(())
+    }
 }
 
-/// Where a filter's output stands: a restarted filter numbers on from there.
+/// What a restarted filter needs: its own state and where its streams stand. It asks its
+/// writer to replay from `input_next` and numbers on from `output_next`, so what it sends
+/// again carries the numbers it had and its readers drop it.
 #[derive(Serialize, Deserialize)]
 pub struct FilterState {
-    next_seq: u64,
+    input_next: u64,
+    output_next: u64,
+    filter: serde_json::Value,
 }
 
 /// A [`Filter`] between the input `samples` and the output `samples`.
@@ -38,8 +53,6 @@ pub struct FilterStage<F: Filter> {
     filter: F,
     input: Input<Sample>,
     output: Output<Sample>,
-    /// The first batch after a restart is flagged GAP: what the crashed process held is gone.
-    restarted: bool,
     buffer: Vec<Sample>,
     state: FilterState,
 }
@@ -51,22 +64,24 @@ impl<F: Filter> FilterStage<F> {
         filter: F,
         resumed: Option<FilterState>,
     ) -> anyhow::Result<Self> {
+        let mut filter = filter;
         let input = ctx.input::<Sample>("samples")?;
         let mut output = ctx.output::<Sample>("samples")?;
-        // A filter may emit more or fewer samples than it reads, so its output has numbering
-        // of its own: a restarted filter numbers on past anything its predecessor may have
-        // sent, so readers take nothing new for something they already had.
-        let restarted = resumed.is_some();
-        if let Some(saved) = &resumed {
-            output.resume_at(saved.next_seq + MAX_UNSAVED);
+        input.resume(ctx.node(), resumed.as_ref().map(|s| s.input_next))?;
+        if let Some(saved) = resumed {
+            output.resume_at(saved.output_next);
+            filter.restore(saved.filter)?;
         }
         Ok(Self {
             filter,
             input,
             output,
-            restarted,
             buffer: Vec::with_capacity(Qos::MAX_BATCH),
-            state: FilterState { next_seq: 0 },
+            state: FilterState {
+                input_next: 0,
+                output_next: 0,
+                filter: serde_json::Value::Null,
+            },
         })
     }
 }
@@ -89,19 +104,14 @@ impl<F: Filter> Stage for FilterStage<F> {
 
     fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
         let mut failure = None;
-        let (filter, output, buffer, restarted) = (
-            &mut self.filter,
-            &mut self.output,
-            &mut self.buffer,
-            &mut self.restarted,
-        );
+        let (filter, output, buffer) = (&mut self.filter, &mut self.output, &mut self.buffer);
         self.input.drain(|batch, lost| {
             if failure.is_some() {
                 return;
             }
             buffer.clear();
             let result = filter.process(batch, lost, buffer).and_then(|()| {
-                Sample::flag_gap(buffer, lost > 0 || std::mem::take(restarted));
+                Sample::flag_gap(buffer, lost > 0);
                 Ok(output.send(buffer)?)
             });
             failure = result.err();
@@ -119,7 +129,11 @@ impl<F: Filter> Stage for FilterStage<F> {
     }
 
     fn state(&mut self) -> anyhow::Result<&FilterState> {
-        self.state.next_seq = self.output.next_seq();
+        self.state = FilterState {
+            input_next: self.input.next_seq().unwrap_or(0),
+            output_next: self.output.next_seq(),
+            filter: self.filter.save(),
+        };
         Ok(&self.state)
     }
 

@@ -2,12 +2,19 @@
 //! shuts them down.
 //!
 //! - Stages start consumers first, each waited for until it says it is ready (its ports
-//!   exist), so no producer sends before its readers are subscribed.
-//! - A stage that exits 0 has finished (its input ended). One that crashes is restarted after
-//!   a back-off that doubles with each crash in a row, up to `max_restarts`.
-//! - SIGINT/SIGTERM are forwarded as SIGTERM; stages flush and exit; after the grace period
+//!   exist), so no producer sends before its readers are subscribed. One that crashes before
+//!   it is ready is started again before its producers; one that exits otherwise before it is
+//!   ready ends the run: its ports never existed.
+//! - A stage's exit code says how it ended (`driver::exit`). Finished (0): its input ended.
+//!   Crashed, or stopped by anyone but the launcher: restarted after a back-off that doubles
+//!   with each crash in a row, up to `max_restarts`; a stage up for [`HEALTHY_AFTER`] is
+//!   healthy again. Fatal (a configuration or disk error a restart would meet again): the run
+//!   ends at once, with that stage's one-line error.
+//! - SIGINT/SIGTERM stop the run: stages get SIGINT, save and exit; after the grace period
 //!   any left are killed.
-//! - Each stage gets `PR_SET_PDEATHSIG`, so killing the launcher never leaves an orphan.
+//! - Each stage runs in a process group of its own and is stopped as a group, so a command
+//!   stage's children go with it; each gets `PR_SET_PDEATHSIG`, so killing the launcher
+//!   never leaves an orphan.
 
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::PathBuf;
@@ -94,7 +101,9 @@ impl Exit {
     fn of(status: ExitStatus) -> Self {
         match (status.code(), status.signal()) {
             (Some(exit::FINISHED), _) => Exit::Finished,
-            (Some(exit::TERMINATED), _) | (None, Some(libc::SIGTERM)) => Exit::Terminated,
+            (Some(exit::TERMINATED), _) | (None, Some(libc::SIGTERM | libc::SIGINT)) => {
+                Exit::Terminated
+            }
             (Some(exit::FATAL), _) => Exit::Fatal,
             _ => Exit::Crashed,
         }
@@ -530,15 +539,16 @@ impl Launcher {
         Ok(())
     }
 
-    /// SIGTERM to every stage's process group, wait for them to save and exit, kill what is
-    /// left. Bounded by the grace period.
+    /// SIGINT to every stage's process group (the run stops: a stage saves, tells its taps
+    /// the streams end, and exits), waits for them, kills what is left. Bounded by the grace
+    /// period.
     fn shutdown(&mut self) -> Vec<String> {
         for s in &mut self.stages {
             s.restart_at = None;
             if let Some(child) = &s.child {
                 s.state = StageState::Stopping;
                 // SAFETY: plain kill(2) to the stage's group.
-                unsafe { libc::kill(-(child.id() as i32), libc::SIGTERM) };
+                unsafe { libc::kill(-(child.id() as i32), libc::SIGINT) };
             }
         }
         let deadline =

@@ -675,6 +675,12 @@ impl<T: Record> Output<T> {
         self.public.update_connections();
     }
 
+    /// Tells the taps that the stream has ended (the pipeline's readers go on with the stage's
+    /// successor).
+    pub fn end_public(&self) {
+        self.public.end();
+    }
+
     /// Tells every reader that the stream has ended.
     pub fn end(&self) {
         self.ended.set(true);
@@ -701,6 +707,7 @@ pub trait OutputPort {
     fn serve_replays(&self) -> Result<(), SendError>;
     fn update_connections(&self);
     fn end(&self);
+    fn end_public(&self);
     fn readers(&self) -> usize;
     fn linger_grace(&self) -> Duration;
 }
@@ -717,6 +724,9 @@ impl<T: Record> OutputPort for Output<T> {
     }
     fn end(&self) {
         Output::end(self)
+    }
+    fn end_public(&self) {
+        Output::end_public(self)
     }
     fn readers(&self) -> usize {
         Output::readers(self)

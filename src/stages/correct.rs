@@ -55,7 +55,7 @@ struct Config {
 }
 
 impl Keys for Config {
-    fn check(&self) -> Result<(), KeyError> {
+    fn check_files(&self) -> Result<(), KeyError> {
         match &self.calibration {
             Some(path) => CalibrationFile::load(std::path::Path::new(path))
                 .map(|_| ())

@@ -48,7 +48,7 @@ struct Config {
 }
 
 impl Keys for Config {
-    fn check(&self) -> Result<(), KeyError> {
+    fn check_files(&self) -> Result<(), KeyError> {
         crate::nn::file::load(std::path::Path::new(&self.network))
             .map(|_| ())
             .map_err(|e| KeyError::new("network", e.to_string()))

@@ -116,9 +116,10 @@ pub struct KindSpec {
     pub inputs: &'static [PortSpec],
     pub outputs: &'static [PortSpec],
     pub keys: &'static [KeySpec],
-    /// Checks the stage's keys (defaults filled in) when the pipeline loads: every value the
-    /// stage would refuse is refused there, naming its key, before any stage starts.
-    pub check: fn(&toml::Table) -> Result<(), KeyError>,
+    /// Checks the stage's keys (defaults filled in): their values when the pipeline loads,
+    /// and with [`Checks::Files`] the files they name before the run starts, so that every
+    /// value the stage would refuse is refused there, naming its key.
+    pub check: fn(&toml::Table, Checks) -> Result<(), KeyError>,
     /// The stage's process body; `None` for `command`, which runs the user's executable.
     pub run: Option<fn(&mut StageContext) -> anyhow::Result<Ending>>,
 }
@@ -140,12 +141,27 @@ impl KeyError {
     }
 }
 
+/// What [`KindSpec::check`] looks at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Checks {
+    /// The values alone: a pipeline file is valid anywhere.
+    Values,
+    /// The values and the files they name, from the run's working directory.
+    Files,
+}
+
 /// A stage kind's keys as one typed struct: deserialised from the stage's table (defaults
 /// filled in from its [`KeySpec`]s) and checked, the same way when the pipeline loads and when
 /// the stage starts.
 pub trait Keys: serde::de::DeserializeOwned {
     /// Refuses values the stage cannot run with.
     fn check(&self) -> Result<(), KeyError> {
+        Ok(())
+    }
+
+    /// Refuses files the stage cannot use: one to read that is not there or not valid, one
+    /// to write in a directory that is not writable.
+    fn check_files(&self) -> Result<(), KeyError> {
         Ok(())
     }
 
@@ -159,12 +175,16 @@ pub trait Keys: serde::de::DeserializeOwned {
 }
 
 /// [`KindSpec::check`] of a kind whose keys are `K`.
-pub fn check<K: Keys>(table: &toml::Table) -> Result<(), KeyError> {
-    K::parse(table).map(|_| ())
+pub fn check<K: Keys>(table: &toml::Table, checks: Checks) -> Result<(), KeyError> {
+    let keys = K::parse(table)?;
+    match checks {
+        Checks::Values => Ok(()),
+        Checks::Files => keys.check_files(),
+    }
 }
 
 /// [`KindSpec::check`] of a kind that has nothing to check.
-pub fn no_check(_: &toml::Table) -> Result<(), KeyError> {
+pub fn no_check(_: &toml::Table, _: Checks) -> Result<(), KeyError> {
     Ok(())
 }
 

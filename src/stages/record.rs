@@ -47,7 +47,7 @@ struct Config {
 }
 
 impl Keys for Config {
-    fn check(&self) -> Result<(), KeyError> {
+    fn check_files(&self) -> Result<(), KeyError> {
         super::writable("path", &self.path)
     }
 }

@@ -57,7 +57,10 @@ struct Config {
 
 impl Keys for Config {
     fn check(&self) -> Result<(), KeyError> {
-        super::source::check_pacing(self.speed, self.batch)?;
+        super::source::check_pacing(self.speed, self.batch)
+    }
+
+    fn check_files(&self) -> Result<(), KeyError> {
         if !std::path::Path::new(&self.path).is_file() {
             return Err(KeyError::new(
                 "path",

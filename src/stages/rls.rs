@@ -115,20 +115,28 @@ impl Config {
 impl Keys for Config {
     fn check(&self) -> Result<(), KeyError> {
         calibrator_config(self, &self.source())?;
+        if self.resume && self.state.is_none() {
+            return Err(KeyError::new(
+                "resume",
+                "needs `state`, the file to resume from",
+            ));
+        }
+        Ok(())
+    }
+
+    fn check_files(&self) -> Result<(), KeyError> {
         for (key, path) in [("output", &self.output), ("state", &self.state)] {
             if let Some(path) = path {
                 super::writable(key, path)?;
             }
         }
-        match (&self.state, self.resume) {
-            (None, true) => Err(KeyError::new(
-                "resume",
-                "needs `state`, the file to resume from",
-            )),
-            (Some(path), true) if !std::path::Path::new(path).is_file() => Err(KeyError::new(
-                "resume",
-                format!("`state` file `{path}` does not exist: nothing to resume from"),
-            )),
+        match &self.state {
+            Some(path) if self.resume && !std::path::Path::new(path).is_file() => {
+                Err(KeyError::new(
+                    "resume",
+                    format!("`state` file `{path}` does not exist: nothing to resume from"),
+                ))
+            }
             _ => Ok(()),
         }
     }

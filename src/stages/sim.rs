@@ -111,7 +111,10 @@ impl Keys for Config {
         }
         positive("rate", self.rate, 100_000.0)?;
         in_range("noise", self.noise, 0.0, 100.0)?;
-        super::source::check_pacing(self.speed, self.batch)?;
+        super::source::check_pacing(self.speed, self.batch)
+    }
+
+    fn check_files(&self) -> Result<(), KeyError> {
         for (key, path) in [("truth", &self.truth), ("references", &self.references)] {
             if let Some(path) = path {
                 super::writable(key, path)?;
