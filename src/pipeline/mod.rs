@@ -249,7 +249,18 @@ impl Pipeline {
             .iter()
             .map(|s| (s.spec.name.clone(), s.spec.config.clone()))
             .collect();
+        let mut readers: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        for stage in &stages {
+            for producer in stage.spec.inputs.values() {
+                let producer = producer.split_once('/').map_or(producer.as_str(), |p| p.0);
+                let names = readers.entry(producer.to_string()).or_default();
+                if !names.contains(&stage.spec.name) {
+                    names.push(stage.spec.name.clone());
+                }
+            }
+        }
         for stage in &mut stages {
+            stage.spec.readers = readers.remove(&stage.spec.name).unwrap_or_default();
             stage.spec.upstream = stage
                 .spec
                 .inputs
@@ -498,6 +509,7 @@ fn validate_stage(
             inputs: inputs.into_iter().map(|(k, (v, _))| (k, v)).collect(),
             config,
             upstream: BTreeMap::new(),
+            readers: Vec::new(),
         },
         command,
         outputs,

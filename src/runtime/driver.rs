@@ -275,7 +275,7 @@ pub fn drive<S: Stage>(
     for output in &outputs {
         output.end();
     }
-    if linger(&outputs) == Ending::Terminated {
+    if linger(ctx, &outputs) == Ending::Terminated {
         return Ok(Ending::Terminated);
     }
     Ok(Ending::Finished)
@@ -300,13 +300,14 @@ fn terminate<S: Stage>(
     Ok(Ending::Terminated)
 }
 
-/// Waits until every pipeline reader has let go of the streams, serving replays meanwhile.
-/// A reader maps a writer's shared memory only when it next receives; were the writer to
-/// exit first, the records still queued for that reader would go with the memory. Readers
-/// leave once they have drained, so this returns when the streams have been consumed, or on
-/// SIGTERM.
-fn linger(outputs: &[&dyn OutputPort]) -> Ending {
+/// Waits until every pipeline reader has let go of the streams and every stage reading them
+/// has finished, serving replays meanwhile. A reader maps a writer's shared memory only when
+/// it next receives; were the writer to exit first, the records still queued for that reader
+/// would go with the memory. And a reader stopped before it had everything is restarted, and
+/// asks for what it missed. Returns when the streams have been consumed, or on SIGTERM.
+fn linger(ctx: &StageContext, outputs: &[&dyn OutputPort]) -> Ending {
     let mut alone_since: Vec<Option<Instant>> = vec![None; outputs.len()];
+    let mut launcher = LauncherView::open(ctx);
     loop {
         let mut all_alone = true;
         for (output, alone) in outputs.iter().zip(&mut alone_since) {
@@ -320,12 +321,61 @@ fn linger(outputs: &[&dyn OutputPort]) -> Ending {
                 all_alone = false;
             }
         }
-        if all_alone {
+        if all_alone && launcher.finished(&ctx.spec().readers) {
             return Ending::Finished;
         }
         if pause(LINGER_POLL).is_err() {
             return Ending::Terminated;
         }
+    }
+}
+
+/// What the launcher says of the stages: whether those reading this one have finished.
+struct LauncherView {
+    status: Option<super::port::Input<super::status::LauncherStatus>>,
+    latest: Option<super::status::LauncherStatus>,
+}
+
+impl LauncherView {
+    fn open(ctx: &StageContext) -> Self {
+        use super::status::{LAUNCHER, STATUS_PORT};
+        let service = super::port::public_name(&ctx.spec().pipeline, LAUNCHER, STATUS_PORT);
+        // A stage run without a launcher (by hand, in a harness) waits for no one.
+        let status = super::port::Input::open_existing(
+            ctx.node(),
+            &service,
+            super::port::Flavour::Public,
+        )
+        .ok();
+        Self {
+            status,
+            latest: None,
+        }
+    }
+
+    /// Whether every stage in `names` has finished (or the launcher cannot be asked).
+    fn finished(&mut self, names: &[String]) -> bool {
+        use super::status::{text_of, StageState};
+        let Some(status) = &self.status else {
+            return true;
+        };
+        let latest = &mut self.latest;
+        if status
+            .drain(|batch, _| *latest = batch.last().copied().or(*latest))
+            .is_err()
+        {
+            return true;
+        }
+        let Some(latest) = latest else {
+            return false;
+        };
+        let stages = &latest.stages[..latest.stage_count as usize];
+        names.iter().all(|name| {
+            stages
+                .iter()
+                .find(|s| text_of(&s.name) == *name)
+                .is_none_or(|s| s.state == StageState::Finished as u32)
+        })
     }
 }
 

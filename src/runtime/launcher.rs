@@ -128,6 +128,21 @@ pub struct Launcher {
     signals: Receiver<i32>,
     /// Where restarted stages find their checkpoints; removed when the run ends.
     run_dir: RunDir,
+    /// Held while the run lives: a second run of the same name is refused.
+    _lock: NameLock,
+}
+
+/// An exclusive lock on `$TMPDIR/calflow-NAME.lock`, released by the kernel however the
+/// launcher ends, and the file removed when it ends cleanly.
+struct NameLock {
+    path: PathBuf,
+    _file: std::fs::File,
+}
+
+impl Drop for NameLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
 }
 
 fn describe(status: ExitStatus) -> (String, i32) {
@@ -167,6 +182,7 @@ impl Launcher {
                 pipeline.stages.len(),
             ));
         }
+        let lock = lock_name(&pipeline.name)?;
         clean_stale_resources();
         let signals = forward_signals()?;
         let node = NodeBuilder::new()
@@ -211,6 +227,7 @@ impl Launcher {
             stages,
             signals,
             run_dir,
+            _lock: lock,
         })
     }
 
@@ -244,13 +261,16 @@ impl Launcher {
         let mut next_publish = Instant::now();
         let mut next_report = Instant::now();
         loop {
+            let states: Vec<StageState> = self.stages.iter().map(|s| s.state).collect();
             if let Some(end) = self.reap()? {
                 self.publish_status();
                 return Ok(end);
             }
             self.restart_due()?;
             let now = Instant::now();
-            if now >= next_publish {
+            // At once when a stage changed: a finished stage waits for its readers to finish.
+            let changed = self.stages.iter().map(|s| s.state).ne(states.iter().copied());
+            if changed || now >= next_publish {
                 // Published every period: a reader that joins late gets the stream's history
                 // only with the next publication.
                 let status = self.publish_status();
@@ -604,6 +624,39 @@ impl Drop for Launcher {
     fn drop(&mut self) {
         if self.stages.iter().any(|s| s.child.is_some()) {
             self.shutdown();
+        }
+    }
+}
+
+/// Takes the pipeline's name for this run. Looking for a running launcher's status stream
+/// instead let two runs started together both pass.
+fn lock_name(pipeline: &str) -> Result<NameLock, RunError> {
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    use std::os::unix::io::AsRawFd;
+    let path = std::env::temp_dir().join(format!("calflow-{pipeline}.lock"));
+    let cannot = |e: std::io::Error| {
+        RunError::Setup(format!("{}: cannot lock the pipeline's name: {e}", path.display()))
+    };
+    loop {
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .mode(0o600)
+            .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
+            .open(&path)
+            .map_err(cannot)?;
+        // SAFETY: flock(2) on a descriptor we own.
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            return Err(RunError::AlreadyRunning(pipeline.to_string()));
+        }
+        // The run before may have removed the file between our open and our lock: then the
+        // lock is on a file nobody else will find, so take the new one.
+        let same = std::fs::metadata(&path)
+            .is_ok_and(|m| file.metadata().is_ok_and(|f| f.ino() == m.ino()));
+        if same {
+            return Ok(NameLock { path, _file: file });
         }
     }
 }

@@ -38,6 +38,10 @@ pub struct StageSpec {
     /// producer's settings: `integrate` on the detector's latency).
     #[serde(default)]
     pub upstream: BTreeMap<String, toml::Table>,
+    /// The stages that read this one's outputs: a finished stage stays until they have
+    /// finished too, so that one restarted meanwhile still finds what it missed.
+    #[serde(default)]
+    pub readers: Vec<String>,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -243,17 +243,11 @@ pub fn writable(key: &str, path: &str) -> Result<(), KeyError> {
             format!("`{}`: no directory `{}`", path.display(), dir.display()),
         ));
     }
-    let c_dir = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes())
-        .map_err(|_| KeyError::new(key, "holds a NUL byte"))?;
-    // SAFETY: a valid C string.
-    if unsafe { libc::access(c_dir.as_ptr(), libc::W_OK) } != 0 {
+    // Tried for real: permissions alone do not tell (root, a read-only mount).
+    if let Err(e) = tempfile::NamedTempFile::new_in(dir) {
         return Err(KeyError::new(
             key,
-            format!(
-                "`{}`: directory `{}` is not writable",
-                path.display(),
-                dir.display()
-            ),
+            format!("`{}`: cannot write in `{}`: {e}", path.display(), dir.display()),
         ));
     }
     Ok(())
