@@ -33,6 +33,8 @@ pub const STATS_PERIOD: Duration = Duration::from_secs(1);
 
 /// How often a finished writer looks whether its readers have drained.
 const LINGER_POLL: Duration = Duration::from_millis(5);
+/// How often a finished writer tells its readers again that its streams have ended.
+const LINGER_END_AGAIN: Duration = Duration::from_millis(100);
 
 /// Exit codes of a stage process: how the launcher tells a stage that finished from one that
 /// was stopped or could not start.
@@ -185,8 +187,14 @@ pub fn pause(duration: Duration) -> Result<(), Terminated> {
         if left.is_zero() {
             return Ok(());
         }
-        // A signal cuts the sleep short; the loop sleeps what is left.
-        std::thread::sleep(left);
+        // nanosleep(2) itself, which a signal cuts short (std's sleep sleeps on through it,
+        // so a stop would wait out the whole pause); the loop sleeps what is left.
+        let request = libc::timespec {
+            tv_sec: left.as_secs() as libc::time_t,
+            tv_nsec: left.subsec_nanos() as libc::c_long,
+        };
+        // SAFETY: a valid timespec; the remainder is not asked for.
+        unsafe { libc::nanosleep(&request, std::ptr::null_mut()) };
     }
 }
 
@@ -269,6 +277,16 @@ pub fn drive<S: Stage>(
         Err(e) if is_termination(&e) => return terminate(ctx, &mut stage, &mut checkpoint, false),
         result => result?,
     }
+    // A record numbered upstream that never came (a writer restarted without it) means that
+    // what this stage made rests on less than the stream: references paired with motions in
+    // order would be paired wrongly from there on. Never end such a run as a success.
+    let lost = stage.stats().lost;
+    if lost > 0 {
+        return Err(Fatal(anyhow::anyhow!(
+            "{lost} records sent to this stage never reached it (a stage upstream restarted and could not send them again): what it made rests on less than the stream"
+        ))
+        .into());
+    }
     checkpoint.save(stage.state()?)?;
     ctx.publish_stats(stage.stats());
     let outputs = stage.outputs();
@@ -308,7 +326,17 @@ fn terminate<S: Stage>(
 fn linger(ctx: &StageContext, outputs: &[&dyn OutputPort]) -> Ending {
     let mut alone_since: Vec<Option<Instant>> = vec![None; outputs.len()];
     let mut launcher = LauncherView::open(ctx);
+    let mut next_end = Instant::now() + LINGER_END_AGAIN;
     loop {
+        // A reader restarted meanwhile subscribed after the end was sent: connect it (it gets
+        // the stream's history) and tell it again.
+        if Instant::now() >= next_end {
+            next_end = Instant::now() + LINGER_END_AGAIN;
+            for output in outputs {
+                output.update_connections();
+                output.end();
+            }
+        }
         let mut all_alone = true;
         for (output, alone) in outputs.iter().zip(&mut alone_since) {
             if let Err(e) = output.serve_replays() {
@@ -341,12 +369,9 @@ impl LauncherView {
         use super::status::{LAUNCHER, STATUS_PORT};
         let service = super::port::public_name(&ctx.spec().pipeline, LAUNCHER, STATUS_PORT);
         // A stage run without a launcher (by hand, in a harness) waits for no one.
-        let status = super::port::Input::open_existing(
-            ctx.node(),
-            &service,
-            super::port::Flavour::Public,
-        )
-        .ok();
+        let status =
+            super::port::Input::open_existing(ctx.node(), &service, super::port::Flavour::Public)
+                .ok();
         Self {
             status,
             latest: None,

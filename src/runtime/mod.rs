@@ -5,6 +5,7 @@
 pub mod checkpoint;
 pub mod driver;
 pub mod filter;
+pub mod harness;
 pub mod launcher;
 pub mod port;
 pub mod records;

@@ -324,15 +324,12 @@ fn replay_service(
 
 /// The last records a writer sent, kept for readers that ask for a replay.
 struct ReplayRing<T: Record> {
-    service: PubSubFactory<ipc::Service, u64, ()>,
     requests: Subscriber<ipc::Service, u64, ()>,
     capacity: usize,
     /// When to look next for requests and for readers that can resume: looking costs more
     /// than sending a batch, so it is done at most every [`REPLAY_LOOK`].
     next_look: Cell<Instant>,
-    /// `None` until a reader that can resume has subscribed (it opens its request publisher
-    /// at start, see [`Input::resume`]); kept from then on, through that reader's crash. A
-    /// writer whose readers cannot resume pays nothing.
+    /// `None` until the first send.
     records: Option<VecDeque<T>>,
 }
 
@@ -348,7 +345,6 @@ impl<T: Record> ReplayRing<T> {
             .create()
             .map_err(|e| open_error(lossless)(&e))?;
         Ok(Some(Self {
-            service,
             requests,
             capacity,
             next_look: Cell::new(Instant::now()),
@@ -367,19 +363,15 @@ impl<T: Record> ReplayRing<T> {
     }
 
     fn keep(&mut self, sent: &[T]) {
-        if self.records.is_none() {
-            if !self.look() || self.service.dynamic_config().number_of_publishers() == 0 {
-                return;
-            }
+        // From the first record on, whether or not a reader that can resume is subscribed
+        // now: one may be between its crash and its restart, and ask for all of it.
+        let records = self.records.get_or_insert_with(|| {
             // Touched now, so that the ring filling up does not show as growth later.
             let mut records = VecDeque::with_capacity(self.capacity);
             records.resize(self.capacity, T::default());
             records.clear();
-            self.records = Some(records);
-        }
-        let Some(records) = self.records.as_mut() else {
-            return;
-        };
+            records
+        });
         let sent = &sent[sent.len().saturating_sub(self.capacity)..];
         let overflow = (records.len() + sent.len()).saturating_sub(self.capacity);
         records.drain(..overflow);

@@ -7,7 +7,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::Deserialize;
 
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, ValueType};
 use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
@@ -79,6 +79,7 @@ struct Correct {
     calibrations: Option<Input<CalibrationRecord>>,
     output: Output<Sample>,
     model: Option<Model>,
+    resume: Resume,
 }
 
 fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
@@ -86,7 +87,7 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
 }
 
 impl Correct {
-    fn open(ctx: &StageContext, _: Option<()>) -> anyhow::Result<Self> {
+    fn open(ctx: &StageContext, resumed: Option<Resume>) -> anyhow::Result<Self> {
         let config: Config = ctx.config()?;
         let model = match &config.calibration {
             Some(path) => Some(CalibrationFile::load(std::path::Path::new(path))?.model()),
@@ -96,17 +97,20 @@ impl Correct {
             true => Some(ctx.input::<CalibrationRecord>("calibration")?),
             false => None,
         };
+        let samples = ctx.input::<Sample>("samples")?;
+        samples.resume(ctx.node(), resumed.map(|r| r.samples_next))?;
         Ok(Self {
-            samples: ctx.input::<Sample>("samples")?,
+            samples,
             calibrations,
             output: ctx.output::<Sample>("samples")?,
             model,
+            resume: Resume::default(),
         })
     }
 }
 
 impl Stage for Correct {
-    type State = ();
+    type State = Resume;
 
     fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
         let mut listeners = vec![self.samples.listener_handle()];
@@ -120,6 +124,7 @@ impl Stage for Correct {
             calibrations,
             output,
             model,
+            ..
         } = self;
         if let Some(calibrations) = calibrations {
             calibrations.drain(|batch, _| {
@@ -148,8 +153,9 @@ impl Stage for Correct {
         }
     }
 
-    fn state(&mut self) -> anyhow::Result<&()> {
-        Ok(&())
+    fn state(&mut self) -> anyhow::Result<&Resume> {
+        self.resume.samples_next = self.samples.next_seq().unwrap_or(0);
+        Ok(&self.resume)
     }
 
     fn outputs(&self) -> Vec<&dyn OutputPort> {
@@ -160,5 +166,45 @@ impl Stage for Correct {
         let mut inputs = vec![self.samples.counters()];
         inputs.extend(self.calibrations.as_ref().map(|c| c.counters()));
         stats(&inputs, &[self.output.counters()], 0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::harness::Harness;
+
+    /// Samples before any calibration pass unchanged; after one, they are corrected by it.
+    #[test]
+    fn samples_are_corrected_by_the_latest_calibration() {
+        let mut stage = Harness::new("correct", "")
+            .output::<Sample>("samples")
+            .start()
+            .unwrap();
+        stage
+            .send("samples", &[Sample::new(0.0, [1.0, 2.0, 3.0])])
+            .unwrap();
+        let mut model = Model::identity();
+        model.b = nalgebra::Vector3::new(0.5, 0.0, 0.0);
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        stage
+            .send(
+                "calibration",
+                &[CalibrationRecord::from_model(&model, 9.80665)],
+            )
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        stage
+            .send("samples", &[Sample::new(0.1, [1.0, 2.0, 3.0])])
+            .unwrap();
+        stage.end_input::<CalibrationRecord>("calibration").unwrap();
+        stage.end_input::<Sample>("samples").unwrap();
+        assert_eq!(stage.finish().unwrap(), Ending::Finished);
+        let out: Vec<Sample> = stage.received("samples");
+        assert_eq!(out.len(), 2);
+        assert_eq!(out[0].a(), [1.0, 2.0, 3.0]);
+        let expected = model.apply(&nalgebra::Vector3::new(1.0, 2.0, 3.0));
+        assert_eq!(out[1].a(), [expected.x, expected.y, expected.z]);
+        assert_ne!(out[1].a(), out[0].a());
     }
 }

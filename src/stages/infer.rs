@@ -9,7 +9,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::Deserialize;
 
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, ValueType};
 use crate::nn::network::Network;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
@@ -99,6 +99,7 @@ struct Infer {
     raw: Vec<[f64; 3]>,
     corrected: Vec<[f64; 3]>,
     out: Vec<Sample>,
+    resume: Resume,
 }
 
 fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
@@ -106,21 +107,24 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
 }
 
 impl Infer {
-    fn open(ctx: &StageContext, _: Option<()>) -> anyhow::Result<Self> {
+    fn open(ctx: &StageContext, resumed: Option<Resume>) -> anyhow::Result<Self> {
         let config: Config = ctx.config()?;
+        let input = ctx.input::<Sample>("samples")?;
+        input.resume(ctx.node(), resumed.map(|r| r.samples_next))?;
         Ok(Self {
             watched: Watched::load(PathBuf::from(&config.network))?,
-            input: ctx.input::<Sample>("samples")?,
+            input,
             output: ctx.output::<Sample>("samples")?,
             raw: Vec::new(),
             corrected: Vec::new(),
             out: Vec::new(),
+            resume: Resume::default(),
         })
     }
 }
 
 impl Stage for Infer {
-    type State = ();
+    type State = Resume;
 
     fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
         vec![self.input.listener_handle()]
@@ -134,6 +138,7 @@ impl Stage for Infer {
             raw,
             corrected,
             out,
+            ..
         } = self;
         let mut failure = None;
         input.drain(|batch, lost| {
@@ -166,8 +171,9 @@ impl Stage for Infer {
         Ok(())
     }
 
-    fn state(&mut self) -> anyhow::Result<&()> {
-        Ok(&())
+    fn state(&mut self) -> anyhow::Result<&Resume> {
+        self.resume.samples_next = self.input.next_seq().unwrap_or(0);
+        Ok(&self.resume)
     }
 
     fn outputs(&self) -> Vec<&dyn OutputPort> {

@@ -124,6 +124,13 @@ pub struct KindSpec {
     pub run: Option<fn(&mut StageContext) -> anyhow::Result<Ending>>,
 }
 
+/// What a stage that passes one stream of samples on needs after a restart: where its input
+/// stands, to ask its writer for the rest.
+#[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct Resume {
+    pub samples_next: u64,
+}
+
 /// A value a stage kind refuses: its key and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{}{message}", if key.is_empty() { String::new() } else { format!("`{key}` ") })]
@@ -247,7 +254,11 @@ pub fn writable(key: &str, path: &str) -> Result<(), KeyError> {
     if let Err(e) = tempfile::NamedTempFile::new_in(dir) {
         return Err(KeyError::new(
             key,
-            format!("`{}`: cannot write in `{}`: {e}", path.display(), dir.display()),
+            format!(
+                "`{}`: cannot write in `{}`: {e}",
+                path.display(),
+                dir.display()
+            ),
         ));
     }
     Ok(())
@@ -277,4 +288,21 @@ pub fn kinds() -> &'static [&'static KindSpec] {
 
 pub fn kind(name: &str) -> Option<&'static KindSpec> {
     kinds().iter().copied().find(|k| k.kind == name)
+}
+
+/// What the stages' own tests run on: the simulator's rail session (slides and the tumble)
+/// as samples, with its references.
+#[cfg(test)]
+pub(crate) fn test_session() -> (Vec<crate::runtime::records::Sample>, crate::sim::Scenario) {
+    let scenario = crate::sim::rail(&crate::sim::RailConfig {
+        seed: 3,
+        ..crate::sim::RailConfig::default()
+    })
+    .expect("a valid scenario");
+    let samples = scenario
+        .readings
+        .iter()
+        .map(|r| crate::runtime::records::Sample::new(r.t, [r.a.x, r.a.y, r.a.z]))
+        .collect();
+    (samples, scenario)
 }

@@ -191,3 +191,29 @@ impl Stage for Recorder {
         stats(&[self.input.counters()], &[], 0)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::harness::Harness;
+
+    /// Every sample is a row, in order, and the file is whole once the stage has finished.
+    #[test]
+    fn every_sample_is_a_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("rec.csv");
+        let keys = format!("path = {:?}", path.display().to_string());
+        let mut stage = Harness::new("record", &keys).start().unwrap();
+        let samples: Vec<Sample> = (0..3000)
+            .map(|i| Sample::new(i as f64 * 0.005, [i as f64, 0.0, 9.8]))
+            .collect();
+        stage.send("samples", &samples).unwrap();
+        stage.end_input::<Sample>("samples").unwrap();
+        assert_eq!(stage.finish().unwrap(), Ending::Finished);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let rows: Vec<&str> = text.lines().collect();
+        assert_eq!(rows[0], HEADER);
+        assert_eq!(rows.len(), samples.len() + 1);
+        assert!(rows[2999 + 1].starts_with("14.995000,2999.0"));
+    }
+}

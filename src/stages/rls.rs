@@ -593,3 +593,79 @@ mod saved {
         Ok(saved.calibrator)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::harness::Harness;
+    use crate::runtime::records::{Sample, SegmentRecord};
+
+    /// A session's regressors with their references through the real stage, in-process:
+    /// the last estimate uses every motion and is close to the simulated truth.
+    #[test]
+    fn a_session_is_estimated_close_to_the_truth() {
+        let dir = tempfile::tempdir().unwrap();
+        let (samples, scenario) = super::super::test_session();
+        let refs = dir.path().join("refs.toml");
+        std::fs::write(&refs, crate::io::references::to_toml(&scenario.references)).unwrap();
+        let mut segment = Harness::new("segment", "")
+            .output::<Sample>("samples")
+            .output::<SegmentRecord>("segments")
+            .start()
+            .unwrap();
+        segment.send("samples", &samples).unwrap();
+        segment.end_input::<Sample>("samples").unwrap();
+        segment.finish().unwrap();
+        let mut integrate = Harness::new("integrate", "")
+            .output::<RegressorRecord>("regressors")
+            .start()
+            .unwrap();
+        integrate
+            .send("segments", &segment.received::<SegmentRecord>("segments"))
+            .unwrap();
+        integrate
+            .send("samples", &segment.received::<Sample>("samples"))
+            .unwrap();
+        integrate.end_input::<SegmentRecord>("segments").unwrap();
+        integrate.end_input::<Sample>("samples").unwrap();
+        integrate.finish().unwrap();
+
+        let keys = format!("references = {:?}", refs.display().to_string());
+        let mut stage = Harness::new("rls", &keys)
+            .output::<CalibrationRecord>("calibration")
+            .start()
+            .unwrap();
+        stage
+            .send(
+                "regressors",
+                &integrate.received::<RegressorRecord>("regressors"),
+            )
+            .unwrap();
+        stage.end_input::<RegressorRecord>("regressors").unwrap();
+        assert_eq!(stage.finish().unwrap(), Ending::Finished);
+        let last = *stage
+            .received::<CalibrationRecord>("calibration")
+            .last()
+            .unwrap();
+        assert_eq!(last.references as usize, scenario.references.len());
+        let model = last.model();
+        let truth = &scenario.truth.model;
+        assert!(
+            (model.t - truth.t).abs().max() < 1e-2,
+            "{model:?} vs {truth:?}"
+        );
+        assert!(
+            (model.b - truth.b).abs().max() < 1e-2,
+            "{model:?} vs {truth:?}"
+        );
+    }
+
+    #[test]
+    fn resuming_needs_a_state_file() {
+        let table: toml::Table = toml::from_str(
+            "references = \"live\"\nmodel = \"quadratic\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nresume = true",
+        )
+        .unwrap();
+        assert_eq!(Config::parse(&table).unwrap_err().key, "resume");
+    }
+}

@@ -294,3 +294,48 @@ impl Stage for Segmenter {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::harness::Harness;
+
+    /// A rail session through the real stage, in-process: every motion is one segment, each
+    /// between two rests, and every sample passes on, those in motion flagged.
+    #[test]
+    fn every_motion_of_a_session_is_one_segment_between_rests() {
+        let (samples, scenario) = super::super::test_session();
+        let mut stage = Harness::new("segment", "")
+            .output::<Sample>("samples")
+            .output::<SegmentRecord>("segments")
+            .start()
+            .unwrap();
+        stage.send("samples", &samples).unwrap();
+        stage.end_input::<Sample>("samples").unwrap();
+        assert_eq!(stage.finish().unwrap(), Ending::Finished);
+        let segments: Vec<SegmentRecord> = stage.received("segments");
+        let motions = segments
+            .iter()
+            .filter(|s| s.kind == crate::runtime::records::segment_kind::MOTION)
+            .count();
+        assert_eq!(motions, scenario.references.len());
+        assert_eq!(segments.len(), 2 * motions + 1, "rest, motion, rest, ...");
+        let out: Vec<Sample> = stage.received("samples");
+        assert_eq!(out.len(), samples.len());
+        assert!(out.iter().any(|s| s.flags & flags::MOTION != 0));
+        assert!(out
+            .iter()
+            .zip(&samples)
+            .enumerate()
+            .all(|(k, (o, i))| o.seq == k as u64 && o.a() == i.a()));
+    }
+
+    #[test]
+    fn keys_that_cannot_work_are_refused_naming_the_key() {
+        let table: toml::Table = toml::from_str(
+            "window = 0.2\nlearn = 0.1\nmotion_ratio = 4.0\nrest_ratio = 2.0\nmin_rest = 1.0\nmin_motion = 0.3",
+        )
+        .unwrap();
+        assert_eq!(Config::parse(&table).unwrap_err().key, "learn");
+    }
+}

@@ -199,3 +199,25 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
     let stream = super::source::passes(samples, 1.0 / config.rate, config.repeat);
     super::source::play(ctx, stream, config.speed, config.batch as usize)
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::runtime::driver::Ending;
+    use crate::runtime::harness::Harness;
+    use crate::runtime::records::Sample;
+
+    /// The source sends the whole simulated session, numbered from 0, then ends.
+    #[test]
+    fn the_whole_session_is_sent_in_order() {
+        let (samples, _) = super::super::test_session();
+        let mut stage = Harness::new("sim", "seed = 3\nspeed = 0")
+            .output::<Sample>("samples")
+            .start()
+            .unwrap();
+        assert_eq!(stage.finish().unwrap(), Ending::Finished);
+        let out: Vec<Sample> = stage.received("samples");
+        assert_eq!(out.len(), samples.len());
+        assert!(out.iter().enumerate().all(|(i, s)| s.seq == i as u64));
+        assert_eq!(out.last().unwrap().a(), samples.last().unwrap().a());
+    }
+}
