@@ -131,7 +131,7 @@ fn publish(
                 send(&mut batch)?;
                 sent += batch.len() as u64;
                 n += 1;
-                if n % 1024 == 0 && !pause(Duration::ZERO) {
+                if n.is_multiple_of(1024) && !pause(Duration::ZERO) {
                     break;
                 }
             }
@@ -840,12 +840,11 @@ fn report(runs: &[Run], elapsed: Duration) {
     println!("| measure | {} | median | goal | met |", header.join(" | "));
     println!("|---|{}---|---|---|", "---|".repeat(runs.len()));
     type Getter = Box<dyn Fn(&Run) -> f64>;
-    let rows: Vec<(
-        &str,
-        Getter,
-        usize,
-        Option<(&str, Box<dyn Fn(f64) -> bool>)>,
-    )> = vec![
+    /// A goal's text and whether a median meets it.
+    type Goal = Option<(&'static str, Box<dyn Fn(f64) -> bool>)>;
+    /// Label, value of one run, digits shown, goal.
+    type Row = (&'static str, Getter, usize, Goal);
+    let rows: Vec<Row> = vec![
         (
             "raw relay, median of 0.1 s windows, M samples/s",
             Box::new(|r: &Run| r.relay_rate / 1e6),
