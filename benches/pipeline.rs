@@ -1,13 +1,14 @@
 // Runtime benchmark (`cargo bench --bench pipeline`): samples per second through a chain of
-// five stage processes, latency from source publish to tap receive at 1 kHz and at full rate,
-// a raw iceoryx2 two-process relay of the same batch size as the ceiling, and the CPU of an
-// idle pipeline. See `benches/README.md`.
+// five stage processes, latency from source publish to reader receive at 1 kHz and at full
+// rate, against the same chain in raw iceoryx2 (the fair baseline) and a raw two-process relay
+// (the ceiling of one hop), and the CPU of an idle pipeline. See `benches/README.md`.
 //
 // The binary re-executes itself in roles: with `--role source` it is the `command` stage that
-// feeds the pipeline, with `--role relay-pub` the publisher of the raw relay. Without
-// `--role` (as `cargo bench` runs it) it orchestrates: it writes pipeline files, starts them
-// with the real `calflow run`, reads the last stage's public stream itself, and prints a
-// Markdown table of the medians over the repeats.
+// feeds the pipeline, with `--role relay-pub` the source of the raw chain (and of the relay),
+// with `--role relay-stage` one of the raw chain's four correcting relays. Without `--role`
+// (as `cargo bench` runs it) it orchestrates: it writes pipeline files, starts them with the
+// real `calflow run`, reads the last stage's public or lossless stream itself, starts the raw
+// chain, and prints a Markdown table of the medians over the repeats.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -16,10 +17,17 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _};
+use calflow::calib::model::Model;
+use calflow::io::calibration_file::CalibrationFile;
 use calflow::runtime::driver::pause;
-use calflow::runtime::port::{event, public_name, Flavour, Input, Qos};
+use calflow::runtime::port::{event, lossless_name, public_name, Flavour, Input, Qos};
 use calflow::runtime::records::Sample;
 use calflow::runtime::stage::StageContext;
+use calflow::stages::correct::corrected;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 /// The real launcher, built by `cargo bench` beside this benchmark (release profile).
@@ -27,17 +35,12 @@ const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
 
 /// Records per batch at full rate (the issue's batch size; also the relay's).
 const BURST_BATCH: usize = 256;
-/// How long a full-rate run publishes.
-const BURST_SECONDS: f64 = 2.0;
-/// Rate and length of a paced run (batch 1).
+/// Rate of a paced run (batch 1).
 const PACED_HZ: f64 = 1000.0;
-const PACED_SECONDS: f64 = 3.0;
 /// Received data before this much time after the first record is warm-up, not measured.
 const WARMUP_SECONDS: f64 = 0.2;
 /// Throughput windows.
 const WINDOW_SECONDS: f64 = 0.1;
-/// How long the idle pipeline's CPU is sampled.
-const IDLE_SECONDS: f64 = 5.0;
 /// Default number of repeats (`CALFLOW_BENCH_REPEATS` overrides).
 const REPEATS: usize = 3;
 /// Correcting stages after the source: five stage processes in all.
@@ -62,11 +65,45 @@ fn arg_value(args: &[String], key: &str) -> Option<String> {
         .and_then(|i| args.get(i + 1).cloned())
 }
 
+/// How long each kind of run lasts, seconds.
+#[derive(Debug, Clone, Copy)]
+struct Lengths {
+    /// A full-rate run publishes this long.
+    burst: f64,
+    /// A paced run publishes this long.
+    paced: f64,
+    /// The idle pipeline's CPU is sampled this long.
+    idle: f64,
+}
+
+impl Lengths {
+    const FULL: Lengths = Lengths {
+        burst: 2.0,
+        paced: 3.0,
+        idle: 5.0,
+    };
+    /// `CALFLOW_BENCH_QUICK=1`: a smoke run, figures too short to quote.
+    const QUICK: Lengths = Lengths {
+        burst: 1.0,
+        paced: 1.0,
+        idle: 1.0,
+    };
+
+    fn of(&self, mode: Mode) -> f64 {
+        match mode {
+            Mode::Burst => self.burst,
+            Mode::Paced => self.paced,
+            Mode::Idle => 0.0,
+        }
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     match arg_value(&args, "--role").as_deref() {
         Some("source") => role_source(),
         Some("relay-pub") => role_relay_pub(&args),
+        Some("relay-stage") => role_relay_stage(&args),
         Some(other) => bail!("unknown role `{other}`"),
         None => orchestrate(),
     }
@@ -78,9 +115,9 @@ fn main() -> anyhow::Result<()> {
 /// What a source publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Mode {
-    /// As fast as the pipeline takes it, batches of [`BURST_BATCH`], for [`BURST_SECONDS`].
+    /// As fast as the pipeline takes it, batches of [`BURST_BATCH`], for [`Lengths::burst`].
     Burst,
-    /// [`PACED_HZ`], batch 1, for [`PACED_SECONDS`].
+    /// [`PACED_HZ`], batch 1, for [`Lengths::paced`].
     Paced,
     /// Nothing: ready, then sleep until SIGTERM.
     Idle,
@@ -105,10 +142,11 @@ impl Mode {
     }
 }
 
-/// Publishes `mode` through `send`, each batch stamped with the monotonic time just before it
-/// is sent. `keep_going` is asked now and then (false on SIGTERM). Returns records sent.
+/// Publishes `mode` for `seconds` through `send`, each batch stamped with the monotonic time
+/// just before it is sent. `pause` sleeps, and says false on SIGTERM. Returns records sent.
 fn publish(
     mode: Mode,
+    seconds: f64,
     mut send: impl FnMut(&mut [Sample]) -> anyhow::Result<()>,
     mut pause: impl FnMut(Duration) -> bool,
 ) -> anyhow::Result<u64> {
@@ -122,7 +160,7 @@ fn publish(
             let mut n = 0u64;
             loop {
                 let now = mono();
-                if now - start >= BURST_SECONDS {
+                if now - start >= seconds {
                     break;
                 }
                 for s in batch.iter_mut() {
@@ -141,7 +179,7 @@ fn publish(
             let period = 1.0 / PACED_HZ;
             let start = mono();
             let mut due = start;
-            while due - start < PACED_SECONDS {
+            while due - start < seconds {
                 let wait = due - mono();
                 if wait > 0.0 && !pause(Duration::from_secs_f64(wait)) {
                     break;
@@ -157,8 +195,8 @@ fn publish(
     Ok(sent)
 }
 
-/// `--role source`: the pipeline's `command` stage. Keys: `mode`, `go` (a file whose
-/// existence starts the run, so that the bench's tap is attached first).
+/// `--role source`: the pipeline's `command` stage. Keys: `mode`, `seconds`, `go` (a file
+/// whose existence starts the run, so that the bench's reader is attached first).
 fn role_source() -> anyhow::Result<()> {
     calflow::runtime::init_logging();
     calflow::runtime::driver::handle_termination()?;
@@ -170,6 +208,10 @@ fn role_source() -> anyhow::Result<()> {
             .and_then(|v| v.as_str())
             .unwrap_or("idle"),
     )?;
+    let seconds = config
+        .get("seconds")
+        .and_then(|v| v.as_float())
+        .unwrap_or(0.0);
     let go = config.get("go").and_then(|v| v.as_str()).map(PathBuf::from);
     let mut output = ctx.output::<Sample>("samples")?;
     ctx.ready();
@@ -182,7 +224,12 @@ fn role_source() -> anyhow::Result<()> {
             }
         }
     }
-    let sent = publish(mode, |batch| Ok(output.send(batch)?), |d| pause(d).is_ok())?;
+    let sent = publish(
+        mode,
+        seconds,
+        |batch| Ok(output.send(batch)?),
+        |d| pause(d).is_ok(),
+    )?;
     output.end();
     tracing::info!(sent, "bench source ended");
     Ok(())
@@ -220,67 +267,200 @@ fn relay_services(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<Relay
     Ok(RelayServices { data, events })
 }
 
-/// `--role relay-pub --service NAME --mode burst|paced`: plain iceoryx2, one loan + copy +
-/// send + notify per batch, exactly what a calflow port does on its lossless edge.
-fn role_relay_pub(args: &[String]) -> anyhow::Result<()> {
+fn iox(e: impl core::fmt::Debug) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+fn raw_node() -> anyhow::Result<Node<ipc::Service>> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    let name = arg_value(args, "--service").context("--service")?;
-    let mode = Mode::parse(&arg_value(args, "--mode").context("--mode")?)?;
-    let node = NodeBuilder::new()
+    NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let services = relay_services(&node, &name)?;
-    let publisher = services
-        .data
-        .publisher_builder()
-        .initial_max_slice_len(Qos::MAX_BATCH)
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .create()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let notifier = services
-        .events
-        .notifier_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    // The bench subscribes (listener first), then we start.
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while services.data.dynamic_config().number_of_subscribers() == 0 {
-        if Instant::now() > deadline || node.wait(Duration::from_millis(1)).is_err() {
-            bail!("no subscriber on {name}");
+        .map_err(iox)
+}
+
+/// The writing end of a raw edge: what a calflow `Writer` is on its lossless edge.
+struct RawWriter {
+    services: RelayServices,
+    publisher: Publisher<ipc::Service, [Sample], ()>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl RawWriter {
+    fn open(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<Self> {
+        let services = relay_services(node, name)?;
+        let publisher = services
+            .data
+            .publisher_builder()
+            .initial_max_slice_len(Qos::MAX_BATCH)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(iox)?;
+        let notifier = services.events.notifier_builder().create().map_err(iox)?;
+        Ok(Self {
+            services,
+            publisher,
+            notifier,
+        })
+    }
+
+    fn readers(&self) -> usize {
+        self.services.data.dynamic_config().number_of_subscribers()
+    }
+
+    /// Waits for the reader, which subscribes before we start (lossless, no history).
+    fn wait_for_reader(&self, node: &Node<ipc::Service>) -> anyhow::Result<()> {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while self.readers() == 0 {
+            if Instant::now() > deadline || node.wait(Duration::from_millis(1)).is_err() {
+                bail!("no subscriber on {}", self.services.data.name());
+            }
+        }
+        Ok(())
+    }
+
+    /// One loan, the records written straight into it, send, notify: one batch.
+    fn send_with(&self, len: usize, make: impl FnMut(usize) -> Sample) -> anyhow::Result<()> {
+        self.publisher
+            .loan_slice_uninit(len)
+            .map_err(iox)?
+            .write_from_fn(make)
+            .send()
+            .map_err(iox)?;
+        self.notifier
+            .notify_with_custom_event_id(EventId::new(event::DATA))
+            .map_err(iox)?;
+        Ok(())
+    }
+
+    /// End of stream, then stay until the reader has taken everything and left (a reader
+    /// maps our memory only when it receives, as `Output::linger` says).
+    fn finish(&self, node: &Node<ipc::Service>) {
+        let _ = self
+            .notifier
+            .notify_with_custom_event_id(EventId::new(event::END_OF_STREAM));
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while self.readers() > 0 && Instant::now() < deadline {
+            if node.wait(Duration::from_millis(1)).is_err() {
+                break;
+            }
         }
     }
+}
+
+/// The reading end of a raw edge: subscriber (buffer of the lossless edge) and listener.
+struct RawReader {
+    // Dropped before the services they belong to.
+    subscriber: Subscriber<ipc::Service, [Sample], ()>,
+    listener: Listener<ipc::Service>,
+    _services: RelayServices,
+}
+
+impl RawReader {
+    fn open(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<Self> {
+        let services = relay_services(node, name)?;
+        let listener = services.events.listener_builder().create().map_err(iox)?;
+        let subscriber = services
+            .data
+            .subscriber_builder()
+            .buffer_size(Qos::LOSSLESS_BUFFER)
+            .create()
+            .map_err(iox)?;
+        Ok(Self {
+            subscriber,
+            listener,
+            _services: services,
+        })
+    }
+
+    /// Takes the pending notifications, then hands every waiting batch to `batch`. Returns
+    /// whether the end of stream was among the notifications.
+    fn drain(
+        &self,
+        mut batch: impl FnMut(&[Sample]) -> anyhow::Result<()>,
+    ) -> anyhow::Result<bool> {
+        let mut ended = false;
+        self.listener
+            .try_wait(|a| ended |= a.id.as_value() == event::END_OF_STREAM)
+            .map_err(iox)?;
+        while let Some(sample) = self.subscriber.receive().map_err(iox)? {
+            batch(sample.payload())?;
+        }
+        Ok(ended)
+    }
+}
+
+/// `--role relay-pub --service NAME --mode burst|paced --seconds S`: the raw chain's source
+/// (and the relay's publisher): plain iceoryx2, one loan + copy + send + notify per batch,
+/// exactly what a calflow port does on its lossless edge.
+fn role_relay_pub(args: &[String]) -> anyhow::Result<()> {
+    let name = arg_value(args, "--service").context("--service")?;
+    let mode = Mode::parse(&arg_value(args, "--mode").context("--mode")?)?;
+    let seconds: f64 = arg_value(args, "--seconds").context("--seconds")?.parse()?;
+    let node = raw_node()?;
+    let writer = RawWriter::open(&node, &name)?;
+    writer.wait_for_reader(&node)?;
     let mut seq = 0u64;
     publish(
         mode,
+        seconds,
         |batch| {
             for s in batch.iter_mut() {
                 s.seq = seq;
                 seq += 1;
             }
-            let sample = publisher
-                .loan_slice_uninit(batch.len())
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            sample
-                .write_from_slice(batch)
-                .send()
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            notifier
-                .notify_with_custom_event_id(EventId::new(event::DATA))
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            Ok(())
+            writer.send_with(batch.len(), |i| batch[i])
         },
         |d| node.wait(d).is_ok(),
     )?;
-    let _ = notifier.notify_with_custom_event_id(EventId::new(event::END_OF_STREAM));
-    // Stay until the reader has taken everything and left.
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while services.data.dynamic_config().number_of_subscribers() > 0 && Instant::now() < deadline {
-        if node.wait(Duration::from_millis(1)).is_err() {
-            break;
-        }
-    }
+    writer.finish(&node);
     Ok(())
+}
+
+/// `--role relay-stage --input NAME --output NAME --calibration FILE`: one relay of the raw
+/// chain, what a `correct` stage is without calflow's runtime: it blocks on a WaitSet with
+/// its input's listener attached, and sends each batch it receives corrected by the same
+/// function as `correct` (`T·e + S·(e∘e) + b`, here S = 0) straight into a loan on its
+/// output. It subscribes only once its own reader has, so that a source that waits for its
+/// reader starts when the whole chain is connected; at the end of stream it passes the end
+/// on and stays until its reader has left.
+fn role_relay_stage(args: &[String]) -> anyhow::Result<()> {
+    let input = arg_value(args, "--input").context("--input")?;
+    let output = arg_value(args, "--output").context("--output")?;
+    let calibration = arg_value(args, "--calibration").context("--calibration")?;
+    let model: Model = CalibrationFile::load(Path::new(&calibration))?.model();
+    let node = raw_node()?;
+    let writer = RawWriter::open(&node, &output)?;
+    writer.wait_for_reader(&node)?;
+    let reader = RawReader::open(&node, &input)?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Service>()
+        .map_err(iox)?;
+    let guard = waitset.attach_notification(&reader.listener).map_err(iox)?;
+    let mut outcome: anyhow::Result<bool> = Ok(false);
+    waitset
+        .wait_and_process(|id| {
+            if !id.has_event_from(&guard) {
+                return CallbackProgression::Continue;
+            }
+            outcome = reader
+                .drain(|batch| writer.send_with(batch.len(), |i| corrected(&model, &batch[i])));
+            match outcome {
+                Ok(false) => CallbackProgression::Continue,
+                _ => CallbackProgression::Stop,
+            }
+        })
+        .map_err(iox)?;
+    drop(guard);
+    match outcome {
+        Ok(true) => {
+            writer.finish(&node);
+            Ok(())
+        }
+        Ok(false) => Ok(()), // SIGTERM
+        Err(e) => Err(e),
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -458,8 +638,21 @@ impl Drop for Guard {
 struct Bench {
     exe: PathBuf,
     dir: tempfile::TempDir,
+    /// The calibration every correcting stage (calflow's and the raw relays) applies.
+    calibration: PathBuf,
+    lengths: Lengths,
     node: Node<ipc::Service>,
     counter: AtomicU32,
+}
+
+/// What the bench reads of calflow's last stage.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Read {
+    /// Its public stream, as a tap does: safe overflow, and c4 sends a public copy of each
+    /// batch (a loan + copy + send + notify more than nobody tapping).
+    Tap,
+    /// Its lossless edge, as a pipeline stage would: the same work per hop as the raw chain.
+    Lossless,
 }
 
 impl Bench {
@@ -470,8 +663,6 @@ impl Bench {
 
     /// A pipeline file: the bench's own source in `mode`, then four `correct` stages.
     fn pipeline_file(&self, name: &str, mode: Mode, go: &Path) -> anyhow::Result<PathBuf> {
-        let calibration = self.dir.path().join("cal.json");
-        fs::write(&calibration, CALIBRATION)?;
         let mut text = format!(
             r#"name = "{name}"
 
@@ -483,17 +674,19 @@ kind = "command"
 executable = "{exe}"
 args = ["--role", "source"]
 mode = "{mode}"
+seconds = {seconds:?}
 go = "{go}"
 "#,
             exe = self.exe.display(),
             mode = mode.label(),
+            seconds = self.lengths.of(mode),
             go = go.display(),
         );
         let mut upstream = "src".to_string();
         for i in 1..=CORRECT_STAGES {
             text += &format!(
                 "\n[stages.c{i}]\nkind = \"correct\"\ninput = \"{upstream}\"\ncalibration = \"{}\"\n",
-                calibration.display()
+                self.calibration.display()
             );
             upstream = format!("c{i}");
         }
@@ -522,17 +715,21 @@ go = "{go}"
         fs::read_to_string(self.dir.path().join(format!("{name}.log"))).unwrap_or_default()
     }
 
-    /// source → c1 → c2 → c3 → c4; the bench taps c4's public stream.
-    fn pipeline(&self, mode: Mode) -> anyhow::Result<Stats> {
+    /// source → c1 → c2 → c3 → c4; the bench reads c4's public stream or lossless edge.
+    fn pipeline(&self, mode: Mode, read: Read) -> anyhow::Result<Stats> {
         let name = self.unique(mode.label());
         let go = self.dir.path().join(format!("{name}.go"));
         let file = self.pipeline_file(&name, mode, &go)?;
         let mut launcher = self.launch(&name, &file)?;
-        let service = public_name(&name, &format!("c{CORRECT_STAGES}"), "samples");
+        let last = format!("c{CORRECT_STAGES}");
+        let (service, flavour) = match read {
+            Read::Tap => (public_name(&name, &last, "samples"), Flavour::Public),
+            Read::Lossless => (lossless_name(&name, &last, "samples"), Flavour::Lossless),
+        };
         let deadline = Instant::now() + Duration::from_secs(15);
-        let tap = loop {
-            match Input::<Sample>::open_existing(&self.node, &service, Flavour::Public) {
-                Ok(tap) => break tap,
+        let reader = loop {
+            match Input::<Sample>::open_existing(&self.node, &service, flavour) {
+                Ok(reader) => break reader,
                 Err(e) => {
                     if Instant::now() > deadline {
                         bail!("{e}\n{}", self.log_of(&name));
@@ -549,19 +746,20 @@ go = "{go}"
         let mut ended = false;
         let deadline = Instant::now() + Duration::from_secs(30);
         while !ended {
-            tap.listener()
+            reader
+                .listener()
                 .timed_wait(
                     |a| ended |= a.id.as_value() == event::END_OF_STREAM,
                     Duration::from_millis(100),
                 )
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            tap.drain(|batch, _| stats.batch(batch, mono()))?;
-            ended |= tap.ended();
+                .map_err(iox)?;
+            reader.drain(|batch, _| stats.batch(batch, mono()))?;
+            ended |= reader.ended();
             if Instant::now() > deadline {
                 bail!("pipeline {name} never ended:\n{}", self.log_of(&name));
             }
         }
-        drop(tap);
+        drop(reader);
         match launcher.wait_timeout(Duration::from_secs(15)) {
             Some(status) if status.success() => Ok(stats),
             Some(status) => bail!("calflow run {status}:\n{}", self.log_of(&name)),
@@ -569,63 +767,81 @@ go = "{go}"
         }
     }
 
-    /// The raw relay: `relay-pub` process → this process, plain iceoryx2.
-    fn relay(&self, mode: Mode) -> anyhow::Result<Stats> {
-        let name = format!("calflow-bench/{}/relay", self.unique(mode.label()));
-        let services = relay_services(&self.node, &name)?;
-        let listener = services
-            .events
-            .listener_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let subscriber = services
-            .data
-            .subscriber_builder()
-            .buffer_size(Qos::LOSSLESS_BUFFER)
-            .create()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let mut publisher = Guard(
-            Command::new(&self.exe)
-                .args([
-                    "--role",
-                    "relay-pub",
-                    "--service",
-                    &name,
-                    "--mode",
-                    mode.label(),
-                ])
-                .stdin(Stdio::null())
-                .spawn()?,
-        );
+    /// Raw iceoryx2: a `relay-pub` source → `relays` × `relay-stage` → this process. With 0
+    /// relays it is the two-process relay (the ceiling of one hop); with [`CORRECT_STAGES`]
+    /// it is calflow's chain without calflow (the fair baseline).
+    fn raw_chain(&self, mode: Mode, relays: usize) -> anyhow::Result<Stats> {
+        let base = format!("calflow-bench/{}/raw", self.unique(mode.label()));
+        let edge = |i: usize| format!("{base}/{i}");
+        let reader = RawReader::open(&self.node, &edge(relays))?;
+        let spawn = |args: &[&str]| -> anyhow::Result<Guard> {
+            Ok(Guard(
+                Command::new(&self.exe)
+                    .args(args)
+                    .stdin(Stdio::null())
+                    .spawn()?,
+            ))
+        };
+        let mut processes = Vec::new();
+        let calibration = self.calibration.to_string_lossy();
+        for i in 1..=relays {
+            let (input, output) = (edge(i - 1), edge(i));
+            processes.push(spawn(&[
+                "--role",
+                "relay-stage",
+                "--input",
+                &input,
+                "--output",
+                &output,
+                "--calibration",
+                &calibration,
+            ])?);
+        }
+        let seconds = self.lengths.of(mode).to_string();
+        processes.push(spawn(&[
+            "--role",
+            "relay-pub",
+            "--service",
+            &edge(0),
+            "--mode",
+            mode.label(),
+            "--seconds",
+            &seconds,
+        ])?);
         let mut stats = Stats::default();
         let mut ended = false;
         let deadline = Instant::now() + Duration::from_secs(30);
         while !ended {
-            listener
+            reader
+                .listener
                 .timed_wait(
                     |a| ended |= a.id.as_value() == event::END_OF_STREAM,
                     Duration::from_millis(100),
                 )
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            while let Some(sample) = subscriber.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-                stats.batch(sample.payload(), mono());
-            }
+                .map_err(iox)?;
+            ended |= reader.drain(|batch| {
+                stats.batch(batch, mono());
+                Ok(())
+            })?;
             if Instant::now() > deadline {
-                bail!("relay {name} never ended");
+                bail!("raw chain {base} never ended");
             }
-            if let Ok(Some(status)) = publisher.0.try_wait() {
-                if !ended && !status.success() {
-                    bail!("relay publisher {status}");
+            for p in processes.iter_mut() {
+                if let Ok(Some(status)) = p.0.try_wait() {
+                    if !status.success() {
+                        bail!("raw chain {base}: a process {status}");
+                    }
                 }
             }
         }
-        drop(subscriber);
-        drop(listener);
-        drop(services);
-        match publisher.wait_timeout(Duration::from_secs(10)) {
-            Some(status) if status.success() => Ok(stats),
-            other => bail!("relay publisher: {other:?}"),
+        drop(reader);
+        for p in processes.iter_mut() {
+            match p.wait_timeout(Duration::from_secs(10)) {
+                Some(status) if status.success() => {}
+                other => bail!("raw chain {base}: a process ended {other:?}"),
+            }
         }
+        Ok(stats)
     }
 
     /// CPU of an idle pipeline, % of one core: (stages, launcher).
@@ -658,7 +874,7 @@ go = "{go}"
         let before: u64 = children.iter().map(|&p| cpu_ticks(p)).sum();
         let launcher_before = cpu_ticks(pid);
         let start = Instant::now();
-        std::thread::sleep(Duration::from_secs_f64(IDLE_SECONDS));
+        std::thread::sleep(Duration::from_secs_f64(self.lengths.idle));
         let after: u64 = children.iter().map(|&p| cpu_ticks(p)).sum();
         let launcher_after = cpu_ticks(pid);
         let elapsed = start.elapsed().as_secs_f64();
@@ -719,83 +935,141 @@ fn children_of(pid: i32) -> Vec<i32> {
 // ---------------------------------------------------------------------------------------------
 // Orchestration and report
 
+/// What is measured, in the order of a repeat's first pass (later repeats rotate it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Subject {
+    /// Raw two-process relay: the ceiling of one hop.
+    Relay,
+    /// Raw chain: source → 4 correcting relays → reader, five processes and the bench.
+    Chain,
+    /// calflow's chain, c4's public stream read as a tap.
+    Tap,
+    /// calflow's chain, c4's lossless edge read as a pipeline stage would.
+    Lossless,
+}
+
+const SUBJECTS: [Subject; 4] = [
+    Subject::Relay,
+    Subject::Chain,
+    Subject::Tap,
+    Subject::Lossless,
+];
+
+/// The figures of one subject in one mode.
+#[derive(Debug, Default, Clone, Copy)]
+struct Measured {
+    /// Median of 0.1 s windows, samples/s.
+    rate: f64,
+    /// Mean from the end of the warm-up on, samples/s.
+    mean: f64,
+    p50: f64,
+    p99: f64,
+    max: f64,
+    /// Later than 500 µs, %.
+    late: f64,
+    /// Lost by the reader, %.
+    lost: f64,
+}
+
+impl Measured {
+    fn of(stats: &mut Stats) -> Self {
+        Self {
+            rate: stats.throughput(),
+            mean: stats.mean_throughput(),
+            p50: stats.latency_us(0.5),
+            p99: stats.latency_us(0.99),
+            max: stats.latency_us(1.0),
+            late: stats.late_percent(500e-6),
+            lost: stats.lost_percent(),
+        }
+    }
+}
+
 #[derive(Default)]
 struct Run {
-    relay_rate: f64,
-    pipe_rate: f64,
-    relay_mean: f64,
-    pipe_mean: f64,
-    relay_burst_p50: f64,
-    relay_burst_p99: f64,
-    pipe_burst_p50: f64,
-    pipe_burst_p99: f64,
-    tap_lost: f64,
-    relay_paced_p50: f64,
-    relay_paced_p99: f64,
-    pipe_paced_p50: f64,
-    pipe_paced_p99: f64,
-    pipe_paced_max: f64,
-    relay_paced_late: f64,
-    pipe_paced_late: f64,
+    /// Full rate, indexed like [`SUBJECTS`].
+    burst: [Measured; 4],
+    /// 1 kHz, indexed like [`SUBJECTS`].
+    paced: [Measured; 4],
     idle_stages: f64,
     idle_launcher: f64,
 }
 
+impl Bench {
+    fn measure(&self, subject: Subject, mode: Mode) -> anyhow::Result<Measured> {
+        let mut stats = match subject {
+            Subject::Relay => self.raw_chain(mode, 0)?,
+            Subject::Chain => self.raw_chain(mode, CORRECT_STAGES)?,
+            Subject::Tap => self.pipeline(mode, Read::Tap)?,
+            Subject::Lossless => self.pipeline(mode, Read::Lossless)?,
+        };
+        Ok(Measured::of(&mut stats))
+    }
+}
+
 fn orchestrate() -> anyhow::Result<()> {
     calflow::runtime::init_logging();
+    let quick = std::env::var("CALFLOW_BENCH_QUICK").is_ok_and(|v| v != "0" && !v.is_empty());
     let repeats = std::env::var("CALFLOW_BENCH_REPEATS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(REPEATS);
+        .unwrap_or(if quick { 1 } else { REPEATS });
+    let dir = tempfile::tempdir()?;
+    let calibration = dir.path().join("cal.json");
+    fs::write(&calibration, CALIBRATION)?;
     let bench = Bench {
         exe: std::env::current_exe()?,
-        dir: tempfile::tempdir()?,
-        node: NodeBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+        dir,
+        calibration,
+        lengths: if quick { Lengths::QUICK } else { Lengths::FULL },
+        node: NodeBuilder::new().create::<ipc::Service>().map_err(iox)?,
         counter: AtomicU32::new(0),
     };
     let started = Instant::now();
     let mut runs = Vec::new();
     for r in 0..repeats {
-        // Interleaved, so that the baseline and the pipeline see the same machine.
+        // Interleaved, so that the baselines and the pipeline see the same machine, and in an
+        // order rotated each repeat, so that none always runs first or after the same one.
         let mut run = Run::default();
-        let mut relay = bench.relay(Mode::Burst)?;
-        run.relay_rate = relay.throughput();
-        run.relay_mean = relay.mean_throughput();
-        run.relay_burst_p50 = relay.latency_us(0.5);
-        run.relay_burst_p99 = relay.latency_us(0.99);
-        let mut pipe = bench.pipeline(Mode::Burst)?;
-        run.pipe_rate = pipe.throughput();
-        run.pipe_mean = pipe.mean_throughput();
-        run.pipe_burst_p50 = pipe.latency_us(0.5);
-        run.pipe_burst_p99 = pipe.latency_us(0.99);
-        run.tap_lost = pipe.lost_percent();
-        let mut relay = bench.relay(Mode::Paced)?;
-        run.relay_paced_p50 = relay.latency_us(0.5);
-        run.relay_paced_p99 = relay.latency_us(0.99);
-        run.relay_paced_late = relay.late_percent(500e-6);
-        let mut pipe = bench.pipeline(Mode::Paced)?;
-        run.pipe_paced_p50 = pipe.latency_us(0.5);
-        run.pipe_paced_p99 = pipe.latency_us(0.99);
-        run.pipe_paced_max = pipe.latency_us(1.0);
-        run.pipe_paced_late = pipe.late_percent(500e-6);
+        let mut order = SUBJECTS;
+        order.rotate_left(r % SUBJECTS.len());
+        for mode in [Mode::Burst, Mode::Paced] {
+            for subject in order {
+                let i = SUBJECTS.iter().position(|s| *s == subject).unwrap_or(0);
+                let measured = bench
+                    .measure(subject, mode)
+                    .with_context(|| format!("{subject:?}, {}", mode.label()))?;
+                match mode {
+                    Mode::Burst => run.burst[i] = measured,
+                    _ => run.paced[i] = measured,
+                }
+            }
+        }
         (run.idle_stages, run.idle_launcher) = bench.idle()?;
+        let [relay, chain, tap, lossless] = run.burst;
+        let [_, chain_1k, tap_1k, lossless_1k] = run.paced;
         eprintln!(
-            "repeat {}/{repeats}: relay {:.2} M/s, pipeline {:.2} M/s, 1 kHz p99 {:.0} µs, idle {:.2} %",
+            "repeat {}/{repeats}: M/s relay {:.2}, raw chain {:.2}, calflow tap {:.2} ({:.2}×), lossless {:.2} ({:.2}×); \
+             1 kHz p50 µs chain {:.0}, tap {:.0}, lossless {:.0}; idle {:.2} %",
             r + 1,
-            run.relay_rate / 1e6,
-            run.pipe_rate / 1e6,
-            run.pipe_paced_p99,
+            relay.rate / 1e6,
+            chain.rate / 1e6,
+            tap.rate / 1e6,
+            tap.rate / chain.rate,
+            lossless.rate / 1e6,
+            lossless.rate / chain.rate,
+            chain_1k.p50,
+            tap_1k.p50,
+            lossless_1k.p50,
             run.idle_stages
         );
         runs.push(run);
     }
-    report(&runs, started.elapsed());
+    report(&runs, bench.lengths, quick, started.elapsed());
     Ok(())
 }
 
-fn report(runs: &[Run], elapsed: Duration) {
+fn report(runs: &[Run], lengths: Lengths, quick: bool, elapsed: Duration) {
     let column = |f: &dyn Fn(&Run) -> f64| -> (Vec<f64>, f64) {
         let mut v: Vec<f64> = runs.iter().map(f).collect();
         let m = median(&mut v);
@@ -815,7 +1089,8 @@ fn report(runs: &[Run], elapsed: Duration) {
     println!("## calflow runtime benchmark");
     println!();
     println!(
-        "`cargo bench --bench pipeline`: {} repeats, {cores} cores, load average {}, {:.0} s.",
+        "`cargo bench --bench pipeline`{}: {} repeats, {cores} cores, load average {}, {:.0} s.",
+        if quick { " (CALFLOW_BENCH_QUICK)" } else { "" },
         runs.len(),
         load.split_whitespace()
             .take(3)
@@ -824,16 +1099,21 @@ fn report(runs: &[Run], elapsed: Duration) {
         elapsed.as_secs_f64()
     );
     println!(
-        "Chain: source (command) → {CORRECT_STAGES} × correct, five stage processes; the bench taps the last stage's public stream."
+        "calflow: source (command) → {CORRECT_STAGES} × correct, five stage processes; the bench reads c{CORRECT_STAGES}'s public stream (tap) or its lossless edge."
     );
     println!(
-        "Full rate: batches of {BURST_BATCH} for {BURST_SECONDS} s; paced: {PACED_HZ} Hz, batch 1, for {PACED_SECONDS} s; first {WARMUP_SECONDS} s of latency left out."
+        "Raw chain: the same five processes in plain iceoryx2 with the lossless edge's settings, each relay applying the same correction; relay: one raw hop."
+    );
+    println!(
+        "Full rate: batches of {BURST_BATCH} for {} s; paced: {PACED_HZ} Hz, batch 1, for {} s; first {WARMUP_SECONDS} s of latency left out. Ratios per repeat, then the median.",
+        lengths.burst, lengths.paced
     );
     // SAFETY: sysconf has no preconditions.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
     println!(
-        "Idle CPU: utime+stime from /proc/PID/stat over {IDLE_SECONDS} s; one clock tick is {:.2} % of a core, so 0.00 means under that.",
-        100.0 / hz / IDLE_SECONDS
+        "Idle CPU: utime+stime from /proc/PID/stat over {} s; one clock tick is {:.2} % of a core, so 0.00 means under that.",
+        lengths.idle,
+        100.0 / hz / lengths.idle
     );
     println!();
     let header: Vec<String> = (1..=runs.len()).map(|i| format!("run {i}")).collect();
@@ -841,142 +1121,144 @@ fn report(runs: &[Run], elapsed: Duration) {
     println!("|---|{}---|---|---|", "---|".repeat(runs.len()));
     type Getter = Box<dyn Fn(&Run) -> f64>;
     /// A goal's text and whether a median meets it.
-    type Goal = Option<(&'static str, Box<dyn Fn(f64) -> bool>)>;
+    type Goal = Option<(String, Box<dyn Fn(f64) -> bool>)>;
     /// Label, value of one run, digits shown, goal.
-    type Row = (&'static str, Getter, usize, Goal);
-    let rows: Vec<Row> = vec![
-        (
-            "raw relay, median of 0.1 s windows, M samples/s",
-            Box::new(|r: &Run| r.relay_rate / 1e6),
-            2,
-            None,
-        ),
-        (
-            "pipeline, median of 0.1 s windows, M samples/s",
-            Box::new(|r: &Run| r.pipe_rate / 1e6),
-            2,
-            Some(("≥ 2", Box::new(|m| m >= 2.0))),
-        ),
-        (
-            "pipeline / relay",
-            Box::new(|r: &Run| r.pipe_rate / r.relay_rate),
-            2,
-            Some(("≥ 0.5", Box::new(|m| m >= 0.5))),
-        ),
-        (
-            "raw relay, mean, M samples/s",
-            Box::new(|r: &Run| r.relay_mean / 1e6),
-            2,
-            None,
-        ),
-        (
-            "pipeline, mean, M samples/s",
-            Box::new(|r: &Run| r.pipe_mean / 1e6),
-            2,
-            None,
-        ),
-        (
-            "pipeline / relay, means",
-            Box::new(|r: &Run| r.pipe_mean / r.relay_mean),
-            2,
-            None,
-        ),
-        (
-            "1 kHz latency p50, relay, µs",
-            Box::new(|r: &Run| r.relay_paced_p50),
-            1,
-            None,
-        ),
-        (
-            "1 kHz latency p99, relay, µs",
-            Box::new(|r: &Run| r.relay_paced_p99),
-            1,
-            None,
-        ),
-        (
-            "1 kHz latency p50, pipeline, µs",
-            Box::new(|r: &Run| r.pipe_paced_p50),
-            1,
-            None,
-        ),
-        (
-            "1 kHz latency p99, pipeline, µs",
-            Box::new(|r: &Run| r.pipe_paced_p99),
-            1,
-            Some(("≤ 50", Box::new(|m| m <= 50.0))),
-        ),
-        (
-            "1 kHz latency max, pipeline, µs",
-            Box::new(|r: &Run| r.pipe_paced_max),
-            0,
-            None,
-        ),
-        (
-            "1 kHz, later than 500 µs, relay, %",
-            Box::new(|r: &Run| r.relay_paced_late),
-            2,
-            None,
-        ),
-        (
-            "1 kHz, later than 500 µs, pipeline, %",
-            Box::new(|r: &Run| r.pipe_paced_late),
-            2,
-            None,
-        ),
-        (
-            "1 kHz p99 pipeline / relay",
-            Box::new(|r: &Run| r.pipe_paced_p99 / r.relay_paced_p99),
-            1,
-            None,
-        ),
-        (
-            "full-rate latency p50, relay, µs",
-            Box::new(|r: &Run| r.relay_burst_p50),
-            0,
-            None,
-        ),
-        (
-            "full-rate latency p99, relay, µs",
-            Box::new(|r: &Run| r.relay_burst_p99),
-            0,
-            None,
-        ),
-        (
-            "full-rate latency p50, pipeline, µs",
-            Box::new(|r: &Run| r.pipe_burst_p50),
-            0,
-            None,
-        ),
-        (
-            "full-rate latency p99, pipeline, µs",
-            Box::new(|r: &Run| r.pipe_burst_p99),
-            0,
-            None,
-        ),
-        (
-            "full rate, lost by the tap, %",
-            Box::new(|r: &Run| r.tap_lost),
-            2,
-            None,
-        ),
-        (
-            "idle CPU, 5 stages, % of a core",
-            Box::new(|r: &Run| r.idle_stages),
-            2,
-            Some(("≈ 0", Box::new(|m| m <= 1.0))),
-        ),
-        (
-            "idle CPU, launcher, % of a core",
-            Box::new(|r: &Run| r.idle_launcher),
-            2,
-            None,
-        ),
+    type Row = (String, Getter, usize, Goal);
+    const RELAY: usize = 0;
+    const CHAIN: usize = 1;
+    const TAP: usize = 2;
+    const LOSSLESS: usize = 3;
+    const NAMES: [&str; 4] = [
+        "raw relay (1 hop)",
+        "raw chain",
+        "calflow, tap",
+        "calflow, lossless reader",
     ];
+    let at_least = |x: f64| -> Goal { Some((format!("≥ {x}"), Box::new(move |m| m >= x))) };
+    let at_most = |x: f64| -> Goal { Some((format!("≤ {x}"), Box::new(move |m| m <= x))) };
+    let mut rows: Vec<Row> = Vec::new();
+    let mut row = |label: String, get: Getter, digits: usize, goal: Goal| {
+        rows.push((label, get, digits, goal))
+    };
+    // Full rate.
+    for i in [RELAY, CHAIN, TAP, LOSSLESS] {
+        let goal = if i == TAP { at_least(2.0) } else { None };
+        row(
+            format!(
+                "full rate, {}, median of 0.1 s windows, M samples/s",
+                NAMES[i]
+            ),
+            Box::new(move |r| r.burst[i].rate / 1e6),
+            2,
+            goal,
+        );
+    }
+    for (i, goal) in [(TAP, at_least(0.8)), (LOSSLESS, None)] {
+        row(
+            format!("full rate, {} / raw chain", NAMES[i]),
+            Box::new(move |r| r.burst[i].rate / r.burst[CHAIN].rate),
+            2,
+            goal,
+        );
+    }
+    row(
+        "full rate, calflow, tap / raw relay".into(),
+        Box::new(|r| r.burst[TAP].rate / r.burst[RELAY].rate),
+        2,
+        at_least(0.5),
+    );
+    for i in [CHAIN, TAP, LOSSLESS] {
+        row(
+            format!("full rate, {}, mean, M samples/s", NAMES[i]),
+            Box::new(move |r| r.burst[i].mean / 1e6),
+            2,
+            None,
+        );
+    }
+    for i in [TAP, LOSSLESS] {
+        row(
+            format!("full rate, {} / raw chain, means", NAMES[i]),
+            Box::new(move |r| r.burst[i].mean / r.burst[CHAIN].mean),
+            2,
+            None,
+        );
+    }
+    // 1 kHz.
+    for (q, name) in [(0usize, "p50"), (1, "p99")] {
+        let pick = move |m: &Measured| if q == 0 { m.p50 } else { m.p99 };
+        for i in [RELAY, CHAIN, TAP, LOSSLESS] {
+            let goal = if i == TAP && q == 1 {
+                at_most(50.0)
+            } else {
+                None
+            };
+            row(
+                format!("1 kHz latency {name}, {}, µs", NAMES[i]),
+                Box::new(move |r| pick(&r.paced[i])),
+                1,
+                goal,
+            );
+        }
+        for (i, goal) in [(TAP, at_most(1.1)), (LOSSLESS, None)] {
+            row(
+                format!("1 kHz latency {name}, {} / raw chain", NAMES[i]),
+                Box::new(move |r| pick(&r.paced[i]) / pick(&r.paced[CHAIN])),
+                2,
+                goal,
+            );
+        }
+    }
+    for i in [CHAIN, TAP] {
+        row(
+            format!("1 kHz latency max, {}, µs", NAMES[i]),
+            Box::new(move |r| r.paced[i].max),
+            0,
+            None,
+        );
+    }
+    for i in [CHAIN, TAP] {
+        row(
+            format!("1 kHz, later than 500 µs, {}, %", NAMES[i]),
+            Box::new(move |r| r.paced[i].late),
+            2,
+            None,
+        );
+    }
+    // Latency under full load, losses.
+    for i in [CHAIN, TAP, LOSSLESS] {
+        row(
+            format!("full-rate latency p50, {}, µs", NAMES[i]),
+            Box::new(move |r| r.burst[i].p50),
+            0,
+            None,
+        );
+    }
+    for i in [CHAIN, TAP, LOSSLESS] {
+        let goal = if i == TAP { None } else { at_most(0.0) };
+        row(
+            format!("full rate, lost by the reader, {}, %", NAMES[i]),
+            Box::new(move |r| r.burst[i].lost),
+            2,
+            goal,
+        );
+    }
+    row(
+        "idle CPU, 5 stages, % of a core".into(),
+        Box::new(|r| r.idle_stages),
+        2,
+        Some(("≈ 0".into(), Box::new(|m| m <= 1.0))),
+    );
+    row(
+        "idle CPU, launcher, % of a core".into(),
+        Box::new(|r| r.idle_launcher),
+        2,
+        None,
+    );
     for (label, get, digits, goal) in rows {
         let (values, m) = column(&*get);
         let cells: Vec<String> = values.iter().map(|v| fmt(*v, digits)).collect();
         let (goal_text, met) = match goal {
-            Some((text, ok)) => (text.to_string(), if ok(m) { "yes" } else { "**no**" }),
+            Some((text, ok)) => (text, if ok(m) { "yes" } else { "**no**" }),
             None => (String::new(), ""),
         };
         println!(
