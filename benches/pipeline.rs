@@ -319,18 +319,35 @@ impl RawWriter {
         Ok(())
     }
 
-    /// One loan, the records written straight into it, send, notify: one batch.
-    fn send_with(&self, len: usize, make: impl FnMut(usize) -> Sample) -> anyhow::Result<()> {
-        self.publisher
-            .loan_slice_uninit(len)
-            .map_err(iox)?
-            .write_from_fn(make)
-            .send()
-            .map_err(iox)?;
-        self.notifier
-            .notify_with_custom_event_id(EventId::new(event::DATA))
-            .map_err(iox)?;
-        Ok(())
+    /// One loan, the records written straight into it, send, notify: one batch. Sent again
+    /// while it reached fewer readers than there are, as calflow's `Writer::send_with` does:
+    /// iceoryx2 skips a reader that has not yet attached to the connection when its buffer is
+    /// full, and without this the chain loses batches at the start of a burst (seen here).
+    /// Readers drop the copies by sequence number ([`RawReader::drain`]).
+    fn send_with(&self, len: usize, mut make: impl FnMut(usize) -> Sample) -> anyhow::Result<()> {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            let delivered = self
+                .publisher
+                .loan_slice_uninit(len)
+                .map_err(iox)?
+                .write_from_fn(&mut make)
+                .send()
+                .map_err(iox)?;
+            self.notifier
+                .notify_with_custom_event_id(EventId::new(event::DATA))
+                .map_err(iox)?;
+            if delivered >= self.readers() {
+                return Ok(());
+            }
+            if Instant::now() >= deadline {
+                bail!(
+                    "a reader of {} took nothing for 5 s",
+                    self.services.data.name()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
     }
 
     /// End of stream, then stay until the reader has taken everything and left (a reader
@@ -354,6 +371,8 @@ struct RawReader {
     subscriber: Subscriber<ipc::Service, [Sample], ()>,
     listener: Listener<ipc::Service>,
     _services: RelayServices,
+    /// The sequence number owed next: records below it are copies of a batch sent again.
+    next_seq: std::cell::Cell<u64>,
 }
 
 impl RawReader {
@@ -370,11 +389,13 @@ impl RawReader {
             subscriber,
             listener,
             _services: services,
+            next_seq: std::cell::Cell::new(0),
         })
     }
 
-    /// Takes the pending notifications, then hands every waiting batch to `batch`. Returns
-    /// whether the end of stream was among the notifications.
+    /// Takes the pending notifications, then hands every waiting batch to `batch`, without
+    /// the records it had already. Returns whether the end of stream was among the
+    /// notifications.
     fn drain(
         &self,
         mut batch: impl FnMut(&[Sample]) -> anyhow::Result<()>,
@@ -384,7 +405,12 @@ impl RawReader {
             .try_wait(|a| ended |= a.id.as_value() == event::END_OF_STREAM)
             .map_err(iox)?;
         while let Some(sample) = self.subscriber.receive().map_err(iox)? {
-            batch(sample.payload())?;
+            let records = sample.payload();
+            let records = &records[records.partition_point(|r| r.seq < self.next_seq.get())..];
+            if let Some(last) = records.last() {
+                self.next_seq.set(last.seq + 1);
+                batch(records)?;
+            }
         }
         Ok(ended)
     }
