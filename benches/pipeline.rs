@@ -21,9 +21,8 @@ use calflow::calib::model::Model;
 use calflow::io::calibration_file::CalibrationFile;
 use calflow::runtime::driver::pause;
 use calflow::runtime::port::{event, lossless_name, public_name, Flavour, Input, Qos};
-use calflow::runtime::records::Sample;
+use calflow::runtime::records::{flags, Sample};
 use calflow::runtime::stage::StageContext;
-use calflow::stages::correct::corrected;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -443,11 +442,25 @@ fn role_relay_pub(args: &[String]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `sample` corrected by `model`: the arithmetic of `stages::correct::corrected`
+/// (`T·e + S·(e∘e) + b`, flag CORRECTED), written here so that it is compiled into the relay's
+/// loop as `correct`'s is into its own; calling the library's across the crate boundary costs
+/// a call per sample that `correct` does not pay.
+#[inline(always)]
+fn corrected(model: &Model, sample: &Sample) -> Sample {
+    let e = nalgebra::Vector3::new(sample.ax, sample.ay, sample.az);
+    let a = model.t * e + model.s * e.component_mul(&e) + model.b;
+    let mut out = *sample;
+    (out.ax, out.ay, out.az) = (a.x, a.y, a.z);
+    out.flags |= flags::CORRECTED;
+    out
+}
+
 /// `--role relay-stage --input NAME --output NAME --calibration FILE`: one relay of the raw
 /// chain, what a `correct` stage is without calflow's runtime: it blocks on a WaitSet with
-/// its input's listener attached, and sends each batch it receives corrected by the same
-/// function as `correct` (`T·e + S·(e∘e) + b`, here S = 0) straight into a loan on its
-/// output. It subscribes only once its own reader has, so that a source that waits for its
+/// its input's listener attached, and sends each batch it receives corrected as `correct`
+/// does (a 3×3 matrix and a bias, and the quadratic term, zero here) straight into a loan on
+/// its output. It subscribes only once its own reader has, so that a source that waits for its
 /// reader starts when the whole chain is connected; at the end of stream it passes the end
 /// on and stays until its reader has left.
 fn role_relay_stage(args: &[String]) -> anyhow::Result<()> {
@@ -607,6 +620,54 @@ impl Stats {
     }
 }
 
+/// CPU the chain's processes spend per sample, from the end of the warm-up to the end of the
+/// stream: unlike throughput it does not depend much on how much of the machine others take.
+/// Includes what a blocked writer spends retrying (iceoryx2's adaptive wait).
+struct CpuMeter {
+    /// (CPU ticks of the processes, samples sent) at the end of the warm-up.
+    start: Option<(u64, u64)>,
+    pids: Vec<i32>,
+}
+
+impl CpuMeter {
+    fn new() -> Self {
+        Self {
+            start: None,
+            pids: Vec::new(),
+        }
+    }
+
+    fn ticks(&self) -> u64 {
+        self.pids.iter().map(|&p| cpu_ticks(p)).sum()
+    }
+
+    /// Called after each drain; `pids` is asked once, when the warm-up is over.
+    fn poll(&mut self, stats: &Stats, pids: impl FnOnce() -> Vec<i32>) {
+        let (None, Some(first), Some(seq)) = (self.start, stats.first_receive, stats.next_seq)
+        else {
+            return;
+        };
+        if mono() - first >= WARMUP_SECONDS {
+            self.pids = pids();
+            self.start = Some((self.ticks(), seq));
+        }
+    }
+
+    /// Microseconds of CPU per sample since the warm-up; call before the processes exit.
+    fn finish(&self, stats: &Stats) -> f64 {
+        let (Some((ticks, seq)), Some(end)) = (self.start, stats.next_seq) else {
+            return f64::NAN;
+        };
+        // SAFETY: sysconf has no preconditions.
+        let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+        let cpu = self.ticks().saturating_sub(ticks) as f64 / hz;
+        match end.saturating_sub(seq) {
+            0 => f64::NAN,
+            n => cpu * 1e6 / n as f64,
+        }
+    }
+}
+
 fn median(values: &mut [f64]) -> f64 {
     let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
     if v.is_empty() {
@@ -742,7 +803,7 @@ go = "{go}"
     }
 
     /// source → c1 → c2 → c3 → c4; the bench reads c4's public stream or lossless edge.
-    fn pipeline(&self, mode: Mode, read: Read) -> anyhow::Result<Stats> {
+    fn pipeline(&self, mode: Mode, read: Read) -> anyhow::Result<(Stats, f64)> {
         let name = self.unique(mode.label());
         let go = self.dir.path().join(format!("{name}.go"));
         let file = self.pipeline_file(&name, mode, &go)?;
@@ -769,6 +830,8 @@ go = "{go}"
         };
         fs::write(&go, "")?;
         let mut stats = Stats::default();
+        let mut cpu = CpuMeter::new();
+        let launcher_pid = launcher.pid();
         let mut ended = false;
         let deadline = Instant::now() + Duration::from_secs(30);
         while !ended {
@@ -781,13 +844,15 @@ go = "{go}"
                 .map_err(iox)?;
             reader.drain(|batch, _| stats.batch(batch, mono()))?;
             ended |= reader.ended();
+            cpu.poll(&stats, || children_of(launcher_pid));
             if Instant::now() > deadline {
                 bail!("pipeline {name} never ended:\n{}", self.log_of(&name));
             }
         }
+        let cpu = cpu.finish(&stats);
         drop(reader);
         match launcher.wait_timeout(Duration::from_secs(15)) {
-            Some(status) if status.success() => Ok(stats),
+            Some(status) if status.success() => Ok((stats, cpu)),
             Some(status) => bail!("calflow run {status}:\n{}", self.log_of(&name)),
             None => bail!("pipeline {name} did not drain:\n{}", self.log_of(&name)),
         }
@@ -796,7 +861,7 @@ go = "{go}"
     /// Raw iceoryx2: a `relay-pub` source → `relays` × `relay-stage` → this process. With 0
     /// relays it is the two-process relay (the ceiling of one hop); with [`CORRECT_STAGES`]
     /// it is calflow's chain without calflow (the fair baseline).
-    fn raw_chain(&self, mode: Mode, relays: usize) -> anyhow::Result<Stats> {
+    fn raw_chain(&self, mode: Mode, relays: usize) -> anyhow::Result<(Stats, f64)> {
         let base = format!("calflow-bench/{}/raw", self.unique(mode.label()));
         let edge = |i: usize| format!("{base}/{i}");
         let reader = RawReader::open(&self.node, &edge(relays))?;
@@ -835,6 +900,7 @@ go = "{go}"
             &seconds,
         ])?);
         let mut stats = Stats::default();
+        let mut cpu = CpuMeter::new();
         let mut ended = false;
         let deadline = Instant::now() + Duration::from_secs(30);
         while !ended {
@@ -849,6 +915,7 @@ go = "{go}"
                 stats.batch(batch, mono());
                 Ok(())
             })?;
+            cpu.poll(&stats, || processes.iter().map(Guard::pid).collect());
             if Instant::now() > deadline {
                 bail!("raw chain {base} never ended");
             }
@@ -860,6 +927,7 @@ go = "{go}"
                 }
             }
         }
+        let cpu = cpu.finish(&stats);
         drop(reader);
         for p in processes.iter_mut() {
             match p.wait_timeout(Duration::from_secs(10)) {
@@ -867,7 +935,7 @@ go = "{go}"
                 other => bail!("raw chain {base}: a process ended {other:?}"),
             }
         }
-        Ok(stats)
+        Ok((stats, cpu))
     }
 
     /// CPU of an idle pipeline, % of one core: (stages, launcher).
@@ -995,10 +1063,12 @@ struct Measured {
     late: f64,
     /// Lost by the reader, %.
     lost: f64,
+    /// CPU of the chain's processes per sample, µs.
+    cpu: f64,
 }
 
 impl Measured {
-    fn of(stats: &mut Stats) -> Self {
+    fn of(stats: &mut Stats, cpu: f64) -> Self {
         Self {
             rate: stats.throughput(),
             mean: stats.mean_throughput(),
@@ -1007,6 +1077,7 @@ impl Measured {
             max: stats.latency_us(1.0),
             late: stats.late_percent(500e-6),
             lost: stats.lost_percent(),
+            cpu,
         }
     }
 }
@@ -1023,13 +1094,13 @@ struct Run {
 
 impl Bench {
     fn measure(&self, subject: Subject, mode: Mode) -> anyhow::Result<Measured> {
-        let mut stats = match subject {
+        let (mut stats, cpu) = match subject {
             Subject::Relay => self.raw_chain(mode, 0)?,
             Subject::Chain => self.raw_chain(mode, CORRECT_STAGES)?,
             Subject::Tap => self.pipeline(mode, Read::Tap)?,
             Subject::Lossless => self.pipeline(mode, Read::Lossless)?,
         };
-        Ok(Measured::of(&mut stats))
+        Ok(Measured::of(&mut stats, cpu))
     }
 }
 
@@ -1209,6 +1280,25 @@ fn report(runs: &[Run], lengths: Lengths, quick: bool, elapsed: Duration) {
             None,
         );
     }
+    for i in [CHAIN, TAP, LOSSLESS] {
+        row(
+            format!(
+                "full rate, {}, CPU of its 5 processes per sample, ns",
+                NAMES[i]
+            ),
+            Box::new(move |r| r.burst[i].cpu * 1e3),
+            0,
+            None,
+        );
+    }
+    for i in [TAP, LOSSLESS] {
+        row(
+            format!("full rate, raw chain / {}, CPU per sample", NAMES[i]),
+            Box::new(move |r| r.burst[CHAIN].cpu / r.burst[i].cpu),
+            2,
+            None,
+        );
+    }
     // 1 kHz.
     for (q, name) in [(0usize, "p50"), (1, "p99")] {
         let pick = move |m: &Measured| if q == 0 { m.p50 } else { m.p99 };
@@ -1239,6 +1329,14 @@ fn report(runs: &[Run], lengths: Lengths, quick: bool, elapsed: Duration) {
             format!("1 kHz latency max, {}, µs", NAMES[i]),
             Box::new(move |r| r.paced[i].max),
             0,
+            None,
+        );
+    }
+    for i in [CHAIN, TAP, LOSSLESS] {
+        row(
+            format!("1 kHz, {}, CPU of its 5 processes per sample, µs", NAMES[i]),
+            Box::new(move |r| r.paced[i].cpu),
+            1,
             None,
         );
     }
