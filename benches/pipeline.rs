@@ -152,7 +152,9 @@ fn publish(
     let template = Sample::new(0.0, [0.12, -0.34, 9.81]);
     let mut sent = 0u64;
     match mode {
-        Mode::Idle => while pause(Duration::from_secs(3600)) {},
+        // In slices: `driver::pause` sleeps with `std::thread::sleep`, which a signal does not
+        // cut short, so one long pause would outlast the launcher's SIGTERM grace period.
+        Mode::Idle => while pause(Duration::from_millis(100)) {},
         Mode::Burst => {
             let mut batch = vec![template; BURST_BATCH];
             let start = mono();
