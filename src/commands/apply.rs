@@ -18,12 +18,21 @@ pub struct ApplyArgs {
     /// Sample CSV to correct (t,ax,ay,az; extra columns are ignored).
     #[arg(long)]
     pub input: PathBuf,
-    /// Where to write the corrected samples (t,ax,ay,az).
+    /// Where to write the corrected samples (t,ax,ay,az); `-` for standard output.
     #[arg(long)]
     pub output: PathBuf,
 }
 
 pub fn run(args: &ApplyArgs) -> anyhow::Result<()> {
+    crate::io::paths::check_distinct(
+        &[
+            ("--input", Some(&args.input)),
+            ("--calibration", args.calibration.as_deref()),
+            ("--network", args.network.as_deref()),
+        ],
+        &[("--output", Some(&args.output))],
+    )
+    .map_err(|m| anyhow::anyhow!("calflow apply: {m}"))?;
     let readings = read_samples(&args.input, Units::MetresPerSecond2)?;
     let corrected: Vec<Reading> = match (&args.calibration, &args.network) {
         (Some(path), _) => {
@@ -40,10 +49,10 @@ pub fn run(args: &ApplyArgs) -> anyhow::Result<()> {
         (None, None) => unreachable!("clap requires one of them"),
     };
     write_samples(&args.output, &corrected)?;
-    eprintln!(
-        "wrote {} corrected samples to {}",
-        corrected.len(),
-        args.output.display()
-    );
+    let to = match crate::io::atomic::is_stdout(&args.output) {
+        true => "standard output".to_string(),
+        false => args.output.display().to_string(),
+    };
+    eprintln!("wrote {} corrected samples to {to}", corrected.len());
     Ok(())
 }

@@ -36,6 +36,7 @@ pub struct CalibrateArgs {
     #[arg(long, default_value_t = STANDARD_GRAVITY)]
     pub gravity: f64,
     /// The calibration JSON to write.
+    /// (`-` for standard output).
     #[arg(long)]
     pub output: PathBuf,
     /// Which second-order terms to fit.
@@ -91,6 +92,14 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     if !(args.forgetting > 0.0 && args.forgetting <= 1.0) {
         bail!("--forgetting must be in (0, 1]");
     }
+    crate::io::paths::check_distinct(
+        &[
+            ("--input", Some(&args.input)),
+            ("--references", args.references.as_deref()),
+        ],
+        &[("--output", Some(&args.output))],
+    )
+    .map_err(|m| anyhow!("calflow calibrate: {m}"))?;
     let readings = read_samples(&args.input, args.units()?)?;
     let refs = match &args.references {
         Some(path) => references::load(path)?,
@@ -108,10 +117,17 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     };
     let calibrator = calibrate_recording(&readings, &refs, &config)
         .map_err(|e| anyhow!("{}: {e}", args.input.display()))?;
+    if let (Some(warning), Some(path)) = (calibrator.unused_references(), &args.references) {
+        tracing::warn!("{}: {warning}", path.display());
+    }
     let file: CalibrationFile = calibrator.calibration_file();
     file.save(&args.output)?;
-    print!("{}", calibrator.summary());
-    println!("wrote {}", args.output.display());
+    // With `--output -` the calibration is standard output, and the summary goes beside it.
+    let summary = format!("{}wrote {}\n", calibrator.summary(), args.output.display());
+    match crate::io::atomic::is_stdout(&args.output) {
+        true => eprint!("{summary}"),
+        false => print!("{summary}"),
+    }
     Ok(())
 }
 

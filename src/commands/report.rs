@@ -37,6 +37,17 @@ pub struct ReportArgs {
 }
 
 pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
+    crate::io::paths::check_distinct(
+        &[
+            ("--calibration", Some(&args.calibration)),
+            ("--recording", args.recording.as_deref()),
+            ("--references", args.references.as_deref()),
+            ("--verify", args.verify.as_deref()),
+            ("--truth", args.truth.as_deref()),
+        ],
+        &[("--output", Some(&args.output))],
+    )
+    .map_err(|m| anyhow!("calflow report: {m}"))?;
     let verify = args.verify.clone().map(|samples| match &args.truth {
         Some(truth) => VerifyData::Truth {
             samples,

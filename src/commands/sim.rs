@@ -61,6 +61,15 @@ pub struct SimArgs {
 }
 
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
+    crate::io::paths::check_distinct(
+        &[],
+        &[
+            ("--out", Some(&args.out)),
+            ("--truth", args.truth.as_deref()),
+            ("--refs", args.refs.as_deref()),
+        ],
+    )
+    .map_err(|m| anyhow!("calflow sim: {m}"))?;
     let sensor = SensorConfig {
         noise_std: args.noise,
         quantisation: args.quantisation,

@@ -51,6 +51,15 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     if mode == TrainMode::Residual && args.calibration.is_none() {
         anyhow::bail!("--mode residual needs --calibration CAL.json (the calibration it corrects)");
     }
+    crate::io::paths::check_distinct(
+        &[
+            ("--input", Some(&args.input)),
+            ("--calibration", args.calibration.as_deref()),
+            ("--verify", args.verify.as_deref()),
+        ],
+        &[("--output", Some(&args.output))],
+    )
+    .map_err(|m| anyhow::anyhow!("calflow train: {m}"))?;
     let calibration = match &args.calibration {
         Some(path) => Some(CalibrationFile::load(path)?.model()),
         None => None,

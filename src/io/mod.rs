@@ -5,8 +5,10 @@ pub mod calibration_file;
 pub mod csv;
 pub mod frame;
 pub mod line;
+pub mod paths;
 pub mod references;
 pub mod serial;
+pub mod text;
 pub mod toml_error;
 
 /// `text` kept to one line: a value quoted from a file may hold a newline or another control
