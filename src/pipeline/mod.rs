@@ -18,6 +18,7 @@
 //! Every error is one line naming the file, the line and the key (or the `--set` at fault).
 
 mod overrides;
+mod paths;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -32,6 +33,7 @@ use crate::runtime::stage::StageSpec;
 use crate::stages::{self, ValueType};
 
 pub use overrides::Override;
+pub use paths::{Access, PathKey};
 
 /// How the launcher supervises stages.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -244,6 +246,7 @@ impl Pipeline {
             )?);
         }
         check_wiring(&loc, &tables, &stages)?;
+        paths::check(&loc, &tables, &stages)?;
         let order = start_order(&loc, &tables, &stages)?;
         let configs: BTreeMap<String, toml::Table> = stages
             .iter()
@@ -638,14 +641,9 @@ fn command_parts(
     } else {
         path
     };
-    if resolved.components().count() > 1 && !resolved.is_file() {
-        return Err(loc.at(
-            &exe_origin,
-            format!(
-                "stage `{stage}`: executable `{}` does not exist",
-                resolved.display()
-            ),
-        ));
+    if resolved.components().count() > 1 {
+        paths::check_executable(&resolved)
+            .map_err(|m| loc.at(&exe_origin, format!("stage `{stage}`: {m}")))?;
     }
     let record = crate::runtime::records::Sample::TYPE_NAME.to_string();
     Ok((

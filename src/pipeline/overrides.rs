@@ -31,10 +31,18 @@ impl FromStr for Override {
             return Err(format!("--set {text}: expected STAGE.KEY=VALUE"));
         }
         let rhs = rhs.trim();
-        let value = toml::from_str::<toml::Table>(&format!("v = {rhs}"))
-            .ok()
-            .and_then(|mut t| t.remove("v"))
-            .unwrap_or_else(|| toml::Value::String(rhs.to_string()));
+        let value = match toml::from_str::<toml::Table>(&format!("v = {rhs}")) {
+            Ok(mut t) => t.remove("v"),
+            Err(_) => None,
+        };
+        if value.is_none() && too_large(rhs) {
+            return Err(format!(
+                "--set {text}: `{}` is too large for an integer (64 bits: at most {}); quote it (\"...\") for a string",
+                crate::io::text::quoted(rhs),
+                i64::MAX
+            ));
+        }
+        let value = value.unwrap_or_else(|| toml::Value::String(rhs.to_string()));
         Ok(Override {
             text: text.to_string(),
             stage,
@@ -42,6 +50,17 @@ impl FromStr for Override {
             value,
         })
     }
+}
+
+/// Whether `text` is an integer, in TOML's spelling, that 64 bits cannot hold (rather than a
+/// plain string such as a file name).
+fn too_large(text: &str) -> bool {
+    let digits = text.strip_prefix(['+', '-']).unwrap_or(text);
+    !digits.is_empty()
+        && !digits.starts_with('0')
+        && digits.chars().all(|c| c.is_ascii_digit() || c == '_')
+        && !digits.starts_with('_')
+        && text.replace('_', "").parse::<i64>().is_err()
 }
 
 /// Applies an override to a stage's keys.
@@ -92,5 +111,11 @@ mod tests {
         assert_eq!(o.key, vec!["inputs".to_string(), "calibration".to_string()]);
         assert!("source=3".parse::<Override>().is_err());
         assert!("source.seed".parse::<Override>().is_err());
+        let err = "source.seed=99999999999999999999"
+            .parse::<Override>()
+            .unwrap_err();
+        assert!(err.contains("is too large for an integer"), "{err}");
+        let o: Override = "source.path=0099999999999999999999".parse().unwrap();
+        assert!(o.value.is_str());
     }
 }

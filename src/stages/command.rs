@@ -28,5 +28,6 @@ pub const SPEC: KindSpec = KindSpec {
         },
     ],
     check: super::no_check,
+    paths: &[],
     run: None,
 };

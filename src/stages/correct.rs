@@ -12,6 +12,7 @@ use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::records::{flags, CalibrationRecord, Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -45,6 +46,7 @@ pub const SPEC: KindSpec = KindSpec {
         help: "a calibration JSON to start with (identity if absent)",
     }],
     check: super::check::<Config>,
+    paths: &[PathKey::new("calibration", Access::Read)],
     run: Some(run),
 };
 

@@ -13,6 +13,7 @@ use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::nn::network::Network;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::records::{flags, Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -38,6 +39,7 @@ pub const SPEC: KindSpec = KindSpec {
         help: "the network JSON; replace it atomically (as `calflow train` does) to switch",
     }],
     check: super::check::<Config>,
+    paths: &[PathKey::new("network", Access::Follow)],
     run: Some(run),
 };
 

@@ -45,6 +45,7 @@ pub const SPEC: KindSpec = KindSpec {
     }],
     keys: &[],
     check: super::no_check,
+    paths: &[],
     run: Some(run),
 };
 

@@ -120,6 +120,8 @@ pub struct KindSpec {
     /// and with [`Checks::Files`] the files they name before the run starts, so that every
     /// value the stage would refuse is refused there, naming its key.
     pub check: fn(&toml::Table, Checks) -> Result<(), KeyError>,
+    /// Which keys name files, and how the stage uses them (checked at pipeline load).
+    pub paths: &'static [crate::pipeline::PathKey],
     /// The stage's process body; `None` for `command`, which runs the user's executable.
     pub run: Option<fn(&mut StageContext) -> anyhow::Result<Ending>>,
 }

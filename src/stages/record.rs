@@ -20,6 +20,7 @@ use crate::runtime::port::{Input, OutputPort};
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
+use crate::pipeline::{Access, PathKey};
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "record",
@@ -37,6 +38,7 @@ pub const SPEC: KindSpec = KindSpec {
         help: "the CSV file to write (replaced if it exists)",
     }],
     check: super::check::<Config>,
+    paths: &[PathKey::new("path", Access::Stream)],
     run: Some(run),
 };
 

@@ -6,6 +6,7 @@ use serde::Deserialize;
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::csv::{read_samples, Units};
 use crate::runtime::driver::Ending;
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 
@@ -42,6 +43,7 @@ pub const SPEC: KindSpec = KindSpec {
         },
     ],
     check: super::check::<Config>,
+    paths: &[PathKey::new("path", Access::Read)],
     run: Some(run),
 };
 

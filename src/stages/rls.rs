@@ -19,6 +19,7 @@ use iceoryx2::prelude::*;
 
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Flavour, Input, Output, OutputPort};
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::records::{
     segment_kind, CalibrationRecord, Record, ReferenceRecord, RegressorRecord,
 };
@@ -86,6 +87,14 @@ pub const SPEC: KindSpec = KindSpec {
         },
     ],
     check: super::check::<Config>,
+    paths: &[
+        PathKey {
+            not_paths: &["live", "none"],
+            ..PathKey::new("references", Access::Follow)
+        },
+        PathKey::new("output", Access::Replace),
+        PathKey::new("state", Access::Replace),
+    ],
     run: Some(run),
 };
 

@@ -75,6 +75,7 @@ pub const SPEC: KindSpec = KindSpec {
         },
     ],
     check: super::check::<Config>,
+    paths: &[],
     run: Some(run),
 };
 

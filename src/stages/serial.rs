@@ -12,6 +12,7 @@ use iceoryx2::prelude::*;
 use super::source::SourceCheckpoint;
 use super::{KeyDefault, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::serial::{SerialConfig, SerialSource};
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::checkpoint::MAX_UNSAVED;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Output, OutputPort};
@@ -106,6 +107,7 @@ pub const SPEC: KindSpec = KindSpec {
         },
     ],
     check: super::check::<Config>,
+    paths: &[PathKey::new("port", Access::Read)],
     run: Some(run),
 };
 

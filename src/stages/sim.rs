@@ -9,6 +9,7 @@ use super::{
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::references;
 use crate::runtime::driver::Ending;
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::sim::{self, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
@@ -76,6 +77,10 @@ pub const SPEC: KindSpec = KindSpec {
         },
     ],
     check: super::check::<Config>,
+    paths: &[
+        PathKey::new("truth", Access::Replace),
+        PathKey::new("references", Access::Replace),
+    ],
     run: Some(run),
 };
 
