@@ -366,6 +366,18 @@ impl Calibrator {
     }
 
     /// A human-readable account of the estimate and what it rests on.
+    /// More references than motions: the last ones matched nothing (a file of another
+    /// session, or motions the detector did not see).
+    pub fn unused_references(&self) -> Option<String> {
+        let (references, motions) = (self.queue.references(), self.queue.motions());
+        (self.config.references && references > motions).then(|| {
+            format!(
+                "{references} references for {motions} motions: the last {} matched no motion and gave no equation",
+                references - motions
+            )
+        })
+    }
+
     pub fn summary(&self) -> String {
         let status = self.status();
         let names = self.config.model.names();
@@ -397,6 +409,9 @@ impl Calibrator {
             self.gravity_residual_rms(&Model::identity()),
             self.gravity_residual_rms(&status.model),
         );
+        if let Some(warning) = self.unused_references() {
+            let _ = writeln!(out, "{warning}");
+        }
         if !self.config.references {
             let _ = writeln!(out, "no references: rests only, all of unknown orientation");
         } else if self.queue.unmatched_motions() > 0 {
@@ -432,6 +447,12 @@ pub enum CalibrateError {
     TimeBackwards { index: usize, t: f64, previous: f64 },
     #[error("no rest found: the recording must start at rest for at least {learn} s")]
     NoRest { learn: f64 },
+    #[error("no usable rest: {found} rest(s) found, {why}; the recording must start at rest for at least {learn} s")]
+    NoUsableRest {
+        found: usize,
+        why: String,
+        learn: f64,
+    },
     #[error("{0}")]
     Update(#[from] UpdateError),
 }
@@ -475,9 +496,51 @@ pub fn calibrate_recording(
             learn: config.detector.learn,
         });
     }
+    if let Some(why) = no_usable_rest(&calibrator.rests, &config.detector) {
+        return Err(CalibrateError::NoUsableRest {
+            found: calibrator.rests.len(),
+            why,
+            learn: config.detector.learn,
+        });
+    }
     calibrator.finish()?;
     calibrator.relinearise(50)?;
     Ok(calibrator)
+}
+
+/// The most a rest's readings may scatter (standard deviation, m/s^2, all axes together):
+/// tens of times an accelerometer's noise at rest, a small fraction of what a hand moving
+/// it gives.
+pub const MAX_REST_STD: f64 = 0.5;
+
+/// Why none of `rests` can anchor a calibration, if none can: each is shorter than
+/// `min_rest`, or scattered like a motion (a recording all in motion is one long "rest"
+/// when the noise is learned from motion).
+fn no_usable_rest(rests: &[RestSummary], detector: &DetectorConfig) -> Option<String> {
+    let usable = |r: &RestSummary| {
+        r.t1 - r.t0 >= detector.min_rest
+            && r.mean.iter().all(|v| v.is_finite())
+            && r.std.norm() <= MAX_REST_STD
+    };
+    if rests.iter().any(usable) {
+        return None;
+    }
+    let longest = rests
+        .iter()
+        .max_by(|a, b| (a.t1 - a.t0).total_cmp(&(b.t1 - b.t0)))?;
+    Some(if longest.t1 - longest.t0 < detector.min_rest {
+        format!(
+            "the longest {:.3} s of {} sample(s), and a rest needs {} s",
+            longest.t1 - longest.t0,
+            longest.n,
+            detector.min_rest
+        )
+    } else {
+        format!(
+            "their readings scatter by {:.3} m/s^2 or more (std), a motion, not a rest (at most {MAX_REST_STD})",
+            rests.iter().map(|r| r.std.norm()).fold(f64::INFINITY, f64::min)
+        )
+    })
 }
 
 /// Hands one segment to the integrator and what comes out of it to the calibrator.

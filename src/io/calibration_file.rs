@@ -49,6 +49,8 @@ pub enum CalibrationFileError {
     },
     #[error("{path}: `{key}` is not finite")]
     NotFinite { path: String, key: &'static str },
+    #[error("{path}: `g` must be a positive number of m/s^2, not {g}")]
+    Gravity { path: String, g: f64 },
     #[error("{path}: cannot write: {source}")]
     Write {
         path: String,
@@ -104,8 +106,11 @@ impl CalibrationFile {
         if !finite(&file.b) {
             return Err(CalibrationFileError::NotFinite { path, key: "b" });
         }
-        if !(file.g.is_finite() && file.g > 0.0) {
+        if !file.g.is_finite() {
             return Err(CalibrationFileError::NotFinite { path, key: "g" });
+        }
+        if file.g <= 0.0 {
+            return Err(CalibrationFileError::Gravity { path, g: file.g });
         }
         Ok(file)
     }

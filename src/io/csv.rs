@@ -4,7 +4,7 @@
 
 use std::fmt::Write as _;
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufRead, BufReader, BufWriter};
 use std::path::{Path, PathBuf};
 
 use crate::calib::model::Reading;
@@ -60,6 +60,10 @@ impl Units {
         }
     }
 }
+
+/// The largest magnitude of a value in a file (raw counts included): its square and sums of
+/// squares stay far from overflow, so no statistic of the file becomes infinite or NaN.
+pub const MAX_VALUE: f64 = 1e12;
 
 /// Splits a line on commas and/or whitespace.
 pub fn fields(line: &str) -> impl Iterator<Item = &str> {
@@ -136,13 +140,19 @@ impl Columns {
             ));
         }
         let num = |i: usize| -> Result<f64, String> {
+            let quoted = crate::io::text::quoted(values[i]);
             let v: f64 = values[i]
                 .parse()
-                .map_err(|_| format!("field {} `{}` is not a number", i + 1, values[i]))?;
-            if v.is_finite() {
-                Ok(v)
+                .map_err(|_| format!("field {} `{quoted}` is not a number", i + 1))?;
+            if !v.is_finite() {
+                Err(format!("field {} `{quoted}` is not finite", i + 1))
+            } else if v.abs() > MAX_VALUE {
+                Err(format!(
+                    "field {} `{quoted}` is out of range (beyond ±{MAX_VALUE:e})",
+                    i + 1
+                ))
             } else {
-                Err(format!("field {} `{}` is not finite", i + 1, values[i]))
+                Ok(v)
             }
         };
         let t = num(self.t)?;
@@ -176,7 +186,11 @@ fn for_each_row(
     for (index, line) in BufReader::new(file).lines().enumerate() {
         let number = index + 1;
         let line = line.map_err(|e| line_error(number, format!("cannot read: {e}")))?;
-        let text = line.trim();
+        // A byte order mark, as some editors and spreadsheets write, is not part of the header.
+        let text = match number {
+            1 => line.trim_start_matches('\u{feff}').trim(),
+            _ => line.trim(),
+        };
         if text.is_empty() || text.starts_with('#') {
             continue;
         }
@@ -207,7 +221,13 @@ fn for_each_row(
 pub fn read_samples(path: &Path, units: Units) -> Result<Vec<Reading>, CsvError> {
     let mut out = Vec::new();
     for_each_row(path, Columns::default(), |_, t, a, _| {
-        out.push(Reading::new(t, units.convert(a)));
+        let a = units.convert(a);
+        if let Some(v) = a.iter().find(|v| !(v.abs() <= MAX_VALUE)) {
+            return Err(format!(
+                "acceleration {v:e} m/s^2 (after units) is out of range (beyond ±{MAX_VALUE:e})"
+            ));
+        }
+        out.push(Reading::new(t, a));
         Ok(())
     })?;
     if out.is_empty() {

@@ -15,6 +15,7 @@ use std::path::Path;
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
+use toml::Spanned;
 
 /// What the operator says of one motion.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,7 +65,7 @@ pub fn parse_axis(name: &str) -> Result<Vector3<f64>, String> {
             // Escaped: the name may hold a newline, and an error is one line.
             return Err(format!(
                 "`{}` is not an axis (x, y, z, -x, -y, -z, or [ux, uy, uz])",
-                name.escape_debug()
+                crate::io::text::quoted(name)
             ));
         }
     };
@@ -89,8 +90,8 @@ impl DirectionText {
     }
 }
 
-#[derive(Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// A reference as written.
+#[derive(Debug, Serialize)]
 struct RawReference {
     kind: String,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -101,34 +102,68 @@ struct RawReference {
     up: Option<DirectionText>,
 }
 
-#[derive(Debug, Default, Serialize, Deserialize)]
+/// A reference as read, each key with where it stands, so an error points at the key.
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct RawFile {
+struct ReadReference {
+    kind: Spanned<String>,
     #[serde(default)]
-    reference: Vec<toml::Spanned<RawReference>>,
+    axis: Option<Spanned<DirectionText>>,
+    #[serde(default)]
+    distance: Option<Spanned<f64>>,
+    #[serde(default)]
+    up: Option<Spanned<DirectionText>>,
 }
 
-impl RawReference {
-    fn resolve(&self) -> Result<Reference, String> {
-        match self.kind.as_str() {
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ReadFile {
+    #[serde(default)]
+    reference: Vec<Spanned<ReadReference>>,
+}
+
+/// A message and the byte offset it is about.
+type Located = (usize, String);
+
+impl ReadReference {
+    /// `table` is the offset of the `[[reference]]` line, for a key that is missing.
+    fn resolve(&self, table: usize) -> Result<Reference, Located> {
+        let at = |s: &Spanned<DirectionText>| s.get_ref().unit().map_err(|m| (s.span().start, m));
+        match self.kind.get_ref().as_str() {
             "slide" => {
-                let axis = self.axis.as_ref().ok_or("a slide needs `axis`")?;
-                let distance = self.distance.ok_or("a slide needs `distance`")?;
-                if !distance.is_finite() {
-                    return Err("`distance` must be a finite number of metres".into());
+                let axis = self
+                    .axis
+                    .as_ref()
+                    .ok_or((table, "a slide needs `axis`".into()))?;
+                let distance = self
+                    .distance
+                    .as_ref()
+                    .ok_or((table, "a slide needs `distance`".into()))?;
+                if !distance.get_ref().is_finite() {
+                    return Err((
+                        distance.span().start,
+                        "`distance` must be a finite number of metres".into(),
+                    ));
                 }
                 Ok(Reference::Slide {
-                    direction: axis.unit()?,
-                    distance,
+                    direction: at(axis)?,
+                    distance: *distance.get_ref(),
                 })
             }
             "pose" => {
-                let up = self.up.as_ref().ok_or("a pose needs `up`")?;
-                Ok(Reference::Pose { up: up.unit()? })
+                let up = self
+                    .up
+                    .as_ref()
+                    .ok_or((table, "a pose needs `up`".into()))?;
+                Ok(Reference::Pose { up: at(up)? })
             }
             "ignore" => Ok(Reference::Ignore),
-            other => Err(format!(
-                "`kind = \"{other}\"`: expected slide, pose or ignore"
+            other => Err((
+                self.kind.span().start,
+                format!(
+                    "`kind = \"{}\"`: expected slide, pose or ignore",
+                    crate::io::text::quoted(other)
+                ),
             )),
         }
     }
@@ -136,13 +171,13 @@ impl RawReference {
 
 /// Parses references from `text`; `origin` names the file in error messages.
 pub fn parse(origin: &Path, text: &str) -> Result<Vec<Reference>, ReferencesError> {
-    let raw: RawFile = toml::from_str(text)
+    let raw: ReadFile = toml::from_str(text)
         .map_err(|e| ReferencesError::Parse(crate::io::toml_error::one_line(origin, text, &e)))?;
     raw.reference
         .iter()
         .map(|r| {
-            r.get_ref().resolve().map_err(|m| {
-                let line = crate::io::toml_error::line_of(text, r.span().start);
+            r.get_ref().resolve(r.span().start).map_err(|(offset, m)| {
+                let line = crate::io::toml_error::line_of(text, offset);
                 ReferencesError::Parse(format!("{}:{line}: {m}", origin.display()))
             })
         })
@@ -235,7 +270,7 @@ mod tests {
     fn errors_name_file_and_line() {
         let text = "[[reference]]\nkind = \"slide\"\naxis = \"x\"\ndistance = 0.2\n\n[[reference]]\nkind = \"slide\"\naxis = \"w\"\ndistance = 0.1\n";
         let err = parse(Path::new("r.toml"), text).unwrap_err().to_string();
-        assert!(err.starts_with("r.toml:6:"), "{err}");
+        assert!(err.starts_with("r.toml:8:"), "the line of `axis`: {err}");
         assert!(err.contains("`w` is not an axis"), "{err}");
         let err = parse(
             Path::new("r.toml"),
