@@ -149,13 +149,18 @@ fn a_fifo_output_is_written_through_to_its_reader() {
     let fifo = dir.path().join("pipe");
     let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
     assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
-    let reader = {
+    // The reader reports through a channel: a FIFO replaced by a file would leave it blocked.
+    let (tx, rx) = std::sync::mpsc::channel();
+    {
         let fifo = fifo.clone();
-        std::thread::spawn(move || std::fs::read_to_string(fifo).unwrap())
-    };
+        std::thread::spawn(move || tx.send(std::fs::read_to_string(fifo).unwrap()));
+    }
     let out = apply_to(dir.path(), "pipe");
     assert!(out.status.success(), "{}", stderr(&out));
-    assert_corrected_csv(&reader.join().unwrap());
+    let read = rx
+        .recv_timeout(std::time::Duration::from_secs(20))
+        .expect("the FIFO's reader got the samples");
+    assert_corrected_csv(&read);
     assert!(std::fs::symlink_metadata(&fifo)
         .unwrap()
         .file_type()
