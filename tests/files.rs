@@ -526,7 +526,8 @@ fn each_reason_is_printed_once() {
 #[test]
 fn no_usable_rest_writes_no_calibration() {
     let dir = tempfile::tempdir().unwrap();
-    let recordings: [(&str, usize, fn(f64) -> [f64; 3]); 3] = [
+    type Signal = fn(f64) -> [f64; 3];
+    let recordings: [(&str, usize, Signal); 3] = [
         ("one.csv", 1, |_| [0.0, 0.0, 9.81]),
         ("half.csv", 100, |_| [0.0, 0.0, 9.81]),
         ("moving.csv", 4000, |t| {

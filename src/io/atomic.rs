@@ -84,9 +84,12 @@ fn target(path: &Path) -> io::Result<Target> {
     if !meta.file_type().is_symlink() {
         return classify(path.to_path_buf(), meta);
     }
-    // A link: the file it ends at is the output, replaced in its own directory.
+    // A link: the file it ends at is the output, replaced in its own directory. A device or
+    // FIFO is written through the link (`/dev/stdout` is a pipe's magic link, which
+    // canonicalising would not resolve).
     match fs::metadata(path) {
-        Ok(followed) => classify(fs::canonicalize(path)?, followed),
+        Ok(followed) if followed.is_file() => classify(fs::canonicalize(path)?, followed),
+        Ok(followed) => classify(path.to_path_buf(), followed),
         Err(e) if e.kind() == io::ErrorKind::NotFound => Err(refused(
             io::ErrorKind::NotFound,
             format!(

@@ -222,7 +222,7 @@ pub fn read_samples(path: &Path, units: Units) -> Result<Vec<Reading>, CsvError>
     let mut out = Vec::new();
     for_each_row(path, Columns::default(), |_, t, a, _| {
         let a = units.convert(a);
-        if let Some(v) = a.iter().find(|v| !(v.abs() <= MAX_VALUE)) {
+        if let Some(v) = a.iter().find(|v| v.is_nan() || v.abs() > MAX_VALUE) {
             return Err(format!(
                 "acceleration {v:e} m/s^2 (after units) is out of range (beyond ±{MAX_VALUE:e})"
             ));

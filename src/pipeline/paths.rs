@@ -169,7 +169,7 @@ fn clash(a: &Use, b: &Use) -> Option<String> {
 
 /// A `command` stage's executable, given as a path: there, a file, and executable.
 pub(super) fn check_executable(path: &Path) -> Result<(), String> {
-    let shown = path.display();
+    let shown = crate::io::text::quoted(&path.display().to_string());
     match std::fs::metadata(path) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
             Err(format!("executable `{shown}` does not exist"))
