@@ -114,10 +114,21 @@ impl Figure {
 
     pub fn png(self, report: &Report, path: &Path) -> anyhow::Result<()> {
         register_font()?;
-        let root = BitMapBackend::new(path, self.size(report)).into_drawing_area();
-        self.draw(report, &root)
-            .and_then(|()| root.present())
-            .map_err(|e| anyhow!("{}: cannot draw: {e}", path.display()))
+        // plotters writes the PNG itself, by path: into a private directory of our own, then
+        // to `path` as any other output is (atomically, never through a planted link).
+        let private = tempfile::tempdir()
+            .map_err(|e| anyhow!("{}: cannot make a temporary directory: {e}", path.display()))?;
+        let drawn = private.path().join("figure.png");
+        {
+            let root = BitMapBackend::new(&drawn, self.size(report)).into_drawing_area();
+            self.draw(report, &root)
+                .and_then(|()| root.present())
+                .map_err(|e| anyhow!("{}: cannot draw: {e}", path.display()))?;
+        }
+        let bytes =
+            std::fs::read(&drawn).map_err(|e| anyhow!("{}: cannot draw: {e}", path.display()))?;
+        crate::io::atomic::write(path, &bytes)
+            .map_err(|e| anyhow!("{}: cannot write: {e}", path.display()))
     }
 
     fn draw<DB: DrawingBackend>(
