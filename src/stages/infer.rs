@@ -11,9 +11,9 @@ use serde::Deserialize;
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::nn::network::Network;
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
-use crate::pipeline::{Access, PathKey};
 use crate::runtime::records::{flags, Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;

@@ -15,12 +15,12 @@ use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, OutputPort};
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
-use crate::pipeline::{Access, PathKey};
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "record",

@@ -5,8 +5,8 @@ use serde::Deserialize;
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::csv::{read_samples, Units};
-use crate::runtime::driver::Ending;
 use crate::pipeline::{Access, PathKey};
+use crate::runtime::driver::Ending;
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 

@@ -17,9 +17,9 @@ use std::rc::Rc;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Flavour, Input, Output, OutputPort};
-use crate::pipeline::{Access, PathKey};
 use crate::runtime::records::{
     segment_kind, CalibrationRecord, Record, ReferenceRecord, RegressorRecord,
 };

@@ -8,8 +8,8 @@ use super::{
 };
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::references;
-use crate::runtime::driver::Ending;
 use crate::pipeline::{Access, PathKey};
+use crate::runtime::driver::Ending;
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::sim::{self, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
