@@ -42,6 +42,10 @@ pub enum ReferencesError {
     Parse(String),
 }
 
+/// The longest slide, m: far beyond any fixture, so a distance beyond it is a typo (or a
+/// value in the wrong unit) and is refused at its line rather than rejected as a motion.
+pub const MAX_DISTANCE: f64 = 1000.0;
+
 /// A direction as written in a file: a named axis or a 3-vector.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(untagged)]
@@ -81,7 +85,10 @@ impl DirectionText {
             DirectionText::Vector(v) => {
                 let v = Vector3::from(*v);
                 let norm = v.norm();
-                if !norm.is_finite() || norm < 1e-9 {
+                if !norm.is_finite() {
+                    return Err(format!("direction {:?} is not finite", v.as_slice()));
+                }
+                if norm < 1e-9 {
                     return Err(format!("direction {:?} has no length", v.as_slice()));
                 }
                 Ok(v / norm)
@@ -139,10 +146,13 @@ impl ReadReference {
                     .distance
                     .as_ref()
                     .ok_or((table, "a slide needs `distance`".into()))?;
-                if !distance.get_ref().is_finite() {
+                let d = *distance.get_ref();
+                if !(d.is_finite() && d.abs() <= MAX_DISTANCE) {
                     return Err((
                         distance.span().start,
-                        "`distance` must be a finite number of metres".into(),
+                        format!(
+                            "`distance` must be a finite number of metres within ±{MAX_DISTANCE}, not {d:e}"
+                        ),
                     ));
                 }
                 Ok(Reference::Slide {
@@ -281,6 +291,16 @@ mod tests {
         assert!(
             err.starts_with("r.toml:3:") && err.contains("speed"),
             "{err}"
+        );
+        let err = parse(
+            Path::new("r.toml"),
+            "[[reference]]\nkind = \"slide\"\naxis = \"x\"\n\ndistance = 1e300\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert_eq!(
+            err,
+            "r.toml:5: `distance` must be a finite number of metres within ±1000, not 1e300"
         );
     }
 }
