@@ -61,7 +61,7 @@ fn main() {
         Command::Stage(args) => commands::stage::run(args),
     };
     if let Err(e) = result {
-        eprintln!("error: {}", commands::error_line(&e));
+        eprintln!("error: {}", calflow::io::text::error_line(&e));
         std::process::exit(1);
     }
 }

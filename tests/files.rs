@@ -637,3 +637,29 @@ fn an_integer_beyond_64_bits_is_called_too_large() {
     assert!(err.contains("is too large for an integer"), "{err}");
     assert!(!err.contains("not a string"), "{err}");
 }
+
+#[test]
+fn a_stage_error_gives_each_reason_once() {
+    // A serial stage on a file that is no terminal: its error is logged by the stage, not
+    // by `main`, and said once ("Not a typewriter: Not a typewriter" before).
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("not-a-tty"), "").unwrap();
+    let name = unique_name("filestty");
+    std::fs::write(
+        dir.path().join("p.toml"),
+        "[supervisor]\nmax_restarts = 0\n[stages.source]\nkind = \"serial\"\nport = \"not-a-tty\"\nrate = 100\n",
+    )
+    .unwrap();
+    let out = calflow(
+        dir.path(),
+        &["run", "p.toml", "--name", &name, "--status-every", "0"],
+    );
+    assert!(!out.status.success());
+    let err = stderr(&out);
+    let line = err
+        .lines()
+        .find(|l| l.contains("not-a-tty: cannot open"))
+        .unwrap_or_else(|| panic!("no open error in:\n{err}"));
+    assert_eq!(line.matches("Not a typewriter").count(), 1, "{line}");
+    assert_clean(&name);
+}

@@ -161,7 +161,7 @@ fn run_stopping() -> bool {
 
 /// An error a restart would meet again (a full disk): the stage exits [`exit::FATAL`].
 #[derive(Debug, thiserror::Error)]
-#[error("{0:#}")]
+#[error("{}", crate::io::text::error_line(.0))]
 pub struct Fatal(pub anyhow::Error);
 
 /// A send or a wait gave up because the process was asked to stop.

@@ -219,7 +219,7 @@ pub fn exit_code(body: impl FnOnce(&mut StageContext) -> anyhow::Result<Ending>)
         Ok(Ending::Finished) => code(exit::FINISHED),
         Ok(Ending::Terminated) => code(exit::TERMINATED),
         Err(e) => {
-            tracing::error!("{}", crate::io::one_line(&format!("{e:#}")));
+            tracing::error!("{}", crate::io::text::error_line(&e));
             // What fails before the ports are up fails again on a restart.
             let fatal = !ctx.is_ready() || e.chain().any(|c| c.is::<super::driver::Fatal>());
             code(if fatal { exit::FATAL } else { exit::FAILED })
