@@ -10,6 +10,7 @@ use serde::Deserialize;
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, ValueType};
 use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
 use crate::runtime::records::{flags, CalibrationRecord, Record, Sample};
@@ -45,6 +46,7 @@ pub const SPEC: KindSpec = KindSpec {
         help: "a calibration JSON to start with (identity if absent)",
     }],
     check: super::check::<Config>,
+    paths: &[PathKey::new("calibration", Access::Read)],
     run: Some(run),
 };
 

@@ -15,6 +15,7 @@ use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, OutputPort};
 use crate::runtime::records::{Record, Sample};
@@ -37,6 +38,7 @@ pub const SPEC: KindSpec = KindSpec {
         help: "the CSV file to write (replaced if it exists)",
     }],
     check: super::check::<Config>,
+    paths: &[PathKey::new("path", Access::Stream)],
     run: Some(run),
 };
 
