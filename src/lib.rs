@@ -1,6 +1,7 @@
 //! calflow: online calibration of MEMS accelerometers as a streaming dataflow pipeline.
 
 pub mod calib;
+pub mod cli;
 pub mod commands;
 pub mod io;
 pub mod nn;

@@ -1,66 +1,14 @@
-//! The command line, nothing else: each subcommand's body lives in `calflow::commands`.
+//! The command line, nothing else: the grammar is `calflow::cli`, each subcommand's body
+//! lives in `calflow::commands`.
 
-use clap::{Parser, Subcommand};
+use clap::Parser;
 
-use calflow::commands;
-
-#[derive(Parser, Debug)]
-#[command(
-    name = "calflow",
-    version,
-    about = "Online calibration of MEMS accelerometers"
-)]
-struct Cli {
-    /// Without a command, `calflow` runs the default pipeline (`calflow run`).
-    #[command(subcommand)]
-    command: Option<Command>,
-}
-
-#[derive(Subcommand, Debug)]
-enum Command {
-    /// Run a pipeline (default: the one named in config.toml).
-    Run(commands::run::RunArgs),
-    /// Show running pipelines: stages (pid, state, restarts), streams and rates.
-    List(commands::list::ListArgs),
-    /// Print a running stream.
-    Tap(commands::tap::TapArgs),
-    /// Write a running stream of samples to a replayable CSV, reporting every sample lost.
-    Record(commands::record::RecordArgs),
-    /// Calibrate from a recording, without processes.
-    Calibrate(commands::calibrate::CalibrateArgs),
-    /// Correct a sample file with a calibration or a network.
-    Apply(commands::apply::ApplyArgs),
-    /// Train the paper's network (or a residual one) on a two-axis-table recording.
-    Train(commands::train::TrainArgs),
-    /// Simulate an experiment: rail slides and tumble, or the two-axis table.
-    Sim(commands::sim::SimArgs),
-    /// Write an HTML report of a calibration: convergence, residuals, accuracy, figures.
-    Report(commands::report::ReportArgs),
-    /// Tell the estimator what the last motion was: a slide, a turn, or neither.
-    Mark(commands::mark::MarkArgs),
-    /// Run one stage of a pipeline (started by `calflow run`, not by hand).
-    #[command(hide = true)]
-    Stage(commands::stage::StageArgs),
-}
+use calflow::cli::Cli;
 
 fn main() {
     calflow::runtime::init_logging();
     let cli = Cli::parse();
-    let default_run = Command::Run(commands::run::RunArgs::default());
-    let result = match cli.command.as_ref().unwrap_or(&default_run) {
-        Command::Run(args) => commands::run::run(args),
-        Command::List(args) => commands::list::run(args),
-        Command::Tap(args) => commands::tap::run(args),
-        Command::Record(args) => commands::record::run(args),
-        Command::Sim(args) => commands::sim::run(args),
-        Command::Train(args) => commands::train::run(args),
-        Command::Apply(args) => commands::apply::run(args),
-        Command::Mark(args) => commands::mark::run(args),
-        Command::Calibrate(args) => commands::calibrate::run(args),
-        Command::Report(args) => commands::report::run(args),
-        Command::Stage(args) => commands::stage::run(args),
-    };
-    if let Err(e) = result {
+    if let Err(e) = cli.execute() {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
