@@ -1,4 +1,4 @@
-//! Calibration accuracy on simulator seeds no test is tuned on (DESIGN §1, issue "Online
+//! Calibration accuracy on simulator seeds no test is tuned on (docs/method.md §7, issue "Online
 //! calibration"): run with `cargo bench --bench accuracy`.
 //!
 //! - Rail slides plus a six-face tumble (0.02 m/s^2 noise, 200 Hz, quadratic model): the

@@ -1,5 +1,5 @@
 //! Weighted scalar equations `h·θ = y ± sigma` over the parameter vector of a model kind
-//! (DESIGN §1): slide position and velocity rows, declared-pose rows and linearised
+//! (docs/method.md §2, §3): slide position and velocity rows, declared-pose rows and linearised
 //! gravity-magnitude rows.
 
 use nalgebra::Vector3;

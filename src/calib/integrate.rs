@@ -1,4 +1,4 @@
-//! Integration of each motion into the regressors of DESIGN §1:
+//! Integration of each motion into the regressors of docs/method.md §2:
 //!
 //! ```text
 //! P = ∫ (t1 − τ)·ΔE dτ,  P2 = ∫ (t1 − τ)·ΔQ dτ,  V = ∫ ΔE dτ,  V2 = ∫ ΔQ dτ

@@ -1,4 +1,4 @@
-//! The calibration model `a = T·E + S·(E∘E) + b` (DESIGN §1).
+//! The calibration model `a = T·E + S·(E∘E) + b` (docs/method.md §1).
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};

@@ -18,7 +18,7 @@ use crate::runtime::status::{
     text_of, wait_for_latest, LauncherStatus, StageState, StageStats, STATS_PORT,
 };
 
-/// Default of `--target-std`, m/s^2: the accuracy the rail method reaches (DESIGN §1).
+/// Default of `--target-std`, m/s^2: the accuracy the rail method reaches (docs/method.md §7).
 const DEFAULT_TARGET_STD: f64 = 1e-3;
 
 #[derive(clap::Args, Debug, Default)]

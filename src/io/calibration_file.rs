@@ -1,4 +1,4 @@
-//! Calibration JSON (DESIGN §2): `{"T": [[..],[..],[..]], "S": [[..],[..],[..]], "b": [..],
+//! Calibration JSON (docs/formats.md): `{"T": [[..],[..],[..]], "S": [[..],[..],[..]], "b": [..],
 //! "g": 9.80665, "std": {...}, "equations": {...}, ...}` meaning `a = T·E + S·(E∘E) + b`,
 //! row-major. Written atomically, so a reader never sees half a file.
 

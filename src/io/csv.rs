@@ -1,4 +1,4 @@
-//! Sample and table CSV files (DESIGN §2): `t,ax,ay,az[,temp,...]` and
+//! Sample and table CSV files (docs/formats.md): `t,ax,ay,az[,temp,...]` and
 //! `t,ax,ay,az,ref_ax,ref_ay,ref_az`. Header optional, comma or whitespace separated, extra
 //! columns allowed. Every error names the file and the line.
 

@@ -1,4 +1,4 @@
-//! References TOML (DESIGN §2): one `[[reference]]` per detected motion, in order.
+//! References TOML (docs/formats.md): one `[[reference]]` per detected motion, in order.
 //!
 //! ```toml
 //! [[reference]]

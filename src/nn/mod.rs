@@ -1,4 +1,4 @@
-//! The paper's multilayer perceptron (DESIGN §1): 3 → 50 tanh → 50 tanh → 3 linear, with
+//! The paper's multilayer perceptron (docs/method.md §8): 3 → 50 tanh → 50 tanh → 3 linear, with
 //! normalised inputs and outputs, trained by back-propagation with momentum on two-axis
 //! table recordings, either alone (`paper`) or on top of a linear calibration (`residual`).
 //!

@@ -383,7 +383,7 @@ impl Record for SegmentRecord {
 }
 
 /// What the integrator hands the estimator: a rest (for its static equations) or a motion's
-/// regressors (DESIGN §1). 472 bytes.
+/// regressors (docs/method.md §2). 472 bytes.
 ///
 /// | field        | type       | ctypes       | meaning                                        |
 /// |--------------|------------|--------------|------------------------------------------------|

@@ -1,4 +1,4 @@
-//! `kind = "integrate"`: for every motion, the position and velocity regressors of DESIGN §1
+//! `kind = "integrate"`: for every motion, the position and velocity regressors of docs/method.md §2
 //! from the rests before and after (in f64, without assuming uniform time steps); rests pass
 //! on for their static equations. It checkpoints the integrator, so that after a crash it
 //! carries on from the detector's replay as if it had never stopped.
