@@ -65,7 +65,14 @@ fn the_demo_calibrates_online_as_the_offline_command_does() {
         dir.path(),
         &Path::new(MANIFEST).join("pipelines/demo.toml"),
         &name,
-        &["--set", "source.speed=0", "--set", "source.seed=7"],
+        &[
+            "--set",
+            "source.speed=0",
+            "--set",
+            "source.seed=7",
+            "--set",
+            "rls.sensor=demo-imu",
+        ],
     );
     let status = run
         .wait_timeout(Duration::from_secs(60))
@@ -73,6 +80,11 @@ fn the_demo_calibrates_online_as_the_offline_command_does() {
     let log = run.stderr();
     assert!(status.success(), "{log}");
     let online = CalibrationFile::load(&dir.path().join("demo-calibration.json")).unwrap();
+    // The live file says what it is: sensor, version, time, schema, covariance.
+    assert_eq!(online.sensor.as_deref(), Some("demo-imu"));
+    assert_eq!(online.schema, calflow::io::calibration_file::SCHEMA);
+    assert!(online.created.is_some() && online.calflow_version.is_some());
+    assert_eq!(online.covariance.as_ref().unwrap().matrix.len(), 15);
     let truth = CalibrationFile::load(&dir.path().join("demo-truth.json")).unwrap();
     let (t, s, b) = max_abs_diff(&online, &truth);
     // Slides and a six-face tumble at 0.02 m/s^2 noise: the posterior std of T is ~6e-5 and of

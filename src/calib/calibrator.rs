@@ -334,6 +334,13 @@ impl Calibrator {
             )
         };
         let mut file = CalibrationFile::from_model(&status.model, self.config.gravity);
+        file.created = Some(crate::io::calibration_file::rfc3339(
+            std::time::SystemTime::now(),
+        ));
+        file.covariance = Some(crate::io::calibration_file::Covariance {
+            parameters: kind.names(),
+            matrix: self.rls.covariance(),
+        });
         file.std = json!({
             "T": matrix(&|r, c| Some(kind.t_index(r, c))),
             "S": matrix(&|r, c| kind.s_index(r, c)),

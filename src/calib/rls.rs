@@ -157,8 +157,8 @@ impl Rls {
         self.kind.model(&self.theta())
     }
 
-    /// Per-parameter standard deviations: the row norms of `R⁻¹`.
-    pub fn std(&self) -> Vec<f64> {
+    /// `R⁻¹`, row-major n×n (upper triangular).
+    fn r_inverse(&self) -> Vec<f64> {
         let n = self.kind.len();
         // Column by column, R·x = e_k by back substitution; x is the k-th column of R⁻¹.
         let mut inverse = vec![0.0; n * n];
@@ -171,6 +171,13 @@ impl Rls {
                 inverse[i * n + k] = (unit - tail) / self.r[i * n + i];
             }
         }
+        inverse
+    }
+
+    /// Per-parameter standard deviations: the row norms of `R⁻¹`.
+    pub fn std(&self) -> Vec<f64> {
+        let n = self.kind.len();
+        let inverse = self.r_inverse();
         (0..n)
             .map(|i| {
                 inverse[i * n..(i + 1) * n]
@@ -178,6 +185,20 @@ impl Rls {
                     .map(|v| v * v)
                     .sum::<f64>()
                     .sqrt()
+            })
+            .collect()
+    }
+
+    /// The covariance of θ, `R⁻¹·R⁻ᵀ`, as n rows of n.
+    pub fn covariance(&self) -> Vec<Vec<f64>> {
+        let n = self.kind.len();
+        let inverse = self.r_inverse();
+        let row = |i: usize| &inverse[i * n..(i + 1) * n];
+        (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|j| row(i).iter().zip(row(j)).map(|(a, b)| a * b).sum())
+                    .collect()
             })
             .collect()
     }
@@ -221,6 +242,43 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    #[test]
+    fn covariance_is_the_inverse_of_the_information() {
+        let prior = Prior::default();
+        let kind = ModelKind::Linear;
+        let rows = random_rows(kind, 60, 5);
+        let mut rls = Rls::new(kind, &prior, 1.0);
+        for row in &rows {
+            rls.update(row).unwrap();
+        }
+        let n = kind.len();
+        // Information: the prior's plus Σ h·hᵀ/σ².
+        let mut info = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for (i, s) in prior.std(kind).iter().enumerate() {
+            info[(i, i)] = 1.0 / (s * s);
+        }
+        for row in &rows {
+            let h = nalgebra::DVector::from_column_slice(&row.h);
+            info += &h * h.transpose() / (row.sigma * row.sigma);
+        }
+        let expected = info.try_inverse().unwrap();
+        let covariance = rls.covariance();
+        let std = rls.std();
+        for i in 0..n {
+            assert!((covariance[i][i].sqrt() - std[i]).abs() <= 1e-12 * std[i]);
+            for j in 0..n {
+                let e = expected[(i, j)];
+                let scale = (expected[(i, i)] * expected[(j, j)]).sqrt();
+                assert!(
+                    (covariance[i][j] - e).abs() <= 1e-6 * scale,
+                    "({i},{j}): {} vs {e}",
+                    covariance[i][j]
+                );
+                assert_eq!(covariance[i][j], covariance[j][i]);
+            }
+        }
     }
 
     #[test]

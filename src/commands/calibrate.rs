@@ -9,7 +9,7 @@ use anyhow::{anyhow, bail};
 use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineConfig};
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::calib::params::ModelKind;
-use crate::io::calibration_file::CalibrationFile;
+use crate::io::calibration_file::{CalibrationFile, SessionInfo};
 use crate::io::csv::{read_samples, Units};
 use crate::io::references;
 
@@ -53,6 +53,9 @@ pub struct CalibrateArgs {
     /// Forgetting factor in (0, 1]; 1 keeps all history.
     #[arg(long, default_value_t = 1.0)]
     pub forgetting: f64,
+    /// The sensor's id, written into the calibration file.
+    #[arg(long)]
+    pub sensor: Option<String>,
 }
 
 fn three(values: &Option<Vec<f64>>, option: &str) -> anyhow::Result<[f64; 3]> {
@@ -108,7 +111,21 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     };
     let calibrator = calibrate_recording(&readings, &refs, &config)
         .map_err(|e| anyhow!("{}: {e}", args.input.display()))?;
-    let file: CalibrationFile = calibrator.calibration_file();
+    let mut file: CalibrationFile = calibrator.calibration_file();
+    file.sensor = args.sensor.clone();
+    file.session = Some(
+        SessionInfo::of(&args.input)
+            .map_err(|e| anyhow!("{}: cannot read: {e}", args.input.display()))?,
+    );
+    if let Some(units) = &mut file.units {
+        units.input_conversion = match args.units {
+            UnitsName::Mps2 => serde_json::Value::Null,
+            UnitsName::G => serde_json::json!({"from": "g"}),
+            UnitsName::Counts => serde_json::json!({
+                "from": "counts", "scale": args.scale, "offset": args.offset,
+            }),
+        };
+    }
     file.save(&args.output)?;
     print!("{}", calibrator.summary());
     println!("wrote {}", args.output.display());
@@ -132,6 +149,7 @@ mod tests {
             scale: None,
             offset: None,
             forgetting: 1.0,
+            sensor: Some("imu-7".into()),
         }
     }
 
@@ -154,6 +172,31 @@ mod tests {
         assert_eq!(file.extra["model"], "quadratic");
         assert_eq!(file.equations["slide"], 36);
         assert!(file.std["b"][0].as_f64().unwrap() > 0.0);
+        // What the file says of itself.
+        assert_eq!(file.schema, crate::io::calibration_file::SCHEMA);
+        assert_eq!(file.sensor.as_deref(), Some("imu-7"));
+        assert_eq!(
+            file.calflow_version.as_deref(),
+            Some(env!("CARGO_PKG_VERSION"))
+        );
+        let created = file.created.as_deref().unwrap();
+        assert!(created.len() == 20 && created.ends_with('Z'), "{created}");
+        let session = file.session.as_ref().unwrap();
+        assert_eq!(
+            session.file,
+            dir.path().join("run.csv").display().to_string()
+        );
+        assert_eq!(session.sha256.len(), 64);
+        assert_eq!(file.units.as_ref().unwrap().s, "1/(m/s^2)");
+        let covariance = file.covariance.as_ref().unwrap();
+        assert_eq!(covariance.parameters.len(), 15);
+        let b_x = covariance
+            .parameters
+            .iter()
+            .position(|p| p == "b_x")
+            .unwrap();
+        let std_b_x = file.std["b"][0].as_f64().unwrap();
+        assert!((covariance.matrix[b_x][b_x].sqrt() - std_b_x).abs() <= 1e-12);
     }
 
     #[test]

@@ -80,6 +80,11 @@ pub const SPEC: KindSpec = KindSpec {
             help: "forgetting factor in (0, 1]; below 1 tracks slow drift",
         },
         KeySpec {
+            name: "sensor",
+            default: KeyDefault::Optional(ValueType::String),
+            help: "the sensor's id, written into the calibration JSON",
+        },
+        KeySpec {
             name: "rail_up",
             default: KeyDefault::Str("+z"),
             help: "the face up at the rests of the rail, or `unknown`",
@@ -100,6 +105,7 @@ struct Config {
     gravity: f64,
     forgetting: f64,
     rail_up: String,
+    sensor: Option<String>,
 }
 
 impl Config {
@@ -269,6 +275,7 @@ struct Rls {
     output: Output<CalibrationRecord>,
     file: Option<ReferenceFile>,
     output_path: Option<PathBuf>,
+    sensor: Option<String>,
     state_path: Option<PathBuf>,
     state: State,
     keys: SessionKeys,
@@ -336,6 +343,7 @@ impl Rls {
             output,
             file,
             output_path: config.output.as_ref().map(PathBuf::from),
+            sensor: config.sensor.clone(),
             state_path,
             state,
             keys,
@@ -361,7 +369,9 @@ impl Rls {
             state.kept_previous = true;
         }
         if let Some(path) = &self.output_path {
-            state.calibrator.calibration_file().save(path)?;
+            let mut file = state.calibrator.calibration_file();
+            file.sensor = self.sensor.clone();
+            file.save(path)?;
         }
         if let Some(path) = &self.state_path {
             saved::save(path, &self.keys, &state.calibrator)?;
