@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite, on a fresh machine too: installs what the tests need (a Python venv
-# with the iceoryx2 package, the iox2 command-line tool), then runs every test.
+# with the iceoryx2 package, the iox2 command-line tool, Chromium for the report), then runs
+# every test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,6 +18,19 @@ export PATH="$HOME/.cargo/bin:$PATH"
 if ! command -v iox2 >/dev/null 2>&1; then
   echo "test.sh: installing iox2 (iceoryx2-cli 0.10.0)" >&2
   cargo install --quiet --locked iceoryx2-cli --version 0.10.0
+fi
+
+# The report test renders the HTML report in headless Chromium and checks the screenshot.
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1 \
+    && ! command -v google-chrome >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "test.sh: installing chromium" >&2
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  else
+    echo "test.sh: WARNING: no chromium and cannot install it (not root or no apt-get):" \
+      "report_renders_in_a_browser will be SKIPPED" >&2
+  fi
 fi
 
 # Release: the accuracy and network tests do real numerical work.

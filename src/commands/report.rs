@@ -1,5 +1,6 @@
 //! `calflow report --calibration CAL.json [--recording REC.csv [--references REFS.toml]]
-//! [--verify VERIFY.csv (--truth TRUTH.json | a table CSV with ref_ax,ref_ay,ref_az)]
+//! [--verify VERIFY.csv (--truth TRUTH.json | a table CSV with ref_ax,ref_ay,ref_az)
+//! [--network NET.json]]
 //! --output report.html [--figures DIR] [--format svg|png]`.
 
 use std::path::PathBuf;
@@ -25,6 +26,10 @@ pub struct ReportArgs {
     /// The simulator's truth file for `--verify`.
     #[arg(long, requires = "verify")]
     pub truth: Option<PathBuf>,
+    /// A trained network (`calflow train`) to put beside the calibration on the verify data:
+    /// its per-axis MSE and correlation, the paper's Table 1.
+    #[arg(long, requires = "verify", value_name = "NET.json")]
+    pub network: Option<PathBuf>,
     /// The HTML file to write.
     #[arg(long)]
     pub output: PathBuf,
@@ -49,6 +54,7 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
         recording: args.recording.clone(),
         references: args.references.clone(),
         verify,
+        network: args.network.clone(),
     })?;
     let figures = Figure::available(&report);
     if figures.is_empty() {
@@ -73,6 +79,7 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
     let page = report::html::page(&report, &svgs);
     crate::io::atomic::write(&args.output, page.as_bytes())
         .map_err(|e| anyhow!("{}: cannot write: {e}", args.output.display()))?;
-    println!("wrote {} ({} figures)", args.output.display(), svgs.len());
+    let plural = if svgs.len() == 1 { "figure" } else { "figures" };
+    println!("wrote {} ({} {plural})", args.output.display(), svgs.len());
     Ok(())
 }

@@ -39,6 +39,8 @@ pub struct Inputs {
     /// The session's references; without, every rest is of unknown orientation.
     pub references: Option<PathBuf>,
     pub verify: Option<VerifyData>,
+    /// A network to put beside the calibration on the verify data (its Table 1 row).
+    pub network: Option<PathBuf>,
 }
 
 /// The estimate after one equation.
@@ -63,6 +65,8 @@ pub struct RestResidual {
     pub t1: f64,
     /// `|model(Ē)| − g`, m/s^2.
     pub residual: f64,
+    /// The face up, as the calibrated mean says: `+z`, `-x`, ...
+    pub face: &'static str,
 }
 
 /// The session, replayed.
@@ -74,6 +78,12 @@ pub struct Session {
     pub row_kinds: Vec<RowKind>,
     /// Position residual `d·u − (T·P + S·P2)` of every slide used, m.
     pub slides: Vec<Vector3<f64>>,
+    /// The noise standard deviation of each slide's three position rows, m.
+    pub slide_sigma: Vec<Vector3<f64>>,
+    /// What each slide was, from its reference: `x +0.250 m`; empty without references.
+    pub slide_labels: Vec<String>,
+    /// Whether the session's references were given (without, rests only).
+    pub with_references: bool,
     pub rests: Vec<RestResidual>,
     pub spans: Vec<Span>,
     /// The raw stream, thinned for drawing.
@@ -93,6 +103,8 @@ pub struct Verify {
     /// Over every sample.
     pub raw: Metrics,
     pub corrected: Metrics,
+    /// The network of `--network` on the same data: its file and metrics.
+    pub network: Option<(PathBuf, String, Metrics)>,
 }
 
 /// Everything a report shows.
@@ -103,6 +115,13 @@ pub struct Report {
     pub kind: ModelKind,
     pub session: Option<Session>,
     pub verify: Option<Verify>,
+    /// The sensor's true calibration, when the verify data come with a truth file.
+    pub truth: Option<Model>,
+    /// When the report was made, RFC 3339 UTC.
+    pub generated: String,
+    /// Whether the recording's SHA-256 is the one the calibration file names (`None`: the
+    /// file names none, or no recording was given).
+    pub session_hash_matches: Option<bool>,
 }
 
 pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
@@ -125,9 +144,40 @@ pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
         )?),
         None => None,
     };
-    let verify = match &inputs.verify {
+    let mut verify = match &inputs.verify {
         Some(data) => Some(verify(data, &calibration.model())?),
         None => None,
+    };
+    if let (Some(net_path), Some(v)) = (&inputs.network, &mut verify) {
+        let network = crate::nn::file::load(net_path)?;
+        let readings = known_readings(inputs.verify.as_ref().unwrap())?;
+        let corrected: Vec<[f64; 3]> = readings
+            .1
+            .iter()
+            .map(|e| network.correct((*e).into()))
+            .collect();
+        let mode = match network.mode() {
+            crate::nn::network::Mode::Paper => "paper",
+            _ => "residual",
+        };
+        v.network = Some((
+            net_path.clone(),
+            mode.to_string(),
+            Metrics::of(&corrected, &readings.2),
+        ));
+    }
+    let truth = match &inputs.verify {
+        Some(VerifyData::Truth { truth, .. }) => Some(Truth::load(truth)?.model),
+        _ => None,
+    };
+    let session_hash_matches = match (&calibration.session, &inputs.recording) {
+        (Some(info), Some(recording)) => Some(
+            crate::io::calibration_file::SessionInfo::of(recording)
+                .map_err(|e| anyhow!("{}: cannot read: {e}", recording.display()))?
+                .sha256
+                == info.sha256,
+        ),
+        _ => None,
     };
     Ok(Report {
         calibration_path: path.clone(),
@@ -135,6 +185,9 @@ pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
         kind,
         session,
         verify,
+        truth,
+        generated: crate::io::calibration_file::rfc3339(std::time::SystemTime::now()),
+        session_hash_matches,
     })
 }
 
@@ -182,13 +235,26 @@ fn replay(
         .zip(kind.theta(&file.model()))
         .fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
     let slides = slide_residuals(&rows, &theta);
+    let slide_sigma: Vec<Vector3<f64>> = rows
+        .iter()
+        .filter(|r| r.kind == RowKind::Slide)
+        .map(|r| r.sigma)
+        .collect::<Vec<_>>()
+        .chunks_exact(3)
+        .map(Vector3::from_column_slice)
+        .collect();
+    let slide_labels = slide_labels(&refs, &file.equations, slides.len());
     let rests = calibrator
         .rests()
         .iter()
-        .map(|r| RestResidual {
-            t0: r.t0,
-            t1: r.t1,
-            residual: model.apply(&r.mean).norm() - c.gravity,
+        .map(|r| {
+            let a = model.apply(&r.mean);
+            RestResidual {
+                t0: r.t0,
+                t1: r.t1,
+                residual: a.norm() - c.gravity,
+                face: face_up(&a),
+            }
         })
         .collect();
     Ok(Session {
@@ -196,11 +262,63 @@ fn replay(
         history,
         row_kinds: rows.iter().map(|r| r.kind).collect(),
         slides,
+        slide_sigma,
+        slide_labels,
+        with_references: references.is_some(),
         rests,
         spans: spans(&readings, &config),
         samples: thin(&readings),
         disagreement,
     })
+}
+
+/// The face pointing up at a rest: the axis along which the specific force mostly lies.
+fn face_up(a: &Vector3<f64>) -> &'static str {
+    const FACES: [[&str; 2]; 3] = [["+x", "-x"], ["+y", "-y"], ["+z", "-z"]];
+    let i = a.iamax();
+    FACES[i][usize::from(a[i] < 0.0)]
+}
+
+/// `x +0.250 m` for every slide used, from the references in motion order, skipping those
+/// the calibration rejected; empty when they do not add up to `count`.
+fn slide_labels(
+    refs: &[crate::io::references::Reference],
+    equations: &serde_json::Value,
+    count: usize,
+) -> Vec<String> {
+    use crate::io::references::Reference;
+    let rejected: Vec<u64> = equations["rejected"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|r| r["motion"].as_u64()).collect())
+        .unwrap_or_default();
+    let labels: Vec<String> = refs
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !rejected.contains(&(*i as u64)))
+        .filter_map(|(_, r)| match r {
+            Reference::Slide {
+                direction,
+                distance,
+            } => {
+                let axis = match direction.iamax() {
+                    i if direction[i].abs() > 0.999 => ["x", "y", "z"][i].to_string(),
+                    _ => format!("[{:.2},{:.2},{:.2}]", direction.x, direction.y, direction.z),
+                };
+                let sign = if direction[direction.iamax()] < 0.0 {
+                    -1.0
+                } else {
+                    1.0
+                };
+                Some(format!("{axis} {:+.3} m", sign * distance))
+            }
+            _ => None,
+        })
+        .collect();
+    if labels.len() == count {
+        labels
+    } else {
+        Vec::new()
+    }
 }
 
 /// A slide gives three position rows in a row (x, y, z of `d·u`); their residuals at the
@@ -239,32 +357,40 @@ fn spans(readings: &[Reading], config: &OfflineConfig) -> Vec<Span> {
         .collect()
 }
 
-fn verify(data: &VerifyData, model: &Model) -> anyhow::Result<Verify> {
-    type Known = (Vec<f64>, Vec<Vector3<f64>>, Vec<[f64; 3]>);
-    let (source, (times, readings, reference)): (&Path, Known) = match data {
+type Known = (Vec<f64>, Vec<Vector3<f64>>, Vec<[f64; 3]>);
+
+/// Times, readings and the true specific force of verify data.
+fn known_readings(data: &VerifyData) -> anyhow::Result<Known> {
+    Ok(match data {
         VerifyData::Truth { samples, truth } => {
             let readings = read_samples(samples, Units::default())?;
             let truth = Truth::load(truth)?;
-            let known = (
+            (
                 readings.iter().map(|r| r.t).collect(),
                 readings.iter().map(|r| r.a).collect(),
                 readings
                     .iter()
                     .map(|r| truth.model.apply(&r.a).into())
                     .collect(),
-            );
-            (samples, known)
+            )
         }
         VerifyData::Table(path) => {
             let rows = read_table(path)?;
-            let known = (
+            (
                 rows.iter().map(|r| r.t).collect(),
                 rows.iter().map(|r| Vector3::from(r.a)).collect(),
                 rows.iter().map(|r| r.reference).collect(),
-            );
-            (path, known)
+            )
         }
+    })
+}
+
+fn verify(data: &VerifyData, model: &Model) -> anyhow::Result<Verify> {
+    let source: &Path = match data {
+        VerifyData::Truth { samples, .. } => samples,
+        VerifyData::Table(path) => path,
     };
+    let (times, readings, reference) = known_readings(data)?;
     let raw: Vec<[f64; 3]> = readings.iter().map(|e| (*e).into()).collect();
     let corrected: Vec<[f64; 3]> = readings.iter().map(|e| model.apply(e).into()).collect();
     let error = |values: &[[f64; 3]]| -> Vec<[f64; 3]> {
@@ -282,6 +408,7 @@ fn verify(data: &VerifyData, model: &Model) -> anyhow::Result<Verify> {
         corrected_error: error(&corrected),
         raw: Metrics::of(&raw, &reference),
         corrected: Metrics::of(&corrected, &reference),
+        network: None,
     })
 }
 

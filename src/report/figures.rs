@@ -9,6 +9,9 @@ use std::sync::OnceLock;
 use anyhow::anyhow;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+
+use nalgebra::Vector3;
 
 use super::data::Report;
 
@@ -40,6 +43,8 @@ impl Format {
 /// One figure of the report.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Figure {
+    /// Every parameter's σ, as the error of a 1 g reading, against the number of equations.
+    Uncertainty,
     /// Every parameter against the number of equations, with its ±1σ band.
     Convergence,
     /// Position residual of every slide, gravity residual of every rest.
@@ -59,6 +64,7 @@ fn legend<'a, DB: DrawingBackend + 'a, X: Ranged, Y: Ranged>(
 ) -> DrawResult<DB> {
     chart
         .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
         .label_font((FONT, font_size))
         .border_style(BLACK)
         .background_style(WHITE.mix(0.8))
@@ -70,7 +76,12 @@ impl Figure {
     pub fn available(report: &Report) -> Vec<Figure> {
         let mut figures = Vec::new();
         if report.session.is_some() {
-            figures.extend([Figure::Convergence, Figure::Residuals, Figure::Segments]);
+            figures.extend([
+                Figure::Uncertainty,
+                Figure::Convergence,
+                Figure::Residuals,
+                Figure::Segments,
+            ]);
         }
         if report.verify.is_some() {
             figures.push(Figure::Verify);
@@ -81,6 +92,7 @@ impl Figure {
     /// File stem and HTML id.
     pub fn name(self) -> &'static str {
         match self {
+            Figure::Uncertainty => "uncertainty",
             Figure::Convergence => "convergence",
             Figure::Residuals => "residuals",
             Figure::Segments => "segments",
@@ -88,15 +100,63 @@ impl Figure {
         }
     }
 
+    /// The heading the page gives it.
+    pub fn title(self) -> &'static str {
+        match self {
+            Figure::Uncertainty => "How the uncertainty shrank",
+            Figure::Convergence => "Convergence of every parameter",
+            Figure::Residuals => "Residuals of the slides and the rests",
+            Figure::Segments => "The session as the detector saw it",
+            Figure::Verify => "Error on the verify data",
+        }
+    }
+
+    /// What to read in it, under it.
+    pub fn caption(self, report: &Report) -> String {
+        let against = if report.truth.is_some() {
+            "the sensor's true value (from the truth file)"
+        } else {
+            "the final estimate (no truth file given)"
+        };
+        match self {
+            Figure::Uncertainty => format!(
+                "Each parameter's standard deviation, expressed as the error it causes in a 1 g \
+                 reading (σ_T·g, σ_S·g², σ_b), on a log scale, after each equation in the order \
+                 they arrived; the dashed line is the target precision of 1e-3 m/s². The shaded \
+                 strips along the bottom say which kind of equation each was. {} parameters \
+                 are estimated.",
+                report.kind.len()
+            ),
+            Figure::Convergence => format!(
+                "Each parameter minus {against}, with its ±1σ band, after each equation. The \
+                 vertical scale is in units of the parameter's final σ (given above each panel, \
+                 in the parameter's unit): linear within ±1σ, logarithmic beyond, so the \
+                 prior's wide band and the final narrow one are both readable."
+            ),
+            Figure::Residuals => "Top: for every slide used (its axis and caliper distance \
+                 below), the displacement its double integral misses through the final \
+                 calibration, per axis, with ±2σ of its noise. Bottom: for every rest (the \
+                 face up below), how far the calibrated magnitude is from g."
+                .into(),
+            Figure::Segments => "The raw readings; shaded: the motions the detector found \
+                 (slides and turns), numbered in order; unshaded: rests."
+                .into(),
+            Figure::Verify => "Raw and calibrated error against the known specific force, per \
+                 axis; the legend gives each one's RMS over every sample."
+                .into(),
+        }
+    }
+
     fn size(self, report: &Report) -> (u32, u32) {
         match self {
+            Figure::Uncertainty => (1200, 520),
             Figure::Convergence => {
                 let rows = report.kind.len().div_ceil(3) as u32;
-                (1200, 60 + 200 * rows)
+                (1200, 60 + 260 * rows)
             }
-            Figure::Residuals => (1200, 700),
-            Figure::Segments => (1200, 450),
-            Figure::Verify => (1200, 800),
+            Figure::Residuals => (1200, 900),
+            Figure::Segments => (1200, 520),
+            Figure::Verify => (1200, 900),
         }
     }
 
@@ -127,6 +187,7 @@ impl Figure {
     ) -> DrawResult<DB> {
         root.fill(&WHITE)?;
         match self {
+            Figure::Uncertainty => uncertainty(report, root),
             Figure::Convergence => convergence(report, root),
             Figure::Residuals => residuals(report, root),
             Figure::Segments => segments(report, root),
@@ -147,15 +208,43 @@ fn register_font() -> anyhow::Result<()> {
     }
 }
 
-/// An axis label: fixed for values near 1, exponent form for small ones.
-fn tick(v: &f64) -> String {
-    match v.abs() {
-        // Rounding residue of a value that is zero.
-        a if a < 1e-12 => "0".into(),
-        a if a < 1e-2 => format!("{v:.2e}"),
-        _ => format!("{v:.4}"),
+/// Axis labels for `range`: as many decimals as the tick spacing needs, exponent form for
+/// very small or large spans, and never a "-0".
+fn ticks(range: &Range<f64>) -> impl Fn(&f64) -> String {
+    let width = (range.end - range.start).abs().max(f64::MIN_POSITIVE);
+    let magnitude = range.start.abs().max(range.end.abs());
+    let step = width / 5.0;
+    let scientific = magnitude < 1e-2 || magnitude >= 1e5;
+    let decimals = (-(step.log10().floor()) as i32).clamp(0, 6) as usize;
+    move |v: &f64| {
+        if v.abs() < width * 1e-9 {
+            return "0".into();
+        }
+        if scientific {
+            format!("{v:.1e}")
+        } else {
+            format!("{v:.decimals$}")
+        }
     }
 }
+
+/// Extends a range upward by `fraction` of its width: room for a legend above the data.
+fn headroom(range: Range<f64>, fraction: f64) -> Range<f64> {
+    let width = range.end - range.start;
+    range.start..range.end + width * fraction
+}
+
+/// The unit of a parameter, from its name.
+fn unit_of(name: &str) -> &'static str {
+    match name.as_bytes()[0] {
+        b'T' => "1",
+        b'S' => "1/(m/s²)",
+        _ => "m/s²",
+    }
+}
+
+const LABEL: u32 = 15;
+const DESC: u32 = 16;
 
 /// A range covering `values` with a little margin, never empty.
 fn span(values: impl Iterator<Item = f64>) -> Range<f64> {
@@ -173,6 +262,144 @@ fn span(values: impl Iterator<Item = f64>) -> Range<f64> {
     lo - margin..hi + margin
 }
 
+/// σ of every parameter as the error of a 1 g reading, log scale, with the kind of each
+/// equation along the bottom.
+fn uncertainty<DB: DrawingBackend>(
+    report: &Report,
+    root: &DrawingArea<DB, Shift>,
+) -> DrawResult<DB> {
+    use crate::calib::equations::RowKind;
+    let Some(session) = &report.session else {
+        return Ok(());
+    };
+    let g = report.calibration.g;
+    let names = report.kind.names();
+    let scale = |name: &str| match name.as_bytes()[0] {
+        b'T' => g,
+        b'S' => g * g,
+        _ => 1.0,
+    };
+    let equations = session.history.len() - 1;
+    let values = session.history.iter().flat_map(|s| {
+        s.std
+            .iter()
+            .zip(&names)
+            .map(|(v, n)| v * scale(n))
+            .collect::<Vec<_>>()
+    });
+    let (lo, hi) = values.fold((f64::INFINITY, 0.0_f64), |(lo, hi), v| {
+        (lo.min(v), hi.max(v))
+    });
+    let lo = lo.min(1e-3) / 2.0;
+    let mut chart = ChartBuilder::on(root)
+        .margin(12)
+        .x_label_area_size(50)
+        .y_label_area_size(90)
+        .build_cartesian_2d(0.0..equations.max(1) as f64, (lo..hi * 30.0).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("equations used, in the order they arrived")
+        .y_desc("σ as error of a 1 g reading, m/s²")
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .label_style((FONT, LABEL))
+        .axis_desc_style((FONT, DESC))
+        .draw()?;
+    // The kind of every equation, as strips along the bottom.
+    let kinds = [
+        (
+            RowKind::Slide,
+            "slide position rows",
+            RGBColor(120, 120, 230),
+        ),
+        (
+            RowKind::Velocity,
+            "slide velocity rows",
+            RGBColor(150, 210, 250),
+        ),
+        (RowKind::Pose, "declared-face rows", RGBColor(250, 190, 110)),
+        (
+            RowKind::Gravity,
+            "gravity-magnitude rows",
+            RGBColor(200, 200, 200),
+        ),
+    ];
+    let strip = (lo, lo * 1.6);
+    for (kind, label, colour) in kinds {
+        if !session.row_kinds.contains(&kind) {
+            continue;
+        }
+        chart
+            .draw_series(
+                session
+                    .row_kinds
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, k)| **k == kind)
+                    .map(|(i, _)| {
+                        Rectangle::new(
+                            [(i as f64, strip.0), ((i + 1) as f64, strip.1)],
+                            colour.filled(),
+                        )
+                    }),
+            )?
+            .label(label)
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 16, y + 5)], colour.filled()));
+    }
+    let groups = [
+        ('T', "T (9 lines, × g)", AXIS_COLOURS[2]),
+        ('S', "S (× g²)", AXIS_COLOURS[1]),
+        ('b', "b", AXIS_COLOURS[0]),
+    ];
+    for (group, label, colour) in groups {
+        let mut first = true;
+        for (i, name) in names.iter().enumerate() {
+            if !name.starts_with(group) {
+                continue;
+            }
+            let k = scale(name);
+            let series = chart.draw_series(LineSeries::new(
+                session
+                    .history
+                    .iter()
+                    .enumerate()
+                    .map(|(n, s)| (n as f64, s.std[i] * k)),
+                ShapeStyle::from(&colour).stroke_width(2),
+            ))?;
+            if first {
+                let label = if group == 'T' {
+                    format!(
+                        "T ({} lines, × g)",
+                        names.iter().filter(|n| n.starts_with('T')).count()
+                    )
+                } else {
+                    label.to_string()
+                };
+                series.label(label).legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+                first = false;
+            }
+        }
+    }
+    chart
+        .draw_series(DashedLineSeries::new(
+            [(0.0, 1e-3), (equations.max(1) as f64, 1e-3)],
+            8,
+            5,
+            BLACK.stroke_width(1),
+        ))?
+        .label("target 1e-3 m/s²")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .label_font((FONT, 14))
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.9))
+        .draw()
+}
+
 fn convergence<DB: DrawingBackend>(
     report: &Report,
     root: &DrawingArea<DB, Shift>,
@@ -180,52 +407,113 @@ fn convergence<DB: DrawingBackend>(
     let Some(session) = &report.session else {
         return Ok(());
     };
-    let root = root.titled(
-        "Convergence: estimate ± 1σ against the number of equations",
-        (FONT, 22),
-    )?;
     let names = report.kind.names();
     let panels = root.split_evenly((names.len().div_ceil(3), 3));
     let equations = session.history.len() - 1;
+    let last = &session.history[equations];
+    let truth = report.truth.as_ref().map(|m| report.kind.theta(m));
     for (i, (name, panel)) in names.iter().zip(&panels).enumerate() {
-        let estimate = |s: &super::data::Step| s.theta[i];
+        // Against the truth where known, else the final estimate.
+        let reference = truth.as_ref().map_or(last.theta[i], |t| t[i]);
         let band: Vec<(f64, f64, f64)> = session
             .history
             .iter()
             .enumerate()
-            .map(|(n, s)| (n as f64, estimate(s) - s.std[i], estimate(s) + s.std[i]))
+            .map(|(n, s)| {
+                let e = s.theta[i] - reference;
+                (n as f64, e - s.std[i], e + s.std[i])
+            })
             .collect();
-        // The prior's band is orders of magnitude wider than the converged one: scale the
-        // axis to the path of the estimate and the final band, and let plotters clip the rest.
-        let (_, lo, hi) = band[band.len() - 1];
-        let y = span(
-            band.iter()
-                .map(|(_, lo, hi)| (lo + hi) / 2.0)
-                .chain([lo, hi]),
-        );
+        // A symmetric-log scale in units of the final σ: linear within ±1σ, logarithmic
+        // beyond, so the prior's band and the final one are both readable.
+        let unit_sigma = last.std[i].max(1e-300);
+        let f = |v: f64| (v / unit_sigma).asinh();
+        let extent = band
+            .iter()
+            .flat_map(|(_, lo, hi)| [f(*lo).abs(), f(*hi).abs()])
+            .fold(2.0_f64, f64::max)
+            * 1.05;
+        let mut keys = vec![0.0];
+        for k in [
+            1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1e3, 3e3, 1e4, 3e4, 1e5, 1e6,
+        ] {
+            if f64::asinh(k) < extent {
+                keys.extend([f64::asinh(k), -f64::asinh(k)]);
+            }
+        }
+        // Every other key point when there are many, so the labels stay apart.
+        if keys.len() > 11 {
+            keys.retain(|v: &f64| {
+                let k = v.abs().sinh().round();
+                k == 0.0 || k.log10().fract().abs() < 1e-9
+            });
+        }
+        let y = -extent..extent;
+        let unit = unit_of(name);
+        let against = if truth.is_some() { "truth" } else { "final" };
         let mut chart = ChartBuilder::on(panel)
-            .caption(name, (FONT, 16))
-            .margin(6)
-            .x_label_area_size(24)
-            .y_label_area_size(70)
+            .caption(
+                match unit {
+                    "1" => format!("{name} − {against};  σ = {:.1e}", last.std[i]),
+                    _ => format!("{name} − {against};  σ = {:.1e} {unit}", last.std[i]),
+                },
+                (FONT, 16),
+            )
+            .margin(8)
+            .x_label_area_size(38)
+            .y_label_area_size(30)
             .build_cartesian_2d(0.0..equations.max(1) as f64, y)?;
         chart
             .configure_mesh()
             .x_labels(5)
-            .y_labels(4)
+            .x_desc("equations")
+            .y_desc("multiples of the final σ")
             .x_label_formatter(&|v| format!("{v:.0}"))
-            .y_label_formatter(&tick)
-            .label_style((FONT, 11))
+            .y_labels(0)
+            .disable_y_mesh()
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
             .draw()?;
+        // The scale's own grid: 0, ±1σ, ±10σ, ... labelled inside the left edge.
+        let x_end = equations.max(1) as f64;
+        chart.draw_series(
+            keys.iter()
+                .map(|k| PathElement::new([(0.0, *k), (x_end, *k)], RGBColor(200, 200, 200))),
+        )?;
+        // Near zero the labels would touch on a tall scale: label 0 and the decades there.
+        let crowded = extent > 5.0;
+        let labelled = keys.iter().filter(|k| {
+            let m = k.sinh().abs().round();
+            !(crowded && (m == 1.0 || m == 3.0))
+        });
+        chart.draw_series(labelled.map(|k| {
+            let sigmas = k.sinh();
+            let label = if sigmas.abs() < 0.5 {
+                "0".to_string()
+            } else {
+                format!("{sigmas:+.0}σ")
+            };
+            Text::new(
+                label,
+                (x_end * 0.01, *k),
+                TextStyle::from((FONT, 12).into_font())
+                    .color(&RGBColor(90, 90, 90))
+                    .pos(Pos::new(HPos::Left, VPos::Bottom)),
+            )
+        }))?;
         let outline: Vec<(f64, f64)> = band
             .iter()
-            .map(|(n, _, hi)| (*n, *hi))
-            .chain(band.iter().rev().map(|(n, lo, _)| (*n, *lo)))
+            .map(|(n, _, hi)| (*n, f(*hi)))
+            .chain(band.iter().rev().map(|(n, lo, _)| (*n, f(*lo))))
             .collect();
         chart.draw_series([Polygon::new(outline, AXIS_COLOURS[2].mix(0.2))])?;
         chart.draw_series(LineSeries::new(
-            band.iter().map(|(n, lo, hi)| (*n, (lo + hi) / 2.0)),
-            &AXIS_COLOURS[2],
+            [(0.0, 0.0), (equations.max(1) as f64, 0.0)],
+            BLACK.stroke_width(1),
+        ))?;
+        chart.draw_series(LineSeries::new(
+            band.iter().map(|(n, lo, hi)| (*n, f((lo + hi) / 2.0))),
+            AXIS_COLOURS[2].stroke_width(2),
         ))?;
     }
     Ok(())
@@ -235,65 +523,130 @@ fn residuals<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>)
     let Some(session) = &report.session else {
         return Ok(());
     };
-    let (top, bottom) = root.split_vertically(root.dim_in_pixel().1 / 2);
-    let slides_mm: Vec<[f64; 3]> = session
-        .slides
-        .iter()
-        .map(|r| [r.x * 1e3, r.y * 1e3, r.z * 1e3])
-        .collect();
+    let (top, bottom) = root.split_vertically(root.dim_in_pixel().1 * 11 / 20);
+    let mm = |v: &Vector3<f64>| [v.x * 1e3, v.y * 1e3, v.z * 1e3];
+    let slides_mm: Vec<[f64; 3]> = session.slides.iter().map(mm).collect();
+    let sigma_mm: Vec<[f64; 3]> = session.slide_sigma.iter().map(mm).collect();
+    let n = slides_mm.len().max(1);
+    let y = span(
+        slides_mm
+            .iter()
+            .zip(&sigma_mm)
+            .flat_map(|(r, s)| (0..3).flat_map(move |a| [r[a] - 2.0 * s[a], r[a] + 2.0 * s[a]]))
+            .chain([0.0]),
+    );
+    let y = headroom(y, 0.3);
+    let labels = session.slide_labels.clone();
+    let slide_label = move |v: &f64| {
+        let i = v.round();
+        if (v - i).abs() > 1e-6 || i < 1.0 {
+            return String::new();
+        }
+        // `x +0.390` while they fit side by side, the axis alone beyond.
+        match labels.get(i as usize - 1) {
+            Some(label) if labels.len() <= 16 => label.trim_end_matches(" m").to_string(),
+            Some(label) => label[..1].to_string(),
+            None => format!("{}", i as usize),
+        }
+    };
     let mut chart = ChartBuilder::on(&top)
         .caption(
-            "Slides: displacement residual d·u − (T·P + S·P2), mm",
+            "Slides: displacement residual d·u − (T·P + S·P2), with ±2σ",
             (FONT, 18),
         )
         .margin(10)
-        .x_label_area_size(36)
-        .y_label_area_size(70)
-        .build_cartesian_2d(
-            0.5..slides_mm.len().max(1) as f64 + 0.5,
-            span(slides_mm.iter().flatten().copied().chain([0.0])),
-        )?;
+        .x_label_area_size(50)
+        .y_label_area_size(80)
+        .build_cartesian_2d(0.5..n as f64 + 0.5, y.clone())?;
     chart
         .configure_mesh()
-        .x_desc("slide")
-        .y_desc("mm")
-        .label_style((FONT, 12))
+        .label_style((FONT, LABEL))
+        .x_labels(n.min(40))
+        .x_label_formatter(&slide_label)
+        .disable_x_mesh()
+        .x_desc(if session.slide_labels.is_empty() {
+            "slide, in order (no references given)"
+        } else {
+            "slides in order: rail axis and caliper distance, m"
+        })
+        .y_desc("residual, mm")
+        .y_label_formatter(&ticks(&y))
+        .axis_desc_style((FONT, DESC))
         .draw()?;
+    chart.draw_series(LineSeries::new(
+        [(0.5, 0.0), (n as f64 + 0.5, 0.0)],
+        BLACK.stroke_width(1),
+    ))?;
     for axis in 0..3 {
         let colour = AXIS_COLOURS[axis];
+        let dx = (axis as f64 - 1.0) * 0.18;
+        chart.draw_series(
+            slides_mm
+                .iter()
+                .zip(&sigma_mm)
+                .enumerate()
+                .map(|(i, (r, s))| {
+                    ErrorBar::new_vertical(
+                        (i + 1) as f64 + dx,
+                        r[axis] - 2.0 * s[axis],
+                        r[axis],
+                        r[axis] + 2.0 * s[axis],
+                        colour.stroke_width(1),
+                        6,
+                    )
+                }),
+        )?;
         chart
             .draw_series(
                 slides_mm
                     .iter()
                     .enumerate()
-                    .map(|(i, r)| Circle::new(((i + 1) as f64, r[axis]), 4, colour.filled())),
+                    .map(|(i, r)| Circle::new(((i + 1) as f64 + dx, r[axis]), 5, colour.filled())),
             )?
-            .label(AXES[axis])
-            .legend(move |(x, y)| Circle::new((x + 8, y), 4, colour.filled()));
+            .label(format!("{} axis", AXES[axis]))
+            .legend(move |(x, y)| Circle::new((x + 8, y), 5, colour.filled()));
     }
-    legend(&mut chart, 13)?;
+    legend(&mut chart, 14)?;
 
     let rests: Vec<f64> = session.rests.iter().map(|r| r.residual * 1e3).collect();
+    let faces: Vec<&str> = session.rests.iter().map(|r| r.face).collect();
+    let count = rests.len().max(1);
+    let y = span(rests.iter().copied().chain([0.0]));
+    let face_label = move |v: &f64| {
+        let i = v.round();
+        if (v - i).abs() > 1e-6 || i < 1.0 {
+            return String::new();
+        }
+        faces
+            .get(i as usize - 1)
+            .map_or(String::new(), |f| f.to_string())
+    };
     let mut chart = ChartBuilder::on(&bottom)
-        .caption("Rests: |T·Ē + S·(Ē∘Ē) + b| − g, mm/s²", (FONT, 18))
+        .caption("Rests: |T·Ē + S·(Ē∘Ē) + b| − g", (FONT, 18))
         .margin(10)
-        .x_label_area_size(36)
-        .y_label_area_size(70)
-        .build_cartesian_2d(
-            0.5..rests.len().max(1) as f64 + 0.5,
-            span(rests.iter().copied().chain([0.0])),
-        )?;
+        .x_label_area_size(50)
+        .y_label_area_size(80)
+        .build_cartesian_2d(0.5..count as f64 + 0.5, y.clone())?;
     chart
         .configure_mesh()
-        .x_desc("rest")
-        .y_desc("mm/s²")
-        .label_style((FONT, 12))
+        .label_style((FONT, LABEL))
+        .x_labels(count.min(60))
+        .x_label_formatter(&face_label)
+        .disable_x_mesh()
+        .x_desc("rests in order: the face up")
+        .y_desc("residual, mm/s²")
+        .y_label_formatter(&ticks(&y))
+        .axis_desc_style((FONT, DESC))
         .draw()?;
+    chart.draw_series(LineSeries::new(
+        [(0.5, 0.0), (count as f64 + 0.5, 0.0)],
+        BLACK.stroke_width(1),
+    ))?;
     chart.draw_series(
         rests
             .iter()
             .enumerate()
-            .map(|(i, r)| Circle::new(((i + 1) as f64, *r), 4, BLACK.filled())),
+            .map(|(i, r)| Circle::new(((i + 1) as f64, *r), 5, BLACK.filled())),
     )?;
     Ok(())
 }
@@ -303,39 +656,70 @@ fn segments<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) 
         return Ok(());
     };
     let t = span(session.samples.iter().map(|r| r.t));
-    let y = span(session.samples.iter().flat_map(|r| [r.a.x, r.a.y, r.a.z]));
+    // Room above the traces for the legend and the motions' numbers.
+    let y = headroom(
+        span(session.samples.iter().flat_map(|r| [r.a.x, r.a.y, r.a.z])),
+        0.28,
+    );
     let mut chart = ChartBuilder::on(root)
-        .caption(
-            "Raw stream with the detected motions (shaded) and rests",
-            (FONT, 18),
-        )
         .margin(10)
-        .x_label_area_size(36)
-        .y_label_area_size(60)
-        .build_cartesian_2d(t, y.clone())?;
+        .x_label_area_size(50)
+        .y_label_area_size(80)
+        .build_cartesian_2d(t.clone(), y.clone())?;
     chart
         .configure_mesh()
-        .x_desc("t, s")
+        .x_desc("time, s")
         .y_desc("reading, m/s²")
-        .label_style((FONT, 12))
+        .x_label_formatter(&ticks(&t))
+        .y_label_formatter(&ticks(&y))
+        .label_style((FONT, LABEL))
+        .axis_desc_style((FONT, DESC))
         .draw()?;
-    chart.draw_series(session.spans.iter().filter(|s| s.motion).map(|s| {
-        Rectangle::new(
-            [(s.t0, y.start), (s.t1, y.end)],
-            RGBColor(255, 170, 0).mix(0.3).filled(),
-        )
-    }))?;
+    let shade = RGBColor(255, 170, 0);
+    chart
+        .draw_series(
+            session
+                .spans
+                .iter()
+                .filter(|s| s.motion)
+                .map(|s| Rectangle::new([(s.t0, y.start), (s.t1, y.end)], shade.mix(0.3).filled())),
+        )?
+        .label("motion")
+        .legend(move |(x, y)| {
+            Rectangle::new([(x, y - 5), (x + 16, y + 5)], shade.mix(0.3).filled())
+        });
+    let top = y.end - (y.end - y.start) * 0.04;
+    chart.draw_series(
+        session
+            .spans
+            .iter()
+            .filter(|s| s.motion)
+            .enumerate()
+            .map(|(i, s)| {
+                Text::new(
+                    format!("{}", i + 1),
+                    ((s.t0 + s.t1) / 2.0, top),
+                    TextStyle::from((FONT, 12).into_font()).pos(Pos::new(HPos::Center, VPos::Top)),
+                )
+            }),
+    )?;
     for axis in 0..3 {
         let colour = AXIS_COLOURS[axis];
         chart
             .draw_series(LineSeries::new(
                 session.samples.iter().map(|r| (r.t, r.a[axis])),
-                &colour,
+                colour.stroke_width(2),
             ))?
-            .label(format!("a{}", AXES[axis]))
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour));
+            .label(format!("E{}", AXES[axis]))
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour.stroke_width(2)));
     }
-    legend(&mut chart, 13)?;
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .label_font((FONT, 14))
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.9))
+        .draw()?;
     Ok(())
 }
 
@@ -343,38 +727,42 @@ fn verify<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) ->
     let Some(verify) = &report.verify else {
         return Ok(());
     };
-    let root = root.titled(
-        "Verify data: error against the known specific force, m/s²",
-        (FONT, 22),
-    )?;
     let t = span(verify.t.iter().copied());
+    let metrics = [("raw", &verify.raw), ("calibrated", &verify.corrected)];
     for (axis, panel) in root.split_evenly((3, 1)).iter().enumerate() {
         let errors = verify.raw_error.iter().chain(&verify.corrected_error);
+        let y = headroom(span(errors.map(|e| e[axis])), 0.45);
         let mut chart = ChartBuilder::on(panel)
-            .caption(format!("axis {}", AXES[axis]), (FONT, 16))
+            .caption(format!("axis {}", AXES[axis]), (FONT, 17))
             .margin(8)
-            .x_label_area_size(28)
-            .y_label_area_size(70)
-            .build_cartesian_2d(t.clone(), span(errors.map(|e| e[axis])))?;
+            .x_label_area_size(45)
+            .y_label_area_size(82)
+            .build_cartesian_2d(t.clone(), y.clone())?;
         chart
             .configure_mesh()
-            .x_desc("t, s")
-            .label_style((FONT, 11))
+            .x_desc("time, s")
+            .y_desc("error, m/s²")
+            .x_label_formatter(&ticks(&t))
+            .y_label_formatter(&ticks(&y))
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
             .draw()?;
         let series = [
-            ("raw", &verify.raw_error, RGBColor(150, 150, 150)),
-            ("corrected", &verify.corrected_error, AXIS_COLOURS[axis]),
+            (&verify.raw_error, RGBColor(150, 150, 150)),
+            (&verify.corrected_error, AXIS_COLOURS[axis]),
         ];
-        for (label, errors, colour) in series {
+        for ((errors, colour), (label, m)) in series.into_iter().zip(metrics) {
             chart
                 .draw_series(LineSeries::new(
                     verify.t.iter().zip(errors).map(|(t, e)| (*t, e[axis])),
-                    &colour,
+                    colour.stroke_width(2),
                 ))?
-                .label(label)
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour));
+                .label(format!("{label}: RMS {:.2e} m/s²", m.mse[axis].sqrt()))
+                .legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
         }
-        legend(&mut chart, 12)?;
+        legend(&mut chart, 14)?;
     }
     Ok(())
 }

@@ -7,11 +7,14 @@ use serde_json::Value;
 
 use super::data::Report;
 use super::figures::Figure;
-use crate::nn::metrics::{Metrics, PAPER_TABLE1};
+use crate::nn::metrics::PAPER_TABLE1;
 
 const STYLE: &str = "body{font-family:sans-serif;max-width:1240px;margin:2em auto;color:#222}\
 table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 10px;\
-text-align:right}th{background:#eee}td.name{text-align:left}svg{max-width:100%;height:auto}";
+text-align:right}th{background:#eee}td.name,th.name{text-align:left}\
+svg{max-width:100%;height:auto}.warning{background:#fff3cd;border:1px solid #e0b000;\
+padding:6px 10px}table.header td{border:none;padding:2px 12px 2px 0;text-align:left}\
+section.figure{page-break-inside:avoid}";
 
 fn escape(text: &str) -> String {
     text.replace('&', "&amp;")
@@ -23,7 +26,9 @@ fn escape(text: &str) -> String {
 /// The page, with `figures` (name, SVG text) in the order given.
 pub fn page(report: &Report, figures: &[(Figure, String)]) -> String {
     let mut out = String::new();
-    let title = format!("Calibration report: {}", report.calibration_path.display());
+    let file = &report.calibration;
+    let sensor = file.sensor.as_deref().unwrap_or("sensor not named");
+    let title = format!("Calibration report: {sensor}");
     let _ = write!(
         out,
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
@@ -31,6 +36,7 @@ pub fn page(report: &Report, figures: &[(Figure, String)]) -> String {
         escape(&title),
         escape(&title)
     );
+    header(report, &mut out);
     summary(report, &mut out);
     if let Some(verify) = &report.verify {
         let _ = writeln!(
@@ -38,18 +44,71 @@ pub fn page(report: &Report, figures: &[(Figure, String)]) -> String {
             "<section id=\"table1\"><h2>Accuracy on {} (the paper's Table 1)</h2>",
             escape(&verify.source.display().to_string())
         );
-        table1(&verify.raw, &verify.corrected, &mut out);
+        table1(verify, &mut out);
         out.push_str("</section>\n");
     }
     for (figure, svg) in figures {
         let _ = write!(
             out,
-            "<section id=\"{}\" class=\"figure\">\n{svg}\n</section>\n",
-            figure.name()
+            "<section id=\"{}\" class=\"figure\">\n<h2>{}</h2>\n{svg}\n<p>{}</p>\n</section>\n",
+            figure.name(),
+            figure.title(),
+            figure.caption(report)
         );
     }
+    let _ = writeln!(
+        out,
+        "<p><small>made by calflow {} on {}</small></p>",
+        env!("CARGO_PKG_VERSION"),
+        escape(&report.generated)
+    );
     out.push_str("</body></html>\n");
     out
+}
+
+/// Who and what: sensor, session, when, which calflow.
+fn header(report: &Report, out: &mut String) {
+    let file = &report.calibration;
+    let or_dash = |v: Option<&str>| escape(v.unwrap_or("–"));
+    out.push_str("<table class=\"header\" id=\"header\">\n");
+    let mut row = |label: &str, value: String| {
+        let _ = writeln!(out, "<tr><td><b>{label}</b></td><td>{value}</td></tr>");
+    };
+    row("sensor", or_dash(file.sensor.as_deref()));
+    let session = match &file.session {
+        Some(s) => format!(
+            "{} (SHA-256 {})",
+            escape(&s.file),
+            escape(s.sha256.get(..16).unwrap_or(&s.sha256))
+        ),
+        None => "– (estimated live: the file names no recording)".into(),
+    };
+    row("session", session);
+    row("calibrated", or_dash(file.created.as_deref()));
+    row(
+        "calibration file",
+        format!(
+            "{} (schema {}, written by calflow {})",
+            escape(&report.calibration_path.display().to_string()),
+            file.schema,
+            or_dash(file.calflow_version.as_deref())
+        ),
+    );
+    row(
+        "report",
+        format!(
+            "{} by calflow {}",
+            escape(&report.generated),
+            env!("CARGO_PKG_VERSION")
+        ),
+    );
+    out.push_str("</table>\n");
+    if report.session_hash_matches == Some(false) {
+        out.push_str(
+            "<p class=\"warning\" id=\"hash\">The recording given is not the session this \
+             calibration was estimated from: its SHA-256 differs from the one the file names.</p>\n",
+        );
+    }
 }
 
 /// The estimate with its standard deviations, and what it rests on.
@@ -58,48 +117,87 @@ fn summary(report: &Report, out: &mut String) {
     let _ = write!(
         out,
         "<section id=\"summary\"><h2>Estimate</h2>\n<p>model {}, g = {} m/s²; \
-         a = T·E + S·(E∘E) + b</p>\n<table><tr><th>parameter</th><th>value</th><th>σ</th></tr>\n",
-        report.kind, file.g
+         a = T·E + S·(E∘E) + b, with E the reading and a the specific force, both in m/s²</p>\n\
+         <table id=\"parameters\"><tr><th class=\"name\">parameter</th><th>value</th>\
+         <th>σ</th><th class=\"name\">unit</th>{}</tr>\n",
+        report.kind,
+        file.g,
+        if report.truth.is_some() {
+            "<th>truth</th><th>error / σ</th>"
+        } else {
+            ""
+        }
     );
     let model = file.model();
     let std = |group: &str, r: usize, c: Option<usize>| {
         let value = &file.std[group][r];
         let value = c.map_or(value, |c| &value[c]);
-        value.as_f64().map_or("–".into(), |v| format!("{v:.2e}"))
+        value.as_f64()
     };
     let kind = report.kind;
+    let truth = report.truth.as_ref();
+    // (θ index, value, σ, truth, group)
     let mut rows = Vec::with_capacity(kind.len());
     for r in 0..3 {
         for c in 0..3 {
-            rows.push((kind.t_index(r, c), model.t[(r, c)], std("T", r, Some(c))));
+            rows.push((
+                kind.t_index(r, c),
+                model.t[(r, c)],
+                std("T", r, Some(c)),
+                truth.map(|m| m.t[(r, c)]),
+                'T',
+            ));
             if let Some(i) = kind.s_index(r, c) {
-                rows.push((i, model.s[(r, c)], std("S", r, Some(c))));
+                rows.push((
+                    i,
+                    model.s[(r, c)],
+                    std("S", r, Some(c)),
+                    truth.map(|m| m.s[(r, c)]),
+                    'S',
+                ));
             }
         }
-        rows.push((kind.b_index(r), model.b[r], std("b", r, None)));
+        rows.push((
+            kind.b_index(r),
+            model.b[r],
+            std("b", r, None),
+            truth.map(|m| m.b[r]),
+            'b',
+        ));
     }
     // In θ order, as the convergence figure shows them.
-    rows.sort_by_key(|(i, _, _)| *i);
+    rows.sort_by_key(|(i, ..)| *i);
     let names = kind.names();
-    for (i, value, sigma) in rows {
+    for (i, value, sigma, truth, group) in rows {
+        // One format per group, so a column of one kind reads at a glance.
+        let (text, unit) = match group {
+            'T' => (format!("{value:.6}"), "1"),
+            'S' => (format!("{value:.3e}"), "1/(m/s²)"),
+            _ => (format!("{value:.5}"), "m/s²"),
+        };
+        let fmt = |v: f64| match group {
+            'T' => format!("{v:.6}"),
+            'S' => format!("{v:.3e}"),
+            _ => format!("{v:.5}"),
+        };
+        let sigma_text = sigma.map_or("–".into(), |v| format!("{v:.1e}"));
+        let truth_cells = match truth {
+            Some(t) => format!(
+                "<td>{}</td><td>{}</td>",
+                fmt(t),
+                sigma.map_or("–".into(), |s| format!("{:+.1}", (value - t) / s))
+            ),
+            None => String::new(),
+        };
         let _ = writeln!(
             out,
-            "<tr><td class=\"name\">{}</td><td>{value:+.6e}</td><td>{sigma}</td></tr>",
+            "<tr><td class=\"name\">{}</td><td>{text}</td><td>{sigma_text}</td>\
+             <td class=\"name\">{unit}</td>{truth_cells}</tr>",
             names[i]
         );
     }
     out.push_str("</table>\n");
-    if let Value::Object(counts) = &file.equations {
-        let counts: Vec<String> = counts
-            .iter()
-            .filter_map(|(k, v)| v.as_u64().map(|v| format!("{k} {v}")))
-            .collect();
-        let _ = writeln!(
-            out,
-            "<p id=\"equations\">equations: {}</p>",
-            counts.join(", ")
-        );
-    }
+    equations(&file.equations, out);
     if let Some(Value::Array(hints)) = file.extra.get("observability") {
         match hints.as_slice() {
             [] => out.push_str("<p id=\"observability\">every parameter is determined</p>\n"),
@@ -113,29 +211,96 @@ fn summary(report: &Report, out: &mut String) {
         }
     }
     if let Some(session) = &report.session {
-        let _ = writeln!(
-            out,
-            "<p id=\"replay\">replayed from {}: {} equations; the replayed estimate differs \
-             from the file's by at most {:.2e}</p>",
-            escape(&session.recording.display().to_string()),
-            session.history.len() - 1,
-            session.disagreement
-        );
+        let recording = escape(&session.recording.display().to_string());
+        let equations = session.history.len() - 1;
+        // The replay's own σ of the smallest parameter is the scale of a real difference.
+        let tolerance = 1e-6;
+        if session.disagreement <= tolerance {
+            let _ = writeln!(
+                out,
+                "<p id=\"replay\">The figures replay {recording}: {equations} equations, \
+                 giving the file's estimate (largest difference {:.1e}).</p>",
+                session.disagreement
+            );
+        } else {
+            let why = if session.with_references {
+                "the file was not estimated from this recording with these references"
+            } else {
+                "no --references were given, so the replay treats every rest as of unknown \
+                 orientation and uses no slide; give the session's references"
+            };
+            let _ = writeln!(
+                out,
+                "<p id=\"replay\" class=\"warning\">The figures replay {recording} \
+                 ({equations} equations), but the replayed estimate differs from the file's by \
+                 up to {:.1e}: {why}. The figures show the replay, not the file.</p>",
+                session.disagreement
+            );
+        }
     }
     out.push_str("</section>\n");
 }
 
-/// Per-axis MSE and the correlation coefficient: raw, corrected and the paper's.
-fn table1(raw: &Metrics, corrected: &Metrics, out: &mut String) {
-    out.push_str(
-        "<table id=\"metrics\"><tr><th></th><th>MSE X</th><th>MSE Y</th><th>MSE Z</th>\
-         <th>r</th><th>samples</th></tr>\n",
+/// What the estimate rests on, in words.
+fn equations(equations: &Value, out: &mut String) {
+    let Value::Object(counts) = equations else {
+        return;
+    };
+    let n = |key: &str| counts.get(key).and_then(Value::as_u64).unwrap_or(0);
+    let rejected = counts
+        .get("rejected")
+        .and_then(Value::as_array)
+        .cloned()
+        .unwrap_or_default();
+    let _ = writeln!(
+        out,
+        "<p id=\"equations\">The estimate rests on {} slide position rows, {} velocity rows, \
+         {} declared-face rows and {} gravity-magnitude rows, from {} rests and {} detected \
+         motions with {} references; {} motions had no reference and {} slides were rejected.</p>",
+        n("slide"),
+        n("velocity"),
+        n("pose"),
+        n("gravity"),
+        n("rests"),
+        n("motions"),
+        n("references"),
+        n("motions_without_reference"),
+        rejected.len()
     );
-    let rows = [
-        ("raw", raw, true),
-        ("calibrated", corrected, true),
-        ("paper, Table 1", &PAPER_TABLE1, false),
+    if !rejected.is_empty() {
+        out.push_str("<ul id=\"rejected\">\n");
+        for r in &rejected {
+            let _ = writeln!(
+                out,
+                "<li>motion {} ({:.2}–{:.2} s): {}</li>",
+                r["motion"],
+                r["t0"].as_f64().unwrap_or(f64::NAN),
+                r["t1"].as_f64().unwrap_or(f64::NAN),
+                escape(r["reason"].as_str().unwrap_or(""))
+            );
+        }
+        out.push_str("</ul>\n");
+    }
+}
+
+/// Per-axis MSE and the correlation coefficient: raw, corrected, the network's and the paper's.
+fn table1(verify: &super::data::Verify, out: &mut String) {
+    out.push_str(
+        "<table id=\"metrics\"><tr><th></th><th>MSE X, (m/s²)²</th><th>MSE Y, (m/s²)²</th>\
+         <th>MSE Z, (m/s²)²</th><th>r</th><th>samples</th></tr>\n",
+    );
+    let network = verify
+        .network
+        .as_ref()
+        .map(|(path, mode, m)| (format!("network ({mode}, {})", path.display()), m));
+    let mut rows = vec![
+        ("raw".to_string(), &verify.raw, true),
+        ("calibrated".to_string(), &verify.corrected, true),
     ];
+    if let Some((label, m)) = network {
+        rows.push((label, m, true));
+    }
+    rows.push(("paper, Table 1".to_string(), &PAPER_TABLE1, false));
     for (label, m, counted) in rows {
         let samples = if counted {
             m.samples.to_string()
@@ -144,9 +309,13 @@ fn table1(raw: &Metrics, corrected: &Metrics, out: &mut String) {
         };
         let _ = writeln!(
             out,
-            "<tr><td class=\"name\">{label}</td><td>{:.4e}</td><td>{:.4e}</td><td>{:.4e}</td>\
+            "<tr><td class=\"name\">{}</td><td>{:.4e}</td><td>{:.4e}</td><td>{:.4e}</td>\
              <td>{:.5}</td><td>{samples}</td></tr>",
-            m.mse[0], m.mse[1], m.mse[2], m.correlation
+            escape(&label),
+            m.mse[0],
+            m.mse[1],
+            m.mse[2],
+            m.correlation
         );
     }
     out.push_str("</table>\n");
