@@ -219,8 +219,11 @@ fn summary(report: &Report, out: &mut String) {
             let _ = writeln!(
                 out,
                 "<p id=\"replay\">The figures replay {recording}: {equations} equations, \
-                 giving the file's estimate (largest difference {:.1e}).</p>",
-                session.disagreement
+                 giving the file's estimate (largest difference {}).</p>",
+                match session.disagreement {
+                    0.0 => "0".to_string(),
+                    d => format!("{d:.1e}"),
+                }
             );
         } else {
             let why = if session.with_references {
