@@ -247,7 +247,11 @@ pub fn writable(key: &str, path: &str) -> Result<(), KeyError> {
     if let Err(e) = tempfile::NamedTempFile::new_in(dir) {
         return Err(KeyError::new(
             key,
-            format!("`{}`: cannot write in `{}`: {e}", path.display(), dir.display()),
+            format!(
+                "`{}`: cannot write in `{}`: {e}",
+                path.display(),
+                dir.display()
+            ),
         ));
     }
     Ok(())
