@@ -81,6 +81,11 @@ pub const SPEC: KindSpec = KindSpec {
             help: "forgetting factor in (0, 1]; below 1 tracks slow drift",
         },
         KeySpec {
+            name: "sensor",
+            default: KeyDefault::Optional(ValueType::String),
+            help: "the sensor's id, written into the calibration JSON",
+        },
+        KeySpec {
             name: "rail_up",
             default: KeyDefault::Str("+z"),
             help: "the face up at the rests of the rail, or `unknown`",
@@ -109,6 +114,7 @@ struct Config {
     gravity: f64,
     forgetting: f64,
     rail_up: String,
+    sensor: Option<String>,
 }
 
 impl Config {
@@ -278,6 +284,7 @@ struct Rls {
     output: Output<CalibrationRecord>,
     file: Option<ReferenceFile>,
     output_path: Option<PathBuf>,
+    sensor: Option<String>,
     state_path: Option<PathBuf>,
     state: State,
     keys: SessionKeys,
@@ -345,6 +352,7 @@ impl Rls {
             output,
             file,
             output_path: config.output.as_ref().map(PathBuf::from),
+            sensor: config.sensor.clone(),
             state_path,
             state,
             keys,
@@ -370,7 +378,9 @@ impl Rls {
             state.kept_previous = true;
         }
         if let Some(path) = &self.output_path {
-            state.calibrator.calibration_file().save(path)?;
+            let mut file = state.calibrator.calibration_file();
+            file.sensor = self.sensor.clone();
+            file.save(path)?;
         }
         if let Some(path) = &self.state_path {
             saved::save(path, &self.keys, &state.calibrator)?;
