@@ -43,7 +43,14 @@ fn refused(text: &str, extra: &[&str], expected: &[&str]) {
     let pipeline = dir.path().join("pipeline.toml");
     std::fs::write(&pipeline, text).unwrap();
     let name = unique_name("bad");
-    let mut args = vec!["run", "pipeline.toml", "--name", &name, "--status-every", "0"];
+    let mut args = vec![
+        "run",
+        "pipeline.toml",
+        "--name",
+        &name,
+        "--status-every",
+        "0",
+    ];
     args.extend(extra);
     let started = Instant::now();
     let out = calflow(dir.path(), &args);
@@ -111,10 +118,7 @@ fn a_negative_seed_or_noise_and_an_unknown_scenario_are_refused() {
 
 #[test]
 fn detector_settings_that_cannot_work_are_refused() {
-    let text = BASE.replace(
-        "input = \"source\"\n",
-        "input = \"source\"\nwindow = 0\n",
-    );
+    let text = BASE.replace("input = \"source\"\n", "input = \"source\"\nwindow = 0\n");
     refused(&text, &[], &[&at(&text, "window = 0"), "`window`"]);
 }
 
@@ -122,7 +126,11 @@ fn detector_settings_that_cannot_work_are_refused() {
 fn numbers_that_are_not_finite_are_refused() {
     case("speed = 0", "speed = nan", "speed");
     case("noise = 0.02", "noise = inf", "noise");
-    refused(BASE, &["--set", "source.rate=inf"], &["--set source.rate=inf", "`rate`"]);
+    refused(
+        BASE,
+        &["--set", "source.rate=inf"],
+        &["--set source.rate=inf", "`rate`"],
+    );
 }
 
 #[test]
@@ -164,14 +172,23 @@ fn a_stage_that_exits_before_it_is_ready_ends_the_run() {
     let started = Instant::now();
     let out = calflow(
         dir.path(),
-        &["run", "pipeline.toml", "--name", &name, "--status-every", "0"],
+        &[
+            "run",
+            "pipeline.toml",
+            "--name",
+            &name,
+            "--status-every",
+            "0",
+        ],
     );
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(started.elapsed() < Duration::from_secs(10), "{stderr}");
     let error = stderr.lines().last().unwrap_or_default();
     assert!(
-        error.starts_with("error:") && error.contains("`quick`") && error.contains("before it was ready"),
+        error.starts_with("error:")
+            && error.contains("`quick`")
+            && error.contains("before it was ready"),
         "{stderr}"
     );
     assert_clean(&name);

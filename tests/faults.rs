@@ -106,7 +106,11 @@ fn clean() -> &'static Clean {
 
 /// Runs the pipeline in `dir`, calling `inject` with the launcher's pid once it started;
 /// returns its exit status and its log. A run that does not end within 90 s is a hang.
-fn run_with(dir: &Path, tag: &str, inject: impl FnOnce(&Running)) -> (std::process::ExitStatus, String) {
+fn run_with(
+    dir: &Path,
+    tag: &str,
+    inject: impl FnOnce(&Running),
+) -> (std::process::ExitStatus, String) {
     let pipeline = dir.join("pipeline.toml");
     std::fs::write(&pipeline, pipeline_text()).unwrap();
     let name = unique_name(tag.split(' ').next().unwrap_or(tag));
@@ -207,7 +211,13 @@ fn parameters(path: &Path) -> Vec<f64> {
             values.extend(row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()));
         }
     }
-    values.extend(json["b"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()));
+    values.extend(
+        json["b"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap()),
+    );
     values
 }
 

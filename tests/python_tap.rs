@@ -285,7 +285,7 @@ fn ctypes_twins_have_the_rust_sizes() {
     assert_eq!(lines[2], "seq t ax ay az temp flags segment");
     assert_eq!(
         lines[3],
-        "seq t equations rejected t_matrix s_matrix b std_t std_s std_b g unobservable model references"
+        "seq t equations rejected t_matrix s_matrix b std_t std_s std_b g unobservable model references motions"
     );
     // Field offsets agree too (the order, not just the total, matters).
     let offsets = "import sys; sys.path.insert(0, sys.argv[1]); import records as r; \
@@ -329,6 +329,7 @@ fn ctypes_twins_have_the_rust_sizes() {
         &c.unobservable as *const u32 as usize,
         &c.model as *const u32 as usize,
         &c.references as *const u64 as usize,
+        &c.motions as *const u64 as usize,
     ]
     .map(|p| (p - base).to_string());
     assert_eq!(lines[1], cal_offsets.join(" "));

@@ -46,7 +46,7 @@ class Sample(ctypes.Structure):
 
 
 class CalibrationRecord(ctypes.Structure):
-    """The estimator's current calibration: Rust `CalibrationRecord`, 392 bytes.
+    """The estimator's current calibration: Rust `CalibrationRecord`, 400 bytes.
 
     `a = T·E + S·(E∘E) + b` with `T` and `S` row-major.
     """
@@ -66,6 +66,7 @@ class CalibrationRecord(ctypes.Structure):
         ("unobservable", ctypes.c_uint32),  # bit i: parameter i still at its prior
         ("model", ctypes.c_uint32),  # 0 linear, 1 quadratic, 2 full
         ("references", ctypes.c_uint64),  # references received so far (file or marks)
+        ("motions", ctypes.c_uint64),  # motions the detector has reported so far
     ]
 
     @staticmethod
@@ -73,11 +74,56 @@ class CalibrationRecord(ctypes.Structure):
         return "calflow::Calibration"
 
 
+class ReferenceRecord(ctypes.Structure):
+    """A reference given live (`calflow mark`): Rust `ReferenceRecord`, 64 bytes.
+
+    Publish it on `calflow/<pipeline>/_operator/marks/lossless`; the estimator takes a mark
+    once by its `id` (0: no id, always taken) and answers on `calflow/<pipeline>/_operator/acks`.
+    """
+
+    _fields_ = [
+        ("seq", ctypes.c_uint64),  # sequence number (per writer; not checked)
+        ("t", ctypes.c_double),  # wall-clock time it was given, s (Unix)
+        ("kind", ctypes.c_uint32),  # 0 slide, 1 pose, 2 ignore
+        ("reserved", ctypes.c_uint32),  # zero
+        ("direction", ctypes.c_double * 3),  # slide: unit direction; pose: the face up
+        ("distance", ctypes.c_double),  # slide: metres, signed
+        ("id", ctypes.c_uint64),  # the mark's id
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "calflow::Reference"
+
+
+class MarkAck(ctypes.Structure):
+    """The estimator's answer to a mark: Rust `MarkAck`, 56 bytes."""
+
+    _fields_ = [
+        ("seq", ctypes.c_uint64),  # sequence number on this port
+        ("id", ctypes.c_uint64),  # the mark's id
+        ("reference", ctypes.c_uint64),  # its number among the references, from 1
+        ("motions", ctypes.c_uint64),  # motions reported when it was taken
+        ("t0", ctypes.c_double),  # its motion's span, s; NaN until seen
+        ("t1", ctypes.c_double),
+        ("repeated", ctypes.c_uint32),  # 1: the id had been taken already
+        ("reserved", ctypes.c_uint32),  # zero
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "calflow::MarkAck"
+
+
 # The Rust sizes (`core::mem::size_of`), checked by tests/python_tap.rs on the Rust side too.
 assert ctypes.sizeof(Sample) == 56, ctypes.sizeof(Sample)
 assert ctypes.alignment(Sample) == 8
-assert ctypes.sizeof(CalibrationRecord) == 392, ctypes.sizeof(CalibrationRecord)
+assert ctypes.sizeof(CalibrationRecord) == 400, ctypes.sizeof(CalibrationRecord)
 assert ctypes.alignment(CalibrationRecord) == 8
+assert ctypes.sizeof(ReferenceRecord) == 64, ctypes.sizeof(ReferenceRecord)
+assert ctypes.sizeof(MarkAck) == 56, ctypes.sizeof(MarkAck)
 
 # Records by iceoryx2 type name, for a tool that finds the type of a stream at run time.
-BY_TYPE_NAME = {cls.type_name(): cls for cls in (Sample, CalibrationRecord)}
+BY_TYPE_NAME = {
+    cls.type_name(): cls for cls in (Sample, CalibrationRecord, ReferenceRecord, MarkAck)
+}

@@ -121,6 +121,11 @@ impl Calibrator {
         &self.rests
     }
 
+    /// Motions seen so far, with or without their reference.
+    pub fn motions(&self) -> usize {
+        self.queue.motions()
+    }
+
     pub fn rejections(&self) -> &[Rejection] {
         &self.rejections
     }

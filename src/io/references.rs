@@ -249,3 +249,46 @@ mod tests {
         );
     }
 }
+
+/// A direction in words: `+x` … `-z` for an axis, else its components.
+pub fn axis_name(v: &Vector3<f64>) -> String {
+    for (i, axis) in ["x", "y", "z"].iter().enumerate() {
+        for sign in [1.0, -1.0] {
+            let mut unit = Vector3::zeros();
+            unit[i] = sign;
+            if (v - unit).norm() < 1e-9 {
+                return format!("{}{axis}", if sign > 0.0 { '+' } else { '-' });
+            }
+        }
+    }
+    format!("[{}, {}, {}]", v.x, v.y, v.z)
+}
+
+/// A reference in words, as an operator gives it: `slide +x, 0.2503 m`, `pose +y up`,
+/// `ignore`.
+pub fn describe(reference: &Reference) -> String {
+    match reference {
+        Reference::Slide {
+            direction,
+            distance,
+        } => format!("slide {}, {distance} m", axis_name(direction)),
+        Reference::Pose { up } => format!("pose {} up", axis_name(up)),
+        Reference::Ignore => "ignore".into(),
+    }
+}
+
+/// The `calflow mark` command that gives `reference`.
+pub fn mark_command(reference: &Reference) -> String {
+    match reference {
+        Reference::Slide {
+            direction,
+            distance,
+        } => {
+            let axis = axis_name(direction);
+            let axis = axis.strip_prefix('+').unwrap_or(&axis).to_string();
+            format!("calflow mark slide --axis {axis} --distance {distance}")
+        }
+        Reference::Pose { up } => format!("calflow mark pose --up {}", axis_name(up)),
+        Reference::Ignore => "calflow mark ignore".into(),
+    }
+}

@@ -341,12 +341,9 @@ impl LauncherView {
         use super::status::{LAUNCHER, STATUS_PORT};
         let service = super::port::public_name(&ctx.spec().pipeline, LAUNCHER, STATUS_PORT);
         // A stage run without a launcher (by hand, in a harness) waits for no one.
-        let status = super::port::Input::open_existing(
-            ctx.node(),
-            &service,
-            super::port::Flavour::Public,
-        )
-        .ok();
+        let status =
+            super::port::Input::open_existing(ctx.node(), &service, super::port::Flavour::Public)
+                .ok();
         Self {
             status,
             latest: None,

@@ -269,7 +269,11 @@ impl Launcher {
             self.restart_due()?;
             let now = Instant::now();
             // At once when a stage changed: a finished stage waits for its readers to finish.
-            let changed = self.stages.iter().map(|s| s.state).ne(states.iter().copied());
+            let changed = self
+                .stages
+                .iter()
+                .map(|s| s.state)
+                .ne(states.iter().copied());
             if changed || now >= next_publish {
                 // Published every period: a reader that joins late gets the stream's history
                 // only with the next publication.
@@ -635,7 +639,10 @@ fn lock_name(pipeline: &str) -> Result<NameLock, RunError> {
     use std::os::unix::io::AsRawFd;
     let path = std::env::temp_dir().join(format!("calflow-{pipeline}.lock"));
     let cannot = |e: std::io::Error| {
-        RunError::Setup(format!("{}: cannot lock the pipeline's name: {e}", path.display()))
+        RunError::Setup(format!(
+            "{}: cannot lock the pipeline's name: {e}",
+            path.display()
+        ))
     };
     loop {
         let file = std::fs::OpenOptions::new()

@@ -948,6 +948,30 @@ impl<T: Record> Input<T> {
         Ok(received)
     }
 
+    /// Like [`Input::drain`], for a stream with several independent writers (each
+    /// `calflow mark` numbers its records from 0): every record is handed on, none is taken
+    /// for a repeat by its sequence number. The reader tells repeats apart by their content.
+    pub fn drain_unsequenced(&self, mut batch: impl FnMut(&[T])) -> Result<usize, ReceiveError> {
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| self.receive_error(e))?;
+        let mut received = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| self.receive_error(e))?
+        {
+            let records: &[T] = sample.payload();
+            let mut counters = self.counters.get();
+            counters.records += records.len() as u64;
+            counters.batches += 1;
+            self.counters.set(counters);
+            received += records.len();
+            batch(records);
+        }
+        Ok(received)
+    }
+
     fn track(&self, records: &[T]) -> u64 {
         let mut counters = self.counters.get();
         let mut lost = 0;

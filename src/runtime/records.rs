@@ -127,7 +127,7 @@ impl Record for Sample {
 }
 
 /// The estimator's current calibration, published after every update and whenever a
-/// reference arrives. 392 bytes.
+/// reference or a motion arrives. 400 bytes.
 ///
 /// | field        | type      | ctypes          | meaning                                   |
 /// |--------------|-----------|-----------------|-------------------------------------------|
@@ -145,6 +145,7 @@ impl Record for Sample {
 /// | unobservable | u32       | c_uint32        | bit i: parameter i still at its prior (T row-major 0..8, S 9..17, b 18..20) |
 /// | model        | u32       | c_uint32        | 0 linear, 1 quadratic, 2 full             |
 /// | references   | u64       | c_uint64        | references received so far (file or marks) |
+/// | motions      | u64       | c_uint64        | motions the detector has reported so far  |
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("calflow::Calibration")]
@@ -163,6 +164,7 @@ pub struct CalibrationRecord {
     pub unobservable: u32,
     pub model: u32,
     pub references: u64,
+    pub motions: u64,
 }
 
 impl Default for CalibrationRecord {
@@ -198,7 +200,14 @@ impl CalibrationRecord {
             unobservable: 0,
             model: 0,
             references: 0,
+            motions: 0,
         }
+    }
+
+    /// Motions still without a reference: references go to motions in order, so these are
+    /// the motions past the last reference.
+    pub fn motions_without_reference(&self) -> u64 {
+        self.motions.saturating_sub(self.references)
     }
 
     pub fn model(&self) -> crate::calib::model::Model {
@@ -510,16 +519,17 @@ pub mod reference_kind {
     pub const IGNORE: u32 = 2;
 }
 
-/// A reference given live with `calflow mark`. 72 bytes.
+/// A reference given live with `calflow mark`. 64 bytes.
 ///
 /// | field     | type     | ctypes       | meaning                                   |
 /// |-----------|----------|--------------|-------------------------------------------|
-/// | seq       | u64      | c_uint64     | sequence number                           |
+/// | seq       | u64      | c_uint64     | sequence number (per `calflow mark` process; not checked) |
 /// | t         | f64      | c_double     | wall-clock time it was given, s (Unix)     |
 /// | kind      | u32      | c_uint32     | 0 slide, 1 pose, 2 ignore                 |
 /// | reserved  | u32      | c_uint32     | zero                                      |
 /// | direction | [f64; 3] | c_double * 3 | slide: unit direction; pose: the face up  |
 /// | distance  | f64      | c_double     | slide: metres, signed                     |
+/// | id        | u64      | c_uint64     | the mark's id: a mark sent again with the same id is taken once; 0: no id, always taken |
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("calflow::Reference")]
@@ -530,10 +540,11 @@ pub struct ReferenceRecord {
     pub reserved: u32,
     pub direction: [f64; 3],
     pub distance: f64,
+    pub id: u64,
 }
 
 impl ReferenceRecord {
-    pub fn from_reference(r: &crate::io::references::Reference, t: f64) -> Self {
+    pub fn from_reference(r: &crate::io::references::Reference, t: f64, id: u64) -> Self {
         use crate::io::references::Reference;
         let (kind, direction, distance) = match r {
             Reference::Slide {
@@ -548,6 +559,7 @@ impl ReferenceRecord {
             kind,
             direction,
             distance,
+            id,
             ..Self::default()
         }
     }
@@ -575,18 +587,77 @@ impl Record for ReferenceRecord {
         self.t
     }
     fn csv_header() -> &'static str {
-        "seq,t,kind,ux,uy,uz,distance"
+        "seq,t,kind,ux,uy,uz,distance,id"
     }
     fn csv_row(&self) -> String {
         format!(
-            "{},{:.3},{},{},{},{},{}",
+            "{},{:.3},{},{},{},{},{},{:016x}",
             self.seq,
             self.t,
             self.kind,
             self.direction[0],
             self.direction[1],
             self.direction[2],
-            self.distance
+            self.distance,
+            self.id
+        )
+    }
+}
+
+/// The estimator's answer to a `calflow mark`: which reference the mark became and, once the
+/// detector has seen it, the motion it belongs to. 56 bytes.
+///
+/// | field     | type | ctypes   | meaning                                                   |
+/// |-----------|------|----------|-----------------------------------------------------------|
+/// | seq       | u64  | c_uint64 | sequence number on this port                              |
+/// | id        | u64  | c_uint64 | the mark's id                                             |
+/// | reference | u64  | c_uint64 | its number among the run's references, from 1; it belongs to the motion of the same number |
+/// | motions   | u64  | c_uint64 | motions the detector had reported when it was taken       |
+/// | t0, t1    | f64  | c_double | that motion's span, s (source clock); NaN until it is seen |
+/// | repeated  | u32  | c_uint32 | 1: the id had been taken already (a retry), nothing changed |
+/// | reserved  | u32  | c_uint32 | zero                                                      |
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("calflow::MarkAck")]
+pub struct MarkAck {
+    pub seq: u64,
+    pub id: u64,
+    pub reference: u64,
+    pub motions: u64,
+    pub t0: f64,
+    pub t1: f64,
+    pub repeated: u32,
+    pub reserved: u32,
+}
+
+impl Default for MarkAck {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            id: 0,
+            reference: 0,
+            motions: 0,
+            t0: f64::NAN,
+            t1: f64::NAN,
+            repeated: 0,
+            reserved: 0,
+        }
+    }
+}
+
+impl Record for MarkAck {
+    const TYPE_NAME: &'static str = "calflow::MarkAck";
+    seq_accessors!();
+    fn time(&self) -> f64 {
+        self.t1
+    }
+    fn csv_header() -> &'static str {
+        "seq,id,reference,motions,t0,t1,repeated"
+    }
+    fn csv_row(&self) -> String {
+        format!(
+            "{},{:016x},{},{},{:.3},{:.3},{}",
+            self.seq, self.id, self.reference, self.motions, self.t0, self.t1, self.repeated
         )
     }
 }

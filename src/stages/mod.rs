@@ -5,6 +5,7 @@ pub mod command;
 pub mod correct;
 pub mod infer;
 pub mod integrate;
+pub mod live_marks;
 pub mod record;
 pub mod replay;
 pub mod rls;
@@ -247,7 +248,11 @@ pub fn writable(key: &str, path: &str) -> Result<(), KeyError> {
     if let Err(e) = tempfile::NamedTempFile::new_in(dir) {
         return Err(KeyError::new(
             key,
-            format!("`{}`: cannot write in `{}`: {e}", path.display(), dir.display()),
+            format!(
+                "`{}`: cannot write in `{}`: {e}",
+                path.display(),
+                dir.display()
+            ),
         ));
     }
     Ok(())

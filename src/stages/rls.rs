@@ -18,10 +18,8 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Flavour, Input, Output, OutputPort};
-use crate::runtime::records::{
-    segment_kind, CalibrationRecord, Record, ReferenceRecord, RegressorRecord,
-};
+use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::records::{segment_kind, CalibrationRecord, Record, RegressorRecord};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
 
@@ -161,6 +159,9 @@ struct State {
     next_calibration: u64,
     /// Whether the files this session replaces were kept as `NAME.prev`.
     kept_previous: bool,
+    /// The ids of the live marks taken and the motions seen, to answer `calflow mark`.
+    #[serde(default)]
+    marks: super::live_marks::TakenMarks,
 }
 
 /// A regressor record's place in the session: the end of the rest that closed it (a motion is
@@ -174,10 +175,7 @@ fn position(r: &RegressorRecord) -> (f64, u32) {
     }
 }
 
-/// The service `calflow mark` publishes to, and every `rls` stage of the pipeline reads.
-pub fn marks_service(pipeline: &str) -> String {
-    crate::runtime::port::lossless_name(pipeline, "_operator", "marks")
-}
+pub use super::live_marks::marks_service;
 
 fn calibrator_config(config: &Config, source: &Source) -> Result<CalibratorConfig, KeyError> {
     let bad = KeyError::new;
@@ -265,7 +263,7 @@ fn record(state: &State, t: f64) -> CalibrationRecord {
 
 struct Rls {
     regressors: Input<RegressorRecord>,
-    marks: Option<Input<ReferenceRecord>>,
+    marks: Option<super::live_marks::LiveMarks>,
     output: Output<CalibrationRecord>,
     file: Option<ReferenceFile>,
     output_path: Option<PathBuf>,
@@ -309,6 +307,7 @@ impl Rls {
                     references_used: 0,
                     next_calibration: 0,
                     kept_previous: false,
+                    marks: Default::default(),
                 }
             }
         };
@@ -321,10 +320,9 @@ impl Rls {
         };
         let regressors = ctx.input::<RegressorRecord>("regressors")?;
         let marks = match source {
-            Source::Live => Some(Input::<ReferenceRecord>::open(
+            Source::Live => Some(super::live_marks::LiveMarks::open(
                 ctx.node(),
-                &marks_service(&ctx.spec().pipeline),
-                Flavour::Lossless,
+                &ctx.spec().pipeline,
             )?),
             _ => None,
         };
@@ -385,7 +383,11 @@ impl Stage for Rls {
 
     fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
         let state = &mut self.state;
-        let before = (state.calibrator.rows().count(), state.references_used);
+        let before = (
+            state.calibrator.rows().count(),
+            state.references_used,
+            state.calibrator.motions(),
+        );
         let mut new_references = Vec::new();
         if let Some(file) = self.file.as_mut() {
             if let Some(all) = file.changed()? {
@@ -393,9 +395,7 @@ impl Stage for Rls {
             }
         }
         if let Some(marks) = &self.marks {
-            marks.drain(|batch, _| {
-                new_references.extend(batch.iter().filter_map(|m| m.reference()))
-            })?;
+            new_references.extend(marks.receive(&mut state.marks, state.references_used)?);
         }
         for reference in new_references {
             state.references_used += 1;
@@ -411,7 +411,10 @@ impl Stage for Rls {
                 }
                 let pushed = match r.kind {
                     segment_kind::REST => state.calibrator.push_rest((&r.before).into()),
-                    _ => state.calibrator.push_motion(r.regressors()),
+                    _ => {
+                        state.marks.motion(r.t0, r.t1);
+                        state.calibrator.push_motion(r.regressors())
+                    }
                 };
                 if let Err(e) = pushed {
                     failure = Some(e);
@@ -427,15 +430,21 @@ impl Stage for Rls {
         if ended {
             state.calibrator.finish()?;
         }
-        // A new reference is published even before it gives an equation: `calflow mark`
-        // waits for it to be counted.
-        if (state.calibrator.rows().count(), state.references_used) != before {
+        // A new reference or motion is published even before it gives an equation: the
+        // status view follows the motions and references as they come.
+        let after = (
+            state.calibrator.rows().count(),
+            state.references_used,
+            state.calibrator.motions(),
+        );
+        if after != before {
             self.publish()?;
             let status = self.state.calibrator.status();
-            // Say what is still missing when that changes, not at every update.
+            // Say what is still missing when that changes, not at every update. The status
+            // view's `next:` line says the same; at info level these would crowd a terminal.
             if status.hints != self.last_hints {
                 for hint in &status.hints {
-                    tracing::info!("poorly determined: {hint}");
+                    tracing::debug!("poorly determined: {hint}");
                 }
                 if status.hints.is_empty() {
                     tracing::info!("every parameter is determined");
@@ -443,13 +452,20 @@ impl Stage for Rls {
                 self.last_hints = status.hints;
             }
         }
+        // Answered once published, so that a mark's answer never runs ahead of the estimate.
+        if let Some(marks) = &self.marks {
+            marks.answer(&self.state.marks)?;
+        }
         Ok(Step::done_if(ended))
     }
 
-    fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
+    fn finish(&mut self, ctx: &StageContext) -> anyhow::Result<()> {
         self.publish()?;
+        if let Some(marks) = &self.marks {
+            marks.end();
+        }
         if self.output_path.is_some() {
-            eprint!("{}", self.state.calibrator.summary());
+            print_summary(ctx.name(), &self.state.calibrator.summary());
         }
         Ok(())
     }
@@ -592,4 +608,9 @@ mod saved {
         );
         Ok(saved.calibrator)
     }
+}
+
+/// The end-of-run summary, on stderr.
+fn print_summary(_stage: &str, summary: &str) {
+    eprint!("{summary}");
 }
