@@ -389,3 +389,60 @@ fn mark_records_have_the_documented_layout() {
         Some("motions")
     );
 }
+
+/// The status view counts the motions as the detector reports them, marked or not: after
+/// one mark and a whole session it says 18 seen, 17 without a reference, while running.
+#[test]
+fn the_status_view_follows_the_detector_live() {
+    use std::io::BufRead;
+    use std::sync::{Arc, Mutex};
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    let session = session(dir);
+    let n = session.motions.len();
+    let link = dir.join("tty-status");
+    let mut device = Device::plug(&link);
+    let name = unique_name("status");
+    let pipeline = pipeline(dir, &link, "live", "status");
+    let mut run = Running::spawn(
+        dir,
+        &[
+            "run",
+            pipeline.to_str().unwrap(),
+            "--name",
+            &name,
+            "--status-every",
+            "0.3",
+        ],
+        &name,
+    );
+    let text = Arc::new(Mutex::new(String::new()));
+    let stderr = run.child.stderr.take().unwrap();
+    let sink = text.clone();
+    let reader = std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let mut text = sink.lock().unwrap();
+            text.push_str(&line);
+            text.push('\n');
+        }
+    });
+    wait_listing(dir, &name, "rls running", |l| is_running(l, "rls"));
+    mark(dir, &name, &session.references[0], None);
+    let lines: String = session.lines.iter().map(|(_, l)| l.as_str()).collect();
+    device.write(lines.as_bytes());
+    let expected = format!("motions {n} seen, {} without a reference", n - 1);
+    let seen = eventually(Duration::from_secs(30), || {
+        text.lock().unwrap().contains(&expected)
+    });
+    run.signal(libc::SIGINT);
+    let status = run.wait_timeout(Duration::from_secs(20)).expect("stops");
+    reader.join().unwrap();
+    let text = text.lock().unwrap().clone();
+    assert!(seen, "`{expected}` while running:\n{text}");
+    assert!(status.success(), "{text}");
+    drop(device);
+    assert_clean(&name);
+}

@@ -303,7 +303,7 @@ impl StatusView {
             );
         };
         let record = &record;
-        let mut lines = vec![progress_line(record, file.as_ref())];
+        let mut lines = vec![progress_line(record)];
         lines.extend(estimate_table(record));
         let worst = worst_error(record);
         let hints: Vec<String> = file
@@ -357,6 +357,7 @@ fn record_of(file: &CalibrationFile) -> CalibrationRecord {
         .as_array()
         .map_or(0, |a| a.len() as u64);
     r.references = count("references");
+    r.motions = count("motions");
     r.model = match file.extra.get("model").and_then(|m| m.as_str()) {
         Some("linear") => 0,
         Some("full") => 2,
@@ -381,21 +382,16 @@ fn record_of(file: &CalibrationFile) -> CalibrationRecord {
     r
 }
 
-/// Motions, references and equations so far.
-fn progress_line(record: &CalibrationRecord, file: Option<&CalibrationFile>) -> String {
-    let count = |key: &str| {
-        file.and_then(|f| f.equations.get(key))
-            .and_then(|v| v.as_u64())
-    };
-    let motions = match (count("motions"), count("motions_without_reference")) {
-        (Some(seen), Some(pending)) => {
-            format!("motions {seen} seen, {pending} without a reference; ")
-        }
-        _ => String::new(),
-    };
+/// Motions, references and equations so far, as the estimator last published them: it
+/// publishes whenever a motion or a reference arrives, so this follows the detector live.
+fn progress_line(record: &CalibrationRecord) -> String {
     format!(
-        "{motions}references {}; equations {} ({} rejected)",
-        record.references, record.equations, record.rejected
+        "motions {} seen, {} without a reference; references {}; equations {} ({} rejected)",
+        record.motions,
+        record.motions_without_reference(),
+        record.references,
+        record.equations,
+        record.rejected
     )
 }
 
