@@ -19,5 +19,15 @@ if ! command -v iox2 >/dev/null 2>&1; then
   cargo install --quiet --locked iceoryx2-cli --version 0.10.0
 fi
 
+# The terminal-view test runs `calflow run` in tmux and reads its screen.
+if ! command -v tmux >/dev/null 2>&1; then
+  echo "test.sh: installing tmux" >&2
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && apt-get install -y -qq tmux
+  else
+    sudo apt-get update -qq && sudo apt-get install -y -qq tmux
+  fi
+fi
+
 # Release: the accuracy and network tests do real numerical work.
 cargo test --release "$@"

@@ -38,6 +38,8 @@ enum Command {
     Report(commands::report::ReportArgs),
     /// Tell the estimator what the last motion was: a slide, a turn, or neither.
     Mark(commands::mark::MarkArgs),
+    /// Print a stage's log from a run on a terminal (kept after the run).
+    Logs(commands::logs::LogsArgs),
     /// Run one stage of a pipeline (started by `calflow run`, not by hand).
     #[command(hide = true)]
     Stage(commands::stage::StageArgs),
@@ -56,6 +58,7 @@ fn main() {
         Command::Train(args) => commands::train::run(args),
         Command::Apply(args) => commands::apply::run(args),
         Command::Mark(args) => commands::mark::run(args),
+        Command::Logs(args) => commands::logs::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Report(args) => commands::report::run(args),
         Command::Stage(args) => commands::stage::run(args),

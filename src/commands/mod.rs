@@ -4,6 +4,7 @@ pub mod apply;
 pub mod calibrate;
 pub mod discover;
 pub mod list;
+pub mod logs;
 pub mod mark;
 pub mod record;
 pub mod report;

@@ -12,10 +12,11 @@ use crate::calib::params::ModelKind;
 use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Override, Pipeline};
 use crate::runtime::launcher::{Launcher, RunEnd, RunOptions};
+use crate::runtime::logs;
 use crate::runtime::port::{public_name, Flavour, Input};
 use crate::runtime::records::{CalibrationRecord, Record, Sample};
 use crate::runtime::status::{
-    text_of, wait_for_latest, LauncherStatus, StageState, StageStats, STATS_PORT,
+    text_of, wait_for_latest, LauncherStatus, StageState, StageStats, LAUNCHER, STATS_PORT,
 };
 
 /// Default of `--target-std`, m/s^2: the accuracy the rail method reaches (DESIGN §1).
@@ -79,8 +80,26 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         .or_else(|| pipeline.stages.last().map(|s| s.spec.name.clone()))
         .unwrap_or_default();
     let mut view = (status_every > 0.0).then(|| StatusView::new(&pipeline, &shown, target_std));
+    let summaries: Vec<String> = pipeline
+        .stages
+        .iter()
+        .filter(|s| s.spec.kind == "rls")
+        .map(|s| s.spec.name.clone())
+        .collect();
     let mut launcher = Launcher::new(pipeline, options)?;
     let name = launcher.pipeline().name.clone();
+    // On a terminal the view owns the screen: every log goes to the run's log files.
+    let log_dir = std::io::stderr()
+        .is_terminal()
+        .then(|| logs::log_dir(&name));
+    if let Some(dir) = &log_dir {
+        let failed =
+            |e: std::io::Error| anyhow::anyhow!("{}: cannot write logs: {e}", dir.display());
+        logs::start_run(dir).map_err(failed)?;
+        logs::log_to_file(&logs::stage_log(dir, LAUNCHER)).map_err(failed)?;
+        // SAFETY: set before any thread of ours reads the environment (the stages inherit it).
+        std::env::set_var(logs::LOG_DIR_ENV, dir);
+    }
     let end = launcher.run(|status| {
         if let Some(view) = view.as_mut() {
             view.show(Some(status));
@@ -89,6 +108,20 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     // The last estimate arrives as the stages drain, usually after the last period.
     if let Some(view) = view.as_mut() {
         view.show(None);
+    }
+    if let Some(dir) = &log_dir {
+        // Below the last redraw, whole.
+        let mut out = String::new();
+        for stage in &summaries {
+            if let Ok(text) = std::fs::read_to_string(logs::summary_file(dir, stage)) {
+                out.push_str(&text);
+            }
+        }
+        out.push_str(&format!(
+            "logs: {} (`calflow logs STAGE --pipeline {name}`)\n",
+            dir.display()
+        ));
+        eprint!("{out}");
     }
     match end {
         RunEnd::Drained => tracing::info!("pipeline `{name}` drained: every stage finished"),
@@ -218,11 +251,21 @@ impl StatusView {
             // Back to the top of the previous block, and clear from there down.
             out.push_str(&format!("\x1b[{}F\x1b[J", self.drawn));
         }
+        // On a terminal every line fits its row and the block the screen, so that moving
+        // back over it reaches its top: a wrapped or scrolled line would leave fragments.
+        let (columns, rows) = terminal_size().unwrap_or((usize::MAX, usize::MAX));
+        if self.terminal {
+            lines.truncate(rows.saturating_sub(2).max(1));
+        }
+        let terminal = self.terminal;
         let mut emit = |line: &str| {
-            if !self.terminal {
+            if !terminal {
                 out.push_str(&format!("[{}] ", self.pipeline));
+                out.push_str(line);
+            } else {
+                out.push_str("\x1b[2K");
+                out.extend(line.chars().take(columns.saturating_sub(1).max(1)));
             }
-            out.push_str(line);
             out.push('\n');
         };
         if let Some(converged) = converged.filter(|_| !self.converged) {
@@ -443,4 +486,13 @@ fn worst_error(r: &CalibrationRecord) -> f64 {
     let t = r.std_t.iter().map(|s| s * r.g);
     let s = r.std_s.iter().map(|s| s * r.g * r.g);
     t.chain(s).chain(r.std_b).fold(0.0, f64::max)
+}
+
+/// Columns and rows of the terminal on stderr.
+fn terminal_size() -> Option<(usize, usize)> {
+    // SAFETY: TIOCGWINSZ fills a winsize, which is plain data.
+    let mut size: libc::winsize = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::ioctl(2, libc::TIOCGWINSZ, &mut size) };
+    (rc == 0 && size.ws_col > 0 && size.ws_row > 0)
+        .then(|| (size.ws_col as usize, size.ws_row as usize))
 }

@@ -343,6 +343,7 @@ impl Launcher {
             serde_json::to_string(&stage.spec).expect("stage specs serialise"),
         );
         cmd.env(RUN_DIR_ENV, self.run_dir.path());
+        super::logs::redirect(&mut cmd, &stage.spec.name);
         // A stage restarted after a producer of its has finished will never hear that
         // producer's end of stream: tell it.
         let finished: Vec<&str> = self

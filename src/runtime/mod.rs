@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod driver;
 pub mod filter;
 pub mod launcher;
+pub mod logs;
 pub mod port;
 pub mod records;
 pub mod stage;
@@ -17,9 +18,11 @@ pub fn init_logging() {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        // Through `logs::LogWriter`: `calflow run` on a terminal sends its log to a file.
+        // Plain text either way, so the files read cleanly.
+        .with_writer(|| logs::LogWriter)
         .with_target(false)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_ansi(false)
         .try_init();
     // iceoryx2 logs through its own logger; keep it to errors (it warns that it runs
     // without a config file, which is how calflow uses it).

@@ -610,7 +610,15 @@ mod saved {
     }
 }
 
-/// The end-of-run summary, on stderr.
-fn print_summary(_stage: &str, summary: &str) {
+/// The end-of-run summary: on stderr, or, when the run logs to files (on a terminal, where
+/// the status view owns the screen), into the log directory for the view to print last.
+fn print_summary(stage: &str, summary: &str) {
+    use crate::runtime::logs;
+    if let Some(dir) = std::env::var_os(logs::LOG_DIR_ENV) {
+        let path = logs::summary_file(std::path::Path::new(&dir), stage);
+        if crate::io::atomic::write(&path, summary.as_bytes()).is_ok() {
+            return;
+        }
+    }
     eprint!("{summary}");
 }
