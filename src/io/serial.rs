@@ -24,6 +24,7 @@
 //! ```
 
 use std::io::{ErrorKind, Read};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -425,11 +426,9 @@ impl SerialStats {
 
 #[derive(Debug, thiserror::Error)]
 pub enum SerialError {
-    #[error("{port}: cannot open: {source}")]
-    Open {
-        port: String,
-        source: serialport::Error,
-    },
+    /// `reason` is the whole explanation (not a `source`, which would print it twice).
+    #[error("{port}: cannot open: {reason}")]
+    Open { port: String, reason: String },
     #[error(transparent)]
     Format(#[from] FormatError),
     #[error("cannot start the serial reader thread: {0}")]
@@ -453,9 +452,9 @@ impl SerialSource {
     /// Without device timestamps, `t` counts seconds from this call.
     pub fn start(config: SerialConfig) -> Result<Self, SerialError> {
         let decoder = Decoder::new(&config)?;
-        let port = open(&config).map_err(|source| SerialError::Open {
+        let port = open(&config).map_err(|e| SerialError::Open {
             port: config.port.clone(),
-            source,
+            reason: open_failure(&config.port, &e),
         })?;
         let (sender, samples) = crossbeam_channel::bounded(config.queue);
         let stats = Arc::new(SerialStats::default());
@@ -706,5 +705,118 @@ fn send(sender: &Sender<SourceSample>, mut sample: SourceSample, stop: &AtomicBo
             Err(SendTimeoutError::Timeout(back)) if !stop.load(Ordering::Relaxed) => sample = back,
             Err(_) => return false,
         }
+    }
+}
+
+/// Why a device cannot be opened, in words an operator can act on: for a permission denied,
+/// the group that owns the device, to join.
+pub fn open_failure(port: &str, e: &serialport::Error) -> String {
+    let denied = matches!(
+        e.kind(),
+        serialport::ErrorKind::Io(ErrorKind::PermissionDenied)
+    ) || e.description.contains("ermission denied");
+    if denied {
+        return match device_group(Path::new(port)) {
+            Some(group) => format!(
+                "permission denied: the device belongs to group `{group}`; join it \
+                 (`sudo usermod -aG {group} $USER`, then log in again)"
+            ),
+            None => "permission denied".into(),
+        };
+    }
+    e.description.clone()
+}
+
+/// The name of the group owning `path` (the device a link points to).
+pub fn device_group(path: &Path) -> Option<String> {
+    use std::os::unix::fs::MetadataExt;
+    let gid = std::fs::metadata(path).ok()?.gid();
+    // SAFETY: getgrgid returns a pointer to static storage or null; read at once.
+    unsafe {
+        let group = libc::getgrgid(gid);
+        if group.is_null() || (*group).gr_name.is_null() {
+            return Some(gid.to_string());
+        }
+        Some(
+            std::ffi::CStr::from_ptr((*group).gr_name)
+                .to_string_lossy()
+                .into_owned(),
+        )
+    }
+}
+
+/// A source waiting for its device, polled: [`DeviceWait::poll`] starts it once the device
+/// exists, and says every few seconds that it waits.
+pub struct DeviceWait {
+    config: SerialConfig,
+    since: Instant,
+    next_say: Instant,
+}
+
+impl DeviceWait {
+    pub fn new(config: SerialConfig) -> Self {
+        let now = Instant::now();
+        Self {
+            config,
+            since: now,
+            next_say: now,
+        }
+    }
+
+    /// The source, once its device is there; any failure to open but its absence is an error.
+    pub fn poll(&mut self) -> Result<Option<SerialSource>, SerialError> {
+        if Path::new(&self.config.port).exists() {
+            match SerialSource::start(self.config.clone()) {
+                Ok(source) => {
+                    tracing::info!(
+                        port = %self.config.port,
+                        "device present after {:.0} s",
+                        self.since.elapsed().as_secs_f64()
+                    );
+                    return Ok(Some(source));
+                }
+                Err(SerialError::Open { .. }) if !Path::new(&self.config.port).exists() => {}
+                Err(e) => return Err(e),
+            }
+        }
+        if Instant::now() >= self.next_say {
+            tracing::warn!(
+                "waiting for {} ({:.0} s)",
+                self.config.port,
+                self.since.elapsed().as_secs_f64()
+            );
+            self.next_say += WAIT_REPORT;
+        }
+        Ok(None)
+    }
+}
+
+/// How often a source waiting for its device says so.
+const WAIT_REPORT: Duration = Duration::from_secs(5);
+
+#[cfg(test)]
+mod open_failure_tests {
+    use super::*;
+
+    #[test]
+    fn a_denied_open_names_the_group_to_join_once() {
+        let e = serialport::Error::new(
+            serialport::ErrorKind::Io(ErrorKind::PermissionDenied),
+            "Permission denied",
+        );
+        let group = device_group(Path::new("/dev/null")).unwrap();
+        let said = open_failure("/dev/null", &e);
+        assert!(said.contains(&format!("group `{group}`")), "{said}");
+        assert_eq!(said.matches("ermission denied").count(), 1, "{said}");
+        let e = serialport::Error::new(serialport::ErrorKind::NoDevice, "No such device");
+        assert_eq!(open_failure("/dev/x", &e), "No such device");
+        let full = SerialError::Open {
+            port: "/dev/x".into(),
+            reason: open_failure("/dev/x", &e),
+        };
+        assert_eq!(
+            format!("{:#}", anyhow::Error::from(full)),
+            "/dev/x: cannot open: No such device"
+        );
     }
 }

@@ -11,7 +11,7 @@ use iceoryx2::prelude::*;
 
 use super::source::SourceCheckpoint;
 use super::{KeyDefault, KeySpec, Keys, KindSpec, PortSpec, ValueType};
-use crate::io::serial::{SerialConfig, SerialSource};
+use crate::io::serial::{DeviceWait, SerialConfig, SerialSource};
 use crate::runtime::checkpoint::MAX_UNSAVED;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Output, OutputPort};
@@ -142,7 +142,9 @@ impl TryFrom<toml::Table> for Config {
 impl Keys for Config {}
 
 struct Serial {
-    source: SerialSource,
+    /// `None` while the device is not there yet (a sensor plugged in after the start).
+    source: Option<SerialSource>,
+    waiting: Option<DeviceWait>,
     output: Output<Sample>,
     batch: usize,
     pending: Vec<Sample>,
@@ -159,7 +161,10 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
 impl Serial {
     fn open(ctx: &StageContext, resumed: Option<SourceCheckpoint>) -> anyhow::Result<Self> {
         let config: Config = ctx.config()?;
-        let source = SerialSource::start(config.serial)?;
+        // A sensor plugged in after the start is waited for (see `step`).
+        let mut waiting = DeviceWait::new(config.serial);
+        let source = waiting.poll()?;
+        let waiting = source.is_none().then_some(waiting);
         let mut output = ctx.output::<Sample>("samples")?;
         // Number on past anything the crashed process may have sent.
         if let Some(saved) = &resumed {
@@ -167,6 +172,7 @@ impl Serial {
         }
         Ok(Self {
             source,
+            waiting,
             output,
             batch: config.batch,
             pending: Vec::with_capacity(config.batch),
@@ -191,7 +197,16 @@ impl Stage for Serial {
     }
 
     fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
-        let samples = self.source.samples();
+        if self.source.is_none() {
+            if let Some(waiting) = self.waiting.as_mut() {
+                self.source = waiting.poll()?;
+            }
+            if self.source.is_none() {
+                return Ok(Step::Within(POLL));
+            }
+            self.waiting = None;
+        }
+        let samples = self.source.as_ref().expect("started").samples();
         match samples.recv_timeout(POLL) {
             Ok(first) => {
                 self.pending.push(to_sample(first));
@@ -222,7 +237,10 @@ impl Stage for Serial {
     }
 
     fn stats(&self) -> StageStats {
-        let bad = self.source.stats().bad.snapshot().total();
+        let bad = self
+            .source
+            .as_ref()
+            .map_or(0, |s| s.stats().bad.snapshot().total());
         stats(&[], &[self.output.counters()], bad)
     }
 }
