@@ -65,13 +65,23 @@ impl Keys for Config {
     }
 }
 
-/// `sample` corrected by `model`.
+/// `sample` corrected by `model`, flagged CORRECTED unless `model` is the identity (which
+/// changes nothing).
 pub fn corrected(model: &Model, sample: &Sample) -> Sample {
+    if *model == Model::identity() {
+        return *sample;
+    }
     let a = model.apply(&nalgebra::Vector3::from(sample.a()));
     let mut out = *sample;
     out.set_a([a.x, a.y, a.z]);
     out.flags |= flags::CORRECTED;
     out
+}
+
+/// The calibration an estimator's record gives, if any: before its first equation it
+/// publishes its prior (counting motions and references), which is no calibration.
+fn calibration_of(record: &CalibrationRecord) -> Option<Model> {
+    (record.equations > 0).then(|| record.model())
 }
 
 struct Correct {
@@ -123,8 +133,8 @@ impl Stage for Correct {
         } = self;
         if let Some(calibrations) = calibrations {
             calibrations.drain(|batch, _| {
-                if let Some(latest) = batch.last() {
-                    *model = Some(latest.model());
+                if let Some(latest) = batch.iter().rev().find_map(calibration_of) {
+                    *model = Some(latest);
                 }
             })?;
         }
