@@ -72,8 +72,11 @@ fn the_demo_calibrates_online_as_the_offline_command_does() {
         .expect("the demo ends by itself");
     let log = run.stderr();
     assert!(status.success(), "{log}");
-    let online = CalibrationFile::load(&dir.path().join("demo-calibration.json")).unwrap();
-    let truth = CalibrationFile::load(&dir.path().join("demo-truth.json")).unwrap();
+    // Run under another name, the demo's files take that name.
+    assert!(!dir.path().join("demo-calibration.json").exists());
+    let online =
+        CalibrationFile::load(&dir.path().join(format!("{name}-calibration.json"))).unwrap();
+    let truth = CalibrationFile::load(&dir.path().join(format!("{name}-truth.json"))).unwrap();
     let (t, s, b) = max_abs_diff(&online, &truth);
     // Slides and a six-face tumble at 0.02 m/s^2 noise: the posterior std of T is ~6e-5 and of
     // b ~4e-4 (see the estimate's own `std`); 5 sigma.
@@ -102,7 +105,7 @@ fn the_demo_calibrates_online_as_the_offline_command_does() {
         String::from_utf8_lossy(&out.stderr)
     );
     let same_refs = std::fs::read_to_string(dir.path().join("refs.toml")).unwrap()
-        == std::fs::read_to_string(dir.path().join("demo-references.toml")).unwrap();
+        == std::fs::read_to_string(dir.path().join(format!("{name}-references.toml"))).unwrap();
     assert!(
         same_refs,
         "the sim stage and `calflow sim` simulate the same session"
@@ -177,7 +180,7 @@ fn the_table_pipeline_runs_a_trained_network_live() {
         .wait_timeout(Duration::from_secs(60))
         .expect("the table run ends by itself");
     assert!(status.success(), "{}", run.stderr());
-    let corrected = read_recording(&dir.path().join("table-session.csv"));
+    let corrected = read_recording(&dir.path().join(format!("{name}-session.csv")));
     let verify = std::fs::read_to_string(dir.path().join("verify.csv")).unwrap();
     let rows: Vec<Vec<f64>> = verify
         .lines()
@@ -226,7 +229,15 @@ fn a_recorded_session_replays_to_the_same_calibration() {
         assert!(status.success(), "{file}: {}", run.stderr());
         assert_clean(&name);
     };
-    run("recorded.toml", &recorded, &["--set", "source.speed=0"]);
+    let files = [
+        "--set",
+        "source.references=sim-refs.toml",
+        "--set",
+        "rls.references=sim-refs.toml",
+    ];
+    let mut sets = vec!["--set", "source.speed=0", "--set", "rls.output=online.json"];
+    sets.extend(files);
+    run("recorded.toml", &recorded, &sets);
     // With the references the simulator wrote; recording elsewhere than the file it reads,
     // and keeping the first calibration.
     let sets = [
@@ -234,10 +245,12 @@ fn a_recorded_session_replays_to_the_same_calibration() {
         "session.path=again.csv",
         "--set",
         "rls.output=replayed.json",
+        "--set",
+        "rls.references=sim-refs.toml",
     ];
     run("replayed.toml", &replayed, &sets);
 
-    let online = CalibrationFile::load(&dir.path().join("demo-calibration.json")).unwrap();
+    let online = CalibrationFile::load(&dir.path().join("online.json")).unwrap();
     let replayed = CalibrationFile::load(&dir.path().join("replayed.json")).unwrap();
     assert_eq!(
         online.equations, replayed.equations,

@@ -229,7 +229,8 @@ impl Calibrator {
         let c = self.config;
         if let Err(reason) = check_slide(&self.model(), motion, &direction, distance, &c.rejection)
         {
-            tracing::warn!(motion = matched.index, "slide rejected: {reason}");
+            // Numbered from 1, as the marks are.
+            tracing::warn!(motion = matched.index + 1, "slide rejected: {reason}");
             self.rejections.push(Rejection {
                 motion: matched.index,
                 t0: motion.t0,
@@ -415,7 +416,10 @@ impl Calibrator {
             let _ = writeln!(
                 out,
                 "rejected motion {} ({:.2}-{:.2} s): {}",
-                r.motion, r.t0, r.t1, r.reason
+                r.motion + 1,
+                r.t0,
+                r.t1,
+                r.reason
             );
         }
         for hint in &status.hints {

@@ -293,11 +293,11 @@ impl StatusView {
                 .map(|s| s.label())
                 .unwrap_or("?");
             lines.push(format!(
-                "{:<12} {:<10} {:>9.0} {:>9.0} {:>6} {:>5} {:>8}",
+                "{:<12} {:<10} {:>9} {:>9} {:>6} {:>5} {:>8}",
                 text_of(&stage.name),
                 state,
-                stats.rate_in,
-                stats.rate_out,
+                rate(stats.rate_in),
+                rate(stats.rate_out),
                 stats.lost,
                 stats.bad_input,
                 stage.restarts
@@ -495,4 +495,14 @@ fn terminal_size() -> Option<(usize, usize)> {
     let rc = unsafe { libc::ioctl(2, libc::TIOCGWINSZ, &mut size) };
     (rc == 0 && size.ws_col > 0 && size.ws_row > 0)
         .then(|| (size.ws_col as usize, size.ws_row as usize))
+}
+
+/// A rate for the view: whole numbers, but a low-rate stage (the estimator: an equation every
+/// few seconds) with its decimal, so that it does not read as idle.
+fn rate(per_second: f64) -> String {
+    if per_second > 0.0 && per_second < 10.0 {
+        format!("{per_second:.1}")
+    } else {
+        format!("{per_second:.0}")
+    }
 }

@@ -290,9 +290,33 @@ impl Pipeline {
     /// Runs the pipeline under another name (its streams become `calflow/NAME/...`).
     pub fn rename(&mut self, name: &str) -> Result<(), PipelineError> {
         check_name(name).map_err(|m| invalid(format!("--name: {m}")))?;
-        self.name = name.to_string();
+        let old = std::mem::replace(&mut self.name, name.to_string());
+        // The run's own output files take its name, so that a renamed copy does not
+        // overwrite the original's: `demo-calibration.json` becomes `NAME-calibration.json`,
+        // and a stage reading such a file (rls reading the sim's references) follows.
+        let mut renamed = std::collections::BTreeMap::new();
         for stage in &mut self.stages {
             stage.spec.pipeline = name.to_string();
+            for (key, value) in stage.spec.config.iter_mut() {
+                if !OUTPUT_KEYS.contains(&(stage.spec.kind.as_str(), key.as_str())) {
+                    continue;
+                }
+                if let toml::Value::String(path) = value {
+                    if let Some(new) = renamed_path(path, &old, name) {
+                        renamed.insert(path.clone(), new.clone());
+                        *path = new;
+                    }
+                }
+            }
+        }
+        for stage in &mut self.stages {
+            for (_, value) in stage.spec.config.iter_mut() {
+                if let toml::Value::String(path) = value {
+                    if let Some(new) = renamed.get(path.as_str()) {
+                        *path = new.clone();
+                    }
+                }
+            }
         }
         Ok(())
     }
@@ -912,5 +936,50 @@ path = "in.csv"
             err.starts_with("p.toml:3: stage `f`: executable `./nope/prog` does not exist"),
             "{err}"
         );
+    }
+}
+
+/// The keys that name files a stage writes: `(kind, key)`.
+const OUTPUT_KEYS: &[(&str, &str)] = &[
+    ("rls", "output"),
+    ("rls", "state"),
+    ("sim", "truth"),
+    ("sim", "references"),
+    ("record", "path"),
+];
+
+/// `path` with its pipeline name `old` replaced by `new`, for a relative path whose file name
+/// starts with `old-` (the pipeline's own output, as the shipped pipelines name them).
+fn renamed_path(path: &str, old: &str, new: &str) -> Option<String> {
+    if old == new || path.starts_with('/') {
+        return None;
+    }
+    let (dir, file) = match path.rsplit_once('/') {
+        Some((dir, file)) => (format!("{dir}/"), file),
+        None => (String::new(), path),
+    };
+    let rest = file.strip_prefix(old)?.strip_prefix('-')?;
+    Some(format!("{dir}{new}-{rest}"))
+}
+
+#[cfg(test)]
+mod rename_tests {
+    use super::renamed_path;
+
+    #[test]
+    fn a_renamed_run_renames_its_own_files_only() {
+        let r = |p| renamed_path(p, "demo", "smoothdemo");
+        assert_eq!(
+            r("demo-calibration.json").as_deref(),
+            Some("smoothdemo-calibration.json")
+        );
+        assert_eq!(
+            r("out/demo-truth.json").as_deref(),
+            Some("out/smoothdemo-truth.json")
+        );
+        assert_eq!(r("/abs/demo-calibration.json"), None);
+        assert_eq!(r("refs.toml"), None);
+        assert_eq!(r("demonstration.json"), None);
+        assert_eq!(r("live"), None);
     }
 }
