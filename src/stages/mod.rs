@@ -5,6 +5,7 @@ pub mod command;
 pub mod correct;
 pub mod infer;
 pub mod integrate;
+pub mod live_marks;
 pub mod record;
 pub mod replay;
 pub mod rls;
