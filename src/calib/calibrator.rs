@@ -672,7 +672,8 @@ mod tests {
         assert!(calibrator.rejections()[0]
             .reason
             .contains("from the reference"));
-        assert!(calibrator.summary().contains("rejected motion 3"));
+        // Motions are counted from 1 in words, as marks are.
+        assert!(calibrator.summary().contains("rejected motion 4"));
         let file = calibrator.calibration_file();
         assert_eq!(file.equations["rejected"][0]["motion"], 3);
         // Without the bad slide the calibration is still good.
