@@ -128,6 +128,39 @@ fn wait_counts(path: &Path, motions: u64, references: u64) {
     );
 }
 
+/// Waits until the estimator's published estimate counts `motions` and `references`: read
+/// from its stream, since its file is written only once an estimate rests on an equation.
+fn wait_live_counts(name: &str, motions: u64, references: u64) {
+    use calflow::runtime::port::{public_name, Flavour, Input};
+    use calflow::runtime::records::CalibrationRecord;
+    use iceoryx2::prelude::*;
+    let node = NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let service = public_name(name, "rls", "calibration");
+    let mut input = None;
+    let mut latest: Option<(u64, u64)> = None;
+    let ok = eventually(Duration::from_secs(30), || {
+        if input.is_none() {
+            input =
+                Input::<CalibrationRecord>::open_existing(&node, &service, Flavour::Public).ok();
+        }
+        if let Some(input) = &input {
+            let _ = input.drain(|batch, _| {
+                if let Some(last) = batch.last() {
+                    latest = Some((last.motions, last.references));
+                }
+            });
+        }
+        latest.is_some_and(|(m, r)| m >= motions && r >= references)
+    });
+    assert!(
+        ok,
+        "{service}: expected {motions} motions and {references} references, have {latest:?}"
+    );
+}
+
 /// `calflow mark` for `reference`, as the operator types it; returns what it printed.
 fn mark(dir: &Path, name: &str, reference: &Reference, id: Option<&str>) -> String {
     let command = references::mark_command(reference);
@@ -272,7 +305,7 @@ fn marks_before_or_after_their_motions_give_the_calibration_of_the_references_fi
         .collect();
     let mut next = 0;
     let after = run_session(dir, &session, "live", "after", &pauses, |name, k| {
-        wait_counts(&json, k as u64 + 1, k as u64);
+        wait_live_counts(name, k as u64 + 1, k as u64);
         let said = mark(dir, name, &session.references[k], None);
         let (t0, t1) = session.motions[k];
         assert!(
