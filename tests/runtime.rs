@@ -385,7 +385,9 @@ path = "out.csv"
             );
         }
     }
-    assert_eq!(gaps, 1, "one hole, where the stage died");
+    // The restarted stage resumed from its checkpoint and its writer's replay: no hole.
+    assert_eq!(gaps, 0, "no hole where the stage died");
+    assert_eq!(rows.len(), n, "every sample once");
     let last_t = (n - 1) as f64 / rate;
     assert!(
         (rows.last().unwrap()[t] - last_t).abs() < 1e-6,
@@ -396,7 +398,7 @@ path = "out.csv"
 /// A user's filter stage (the lowpass example, which runs through `run_filter`): it may
 /// change the sample count, so it numbers on past its old stream after a restart.
 #[test]
-fn a_killed_custom_stage_numbers_on_and_flags_the_hole() {
+fn a_killed_custom_stage_resumes_without_a_hole() {
     let lowpass = example("lowpass");
     let stage = format!(
         "[stages.fix]\nkind = \"command\"\nexecutable = \"{}\"\ninput = \"source\"\nalpha = 0.25\n",
@@ -421,7 +423,7 @@ fn a_killed_custom_stage_numbers_on_and_flags_the_hole() {
 
 /// The network stage keeps its input's numbering, so its stream goes on after a restart.
 #[test]
-fn a_killed_infer_stage_keeps_the_numbering_and_flags_the_hole() {
+fn a_killed_infer_stage_resumes_without_a_hole() {
     let stage = "[stages.fix]\nkind = \"infer\"\ninput = \"source\"\nnetwork = \"net.json\"\n";
     a_restarted_stage_numbers_on(stage, train_a_network, |run| kill_stage(run, "fix"));
 }
