@@ -298,7 +298,6 @@ fn marks_before_or_after_their_motions_give_the_calibration_of_the_references_fi
     // Each mark once the estimator has its motion: right after the next motion began.
     // Motion k has reached the estimator once motion k+1 (or the closing step) has begun;
     // 0.8 s in, the detector has seen it begin.
-    let json = dir.join("after.json");
     let step = session.lines[session.lines.len() - 400].0;
     let pauses: Vec<f64> = (0..n)
         .map(|k| session.motions.get(k + 1).map_or(step, |m| m.0) + 0.8)

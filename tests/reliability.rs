@@ -197,7 +197,10 @@ fn killing_rls_and_correct_loses_no_equation() {
             assert_eq!(late[flags] as u32 & 4, 4, "corrected again within a tick");
         }
     }
-    assert_eq!(holes, 1, "correct died once");
+    assert_eq!(
+        holes, 0,
+        "correct resumed from its writer's replay: no hole"
+    );
 }
 
 /// kill -9 of the simulator, then of the detector, of the integrator and of the detector

@@ -617,8 +617,10 @@ impl<T: Record> Output<T> {
                     }
                 })
                 .map_err(failed)?;
-            // The public copy costs a loan and a copy; skip it while nobody taps.
-            if self.public.has_readers() {
+            // The public copy costs a loan and a copy; a sample stream skips it while nobody
+            // taps. The low-rate streams always send it, so that its history hands a tap that
+            // joins later the latest record at once (the estimate, say).
+            if self.public.has_readers() || T::TYPE_NAME != super::records::Sample::TYPE_NAME {
                 self.public
                     .send_with(chunk.len(), &item, |_| {})
                     .map_err(failed)?;
@@ -886,6 +888,13 @@ impl<T: Record> Input<T> {
         }
         *self.replay_request.borrow_mut() = Some(publisher);
         Ok(())
+    }
+
+    /// Expects `seq` next, for a reader restarted on an edge with a history instead of a
+    /// replay (regressors, calibrations): what the history holds before it is dropped as
+    /// already had, and a history that does not reach back to it is a loss.
+    pub fn expect_from(&self, seq: u64) {
+        self.next_seq.set(Some(seq));
     }
 
     /// The writer has finished and exited, so its end of stream will not come: the stream

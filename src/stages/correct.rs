@@ -12,7 +12,7 @@ use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::port::{Input, Output, OutputPort, PortCounters};
 use crate::runtime::records::{flags, CalibrationRecord, Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -176,7 +176,12 @@ impl Stage for Correct {
 
     fn stats(&self) -> StageStats {
         let mut inputs = vec![self.samples.counters()];
-        inputs.extend(self.calibrations.as_ref().map(|c| c.counters()));
+        // Only the latest calibration matters: older ones a restart never saw are no loss.
+        inputs.extend(self.calibrations.as_ref().map(|c| PortCounters {
+            gaps: 0,
+            lost: 0,
+            ..c.counters()
+        }));
         stats(&inputs, &[self.output.counters()], 0)
     }
 }

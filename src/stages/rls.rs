@@ -174,6 +174,9 @@ struct State {
     next_calibration: u64,
     /// Whether the files this session replaces were kept as `NAME.prev`.
     kept_previous: bool,
+    /// The sequence number of the next regressor record, for a restart in this run.
+    #[serde(default)]
+    regressors_next: u64,
     /// The ids of the live marks taken and the motions seen, to answer `calflow mark`.
     #[serde(default)]
     marks: super::live_marks::TakenMarks,
@@ -253,6 +256,7 @@ fn record(state: &State, t: f64) -> CalibrationRecord {
     r.rejected = calibrator.rejections().len() as u64;
     r.model = kind as u32;
     r.references = state.references_used as u64;
+    r.motions = calibrator.motions() as u64;
     let names = kind.names();
     let bit = |index: usize, position: usize, r: &mut CalibrationRecord| {
         if status.unobservable.contains(&names[index]) {
@@ -323,6 +327,7 @@ impl Rls {
                     references_used: 0,
                     next_calibration: 0,
                     kept_previous: false,
+                    regressors_next: 0,
                     marks: Default::default(),
                 }
             }
@@ -335,6 +340,9 @@ impl Rls {
             _ => None,
         };
         let regressors = ctx.input::<RegressorRecord>("regressors")?;
+        // The edge's history hands a restarted estimator what it missed; what it had is
+        // dropped by seq (and by session time, see `position`).
+        regressors.expect_from(state.regressors_next);
         let marks = match source {
             Source::Live => Some(super::live_marks::LiveMarks::open(
                 ctx.node(),
@@ -490,6 +498,7 @@ impl Stage for Rls {
     }
 
     fn state(&mut self) -> anyhow::Result<&State> {
+        self.state.regressors_next = self.regressors.next_seq().unwrap_or(0);
         Ok(&self.state)
     }
 
