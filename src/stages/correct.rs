@@ -204,12 +204,10 @@ mod tests {
         let mut model = Model::identity();
         model.b = nalgebra::Vector3::new(0.5, 0.0, 0.0);
         std::thread::sleep(std::time::Duration::from_millis(200));
-        stage
-            .send(
-                "calibration",
-                &[CalibrationRecord::from_model(&model, 9.80665)],
-            )
-            .unwrap();
+        // An estimate that rests on an equation (the estimator's prior does not count).
+        let mut estimate = CalibrationRecord::from_model(&model, 9.80665);
+        estimate.equations = 1;
+        stage.send("calibration", &[estimate]).unwrap();
         std::thread::sleep(std::time::Duration::from_millis(200));
         stage
             .send("samples", &[Sample::new(0.1, [1.0, 2.0, 3.0])])
