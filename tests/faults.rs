@@ -201,32 +201,6 @@ fn eventually_fast(timeout: Duration, mut condition: impl FnMut() -> bool) -> bo
     false
 }
 
-/// T, S and b of a calibration JSON, flattened.
-fn parameters(path: &Path) -> Vec<f64> {
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let mut values = Vec::new();
-    for key in ["T", "S"] {
-        for row in json[key].as_array().unwrap() {
-            values.extend(row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()));
-        }
-    }
-    values.extend(
-        json["b"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap()),
-    );
-    values
-}
-
-fn equations(path: &Path) -> serde_json::Value {
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    json["equations"].clone()
-}
-
 /// Every fault at every phase of `stage`: each run ends, and either exits 0 with the
 /// fault-free calibration or fails naming the stage.
 fn every_fault_of(stage: &str) {

@@ -84,32 +84,6 @@ fn run_to_end(run: &mut Running) -> String {
     log
 }
 
-/// T, S and b of a calibration JSON, flattened.
-fn parameters(path: &Path) -> Vec<f64> {
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let mut values = Vec::new();
-    for key in ["T", "S"] {
-        for row in json[key].as_array().unwrap() {
-            values.extend(row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()));
-        }
-    }
-    values.extend(
-        json["b"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap()),
-    );
-    values
-}
-
-fn equations(path: &Path) -> serde_json::Value {
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    json["equations"].clone()
-}
-
 /// The calibration in `dir` is the fault-free one of `clean_dir` (`expected`, its
 /// parameters): every parameter within 1e-9, the same equation counts.
 fn assert_same_calibration(dir: &Path, clean_dir: &Path, expected: &[f64]) {

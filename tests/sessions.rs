@@ -112,16 +112,28 @@ fn a_saved_estimate_is_resumed_only_when_asked_and_under_its_keys() {
 
     let first = pipeline(dir.path(), 3, 0, "");
     let out = run_to_end(dir.path(), &first, &unique_name("first"));
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let first_calibration = read("calibration.json");
 
     // Another sensor, the same state file: a fresh estimate, not the first one's.
     let second = pipeline(dir.path(), 7, 0, "");
     let out = run_to_end(dir.path(), &second, &unique_name("second"));
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let second_calibration = read("calibration.json");
     assert_ne!(second_calibration, first_calibration, "its own calibration");
-    assert_eq!(read("calibration.json.prev"), first_calibration, "the first kept");
+    assert_eq!(
+        read("calibration.json.prev"),
+        first_calibration,
+        "the first kept"
+    );
     assert!(dir.path().join("state.json.prev").exists());
 
     // Resumed under another model: one line naming the key.
@@ -129,6 +141,13 @@ fn a_saved_estimate_is_resumed_only_when_asked_and_under_its_keys() {
     let out = run_to_end(dir.path(), &other, &unique_name("other"));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
-    assert!(stderr.contains("`model`") && stderr.contains("state.json"), "{stderr}");
-    assert_eq!(read("calibration.json"), second_calibration, "nothing replaced");
+    assert!(
+        stderr.contains("`model`") && stderr.contains("state.json"),
+        "{stderr}"
+    );
+    assert_eq!(
+        read("calibration.json"),
+        second_calibration,
+        "nothing replaced"
+    );
 }

@@ -229,36 +229,11 @@ impl Stage for Integrate {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
-    use crate::runtime::harness::Harness;
-
     /// The detector's streams of a session through the real stage, in-process: one rest
     /// record per rest and one regressor record per motion.
     #[test]
     fn every_motion_gives_its_regressors() {
-        let (samples, scenario) = super::super::test_session();
-        let mut segment = Harness::new("segment", "")
-            .output::<Sample>("samples")
-            .output::<SegmentRecord>("segments")
-            .start()
-            .unwrap();
-        segment.send("samples", &samples).unwrap();
-        segment.end_input::<Sample>("samples").unwrap();
-        segment.finish().unwrap();
-        let mut stage = Harness::new("integrate", "")
-            .output::<RegressorRecord>("regressors")
-            .start()
-            .unwrap();
-        stage
-            .send("segments", &segment.received::<SegmentRecord>("segments"))
-            .unwrap();
-        stage
-            .send("samples", &segment.received::<Sample>("samples"))
-            .unwrap();
-        stage.end_input::<SegmentRecord>("segments").unwrap();
-        stage.end_input::<Sample>("samples").unwrap();
-        assert_eq!(stage.finish().unwrap(), Ending::Finished);
-        let out: Vec<RegressorRecord> = stage.received("regressors");
+        let (out, scenario) = crate::stages::test_regressors();
         let motions = out
             .iter()
             .filter(|r| r.kind == crate::runtime::records::segment_kind::MOTION)

@@ -309,3 +309,40 @@ pub(crate) fn test_session() -> (Vec<crate::runtime::records::Sample>, crate::si
         .collect();
     (samples, scenario)
 }
+
+/// The test session through the real `segment` and `integrate` stages, in-process: the
+/// regressors an estimator gets.
+#[cfg(test)]
+pub(crate) fn test_regressors() -> (
+    Vec<crate::runtime::records::RegressorRecord>,
+    crate::sim::Scenario,
+) {
+    use crate::runtime::harness::Harness;
+    use crate::runtime::records::{RegressorRecord, Sample, SegmentRecord};
+    let (samples, scenario) = test_session();
+    let mut segment = Harness::new("segment", "")
+        .output::<Sample>("samples")
+        .output::<SegmentRecord>("segments")
+        .start()
+        .unwrap();
+    segment.send("samples", &samples).unwrap();
+    segment.end_input::<Sample>("samples").unwrap();
+    segment.finish().unwrap();
+    let mut integrate = Harness::new("integrate", "")
+        .output::<RegressorRecord>("regressors")
+        .start()
+        .unwrap();
+    integrate
+        .send("segments", &segment.received::<SegmentRecord>("segments"))
+        .unwrap();
+    integrate
+        .send("samples", &segment.received::<Sample>("samples"))
+        .unwrap();
+    integrate.end_input::<SegmentRecord>("segments").unwrap();
+    integrate.end_input::<Sample>("samples").unwrap();
+    assert_eq!(
+        integrate.finish().unwrap(),
+        crate::runtime::driver::Ending::Finished
+    );
+    (integrate.received("regressors"), scenario)
+}

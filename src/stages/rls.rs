@@ -655,49 +655,21 @@ fn print_summary(stage: &str, summary: &str) {
 mod tests {
     use super::*;
     use crate::runtime::harness::Harness;
-    use crate::runtime::records::{Sample, SegmentRecord};
 
     /// A session's regressors with their references through the real stage, in-process:
     /// the last estimate uses every motion and is close to the simulated truth.
     #[test]
     fn a_session_is_estimated_close_to_the_truth() {
         let dir = tempfile::tempdir().unwrap();
-        let (samples, scenario) = super::super::test_session();
+        let (regressors, scenario) = super::super::test_regressors();
         let refs = dir.path().join("refs.toml");
         std::fs::write(&refs, crate::io::references::to_toml(&scenario.references)).unwrap();
-        let mut segment = Harness::new("segment", "")
-            .output::<Sample>("samples")
-            .output::<SegmentRecord>("segments")
-            .start()
-            .unwrap();
-        segment.send("samples", &samples).unwrap();
-        segment.end_input::<Sample>("samples").unwrap();
-        segment.finish().unwrap();
-        let mut integrate = Harness::new("integrate", "")
-            .output::<RegressorRecord>("regressors")
-            .start()
-            .unwrap();
-        integrate
-            .send("segments", &segment.received::<SegmentRecord>("segments"))
-            .unwrap();
-        integrate
-            .send("samples", &segment.received::<Sample>("samples"))
-            .unwrap();
-        integrate.end_input::<SegmentRecord>("segments").unwrap();
-        integrate.end_input::<Sample>("samples").unwrap();
-        integrate.finish().unwrap();
-
         let keys = format!("references = {:?}", refs.display().to_string());
         let mut stage = Harness::new("rls", &keys)
             .output::<CalibrationRecord>("calibration")
             .start()
             .unwrap();
-        stage
-            .send(
-                "regressors",
-                &integrate.received::<RegressorRecord>("regressors"),
-            )
-            .unwrap();
+        stage.send("regressors", &regressors).unwrap();
         stage.end_input::<RegressorRecord>("regressors").unwrap();
         assert_eq!(stage.finish().unwrap(), Ending::Finished);
         let last = *stage

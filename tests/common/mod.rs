@@ -453,3 +453,29 @@ impl Drop for Guard {
         let _ = child.wait();
     }
 }
+
+/// T, S and b of a calibration JSON, flattened.
+pub fn parameters(path: &Path) -> Vec<f64> {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let mut values = Vec::new();
+    for key in ["T", "S"] {
+        for row in json[key].as_array().unwrap() {
+            values.extend(row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()));
+        }
+    }
+    values.extend(
+        json["b"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap()),
+    );
+    values
+}
+
+pub fn equations(path: &Path) -> serde_json::Value {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    json["equations"].clone()
+}
