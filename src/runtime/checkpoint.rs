@@ -71,34 +71,9 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         Ok(Some(state))
     }
 
-    /// The state to run with: what this stage's previous process saved in this run (the bool
-    /// is true: a restart, resume the inputs from it), or else `fresh()`, saved at once so
-    /// that a crash before the first periodic checkpoint resumes from the start.
-    pub fn load_or_start(
-        &mut self,
-        fresh: impl FnOnce() -> S,
-    ) -> Result<(S, bool), CheckpointError> {
-        if let Some(saved) = self.load()? {
-            tracing::info!("resuming from the checkpoint");
-            return Ok((saved, true));
-        }
-        let state = fresh();
-        self.save(&state)?;
-        Ok((state, false))
-    }
-
-    /// Counts `records` more as read and saves `state` if a checkpoint is due. Call it after
-    /// the output for those records has been sent: a restart from an older checkpoint sends
-    /// it again (readers drop it by sequence number), never less.
-    pub fn save_if_due(&mut self, records: usize, state: &S) -> Result<(), CheckpointError> {
-        if self.due(records) {
-            self.save(state)?;
-        }
-        Ok(())
-    }
-
-    /// Counts `records` more as read; whether a checkpoint is due. For a stage that must do
-    /// something first (flush a file) before its state is worth saving.
+    /// Counts `records` more as read; whether a checkpoint is due. Save after the output for
+    /// those records has been sent: a restart from an older checkpoint sends it again
+    /// (readers drop it by sequence number), never less.
     pub fn due(&mut self, records: usize) -> bool {
         self.records_since += records;
         self.records_since > 0
@@ -182,12 +157,15 @@ mod tests {
             checkpoint.load().unwrap().is_none(),
             "nothing before the first save"
         );
-        checkpoint.save_if_due(1, &vec![1]).unwrap();
+        if checkpoint.due(1) {
+            checkpoint.save(&vec![1]).unwrap();
+        }
         assert!(
             checkpoint.load().unwrap().is_none(),
             "one record is not yet due"
         );
-        checkpoint.save_if_due(RECORDS, &vec![1, 2]).unwrap();
+        assert!(checkpoint.due(RECORDS));
+        checkpoint.save(&vec![1, 2]).unwrap();
         assert_eq!(checkpoint.load().unwrap(), Some(vec![1, 2]));
         std::fs::write(dir.join("stage.checkpoint.json"), "{").unwrap();
         let error = checkpoint.load().unwrap_err().to_string();
@@ -196,22 +174,9 @@ mod tests {
     }
 
     #[test]
-    fn load_or_start_saves_the_fresh_state_and_resumes_what_was_saved() {
-        let dir =
-            std::env::temp_dir().join(format!("calflow-checkpoint-start-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let mut first = Checkpoint::<u64>::new(Some(&dir), "stage");
-        assert_eq!(first.load_or_start(|| 5).unwrap(), (5, false));
-        // The next process of the stage finds the fresh state, before any periodic save.
-        let mut second = Checkpoint::<u64>::new(Some(&dir), "stage");
-        assert_eq!(second.load_or_start(|| 9).unwrap(), (5, true));
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    #[test]
     fn without_a_run_directory_nothing_is_kept() {
         let mut checkpoint = Checkpoint::<u32>::new(None, "stage");
-        checkpoint.save_if_due(RECORDS, &7).unwrap();
+        checkpoint.save(&7).unwrap();
         assert!(checkpoint.load().unwrap().is_none());
     }
 }
