@@ -9,6 +9,8 @@ use iceoryx2::prelude::ZeroCopySend;
 pub trait Record: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {
     /// The iceoryx2 type name, also shown by `calflow list`.
     const TYPE_NAME: &'static str;
+    /// How the runtime carries this type; streams of bookkeeping need nothing more.
+    const DELIVERY: Delivery = Delivery::BOOKKEEPING;
     fn seq(&self) -> u64;
     fn set_seq(&mut self, seq: u64);
     /// Time of the record, seconds.
@@ -17,6 +19,69 @@ pub trait Record: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {
     fn csv_header() -> &'static str;
     /// One CSV line of values, in the order of `csv_header`.
     fn csv_row(&self) -> String;
+}
+
+/// How the runtime carries a record type, declared with the type so that every process that
+/// opens its services agrees (see `runtime::port`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Delivery {
+    /// Batches the lossless edge keeps for a reader that subscribes later. A publisher only
+    /// delivers to live subscribers, so without a history whatever is sent while a reader is
+    /// dead is lost.
+    pub history: usize,
+    /// Records a writer keeps for readers that restart and ask for a replay.
+    pub replay: usize,
+    /// When the public copy is sent.
+    pub public: PublicCopy,
+}
+
+/// When an output sends the public copy of a batch, which costs a loan and a copy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PublicCopy {
+    /// Always, so that its history hands a tap that joins later the latest record at once
+    /// (the estimate, say).
+    Always,
+    /// Only while someone taps: a high-rate stream skips the copy otherwise.
+    WhileTapped,
+}
+
+impl Delivery {
+    /// Neither history nor replay (statistics, statuses, acknowledgements).
+    pub const BOOKKEEPING: Self = Self {
+        history: 0,
+        replay: 0,
+        public: PublicCopy::Always,
+    };
+
+    /// A low-rate stream, one record per segment or per update: it keeps its last
+    /// [`Qos::LOSSLESS_BUFFER`] batches (minutes of a session) for a restarted reader, which
+    /// skips what it had already used.
+    ///
+    /// [`Qos::LOSSLESS_BUFFER`]: crate::runtime::port::Qos::LOSSLESS_BUFFER
+    pub const HISTORY: Self = Self {
+        history: crate::runtime::port::Qos::LOSSLESS_BUFFER,
+        ..Self::BOOKKEEPING
+    };
+
+    /// A stream whose writer keeps its last `records` for a replay.
+    pub const fn replayed(records: usize) -> Self {
+        Self {
+            replay: records,
+            ..Self::BOOKKEEPING
+        }
+    }
+
+    /// A sample stream at up to kHz. A history would be stale and large, so its writer keeps
+    /// 4 MiB of `R` for a replay instead: 75 s at 1 kHz and more than a dead reader's full
+    /// buffer of the largest batches, which is what a reader can have missed since its last
+    /// checkpoint (see `stages::checkpoint`). The public copy only while tapped.
+    pub const fn samples<R>() -> Self {
+        Self {
+            replay: (4 << 20) / std::mem::size_of::<R>(),
+            public: PublicCopy::WhileTapped,
+            ..Self::BOOKKEEPING
+        }
+    }
 }
 
 /// The `seq` accessors of [`Record`], for a record whose field is named `seq`.
@@ -111,6 +176,7 @@ impl Sample {
 
 impl Record for Sample {
     const TYPE_NAME: &'static str = "calflow::Sample";
+    const DELIVERY: Delivery = Delivery::samples::<Self>();
     seq_accessors!();
     fn time(&self) -> f64 {
         self.t
@@ -221,6 +287,7 @@ impl CalibrationRecord {
 
 impl Record for CalibrationRecord {
     const TYPE_NAME: &'static str = "calflow::Calibration";
+    const DELIVERY: Delivery = Delivery::HISTORY;
     seq_accessors!();
     fn time(&self) -> f64 {
         self.t
@@ -360,6 +427,8 @@ impl SegmentRecord {
 
 impl Record for SegmentRecord {
     const TYPE_NAME: &'static str = "calflow::Segment";
+    /// Thousands: a whole session.
+    const DELIVERY: Delivery = Delivery::replayed(4096);
     seq_accessors!();
     fn time(&self) -> f64 {
         self.t1
@@ -482,6 +551,7 @@ impl RegressorRecord {
 
 impl Record for RegressorRecord {
     const TYPE_NAME: &'static str = "calflow::Regressors";
+    const DELIVERY: Delivery = Delivery::HISTORY;
     seq_accessors!();
     fn time(&self) -> f64 {
         self.t1

@@ -1,0 +1,226 @@
+//! Readers: an input port drains its subscriber, dropping what it had already and counting
+//! gaps (see [`super::sequence`]), and can ask its writer for a replay after a restart.
+
+use std::cell::{Cell, RefCell};
+use std::marker::PhantomData;
+use std::rc::Rc;
+use std::time::Instant;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use super::open::{data_service, event_service, open_error, Flavour, Presence};
+use super::qos::REPLAY_WAIT;
+use super::replay::replay_service;
+use super::sequence::Sequence;
+use super::{event, PortCounters, PortError, Qos};
+use crate::runtime::records::Record;
+
+#[derive(Debug, thiserror::Error)]
+#[error("cannot receive on `{port}`: {detail}")]
+pub struct ReceiveError {
+    pub port: String,
+    pub detail: String,
+}
+
+/// An input port: a subscriber with its listener, checking sequence numbers for gaps.
+///
+/// Methods take `&self` so that a WaitSet can hold the listener while the stage receives.
+pub struct Input<T: Record> {
+    name: String,
+    subscriber: Subscriber<ipc::Service, [T], ()>,
+    /// Shared with the stage driver, which waits on it while the stage owns the port.
+    listener: Rc<Listener<ipc::Service>>,
+    /// What is owed next, what was lost, and whether a replay is awaited.
+    sequence: RefCell<Sequence>,
+    /// Set by [`Input::writer_finished`].
+    writer_gone: Cell<bool>,
+    /// Kept open: it tells the writer to keep a replay ring, and keeps a request deliverable
+    /// until the writer reads it.
+    replay_request: RefCell<Option<Publisher<ipc::Service, u64, ()>>>,
+    ended: Cell<bool>,
+    _record: PhantomData<T>,
+}
+
+impl<T: Record> Input<T> {
+    /// Subscribes to `service` (a lossless name for pipeline edges, a public one for taps),
+    /// creating it if its writer has not started yet.
+    pub fn open(
+        node: &Node<ipc::Service>,
+        service: &str,
+        flavour: Flavour,
+    ) -> Result<Self, PortError> {
+        Self::open_with(node, service, flavour, Presence::OpenOrCreate)
+    }
+
+    /// Subscribes to a stream that must already exist (a tap on a running pipeline).
+    pub fn open_existing(
+        node: &Node<ipc::Service>,
+        service: &str,
+        flavour: Flavour,
+    ) -> Result<Self, PortError> {
+        Self::open_with(node, service, flavour, Presence::MustExist)
+    }
+
+    fn open_with(
+        node: &Node<ipc::Service>,
+        service: &str,
+        flavour: Flavour,
+        presence: Presence,
+    ) -> Result<Self, PortError> {
+        let err = open_error(service);
+        let data = data_service::<T>(node, service, flavour, presence)?;
+        let buffer = match flavour {
+            Flavour::Lossless => Qos::LOSSLESS_BUFFER,
+            Flavour::Public => Qos::TAP_BUFFER,
+        };
+        let subscriber = data
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| err(&e))?;
+        let listener = event_service(node, service, presence)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(&e))?;
+        Ok(Self {
+            name: service.to_string(),
+            subscriber,
+            listener: Rc::new(listener),
+            // A pipeline reader starts before its writer, so the first record it is owed is
+            // seq 0; a reader restarted mid-stream thus counts what it missed as lost. A tap
+            // joins whenever it likes and counts gaps from its first record on.
+            sequence: RefCell::new(Sequence::starting_at(
+                (flavour == Flavour::Lossless).then_some(0),
+            )),
+            replay_request: RefCell::new(None),
+            writer_gone: Cell::new(false),
+            ended: Cell::new(false),
+            _record: PhantomData,
+        })
+    }
+
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// The listener, for the driver to wait on while the stage keeps the port.
+    pub fn listener_handle(&self) -> Rc<Listener<ipc::Service>> {
+        Rc::clone(&self.listener)
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Whether the writer has said the stream ended (and everything before was received).
+    pub fn ended(&self) -> bool {
+        self.ended.get()
+    }
+
+    pub fn counters(&self) -> PortCounters {
+        self.sequence.borrow().counters()
+    }
+
+    /// The sequence number of the next record this reader is owed: what a checkpoint keeps.
+    pub fn next_seq(&self) -> Option<u64> {
+        self.sequence.borrow().next()
+    }
+
+    /// Makes this reader one that survives a crash: call it at start in a stage that
+    /// checkpoints, before it says it is ready. From then on the writer keeps what it sends
+    /// for a replay (see [`Qos::replay`]). With `Some(seq)`, after a restart, it asks the
+    /// writer to send again what it still has from `seq` on and drops what comes twice; what
+    /// the writer no longer has shows as a gap, as it would without the replay.
+    pub fn resume(&self, node: &Node<ipc::Service>, from: Option<u64>) -> Result<(), PortError> {
+        let publisher = replay_service(node, &self.name)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| open_error(&self.name)(&e))?;
+        if let Some(seq) = from {
+            publisher
+                .send_copy(seq)
+                .map_err(|e| open_error(&self.name)(&e))?;
+            self.sequence
+                .borrow_mut()
+                .await_replay(seq, Instant::now() + REPLAY_WAIT);
+        }
+        *self.replay_request.borrow_mut() = Some(publisher);
+        Ok(())
+    }
+
+    /// Expects `seq` next, for a reader restarted on an edge with a history instead of a
+    /// replay (regressors, calibrations): what the history holds before it is dropped as
+    /// already had, and a history that does not reach back to it is a loss.
+    pub fn expect_from(&self, seq: u64) {
+        self.sequence.borrow_mut().expect_from(seq);
+    }
+
+    /// The writer has finished and exited, so its end of stream will not come: the stream
+    /// ends once what is buffered has been drained.
+    pub fn writer_finished(&self) {
+        self.writer_gone.set(true);
+        self.sequence.borrow_mut().stop_awaiting();
+    }
+
+    /// Takes the pending notifications, then hands every waiting batch to `batch` with the
+    /// number of records lost just before it (0 when the sequence is unbroken).
+    pub fn drain(&self, mut batch: impl FnMut(&[T], u64)) -> Result<usize, ReceiveError> {
+        let mut end_seen = false;
+        self.listener
+            .try_wait(|activation| end_seen |= activation.id.as_value() == event::END_OF_STREAM)
+            .map_err(|e| self.receive_error(e))?;
+        let mut received = 0;
+        // Data sent before the end marker is already in our buffer, so draining after seeing
+        // the marker loses nothing.
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| self.receive_error(e))?
+        {
+            let admitted =
+                self.sequence
+                    .borrow_mut()
+                    .admit(sample.payload(), T::seq, Instant::now());
+            let Some((records, lost)) = admitted else {
+                continue;
+            };
+            received += records.len();
+            batch(records, lost);
+        }
+        if end_seen || self.writer_gone.get() {
+            self.ended.set(true);
+        }
+        Ok(received)
+    }
+
+    /// Like [`Input::drain`], for a stream with several independent writers (each
+    /// `calflow mark` numbers its records from 0): every record is handed on, none is taken
+    /// for a repeat by its sequence number. The reader tells repeats apart by their content.
+    pub fn drain_unsequenced(&self, mut batch: impl FnMut(&[T])) -> Result<usize, ReceiveError> {
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| self.receive_error(e))?;
+        let mut received = 0;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| self.receive_error(e))?
+        {
+            let records: &[T] = sample.payload();
+            self.sequence.borrow_mut().count(records.len());
+            received += records.len();
+            batch(records);
+        }
+        Ok(received)
+    }
+
+    fn receive_error(&self, e: impl core::fmt::Debug) -> ReceiveError {
+        ReceiveError {
+            port: self.name.clone(),
+            detail: format!("{e:?}"),
+        }
+    }
+}

@@ -1,0 +1,358 @@
+//! Writers: an output port numbers its records and sends each batch on the lossless edge
+//! (retrying until every reader has it) and, when anyone taps, on the public stream; it
+//! keeps a replay ring for readers that restart.
+
+use std::cell::Cell;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use super::names::{lossless_name, public_name};
+use super::open::{data_service, event_service, open_error, Flavour, Presence};
+use super::qos::{LINGER_GRACE, UNDELIVERED_RETRY, UNDELIVERED_TIMEOUT};
+use super::replay::ReplayRing;
+use super::{event, PortCounters, PortError, Qos};
+use crate::runtime::records::{PublicCopy, Record};
+
+/// One half of a stream (the lossless or the public one): publisher plus notifier.
+struct Writer<T: Record> {
+    service: PubSubFactory<ipc::Service, [T], ()>,
+    publisher: Publisher<ipc::Service, [T], ()>,
+    notifier: Notifier<ipc::Service>,
+    flavour: Flavour,
+}
+
+impl<T: Record> Writer<T> {
+    fn open(node: &Node<ipc::Service>, name: &str, flavour: Flavour) -> Result<Self, PortError> {
+        let err = open_error(name);
+        let service = data_service::<T>(node, name, flavour, Presence::OpenOrCreate)?;
+        let backpressure = match flavour {
+            Flavour::Lossless => BackpressureStrategy::RetryUntilDelivered,
+            Flavour::Public => BackpressureStrategy::DiscardData,
+        };
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(Qos::MAX_BATCH)
+            .backpressure_strategy(backpressure)
+            .create()
+            .map_err(|e| err(&e))?;
+        let notifier = event_service(node, name, Presence::OpenOrCreate)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(&e))?;
+        Ok(Self {
+            service,
+            publisher,
+            notifier,
+            flavour,
+        })
+    }
+
+    fn has_readers(&self) -> bool {
+        self.service.dynamic_config().number_of_subscribers() > 0
+    }
+
+    /// Sends `len` records made by `make(i)`, written straight into the loaned shared memory,
+    /// and hands them once to `sent`.
+    fn send_with(
+        &self,
+        len: usize,
+        make: &impl Fn(usize) -> T,
+        mut sent: impl FnMut(&[T]),
+    ) -> Result<(), WriteError> {
+        let deadline = Instant::now() + UNDELIVERED_TIMEOUT;
+        let mut first = true;
+        loop {
+            let sample = self
+                .publisher
+                .loan_slice_uninit(len)
+                .map_err(|e| WriteError::Failed(format!("{e:?}")))?
+                .write_from_fn(make);
+            if std::mem::take(&mut first) {
+                sent(sample.payload());
+            }
+            let delivered = match sample.send() {
+                Ok(delivered) => delivered,
+                // A lossless send that waits for a full reader fails when a signal cuts its
+                // sleep short (iceoryx2 says InternalError; the batch reached only some
+                // readers). SIGTERM ends the send; anything else (SIGCONT after SIGSTOP, a
+                // debugger) sends it again, and readers that had it drop the copy.
+                Err(_) if crate::runtime::driver::terminated() => {
+                    return Err(WriteError::Terminated)
+                }
+                Err(iceoryx2::port::SendError::InternalError) => continue,
+                Err(e) => return Err(WriteError::Failed(format!("{e:?}"))),
+            };
+            self.notifier
+                .notify_with_custom_event_id(EventId::new(event::DATA))
+                .map_err(|e| WriteError::Failed(format!("{e:?}")))?;
+            let readers = self.service.dynamic_config().number_of_subscribers();
+            if self.flavour == Flavour::Public || delivered >= readers {
+                return Ok(());
+            }
+            // iceoryx2 skips a reader whose buffer is full while it has not yet attached to
+            // the connection (it cannot tell it from a dead one): a producer that starts with
+            // a burst outruns a reader that is still waking. Send the batch again once the
+            // reader had time to attach; readers that got it drop the copy by its sequence
+            // number. A reader that never attaches is dead, and given up after the timeout.
+            if Instant::now() >= deadline {
+                tracing::warn!(
+                    service = %self.service.name(),
+                    "{} of {readers} readers took no batch for {UNDELIVERED_TIMEOUT:?}; sending without them",
+                    readers - delivered
+                );
+                return Ok(());
+            }
+            if crate::runtime::driver::pause(UNDELIVERED_RETRY).is_err() {
+                return Err(WriteError::Terminated);
+            }
+        }
+    }
+
+    fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        // Best effort: a failure here only delays a new reader to the next send.
+        let _ = self.publisher.update_connections();
+    }
+
+    fn end(&self) {
+        // Best effort: a reader that has gone needs no end marker.
+        let _ = self
+            .notifier
+            .notify_with_custom_event_id(EventId::new(event::END_OF_STREAM));
+    }
+}
+
+/// An output port: numbers each record and sends it on the lossless edge and, when anyone
+/// listens, on the public stream.
+pub struct Output<T: Record> {
+    name: String,
+    lossless: Writer<T>,
+    public: Writer<T>,
+    replay: Option<ReplayRing<T>>,
+    /// Whether [`Output::end`] was called: a replay after it is followed by the end again.
+    ended: Cell<bool>,
+    next_seq: u64,
+    counters: PortCounters,
+}
+
+impl<T: Record> Output<T> {
+    pub fn open(
+        node: &Node<ipc::Service>,
+        pipeline: &str,
+        stage: &str,
+        port: &str,
+    ) -> Result<Self, PortError> {
+        let lossless = lossless_name(pipeline, stage, port);
+        Ok(Self {
+            name: format!("{stage}/{port}"),
+            lossless: Writer::open(node, &lossless, Flavour::Lossless)?,
+            public: Writer::open(node, &public_name(pipeline, stage, port), Flavour::Public)?,
+            replay: ReplayRing::open(node, &lossless)?,
+            ended: Cell::new(false),
+            next_seq: 0,
+            counters: PortCounters::default(),
+        })
+    }
+
+    /// Numbers the next record `seq` (a restarted stage resuming its stream).
+    pub fn resume_at(&mut self, seq: u64) {
+        self.next_seq = seq;
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub fn counters(&self) -> PortCounters {
+        self.counters
+    }
+
+    /// Pipeline stages subscribed to this port (on its lossless edge).
+    pub fn readers(&self) -> usize {
+        self.lossless
+            .service
+            .dynamic_config()
+            .number_of_subscribers()
+    }
+
+    /// The sequence number the next record sent will carry.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Sends `records` (split into batches of at most [`Qos::MAX_BATCH`]), assigning their
+    /// sequence numbers.
+    pub fn send(&mut self, records: &mut [T]) -> Result<(), SendError> {
+        for record in records.iter_mut() {
+            record.set_seq(self.next_seq);
+            self.next_seq += 1;
+        }
+        self.send_numbered(records)
+    }
+
+    /// Sends `records` with the sequence numbers they carry: a stage that passes one record on
+    /// for each it receives keeps its input's numbering, so that after it restarts its stream
+    /// goes on from where the input is and its readers see the hole as a gap.
+    pub fn send_numbered(&mut self, records: &[T]) -> Result<(), SendError> {
+        self.send_map(records, |_, record| *record)
+    }
+
+    /// Sends one record for each of `input`, made by `make(index, input)` straight into
+    /// shared memory (no intermediate buffer), with the sequence numbers `make` gives them.
+    pub fn send_map<S>(
+        &mut self,
+        input: &[S],
+        make: impl Fn(usize, &S) -> T,
+    ) -> Result<(), SendError> {
+        self.serve_replays()?;
+        let port = &self.name;
+        let failed = |e| send_error(port, e);
+        for (n, chunk) in input.chunks(Qos::MAX_BATCH).enumerate() {
+            let item = |i: usize| make(n * Qos::MAX_BATCH + i, &chunk[i]);
+            let replay = &mut self.replay;
+            self.lossless
+                .send_with(chunk.len(), &item, |sent| {
+                    if let Some(ring) = replay.as_mut() {
+                        ring.keep(sent);
+                    }
+                })
+                .map_err(failed)?;
+            // See `PublicCopy` for which streams skip it while nobody taps.
+            if T::DELIVERY.public == PublicCopy::Always || self.public.has_readers() {
+                self.public
+                    .send_with(chunk.len(), &item, |_| {})
+                    .map_err(failed)?;
+            }
+            self.counters.records += chunk.len() as u64;
+            self.counters.batches += 1;
+        }
+        if let Some(last) = input.last() {
+            self.next_seq = make(input.len() - 1, last).seq() + 1;
+        }
+        Ok(())
+    }
+
+    /// Sends again, on the lossless edge only, what restarted readers asked for since the
+    /// last look. Called before every send; a writer that may go quiet for long calls it
+    /// from its tick too.
+    pub fn serve_replays(&self) -> Result<(), SendError> {
+        let Some(ring) = &self.replay else {
+            return Ok(());
+        };
+        let Some(from) = ring.requested() else {
+            return Ok(());
+        };
+        let records = ring.since(from);
+        tracing::info!(
+            port = %self.name,
+            from,
+            records = records.len(),
+            "a restarted reader asked for a replay"
+        );
+        for chunk in records.chunks(Qos::MAX_BATCH) {
+            self.lossless
+                .send_with(chunk.len(), &|i| chunk[i], |_| {})
+                .map_err(|e| send_error(&self.name, e))?;
+        }
+        if self.ended.get() {
+            self.lossless.end();
+        }
+        Ok(())
+    }
+
+    /// Connects readers that joined since the last send, handing them the stream's history:
+    /// for a stream that sends rarely, so a new reader need not wait for the next record.
+    pub fn update_connections(&self) {
+        self.lossless.update_connections();
+        self.public.update_connections();
+    }
+
+    /// Tells the taps that the stream has ended (the pipeline's readers go on with the stage's
+    /// successor).
+    pub fn end_public(&self) {
+        self.public.end();
+    }
+
+    /// Tells every reader that the stream has ended.
+    pub fn end(&self) {
+        self.ended.set(true);
+        self.lossless.end();
+        self.public.end();
+    }
+
+    /// How long a finished writer stays after its last reader went: one that keeps a replay
+    /// waits for a crashed reader's successor, whose node removes the dead reader a moment
+    /// before it subscribes and asks for its replay.
+    pub fn linger_grace(&self) -> Duration {
+        if self.replay.as_ref().is_some_and(ReplayRing::has_kept) {
+            LINGER_GRACE
+        } else {
+            Duration::ZERO
+        }
+    }
+}
+
+/// What the stage driver does with any output, whatever its records: serve it, end it, and
+/// linger until its readers have drained it.
+pub trait OutputPort {
+    fn counters(&self) -> PortCounters;
+    fn serve_replays(&self) -> Result<(), SendError>;
+    fn update_connections(&self);
+    fn end(&self);
+    fn end_public(&self);
+    fn readers(&self) -> usize;
+    fn linger_grace(&self) -> Duration;
+}
+
+impl<T: Record> OutputPort for Output<T> {
+    fn counters(&self) -> PortCounters {
+        Output::counters(self)
+    }
+    fn serve_replays(&self) -> Result<(), SendError> {
+        Output::serve_replays(self)
+    }
+    fn update_connections(&self) {
+        Output::update_connections(self)
+    }
+    fn end(&self) {
+        Output::end(self)
+    }
+    fn end_public(&self) {
+        Output::end_public(self)
+    }
+    fn readers(&self) -> usize {
+        Output::readers(self)
+    }
+    fn linger_grace(&self) -> Duration {
+        Output::linger_grace(self)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SendError {
+    #[error("cannot send on `{port}`: {detail}")]
+    Failed { port: String, detail: String },
+    /// SIGTERM or SIGINT came while the send waited for a reader.
+    #[error("stopped while sending")]
+    Terminated,
+}
+
+fn send_error(port: &str, e: WriteError) -> SendError {
+    match e {
+        WriteError::Failed(detail) => SendError::Failed {
+            port: port.to_string(),
+            detail,
+        },
+        WriteError::Terminated => SendError::Terminated,
+    }
+}
+
+/// Why [`Writer::send_with`] gave up.
+enum WriteError {
+    Failed(String),
+    Terminated,
+}

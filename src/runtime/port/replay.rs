@@ -1,0 +1,129 @@
+//! The replay protocol of a lossless edge: a reader restarted after a crash asks on
+//! `.../lossless/replay` for the records from its last checkpoint on, and the writer sends
+//! them again from the ring it keeps (its size is the record type's
+//! [`Delivery::replay`](crate::runtime::records::Delivery::replay)).
+
+use std::cell::Cell;
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use super::names::{replay_name, service_name};
+use super::open::{open_error, open_or_recreate, pubsub_hangs};
+use super::qos::REPLAY_LOOK;
+use super::{PortError, Qos};
+use crate::runtime::records::Record;
+
+/// Opens (or creates) the replay service of a lossless edge. A request is the first sequence
+/// number a reader wants; the writer (and its restarted successor) reads them.
+pub(super) fn replay_service(
+    node: &Node<ipc::Service>,
+    lossless: &str,
+) -> Result<PubSubFactory<ipc::Service, u64, ()>, PortError> {
+    let name = replay_name(lossless);
+    let service = service_name(&name)?;
+    open_or_recreate(
+        node,
+        &name,
+        MessagingPattern::PublishSubscribe,
+        pubsub_hangs,
+        || {
+            node.service_builder(&service)
+                .publish_subscribe::<u64>()
+                .max_publishers(2 * Qos::MAX_PIPELINE_SUBSCRIBERS)
+                .max_subscribers(Qos::MAX_PUBLISHERS)
+                .subscriber_max_buffer_size(Qos::MAX_PIPELINE_SUBSCRIBERS)
+                .max_nodes(Qos::MAX_NODES)
+                .open_or_create()
+        },
+    )
+}
+
+/// The last records a writer sent, kept for readers that ask for a replay.
+pub(super) struct ReplayRing<T: Record> {
+    requests: Subscriber<ipc::Service, u64, ()>,
+    capacity: usize,
+    /// When to look next for requests and for readers that can resume: looking costs more
+    /// than sending a batch, so it is done at most every [`REPLAY_LOOK`].
+    next_look: Cell<Instant>,
+    /// `None` until the first send.
+    records: Option<VecDeque<T>>,
+}
+
+impl<T: Record> ReplayRing<T> {
+    pub(super) fn open(
+        node: &Node<ipc::Service>,
+        lossless: &str,
+    ) -> Result<Option<Self>, PortError> {
+        let capacity = T::DELIVERY.replay;
+        if capacity == 0 {
+            return Ok(None);
+        }
+        let service = replay_service(node, lossless)?;
+        let requests = service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| open_error(lossless)(&e))?;
+        Ok(Some(Self {
+            requests,
+            capacity,
+            next_look: Cell::new(Instant::now()),
+            records: None,
+        }))
+    }
+
+    /// Whether it is time to look again (see `next_look`).
+    fn look(&self) -> bool {
+        let now = Instant::now();
+        if now < self.next_look.get() {
+            return false;
+        }
+        self.next_look.set(now + REPLAY_LOOK);
+        true
+    }
+
+    pub(super) fn keep(&mut self, sent: &[T]) {
+        // From the first record on, whether or not a reader that can resume is subscribed
+        // now: one may be between its crash and its restart, and ask for all of it.
+        let records = self.records.get_or_insert_with(|| {
+            // Touched now, so that the ring filling up does not show as growth later.
+            let mut records = VecDeque::with_capacity(self.capacity);
+            records.resize(self.capacity, T::default());
+            records.clear();
+            records
+        });
+        let sent = &sent[sent.len().saturating_sub(self.capacity)..];
+        let overflow = (records.len() + sent.len()).saturating_sub(self.capacity);
+        records.drain(..overflow);
+        records.extend(sent.iter().copied());
+    }
+
+    /// Whether anything has been sent (and kept) yet.
+    pub(super) fn has_kept(&self) -> bool {
+        self.records.is_some()
+    }
+
+    /// The oldest sequence number asked for since the last look, if any.
+    pub(super) fn requested(&self) -> Option<u64> {
+        if self.records.is_none() || !self.look() {
+            return None;
+        }
+        let mut from: Option<u64> = None;
+        while let Ok(Some(request)) = self.requests.receive() {
+            from = Some(from.map_or(*request, |f| f.min(*request)));
+        }
+        from
+    }
+
+    /// The records kept from `from` on.
+    pub(super) fn since(&self, from: u64) -> Vec<T> {
+        let Some(records) = &self.records else {
+            return Vec::new();
+        };
+        let start = records.partition_point(|r| r.seq() < from);
+        records.range(start..).copied().collect()
+    }
+}
