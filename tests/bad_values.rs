@@ -9,31 +9,22 @@ use std::time::{Duration, Instant};
 use common::*;
 
 /// A small demo; each case changes one line of it.
-const BASE: &str = r#"
-[stages.source]
-kind = "sim"
-scenario = "rail"
-seed = 3
-speed = 0
-rate = 200
-noise = 0.02
-batch = 256
-
-[stages.segment]
-kind = "segment"
-input = "source"
-
-[stages.integrate]
-kind = "integrate"
-inputs = { samples = "segment/samples", segments = "segment/segments" }
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "none"
-model = "quadratic"
-output = "calibration.json"
-"#;
+fn base() -> String {
+    Demo::sim(
+        r#"scenario = "rail"
+        seed = 3
+        speed = 0
+        rate = 200
+        noise = 0.02
+        batch = 256"#,
+    )
+    .rls(
+        r#"references = "none"
+        model = "quadratic"
+        output = "calibration.json""#,
+    )
+    .text()
+}
 
 /// Runs `calflow run` on `text` (with `extra` arguments) and checks the refusal: exit
 /// non-zero within seconds, one line on stderr holding every one of `expected`, nothing
@@ -73,7 +64,7 @@ fn refused(text: &str, extra: &[&str], expected: &[&str]) {
     assert_clean(&name);
 }
 
-/// The line of `BASE` (after `replace`) holding `needle`, as `pipeline.toml:N`.
+/// The line of `base()` (after `replace`) holding `needle`, as `pipeline.toml:N`.
 fn at(text: &str, needle: &str) -> String {
     let line = text
         .lines()
@@ -84,8 +75,9 @@ fn at(text: &str, needle: &str) -> String {
 }
 
 fn case(from: &str, to: &str, key: &str) {
-    let text = BASE.replace(from, to);
-    assert_ne!(text, BASE, "`{from}` is in BASE");
+    let base = base();
+    let text = base.replace(from, to);
+    assert_ne!(text, base, "`{from}` is in the demo");
     refused(&text, &[], &[&at(&text, to), &format!("`{key}`")]);
 }
 
@@ -118,7 +110,7 @@ fn a_negative_seed_or_noise_and_an_unknown_scenario_are_refused() {
 
 #[test]
 fn detector_settings_that_cannot_work_are_refused() {
-    let text = BASE.replace("input = \"source\"\n", "input = \"source\"\nwindow = 0\n");
+    let text = base().replace("input = \"source\"\n", "input = \"source\"\nwindow = 0\n");
     refused(&text, &[], &[&at(&text, "window = 0"), "`window`"]);
 }
 
@@ -127,7 +119,7 @@ fn numbers_that_are_not_finite_are_refused() {
     case("speed = 0", "speed = nan", "speed");
     case("noise = 0.02", "noise = inf", "noise");
     refused(
-        BASE,
+        &base(),
         &["--set", "source.rate=inf"],
         &["--set source.rate=inf", "`rate`"],
     );
@@ -149,7 +141,7 @@ fn an_output_where_nothing_can_be_written_is_refused_before_any_stage_starts() {
 
 #[test]
 fn more_pipeline_readers_of_a_port_than_it_serves_are_refused() {
-    let mut text = BASE.to_string();
+    let mut text = base();
     for i in 0..8 {
         text.push_str(&format!(
             "\n[stages.rec{i}]\nkind = \"record\"\ninput = \"source\"\npath = \"r{i}.csv\"\n"
@@ -165,7 +157,8 @@ fn more_pipeline_readers_of_a_port_than_it_serves_are_refused() {
 fn a_stage_that_exits_before_it_is_ready_ends_the_run() {
     let dir = tempfile::tempdir().unwrap();
     let text = format!(
-        "{BASE}\n[stages.quick]\nkind = \"command\"\nexecutable = \"/bin/true\"\ninput = \"source\"\n"
+        "{}\n[stages.quick]\nkind = \"command\"\nexecutable = \"/bin/true\"\ninput = \"source\"\n",
+        base()
     );
     std::fs::write(dir.path().join("pipeline.toml"), text).unwrap();
     let name = unique_name("quick");

@@ -13,46 +13,17 @@ fn samples_before_the_first_estimate_are_not_flagged_corrected() {
     let dir = tempfile::tempdir().unwrap();
     let dir = dir.path();
     let pipeline = dir.join("flags.toml");
-    std::fs::write(
-        &pipeline,
-        r#"
-name = "flags"
-
-[stages.source]
-kind = "sim"
-seed = 2
-speed = 20
-references = "refs.toml"
-
-[stages.segment]
-kind = "segment"
-input = "source"
-
-[stages.integrate]
-kind = "integrate"
-inputs = { samples = "segment/samples", segments = "segment/segments" }
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "refs.toml"
-
-[stages.correct]
-kind = "correct"
-inputs = { samples = "source", calibration = "rls/calibration" }
-
-[stages.raw]
-kind = "record"
-input = "source"
-path = "raw.csv"
-
-[stages.corrected]
-kind = "record"
-input = "correct"
-path = "corrected.csv"
-"#,
+    Demo::sim(
+        r#"seed = 2
+        speed = 20
+        references = "refs.toml""#,
     )
-    .unwrap();
+    .name("flags")
+    .rls(r#"references = "refs.toml""#)
+    .corrected()
+    .record("raw", "source", "raw.csv")
+    .record("corrected", "correct", "corrected.csv")
+    .write(&pipeline);
     let name = unique_name("flags");
     let mut run = Running::start(dir, &pipeline, &name, &[]);
     let status = run.wait_timeout(Duration::from_secs(60)).expect("ends");

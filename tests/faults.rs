@@ -17,46 +17,25 @@ use common::*;
 /// The demo with a pass-through lowpass (alpha 1) between the source and the detector, so
 /// that the user's stage is on the calibration path, and the corrected stream recorded.
 fn pipeline_text() -> String {
-    format!(
-        r#"
-[stages.source]
-kind = "sim"
-scenario = "rail"
-seed = 3
-speed = 20
-references = "references.toml"
-
-[stages.smooth]
-kind = "command"
-executable = "{}"
-input = "source"
-alpha = 1.0
-
-[stages.segment]
-kind = "segment"
-input = "smooth"
-
-[stages.integrate]
-kind = "integrate"
-inputs = {{ samples = "segment/samples", segments = "segment/segments" }}
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "references.toml"
-output = "calibration.json"
-
-[stages.correct]
-kind = "correct"
-inputs = {{ samples = "source", calibration = "rls/calibration" }}
-
-[stages.sink]
-kind = "record"
-input = "correct"
-path = "corrected.csv"
-"#,
+    let smooth = format!(
+        "kind = \"command\"\nexecutable = \"{}\"\ninput = \"source\"\nalpha = 1.0",
         example("lowpass").display()
+    );
+    Demo::sim(
+        r#"scenario = "rail"
+        seed = 3
+        speed = 20
+        references = "references.toml""#,
     )
+    .stage("smooth", &smooth)
+    .segment_input("smooth")
+    .rls(
+        r#"references = "references.toml"
+        output = "calibration.json""#,
+    )
+    .corrected()
+    .record("sink", "correct", "corrected.csv")
+    .text()
 }
 
 #[derive(Debug, Clone, Copy)]

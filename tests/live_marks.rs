@@ -77,33 +77,18 @@ fn session(dir: &Path) -> Session {
 
 fn pipeline(dir: &Path, link: &Path, references: &str, output: &str) -> PathBuf {
     let path = dir.join(format!("{output}.toml"));
-    let text = format!(
-        r#"
-name = "bench"
-
-[stages.source]
-kind = "serial"
-port = "{}"
-rate = 200
-timestamp = "seconds"
-
-[stages.segment]
-kind = "segment"
-input = "source"
-
-[stages.integrate]
-kind = "integrate"
-inputs = {{ samples = "segment/samples", segments = "segment/segments" }}
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "{references}"
-output = "{output}.json"
-"#,
-        link.display()
-    );
-    std::fs::write(&path, text).unwrap();
+    Demo::source(
+        "serial",
+        &format!(
+            "port = \"{}\"\nrate = 200\ntimestamp = \"seconds\"",
+            link.display()
+        ),
+    )
+    .name("bench")
+    .rls(&format!(
+        "references = \"{references}\"\noutput = \"{output}.json\""
+    ))
+    .write(&path);
     path
 }
 

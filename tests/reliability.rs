@@ -11,42 +11,30 @@ use common::*;
 
 /// The demo (sim → segment → integrate → rls → correct), with its estimator's state kept and
 /// the corrected stream recorded. Paths are relative to the run's directory.
-const DEMO: &str = r#"
-[stages.source]
-kind = "sim"
-scenario = "rail"
-seed = 3
-speed = 20
-references = "references.toml"
+fn demo() -> Demo {
+    with_source(Demo::sim(
+        r#"scenario = "rail"
+        seed = 3
+        speed = 20
+        references = "references.toml""#,
+    ))
+}
 
-[stages.segment]
-kind = "segment"
-input = "source"
-
-[stages.integrate]
-kind = "integrate"
-inputs = { samples = "segment/samples", segments = "segment/segments" }
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "references.toml"
-output = "calibration.json"
-state = "state.json"
-
-[stages.correct]
-kind = "correct"
-inputs = { samples = "source", calibration = "rls/calibration" }
-
-[stages.sink]
-kind = "record"
-input = "correct"
-path = "corrected.csv"
-"#;
+/// The demo's stages after `source`.
+fn with_source(source: Demo) -> Demo {
+    source
+        .rls(
+            r#"references = "references.toml"
+        output = "calibration.json"
+        state = "state.json""#,
+        )
+        .corrected()
+        .record("sink", "correct", "corrected.csv")
+}
 
 fn write_demo(dir: &Path) -> std::path::PathBuf {
     let pipeline = dir.join("demo.toml");
-    std::fs::write(&pipeline, DEMO).unwrap();
+    demo().write(&pipeline);
     pipeline
 }
 
@@ -100,7 +88,7 @@ fn assert_same_calibration(dir: &Path, clean_dir: &Path, expected: &[f64]) {
 
 /// The demo run once without faults, in its own directory.
 fn fault_free_calibration() -> (tempfile::TempDir, Vec<f64>) {
-    fault_free_run(DEMO.to_string(), |_| {})
+    fault_free_run(demo().text(), |_| {})
 }
 
 /// `text` run once without faults, in its own directory made ready by `prepare`.
@@ -187,7 +175,8 @@ fn killing_the_source_segment_and_integrate_loses_nothing() {
     let clean = std::thread::spawn(fault_free_calibration);
     let dir = tempfile::tempdir().unwrap();
     // At half the demo's speed, so that the session outlasts the kills.
-    let text = DEMO
+    let text = demo()
+        .text()
         .replace(r#"input = "correct""#, r#"input = "segment/samples""#)
         .replace("speed = 20", "speed = 10");
     let pipeline = dir.path().join("demo.toml");
@@ -233,12 +222,7 @@ fn killing_the_source_segment_and_integrate_loses_nothing() {
 
 /// The demo with a recorded session replayed as its source.
 fn replay_demo() -> String {
-    let source =
-        &DEMO[DEMO.find("[stages.source]").unwrap()..DEMO.find("[stages.segment]").unwrap()];
-    DEMO.replace(
-        source,
-        "[stages.source]\nkind = \"replay\"\npath = \"session.csv\"\nspeed = 10\n\n",
-    )
+    with_source(Demo::source("replay", "path = \"session.csv\"\nspeed = 10")).text()
 }
 
 /// The session the replay demo replays, and its references, from `calflow sim`.

@@ -9,38 +9,16 @@ use std::time::Duration;
 
 use common::*;
 
-const DEMO: &str = r#"
-[stages.source]
-kind = "sim"
-scenario = "rail"
-seed = SEED
-speed = SPEED
-references = "references.toml"
-
-[stages.segment]
-kind = "segment"
-input = "source"
-
-[stages.integrate]
-kind = "integrate"
-inputs = { samples = "segment/samples", segments = "segment/segments" }
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "references.toml"
-output = "calibration.json"
-state = "state.json"
-MORE
-"#;
-
+/// The demo with `seed` and `speed`, its estimator keeping its state, and `more` of its keys.
 fn pipeline(dir: &Path, seed: u32, speed: u32, more: &str) -> std::path::PathBuf {
-    let text = DEMO
-        .replace("SEED", &seed.to_string())
-        .replace("SPEED", &speed.to_string())
-        .replace("MORE", more);
+    let source = format!(
+        "scenario = \"rail\"\nseed = {seed}\nspeed = {speed}\nreferences = \"references.toml\""
+    );
+    let rls = format!(
+        "references = \"references.toml\"\noutput = \"calibration.json\"\nstate = \"state.json\"\n{more}"
+    );
     let path = dir.join("pipeline.toml");
-    std::fs::write(&path, text).unwrap();
+    Demo::sim(&source).rls(&rls).write(&path);
     path
 }
 

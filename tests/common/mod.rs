@@ -2,6 +2,7 @@
 //! and checking that nothing is left behind.
 #![allow(dead_code)]
 
+pub mod demo;
 pub mod pty;
 
 use std::path::{Path, PathBuf};
@@ -10,6 +11,8 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
+
+pub use demo::Demo;
 
 pub const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
 
