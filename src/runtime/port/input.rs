@@ -168,28 +168,17 @@ impl<T: Record> Input<T> {
     /// Takes the pending notifications, then hands every waiting batch to `batch` with the
     /// number of records lost just before it (0 when the sequence is unbroken).
     pub fn drain(&self, mut batch: impl FnMut(&[T], u64)) -> Result<usize, ReceiveError> {
-        let mut end_seen = false;
-        self.listener
-            .try_wait(|activation| end_seen |= activation.id.as_value() == event::END_OF_STREAM)
-            .map_err(|e| self.receive_error(e))?;
         let mut received = 0;
-        // Data sent before the end marker is already in our buffer, so draining after seeing
-        // the marker loses nothing.
-        while let Some(sample) = self
-            .subscriber
-            .receive()
-            .map_err(|e| self.receive_error(e))?
-        {
-            let admitted =
-                self.sequence
-                    .borrow_mut()
-                    .admit(sample.payload(), T::seq, Instant::now());
-            let Some((records, lost)) = admitted else {
-                continue;
-            };
-            received += records.len();
-            batch(records, lost);
-        }
+        let end_seen = self.receive(|payload| {
+            let admitted = self
+                .sequence
+                .borrow_mut()
+                .admit(payload, T::seq, Instant::now());
+            if let Some((records, lost)) = admitted {
+                received += records.len();
+                batch(records, lost);
+            }
+        })?;
         if end_seen || self.writer_gone.get() {
             self.ended.set(true);
         }
@@ -200,21 +189,32 @@ impl<T: Record> Input<T> {
     /// `calflow mark` numbers its records from 0): every record is handed on, none is taken
     /// for a repeat by its sequence number. The reader tells repeats apart by their content.
     pub fn drain_unsequenced(&self, mut batch: impl FnMut(&[T])) -> Result<usize, ReceiveError> {
-        self.listener
-            .try_wait(|_| {})
-            .map_err(|e| self.receive_error(e))?;
         let mut received = 0;
+        self.receive(|records| {
+            self.sequence.borrow_mut().count(records.len());
+            received += records.len();
+            batch(records);
+        })?;
+        Ok(received)
+    }
+
+    /// Takes the pending notifications, then hands every waiting batch to `each`; whether the
+    /// end of stream was among the notifications.
+    fn receive(&self, mut each: impl FnMut(&[T])) -> Result<bool, ReceiveError> {
+        let mut end_seen = false;
+        self.listener
+            .try_wait(|activation| end_seen |= activation.id.as_value() == event::END_OF_STREAM)
+            .map_err(|e| self.receive_error(e))?;
+        // Data sent before the end marker is already in our buffer, so draining after seeing
+        // the marker loses nothing.
         while let Some(sample) = self
             .subscriber
             .receive()
             .map_err(|e| self.receive_error(e))?
         {
-            let records: &[T] = sample.payload();
-            self.sequence.borrow_mut().count(records.len());
-            received += records.len();
-            batch(records);
+            each(sample.payload());
         }
-        Ok(received)
+        Ok(end_seen)
     }
 
     fn receive_error(&self, e: impl core::fmt::Debug) -> ReceiveError {
