@@ -7,6 +7,7 @@ mod common;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use common::demo::Demo;
 use common::*;
 
 /// The demo (sim → segment → integrate → rls → correct), with its estimator's state kept and
@@ -581,4 +582,74 @@ fn a_pipeline_is_confined_to_its_user() {
         assert_eq!(mode(&dir.path().join(file)), 0o600, "{file}");
     }
     assert_clean(&name);
+}
+
+/// kill -9 of a process that is opening or closing its ports (`calflow list` here, a stage
+/// in a run) can leave a dead node whose details are lost, which iceoryx2's own clean-up
+/// fails on for ever: every later run warned `cannot remove stale resources: InternalError
+/// node=`. The clean-up every run starts with removes such a node.
+#[test]
+fn a_dead_node_whose_details_were_lost_is_removed() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = dir.path().join("demo.toml");
+    Demo::sim("seed = 2\nspeed = 1\nreferences = \"refs.toml\"")
+        .rls(r#"references = "refs.toml""#)
+        .write(&pipeline);
+    let name = unique_name("nodeless");
+    let run = Running::start(dir.path(), &pipeline, &name, &[]);
+    wait_listing(dir.path(), &name, "the demo running", |l| {
+        is_running(l, "source")
+    });
+    let mut killed = Vec::new();
+    let mut unremovable = 0;
+    // The race is met by about one kill in forty; the kills stop once it has been.
+    for i in 0..300u64 {
+        let mut list = std::process::Command::new(CALFLOW)
+            .args(["list", "--pipeline", &name])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(5 + (i * 37) % 400));
+        let _ = list.kill();
+        let _ = list.wait();
+        killed.push(list.id());
+        if i % 10 == 9 {
+            unremovable = try_removing_dead_nodes_of(&killed);
+            if unremovable > 0 {
+                break;
+            }
+        }
+    }
+    assert!(
+        unremovable > 0,
+        "none of {} kills left a dead node that iceoryx2 cannot remove",
+        killed.len()
+    );
+    let removed = eventually(Duration::from_secs(5), || {
+        calflow::runtime::launcher::clean_stale_resources();
+        try_removing_dead_nodes_of(&killed) == 0
+    });
+    assert!(removed, "dead nodes without details left");
+    drop(run);
+    assert_clean(&name);
+}
+
+/// Has iceoryx2 remove each dead node made by one of `pids`; how many it could not remove.
+fn try_removing_dead_nodes_of(pids: &[u32]) -> usize {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    let mut unremovable = 0;
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(dead) = state {
+            let pid = dead.id().pid::<ipc::Service>();
+            if pid.is_ok_and(|p| pids.contains(&(p.value() as u32)))
+                && dead.try_remove_stale_resources().is_err()
+            {
+                unremovable += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    unremovable
 }

@@ -160,18 +160,58 @@ pub fn clean_stale_resources() {
     let config = iceoryx2::config::Config::global_config();
     let _ = Node::<ipc::Service>::list(config, |state| {
         if let NodeState::Dead(dead) = state {
-            let name = dead
-                .details()
-                .as_ref()
-                .map(|d| d.name().to_string())
-                .unwrap_or_default();
-            match dead.try_remove_stale_resources() {
-                Ok(()) => tracing::info!(node = %name, "removed stale resources of a dead process"),
-                Err(e) => tracing::warn!(node = %name, "cannot remove stale resources: {e:?}"),
+            let id = dead.id().value();
+            let name = dead.details().as_ref().map(|d| d.name().to_string());
+            match (dead.try_remove_stale_resources(), name) {
+                (Ok(()), name) => tracing::info!(
+                    node = %name.unwrap_or_default(),
+                    "removed stale resources of a dead process"
+                ),
+                // A process killed as its node is made or dropped can leave the node without
+                // its details, and iceoryx2's clean-up then fails on it at every start. Whose
+                // it was cannot be read, but its process is gone: its files are no one's.
+                (Err(_), None) => remove_unreadable_node(config, id),
+                (Err(e), Some(name)) => {
+                    tracing::warn!(node = %name, "cannot remove stale resources: {e:?}")
+                }
             }
         }
         CallbackProgression::Continue
     });
+}
+
+/// Removes the files of dead node `id` whose details cannot be read: its directory of tags,
+/// then its monitor token (the context file last, as iceoryx2 does, so that the node reads as
+/// absent only once the rest is gone).
+fn remove_unreadable_node(config: &iceoryx2::config::Config, id: u128) {
+    let global = &config.global;
+    let dir = PathBuf::from(global.node_dir().to_string());
+    let monitor = format!("{}{id}{}", global.prefix, global.node.monitor_suffix);
+    let tags = dir.join(id.to_string());
+    let token = ["", "_owner_lock", "_context"].map(|end| dir.join(format!("{monitor}{end}")));
+    let removed = remove(&tags).and_then(|()| token.iter().try_for_each(|path| remove(path)));
+    if let Err((path, e)) = removed {
+        tracing::warn!(
+            node = %id,
+            "cannot remove a dead node whose details were lost: {}: {e}",
+            path.display()
+        );
+        return;
+    }
+    tracing::info!(node = %id, "removed a dead node whose details were lost");
+}
+
+/// Removes the file or directory `path`, one already gone counting as removed.
+fn remove(path: &std::path::Path) -> Result<(), (PathBuf, std::io::Error)> {
+    let removed = if path.is_dir() {
+        std::fs::remove_dir_all(path)
+    } else {
+        std::fs::remove_file(path)
+    };
+    match removed {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err((path.to_path_buf(), e)),
+        _ => Ok(()),
+    }
 }
 
 impl Launcher {
