@@ -6,6 +6,7 @@ mod common;
 
 use std::time::{Duration, Instant};
 
+use common::demo::Demo;
 use common::*;
 
 /// A small demo; each case changes one line of it.

@@ -6,6 +6,7 @@ mod common;
 use std::time::Duration;
 
 use calflow::runtime::records::flags;
+use common::demo::Demo;
 use common::*;
 
 #[test]

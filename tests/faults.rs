@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use common::demo::Demo;
 use common::*;
 
 /// The demo with a pass-through lowpass (alpha 1) between the source and the detector, so

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use calflow::io::calibration_file::CalibrationFile;
 use calflow::io::references::{self, Reference};
+use common::demo::Demo;
 use common::pty::Device;
 use common::*;
 

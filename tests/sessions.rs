@@ -7,6 +7,7 @@ mod common;
 use std::path::Path;
 use std::time::Duration;
 
+use common::demo::Demo;
 use common::*;
 
 /// The demo with `seed` and `speed`, its estimator keeping its state, and `more` of its keys.

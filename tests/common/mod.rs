@@ -12,8 +12,6 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
 
-pub use demo::Demo;
-
 pub const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
 
 /// A pipeline name no other test (or test run) uses, so tests run in parallel.
