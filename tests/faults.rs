@@ -267,12 +267,7 @@ fn faults_of_segment() {
     every_fault_of("segment");
 }
 
-/// Open defect: one run in three here, a SIGKILL of `integrate` mid-run ended 0 with a
-/// calibration 1.7e-6 off the fault-free one (same equations), above the 1e-6 this suite
-/// requires; the cause (a regressor not bit-exact after the resume) is not found yet. Run it
-/// with `cargo test --release --test faults -- --ignored`.
 #[test]
-#[ignore = "open defect: a kill of integrate mid-run can end 1.7e-6 off (docs/reliability.md)"]
 fn faults_of_integrate() {
     every_fault_of("integrate");
 }

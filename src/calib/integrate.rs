@@ -35,6 +35,9 @@ pub struct MotionRegressors {
     pub sigma_p: Vector3<f64>,
     /// Standard deviation of `V` per axis.
     pub sigma_v: Vector3<f64>,
+    /// Whether every sample of the motion was integrated. One that misses some (samples lost
+    /// in a gap, or gone from the lookback) gives no equation: its integrals are wrong.
+    pub complete: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -72,8 +75,9 @@ pub struct Integrator {
     /// While a motion is open (its rest before is known), samples from here on are kept.
     open_from: Option<f64>,
     last_rest: Option<RestSummary>,
-    /// A motion waiting for its rest after: its samples and the rest before.
-    pending: Option<(Vec<Reading>, RestSummary)>,
+    /// A motion waiting for its rest after: its samples, the rest before, and whether the
+    /// samples are all there.
+    pending: Option<(Vec<Reading>, RestSummary, bool)>,
 }
 
 impl Integrator {
@@ -105,23 +109,34 @@ impl Integrator {
                     .filter(|s| s.t >= t0 && s.t <= t1)
                     .copied()
                     .collect();
-                if self.buffer.front().is_some_and(|s| s.t > t0) {
-                    tracing::warn!(t0, t1, "motion integrated without its first samples");
+                let complete = self.buffer.front().is_some_and(|s| s.t <= t0);
+                if !complete {
+                    tracing::warn!(t0, t1, "motion without its first samples: no equation");
                 }
                 while self.buffer.front().is_some_and(|s| s.t < t1) {
                     self.buffer.pop_front();
                 }
                 self.open_from = None;
-                self.pending = self.last_rest.map(|before| (samples, before));
+                self.pending = self.last_rest.map(|before| (samples, before, complete));
                 None
             }
             Segment::Rest(rest) => {
                 self.open_from = Some(rest.t1);
                 self.last_rest = Some(rest);
-                let (samples, before) = self.pending.take()?;
-                Some(integrate(&samples, &before, &rest, self.config.noise_floor))
+                let (samples, before, complete) = self.pending.take()?;
+                let regressors = integrate(&samples, &before, &rest, self.config.noise_floor);
+                Some(MotionRegressors {
+                    complete,
+                    ..regressors
+                })
             }
         }
+    }
+
+    /// Samples were lost before the next one: the motion they belong to, found later by its
+    /// start, gives no equation. The rests (the detector's) and the numbering go on.
+    pub fn lose_samples(&mut self) {
+        self.buffer.clear();
     }
 }
 
@@ -177,6 +192,7 @@ pub fn integrate(
         rest_reading,
         sigma_p: sigma(wp_sq, wp_sum),
         sigma_v: sigma(wv_sq, wv_sum),
+        complete: true,
     }
 }
 
@@ -284,12 +300,17 @@ mod tests {
         );
     }
 
-    #[test]
-    fn integrator_pairs_each_motion_with_its_rests() {
+    /// A rest, a one-second push of 1 m/s² along x from t = 2 s, a rest; each segment handed
+    /// over when the detector would publish it, a latency after its end. `gap_at`: the
+    /// sample index before which samples were lost.
+    fn one_motion(gap_at: Option<usize>) -> MotionRegressors {
         let mut integrator = Integrator::new(IntegratorConfig::default());
         let at_rest = Vector3::new(0.0, 0.0, 9.8);
-        let feed_until = |integrator: &mut Integrator, from: usize, to: usize| {
+        let mut feed_until = |integrator: &mut Integrator, from: usize, to: usize| {
             for k in from..to {
+                if gap_at == Some(k) {
+                    integrator.lose_samples();
+                }
                 let t = k as f64 * 0.01;
                 let a = if (2.0..3.0).contains(&t) {
                     at_rest + Vector3::x()
@@ -301,7 +322,6 @@ mod tests {
         };
         let before = rest(0.0, 1.5, 150, at_rest, 0.01);
         let after = rest(3.5, 6.0, 250, at_rest, 0.01);
-        // Each segment arrives when the detector would publish it, a latency after its end.
         feed_until(&mut integrator, 0, 210);
         assert!(integrator.push_segment(&Segment::Rest(before)).is_none());
         feed_until(&mut integrator, 210, 460);
@@ -312,11 +332,24 @@ mod tests {
         let m = integrator
             .push_segment(&Segment::Rest(after))
             .expect("regressors");
-        assert_eq!(
-            (m.t0, m.t1, m.rest_before, m.rest_after),
-            (1.5, 3.5, before, after)
-        );
+        assert_eq!((m.rest_before, m.rest_after), (before, after));
+        m
+    }
+
+    #[test]
+    fn integrator_pairs_each_motion_with_its_rests() {
+        let m = one_motion(None);
+        assert_eq!((m.t0, m.t1, m.complete), (1.5, 3.5, true));
         // One second of 1 m/s^2 (trapezoid edges: ±0.01 s): V ≈ 1 m/s.
         assert!((m.v.x - 1.0).abs() < 0.011, "{}", m.v);
+    }
+
+    /// Samples lost inside a motion (here its first half second) make it incomplete: it is
+    /// still handed on, in its place, but says that it must give no equation.
+    #[test]
+    fn a_motion_with_lost_samples_is_incomplete() {
+        assert!(!one_motion(Some(200)).complete);
+        // Lost during the rest before, long before the motion: nothing of it is missing.
+        assert!(one_motion(Some(20)).complete);
     }
 }

@@ -41,6 +41,9 @@ pub fn check_slide(
     distance: f64,
     bound: &RejectionBound,
 ) -> Result<(), String> {
+    if !motion.complete {
+        return Err("its samples were not all received (a gap in the stream): no equation".into());
+    }
     let integrated = displacement(model, motion);
     let expected = direction * distance;
     let error = (integrated - expected).norm();

@@ -46,6 +46,8 @@ pub mod event {
     pub const DATA: usize = 0;
     /// The writer has sent its last record: the stream has ended.
     pub const END_OF_STREAM: usize = 1;
+    /// The writer has answered a replay request: what it had is in the reader's buffer.
+    pub const REPLAY_DONE: usize = 2;
     /// Largest id in use (sizes the event service).
     pub const MAX: usize = 3;
 }
@@ -378,9 +380,10 @@ impl<T: Record> ReplayRing<T> {
         records.extend(sent.iter().copied());
     }
 
-    /// The oldest sequence number asked for since the last look, if any.
+    /// The oldest sequence number asked for since the last look, if any. Asked before the
+    /// first send, the answer is that there is nothing to send again.
     fn requested(&self) -> Option<u64> {
-        if self.records.is_none() || !self.look() {
+        if !self.look() {
             return None;
         }
         let mut from: Option<u64> = None;
@@ -515,10 +518,14 @@ impl<T: Record> Writer<T> {
     }
 
     fn end(&self) {
-        // Best effort: a reader that has gone needs no end marker.
+        self.signal(event::END_OF_STREAM);
+    }
+
+    fn signal(&self, event: usize) {
+        // Best effort: a reader that has gone needs no marker.
         let _ = self
             .notifier
-            .notify_with_custom_event_id(EventId::new(event::END_OF_STREAM));
+            .notify_with_custom_event_id(EventId::new(event));
     }
 }
 
@@ -656,6 +663,10 @@ impl<T: Record> Output<T> {
                 .send_with(chunk.len(), &|i| chunk[i], |_| {})
                 .map_err(|e| send_error(&self.name, e))?;
         }
+        // Even an empty replay is answered: the reader then knows that everything sent before
+        // its request is in its buffer (a stage reading two streams of one writer waits for
+        // that, see the integrate stage).
+        self.lossless.signal(event::REPLAY_DONE);
         if self.ended.get() {
             self.lossless.end();
         }
@@ -890,6 +901,14 @@ impl<T: Record> Input<T> {
         Ok(())
     }
 
+    /// Whether this reader, resumed after a restart, still waits for its replay: until then
+    /// it has not seen everything its writer sent before the restart.
+    pub fn replaying(&self) -> bool {
+        self.awaiting_replay
+            .get()
+            .is_some_and(|until| Instant::now() < until)
+    }
+
     /// Expects `seq` next, for a reader restarted on an edge with a history instead of a
     /// replay (regressors, calibrations): what the history holds before it is dropped as
     /// already had, and a history that does not reach back to it is a loss.
@@ -907,9 +926,13 @@ impl<T: Record> Input<T> {
     /// Takes the pending notifications, then hands every waiting batch to `batch` with the
     /// number of records lost just before it (0 when the sequence is unbroken).
     pub fn drain(&self, mut batch: impl FnMut(&[T], u64)) -> Result<usize, ReceiveError> {
-        let mut end_seen = false;
+        let (mut end_seen, mut replay_done) = (false, false);
         self.listener
-            .try_wait(|activation| end_seen |= activation.id.as_value() == event::END_OF_STREAM)
+            .try_wait(|activation| match activation.id.as_value() {
+                event::END_OF_STREAM => end_seen = true,
+                event::REPLAY_DONE => replay_done = true,
+                _ => {}
+            })
             .map_err(|e| self.receive_error(e))?;
         let mut received = 0;
         // Data sent before the end marker is already in our buffer, so draining after seeing
@@ -942,6 +965,10 @@ impl<T: Record> Input<T> {
             let lost = self.track(records);
             received += records.len();
             batch(records, lost);
+        }
+        if replay_done {
+            // The replay was sent before its marker, so it has been received above.
+            self.awaiting_replay.set(None);
         }
         if end_seen || self.writer_gone.get() {
             self.ended.set(true);

@@ -293,6 +293,9 @@ impl From<&RestFields> for crate::calib::detector::RestSummary {
 pub mod segment_kind {
     pub const REST: u32 = 0;
     pub const MOTION: u32 = 1;
+    /// A motion whose samples were not all integrated: it keeps its place in the order the
+    /// references pair with, and gives no equation.
+    pub const INCOMPLETE_MOTION: u32 = 2;
 }
 
 /// A rest or a motion, published by the detector as soon as it has ended. 112 bytes.
@@ -368,10 +371,10 @@ impl Record for SegmentRecord {
         "seq,kind,index,t0,t1,n,mean_x,mean_y,mean_z,std_x,std_y,std_z"
     }
     fn csv_row(&self) -> String {
-        let kind = if self.kind == segment_kind::REST {
-            "rest"
-        } else {
-            "motion"
+        let kind = match self.kind {
+            segment_kind::REST => "rest",
+            segment_kind::MOTION => "motion",
+            _ => "incomplete motion",
         };
         let r = &self.rest;
         format!(
@@ -444,7 +447,11 @@ impl RegressorRecord {
 
     pub fn motion(m: &crate::calib::integrate::MotionRegressors, index: u32) -> Self {
         Self {
-            kind: segment_kind::MOTION,
+            kind: if m.complete {
+                segment_kind::MOTION
+            } else {
+                segment_kind::INCOMPLETE_MOTION
+            },
             index,
             t0: m.t0,
             t1: m.t1,
@@ -476,6 +483,7 @@ impl RegressorRecord {
             rest_reading: self.rest_reading.into(),
             sigma_p: self.sigma_p.into(),
             sigma_v: self.sigma_v.into(),
+            complete: self.kind == segment_kind::MOTION,
         }
     }
 }

@@ -5,6 +5,7 @@
 
 use std::collections::VecDeque;
 use std::rc::Rc;
+use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -49,6 +50,9 @@ pub const SPEC: KindSpec = KindSpec {
     run: Some(run),
 };
 
+/// How often a restarted stage looks whether the detector's segments have been replayed.
+const REPLAY_POLL: Duration = Duration::from_millis(10);
+
 /// The integrator with the numbering of what it hands on.
 #[derive(Serialize, Deserialize)]
 struct Regressors {
@@ -87,11 +91,13 @@ struct Integrate {
     samples_in: Input<Sample>,
     segments_in: Input<SegmentRecord>,
     output: Output<RegressorRecord>,
-    config: IntegratorConfig,
     state: Checkpointed,
     /// Segments waiting for the sample that ended them.
     pending: VecDeque<SegmentRecord>,
-    received: Vec<(Vec<Sample>, u64)>,
+    /// Samples received and not yet integrated, each batch with the records lost before it.
+    received: VecDeque<(Vec<Sample>, u64)>,
+    /// Segments were lost: the samples that come next start after a hole.
+    segments_lost: bool,
     out: Vec<RegressorRecord>,
 }
 
@@ -127,10 +133,10 @@ impl Integrate {
             samples_in,
             segments_in,
             output,
-            config,
             state,
             pending: VecDeque::new(),
-            received: Vec::new(),
+            received: VecDeque::new(),
+            segments_lost: false,
             out: Vec::new(),
         })
     }
@@ -151,33 +157,38 @@ impl Stage for Integrate {
             samples_in,
             segments_in,
             output,
-            config,
             state,
             pending,
             received,
+            segments_lost,
             out,
         } = self;
         // Samples before segments: the detector sends a segment before the sample ending it,
         // so once that sample is here the segment is too. Drained the other way round, a
         // segment sent between the two drains would come after the samples it needed.
-        received.clear();
-        samples_in.drain(|batch, lost| received.push((batch.to_vec(), lost)))?;
-        let mut hole = false;
+        samples_in.drain(|batch, lost| received.push_back((batch.to_vec(), lost)))?;
         segments_in.drain(|batch, lost| {
-            hole |= lost > 0;
+            *segments_lost |= lost > 0;
             pending.extend(batch.iter().copied());
         })?;
+        // After a restart the two replays come separately: a sample integrated before the
+        // segments' replay is here could miss the motion it belongs to, so samples wait (read,
+        // so that the detector, which serves both replays, is never held up sending them).
+        if segments_in.replaying() {
+            return Ok(Step::Within(REPLAY_POLL));
+        }
         out.clear();
         for (batch, lost) in received.drain(..) {
             // A motion whose samples or rests are not all here (the detector or this stage
-            // restarted, a device reconnected) would give a wrong equation: drop it.
-            if hole || lost > 0 {
-                hole = false;
+            // restarted, a device reconnected) would give a wrong equation: it gives none,
+            // but keeps its place in the order that references pair with.
+            if *segments_lost || lost > 0 {
+                *segments_lost = false;
                 tracing::warn!(
-                    "input gap before t = {:.3} s: the motion in flight, if any, is dropped",
+                    "input gap before t = {:.3} s: the motion in flight, if any, gives no equation",
                     batch[0].t
                 );
-                state.regressors.integrator = Integrator::new(*config);
+                state.regressors.integrator.lose_samples();
             }
             for s in &batch {
                 state
@@ -203,7 +214,14 @@ impl Stage for Integrate {
 
     fn state(&mut self) -> anyhow::Result<&Checkpointed> {
         let state = &mut self.state;
-        state.samples_next = self.samples_in.next_seq().unwrap_or(0);
+        // Samples held for the segments' replay are not integrated yet (nor the hole before
+        // them, which a resumed run sees again).
+        state.samples_next = self
+            .received
+            .front()
+            .map_or(self.samples_in.next_seq().unwrap_or(0), |(batch, lost)| {
+                batch[0].seq - lost
+            });
         state.segments_next = self
             .pending
             .front()
