@@ -151,6 +151,12 @@ impl<T: Record> Input<T> {
         Ok(())
     }
 
+    /// Whether this reader, resumed after a restart, still waits for its replay: until then
+    /// it has not seen everything its writer sent before the restart.
+    pub fn replaying(&self) -> bool {
+        self.sequence.borrow().awaiting_replay(Instant::now())
+    }
+
     /// Expects `seq` next, for a reader restarted on an edge with a history instead of a
     /// replay (regressors, calibrations): what the history holds before it is dropped as
     /// already had, and a history that does not reach back to it is a loss.
@@ -169,7 +175,7 @@ impl<T: Record> Input<T> {
     /// number of records lost just before it (0 when the sequence is unbroken).
     pub fn drain(&self, mut batch: impl FnMut(&[T], u64)) -> Result<usize, ReceiveError> {
         let mut received = 0;
-        let end_seen = self.receive(|payload| {
+        let events = self.receive(|payload| {
             let admitted = self
                 .sequence
                 .borrow_mut()
@@ -179,7 +185,11 @@ impl<T: Record> Input<T> {
                 batch(records, lost);
             }
         })?;
-        if end_seen || self.writer_gone.get() {
+        if events.replay_done {
+            // The replay was sent before its marker, so it has been received above.
+            self.sequence.borrow_mut().stop_awaiting();
+        }
+        if events.end || self.writer_gone.get() {
             self.ended.set(true);
         }
         Ok(received)
@@ -198,12 +208,16 @@ impl<T: Record> Input<T> {
         Ok(received)
     }
 
-    /// Takes the pending notifications, then hands every waiting batch to `each`; whether the
-    /// end of stream was among the notifications.
-    fn receive(&self, mut each: impl FnMut(&[T])) -> Result<bool, ReceiveError> {
-        let mut end_seen = false;
+    /// Takes the pending notifications, then hands every waiting batch to `each`; which of
+    /// the markers were among the notifications.
+    fn receive(&self, mut each: impl FnMut(&[T])) -> Result<Markers, ReceiveError> {
+        let mut markers = Markers::default();
         self.listener
-            .try_wait(|activation| end_seen |= activation.id.as_value() == event::END_OF_STREAM)
+            .try_wait(|activation| match activation.id.as_value() {
+                event::END_OF_STREAM => markers.end = true,
+                event::REPLAY_DONE => markers.replay_done = true,
+                _ => {}
+            })
             .map_err(|e| self.receive_error(e))?;
         // Data sent before the end marker is already in our buffer, so draining after seeing
         // the marker loses nothing.
@@ -214,7 +228,7 @@ impl<T: Record> Input<T> {
         {
             each(sample.payload());
         }
-        Ok(end_seen)
+        Ok(markers)
     }
 
     fn receive_error(&self, e: impl core::fmt::Debug) -> ReceiveError {
@@ -223,4 +237,13 @@ impl<T: Record> Input<T> {
             detail: format!("{e:?}"),
         }
     }
+}
+
+/// The markers a writer sent among its notifications.
+#[derive(Default)]
+struct Markers {
+    /// The end of stream.
+    end: bool,
+    /// The answer to a replay request.
+    replay_done: bool,
 }

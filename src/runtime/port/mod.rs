@@ -44,6 +44,8 @@ pub mod event {
     pub const DATA: usize = 0;
     /// The writer has sent its last record: the stream has ended.
     pub const END_OF_STREAM: usize = 1;
+    /// The writer has answered a replay request: what it had is in the reader's buffer.
+    pub const REPLAY_DONE: usize = 2;
     /// Largest id in use (sizes the event service).
     pub const MAX: usize = 3;
 }

@@ -119,10 +119,14 @@ impl<T: Record> Writer<T> {
     }
 
     fn end(&self) {
-        // Best effort: a reader that has gone needs no end marker.
+        self.signal(event::END_OF_STREAM);
+    }
+
+    fn signal(&self, event: usize) {
+        // Best effort: a reader that has gone needs no marker.
         let _ = self
             .notifier
-            .notify_with_custom_event_id(EventId::new(event::END_OF_STREAM));
+            .notify_with_custom_event_id(EventId::new(event));
     }
 }
 
@@ -258,6 +262,10 @@ impl<T: Record> Output<T> {
                 .send_with(chunk.len(), &|i| chunk[i], |_| {})
                 .map_err(|e| send_error(&self.name, e))?;
         }
+        // Even an empty replay is answered: the reader then knows that everything sent before
+        // its request is in its buffer (a stage reading two streams of one writer waits for
+        // that, see the integrate stage).
+        self.lossless.signal(event::REPLAY_DONE);
         if self.ended.get() {
             self.lossless.end();
         }

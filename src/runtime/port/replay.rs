@@ -106,9 +106,10 @@ impl<T: Record> ReplayRing<T> {
         self.records.is_some()
     }
 
-    /// The oldest sequence number asked for since the last look, if any.
+    /// The oldest sequence number asked for since the last look, if any. Asked before the
+    /// first send, the answer is that there is nothing to send again.
     pub(super) fn requested(&self) -> Option<u64> {
-        if self.records.is_none() || !self.look() {
+        if !self.look() {
             return None;
         }
         let mut from: Option<u64> = None;

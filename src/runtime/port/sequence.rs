@@ -50,7 +50,12 @@ impl Sequence {
         self.awaiting_replay = Some(until);
     }
 
-    /// No replay is coming any more (its writer has gone).
+    /// Whether a replay asked for is still awaited at `now`.
+    pub(super) fn awaiting_replay(&self, now: Instant) -> bool {
+        self.awaiting_replay.is_some_and(|until| now < until)
+    }
+
+    /// No replay is coming any more (its writer has gone, or it has come).
     pub(super) fn stop_awaiting(&mut self) {
         self.awaiting_replay = None;
     }
@@ -208,8 +213,25 @@ mod tests {
         );
         let mut sequence = Sequence::starting_at(Some(0));
         sequence.await_replay(10, now + Duration::from_secs(6));
+        assert!(sequence.awaiting_replay(now));
+        assert!(!sequence.awaiting_replay(late));
         sequence.stop_awaiting();
+        assert!(!sequence.awaiting_replay(now));
         assert_eq!(admit_at(&mut sequence, &[20], now), Some((vec![20], 10)));
+    }
+
+    /// The replay that comes in time ends the wait: its first record is the one owed.
+    #[test]
+    fn a_replay_that_comes_ends_the_wait() {
+        let now = Instant::now();
+        let mut sequence = Sequence::starting_at(Some(0));
+        sequence.await_replay(10, now + Duration::from_secs(6));
+        assert_eq!(admit_at(&mut sequence, &[12], now), None);
+        assert_eq!(
+            admit_at(&mut sequence, &[10, 11, 12], now),
+            Some((vec![10, 11, 12], 0))
+        );
+        assert!(!sequence.awaiting_replay(now));
     }
 
     #[test]
