@@ -306,7 +306,7 @@ mod tests {
     fn one_motion(gap_at: Option<usize>) -> MotionRegressors {
         let mut integrator = Integrator::new(IntegratorConfig::default());
         let at_rest = Vector3::new(0.0, 0.0, 9.8);
-        let mut feed_until = |integrator: &mut Integrator, from: usize, to: usize| {
+        let feed_until = |integrator: &mut Integrator, from: usize, to: usize| {
             for k in from..to {
                 if gap_at == Some(k) {
                     integrator.lose_samples();
