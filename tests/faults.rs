@@ -156,7 +156,7 @@ fn inject(run: &Running, dir: &Path, stage: &str, fault: Fault, phase: Phase) {
         .join(format!("calflow-{}-{launcher}", run.name))
         .join(format!("{stage}.checkpoint.json"));
     let rows = || {
-        std::fs::read_to_string(dir.join("corrected.csv"))
+        std::fs::read_to_string(recording_so_far(&dir.join("corrected.csv")))
             .map(|t| t.lines().count().saturating_sub(1))
             .unwrap_or(0)
     };

@@ -103,7 +103,7 @@ fn a_recorder_that_falls_behind_reports_every_hole_and_fails() {
     recorder.signal(libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(600));
     recorder.signal(libc::SIGCONT);
-    let before = read_recording(&path).len();
+    let before = read_recording(&recording_so_far(&path)).len();
     wait_rows(&path, before + 100);
     recorder.signal(libc::SIGINT);
     let status = recorder
@@ -111,8 +111,9 @@ fn a_recorder_that_falls_behind_reports_every_hole_and_fails() {
         .expect("stops");
     let log = recorder.stderr();
     assert!(!status.success(), "a lossy recording fails: {log}");
+    assert!(!path.exists(), "an incomplete recording replaces nothing");
 
-    let rows = seqs_and_flags(&path);
+    let rows = seqs_and_flags(&dir.path().join("out.partial.csv"));
     let mut holes = Vec::new();
     for pair in rows.windows(2) {
         let ((before, _), (seq, flags)) = (pair[0], pair[1]);
@@ -153,7 +154,9 @@ fn a_killed_recording_is_valid_to_its_last_line() {
     recorder
         .wait_timeout(Duration::from_secs(5))
         .expect("killed");
-    let rows = seqs_and_flags(&path);
+    // What a killed recorder wrote stays in its temporary, beside an output it never touched.
+    assert!(!path.exists());
+    let rows = seqs_and_flags(&recording_so_far(&path));
     assert!(rows.len() >= 400);
     assert_contiguous(&rows);
     let name = run.name.clone();

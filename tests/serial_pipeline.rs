@@ -173,7 +173,7 @@ fn a_killed_serial_stage_numbers_on_and_flags_the_hole() {
         device.write(line(k).as_bytes());
         k += 1;
         std::thread::sleep(Duration::from_millis(5));
-        let rows = read_recording(&session);
+        let rows = read_recording(&recording_so_far(&session));
         if rows.len() > before as usize + 20 {
             break rows;
         }

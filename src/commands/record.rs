@@ -4,15 +4,16 @@
 //! It reads the public stream, as a tap does, so the pipeline never waits for it. What it loses
 //! instead is reported hole by hole on stderr, flagged GAP in the file, and makes it exit
 //! non-zero at the end: a recording that exits 0 is complete. The rows are those of the
-//! `record` stage, each batch written with one write of whole lines, so that a recording cut
-//! short (even by SIGKILL) is a valid CSV up to its last line.
+//! `record` stage, written as it writes them (`io::streamed`): beside the output, each batch
+//! in one write of whole lines (so that a recording cut short, even by SIGKILL, is a valid
+//! CSV up to its last line), renamed over the output only when it exits 0; otherwise the
+//! output is left as it was and the rows are kept in `NAME.partial.EXT`.
 
-use std::fs::File;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use super::discover;
 use super::tap::{follow, Joint};
+use crate::io::streamed::Streamed;
 use crate::runtime::records::{Record, Sample};
 use crate::stages::record::{push_rows, HEADER};
 
@@ -20,7 +21,8 @@ use crate::stages::record::{push_rows, HEADER};
 pub struct RecordArgs {
     /// `STAGE` (its `samples` port) or `STAGE/PORT`: a stream of samples.
     pub stream: String,
-    /// The CSV file to write (replaced if it exists).
+    /// The CSV file to write, replaced only by a complete recording (the one replaced is kept
+    /// as NAME.prev; an incomplete one goes to NAME.partial.csv).
     #[arg(long)]
     pub output: PathBuf,
     /// Stop after this many samples.
@@ -43,16 +45,20 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<()> {
         );
     }
     let mut recording = Recording::create(&args.output, args.count.unwrap_or(u64::MAX))?;
-    follow::<Sample>(&node, &stream.service, None, |batch, joint| {
+    let followed = follow::<Sample>(&node, &stream.service, None, |batch, joint| {
         recording.take(batch, joint)
-    })?;
-    recording.close()
+    });
+    match followed {
+        Ok(()) => recording.close(),
+        Err(e) => Err(recording.abandon(e)),
+    }
 }
 
 /// The file being written and what has been lost so far.
 struct Recording {
     path: PathBuf,
-    file: File,
+    /// `None` once kept as a partial recording.
+    file: Option<Streamed>,
     wanted: u64,
     written: u64,
     /// Whether the first batch has come.
@@ -68,8 +74,10 @@ impl Recording {
     fn create(path: &Path, count: u64) -> anyhow::Result<Self> {
         let mut recording = Self {
             path: path.to_path_buf(),
-            file: File::create(path)
-                .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", path.display()))?,
+            file: Some(
+                Streamed::create(path)
+                    .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", path.display()))?,
+            ),
             wanted: count,
             written: 0,
             started: false,
@@ -125,29 +133,60 @@ impl Recording {
 
     /// Writes the rows so far in one write, so that the file only ever ends with a whole line.
     fn write(&mut self) -> anyhow::Result<()> {
-        self.file
-            .write_all(self.text.as_bytes())
-            .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", self.path.display()))?;
+        let written = match &mut self.file {
+            Some(file) => file.append(self.text.as_bytes()),
+            None => return Ok(()),
+        };
+        if let Err(e) = written {
+            return Err(self.abandon(anyhow::anyhow!(
+                "{}: cannot write: {e}",
+                self.path.display()
+            )));
+        }
         self.text.clear();
         Ok(())
     }
 
-    /// Writes what is held back, makes the file durable, and fails if anything was lost.
+    /// The recording is not complete: its rows go to `NAME.partial.EXT`, the output is left as
+    /// it was; `error` says so in its one line.
+    fn abandon(&mut self, error: anyhow::Error) -> anyhow::Error {
+        let Some(file) = self.file.take() else {
+            return error;
+        };
+        match file.keep_partial() {
+            Ok(Some(partial)) => anyhow::anyhow!(
+                "{}; the rows recorded are kept in {}, {} is as it was",
+                crate::io::text::error_line(&error),
+                partial.display(),
+                self.path.display()
+            ),
+            Ok(None) => error,
+            Err(e) => anyhow::anyhow!(
+                "{}; the rows recorded could not be kept: {e}",
+                crate::io::text::error_line(&error)
+            ),
+        }
+    }
+
+    /// Writes what is held back and fails if anything was lost; a complete recording
+    /// replaces the output.
     fn close(mut self) -> anyhow::Result<()> {
         if let Some(first) = self.first.take() {
             self.append(&first, 0)?;
         }
-        self.file
-            .sync_all()
-            .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", self.path.display()))?;
         if self.lost > 0 {
-            anyhow::bail!(
+            let lost = anyhow::anyhow!(
                 "{}: {} samples lost in {} hole{} (flagged GAP in the file)",
                 self.path.display(),
                 self.lost,
                 self.holes,
                 if self.holes == 1 { "" } else { "s" }
             );
+            return Err(self.abandon(lost));
+        }
+        if let Some(file) = self.file.take() {
+            file.commit()
+                .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", self.path.display()))?;
         }
         eprintln!(
             "record: {} samples to {}, none lost",

@@ -52,7 +52,7 @@ enum Durability {
 
 /// How an output path is written.
 #[derive(Debug)]
-enum Target {
+pub(super) enum Target {
     Stdout,
     /// Written through, in place.
     Through(PathBuf),
@@ -63,11 +63,11 @@ enum Target {
     },
 }
 
-fn refused(kind: io::ErrorKind, message: String) -> io::Error {
+pub(super) fn refused(kind: io::ErrorKind, message: String) -> io::Error {
     io::Error::new(kind, message)
 }
 
-fn target(path: &Path) -> io::Result<Target> {
+pub(super) fn target(path: &Path) -> io::Result<Target> {
     if is_stdout(path) {
         return Ok(Target::Stdout);
     }
@@ -149,6 +149,14 @@ fn write_through(
     path: &Path,
     fill: impl FnOnce(&mut dyn Write) -> io::Result<()>,
 ) -> io::Result<()> {
+    let file = open_through(path)?;
+    let mut w = BufWriter::new(&file);
+    fill(&mut w)?;
+    w.flush()
+}
+
+/// A device or FIFO opened for writing in place.
+pub(super) fn open_through(path: &Path) -> io::Result<File> {
     let file = OpenOptions::new().write(true).open(path)?;
     // Made between the look and the open? Then it is not the device looked at: write nothing.
     let kind = file.metadata()?.file_type();
@@ -158,9 +166,7 @@ fn write_through(
             "was replaced while being opened".into(),
         ));
     }
-    let mut w = BufWriter::new(&file);
-    fill(&mut w)?;
-    w.flush()
+    Ok(file)
 }
 
 fn replace(
@@ -169,38 +175,16 @@ fn replace(
     durability: Durability,
     fill: impl FnOnce(&mut dyn Write) -> io::Result<()>,
 ) -> io::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let Some(name) = path.file_name() else {
-        return Err(refused(
-            io::ErrorKind::InvalidInput,
-            "does not name a file".into(),
-        ));
-    };
-    // `.NAME.XXXXXX.tmp`, the name cut so the temporary's stays within NAME_MAX.
-    let name: String = name.to_string_lossy().chars().take(64).collect();
-    let prefix = format!(".{name}.");
-    let mut builder = tempfile::Builder::new();
-    builder.prefix(&prefix).suffix(".tmp");
-    if existing.is_none() {
-        // The kernel applies the umask to the mode given at creation.
-        builder.permissions(Permissions::from_mode(0o666));
-    }
+    let dir = parent_dir(path);
     // Removed when dropped, so an error anywhere below leaves no temporary.
-    let tmp = builder.tempfile_in(dir)?;
+    let tmp = temporary_beside(path, existing.is_none())?;
     {
         let mut w = BufWriter::new(tmp.as_file());
         fill(&mut w)?;
         w.flush()?;
     }
     if let Some(old) = &existing {
-        // The owner where the law allows (root, or a group the user is in), then the mode,
-        // since a change of owner clears set-id bits.
-        let _ = std::os::unix::fs::fchown(tmp.as_file(), Some(old.uid()), Some(old.gid()));
-        tmp.as_file()
-            .set_permissions(Permissions::from_mode(old.mode() & 0o7777))?;
+        adopt(tmp.as_file(), old)?;
     }
     if durability == Durability::Disk {
         tmp.as_file().sync_all()?;
@@ -211,6 +195,41 @@ fn replace(
         File::open(dir)?.sync_all()?;
     }
     Ok(())
+}
+
+/// The directory `path` is in (`.` for a bare name).
+pub(super) fn parent_dir(path: &Path) -> &Path {
+    path.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+}
+
+/// A temporary `.NAME.XXXXXX.tmp` beside `path`, made exclusively (no link at its name is
+/// followed) under a random name; `new` (nothing to replace) gives it `0666` less the umask.
+pub(super) fn temporary_beside(path: &Path, new: bool) -> io::Result<tempfile::NamedTempFile> {
+    let Some(name) = path.file_name() else {
+        return Err(refused(
+            io::ErrorKind::InvalidInput,
+            "does not name a file".into(),
+        ));
+    };
+    // The name cut so the temporary's stays within NAME_MAX.
+    let name: String = name.to_string_lossy().chars().take(64).collect();
+    let prefix = format!(".{name}.");
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix).suffix(".tmp");
+    if new {
+        // The kernel applies the umask to the mode given at creation.
+        builder.permissions(Permissions::from_mode(0o666));
+    }
+    builder.tempfile_in(parent_dir(path))
+}
+
+/// Gives `file` the owner where the law allows (root, or a group the user is in), then the
+/// mode of `old`, the file it is to replace (a change of owner clears set-id bits).
+pub(super) fn adopt(file: &File, old: &Metadata) -> io::Result<()> {
+    let _ = std::os::unix::fs::fchown(file, Some(old.uid()), Some(old.gid()));
+    file.set_permissions(Permissions::from_mode(old.mode() & 0o7777))
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ pub mod line;
 pub mod paths;
 pub mod references;
 pub mod serial;
+pub mod streamed;
 pub mod text;
 pub mod toml_error;
 

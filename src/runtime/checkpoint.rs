@@ -118,6 +118,22 @@ impl RunDir {
     }
 }
 
+/// Made in the run directory by a launcher stopping a run that failed, so that a stage told to
+/// stop knows whether what it holds is a result (the user stopped the run) or not.
+const FAILED_MARK: &str = "failed";
+
+impl RunDir {
+    /// Says to the stages, before they are stopped, that the run failed.
+    pub fn mark_failed(&self) {
+        let _ = std::fs::write(self.path.join(FAILED_MARK), b"");
+    }
+}
+
+/// Whether this stage's run is being stopped because it failed (never, without a launcher).
+pub fn run_failed() -> bool {
+    std::env::var_os(RUN_DIR_ENV).is_some_and(|dir| Path::new(&dir).join(FAILED_MARK).exists())
+}
+
 impl Drop for RunDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.path);

@@ -110,6 +110,12 @@ pub trait Stage: Sized {
         Ok(())
     }
 
+    /// Called when the whole run stops (SIGINT) before this stage finished, after its state
+    /// was saved: a stage holding back a result it has not completed says what becomes of it.
+    fn interrupted(&mut self, _ctx: &StageContext) -> anyhow::Result<()> {
+        Ok(())
+    }
+
     /// The state to save now, everything sent so far accounted for (a stage that writes a
     /// file flushes it here).
     fn state(&mut self) -> anyhow::Result<&Self::State>;
@@ -310,6 +316,7 @@ fn terminate<S: Stage>(
     }
     ctx.publish_stats(stage.stats());
     if run_stopping() {
+        stage.interrupted(ctx)?;
         for output in stage.outputs() {
             output.end_public();
         }

@@ -627,7 +627,9 @@ impl Launcher {
 
 impl Drop for Launcher {
     fn drop(&mut self) {
+        // Stages still running here were not stopped by a request: the run failed.
         if self.stages.iter().any(|s| s.child.is_some()) {
+            self.run_dir.mark_failed();
             self.shutdown();
         }
     }

@@ -1,13 +1,12 @@
 //! `kind = "record"`: writes a stream to a sample CSV without loss (it reads the lossless
 //! edge, so the pipeline waits for the disk rather than drop a sample). The file replays into
-//! the same pipeline with `kind = "replay"`. A restarted recorder cuts the file back to its
-//! last checkpoint and appends from the writer's replay, so a crash costs the recording
-//! nothing.
+//! the same pipeline with `kind = "replay"`. The recording is written beside the path and
+//! replaces it only once the stream has ended whole (`io::streamed`); a run that fails or is
+//! stopped leaves the path as it was and its rows in `NAME.partial.EXT`. A restarted
+//! recorder cuts its temporary back to its last checkpoint and appends from the writer's
+//! replay, so a crash costs the recording nothing.
 
-use std::fs::{File, OpenOptions};
-use std::io::{BufWriter, Seek, SeekFrom, Write};
-use std::path::Path;
-
+use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
 use iceoryx2::port::listener::Listener;
@@ -15,6 +14,7 @@ use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use crate::io::streamed::{Progress, Streamed};
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, OutputPort};
@@ -35,7 +35,7 @@ pub const SPEC: KindSpec = KindSpec {
     keys: &[KeySpec {
         name: "path",
         default: KeyDefault::Required(ValueType::String),
-        help: "the CSV file to write (replaced if it exists)",
+        help: "the CSV file to write, replaced once the stream has ended whole (a failed run's rows go to NAME.partial.csv)",
     }],
     check: super::check::<Config>,
     paths: &[PathKey::new("path", Access::Stream)],
@@ -79,25 +79,17 @@ pub fn push_rows(text: &mut String, batch: &[Sample], lost: u64) {
 /// How far the recording is on disk.
 #[derive(Serialize, Deserialize)]
 struct Checkpointed {
-    /// Bytes of the file written and flushed, whole rows only.
-    bytes: u64,
-    /// The first sample not yet in them.
+    /// Where it is written and its whole rows; `None` once it has replaced the path.
+    file: Option<Progress>,
+    /// The first sample not yet in it.
     next_seq: u64,
 }
 
-/// The recording cut back to `bytes` (rows written after the checkpoint may be partial),
-/// ready to append to.
-fn reopen(path: &Path, bytes: u64) -> std::io::Result<BufWriter<File>> {
-    let mut file = OpenOptions::new().write(true).open(path)?;
-    file.set_len(bytes)?;
-    file.seek(SeekFrom::End(0))?;
-    Ok(BufWriter::new(file))
-}
-
 struct Recorder {
-    path: std::path::PathBuf,
+    path: PathBuf,
     input: Input<Sample>,
-    file: BufWriter<File>,
+    /// `None` once the recording is complete and in place.
+    file: Option<Streamed>,
     state: Checkpointed,
     text: String,
 }
@@ -109,24 +101,36 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
 impl Recorder {
     fn open(ctx: &StageContext, resumed: Option<Checkpointed>) -> anyhow::Result<Self> {
         let config: Config = ctx.config()?;
-        let path = std::path::PathBuf::from(&config.path);
+        let path = PathBuf::from(&config.path);
         let input = ctx.input::<Sample>("samples")?;
         input.resume(ctx.node(), resumed.as_ref().map(|s| s.next_seq))?;
         let (file, state) = match resumed {
-            // A restart appends to the file its predecessor made.
-            Some(saved) => (
-                reopen(&path, saved.bytes).map_err(|e| write_error(&path, e))?,
-                saved,
-            ),
+            // A restart goes on in the file its predecessor wrote.
+            Some(saved) => {
+                let file = match &saved.file {
+                    Some(progress) => {
+                        Some(Streamed::resume(progress).map_err(|e| write_error(&path, e))?)
+                    }
+                    None => None,
+                };
+                (file, saved)
+            }
             None => {
-                let mut file = crate::io::csv::create_writer(&path)?;
-                writeln!(file, "{HEADER}").map_err(|e| write_error(&path, e))?;
-                file.flush().map_err(|e| write_error(&path, e))?;
+                let mut file = Streamed::create(&path).map_err(|e| write_error(&path, e))?;
+                file.append(format!("{HEADER}\n").as_bytes())
+                    .map_err(|e| write_error(&path, e))?;
+                if let Some(temporary) = file.temporary() {
+                    tracing::info!(
+                        "recording into {}, which replaces {} once the stream has ended",
+                        temporary.display(),
+                        path.display()
+                    );
+                }
                 let fresh = Checkpointed {
-                    bytes: HEADER.len() as u64 + 1,
+                    file: Some(file.progress().clone()),
                     next_seq: 0,
                 };
-                (file, fresh)
+                (Some(file), fresh)
             }
         };
         Ok(Self {
@@ -137,9 +141,74 @@ impl Recorder {
             text: String::new(),
         })
     }
+
+    /// The recording will not be complete: its rows so far are kept beside the path, which
+    /// keeps what it had. Says where, in `what`'s line.
+    fn keep_partial(&mut self, what: String) -> String {
+        let Some(file) = self.file.take() else {
+            return what;
+        };
+        let path = self.path.display();
+        match file.keep_partial() {
+            Ok(Some(partial)) => format!(
+                "{what}; the rows recorded are kept in {}, {path} is as it was",
+                partial.display()
+            ),
+            Ok(None) => what,
+            Err(e) => format!("{what}; the rows recorded could not be kept: {e}"),
+        }
+    }
+
+    /// The recording ends here: it replaces the path, whose previous file is kept as
+    /// `NAME.prev`. A hole in it (the driver would fail the run) means it is no session's
+    /// whole recording: it does not replace the user's file.
+    fn complete(&mut self) -> anyhow::Result<()> {
+        let lost = self.input.counters().lost;
+        if lost > 0 {
+            let what = format!(
+                "{lost} samples sent to this stage never reached it (a stage upstream restarted and could not send them again)"
+            );
+            return Err(Fatal(anyhow::anyhow!(self.keep_partial(what))).into());
+        }
+        let Some(file) = self.file.take() else {
+            return Ok(());
+        };
+        let temporary = file.temporary().map(Path::to_path_buf);
+        match file.commit() {
+            Ok(previous) => {
+                let records = self.input.counters().records;
+                let path = self.path.display();
+                match previous {
+                    Some(previous) => tracing::info!(
+                        records,
+                        "recording closed: {path} (the one it replaced is {})",
+                        previous.display()
+                    ),
+                    None => tracing::info!(records, "recording closed: {path}"),
+                }
+                Ok(())
+            }
+            Err(e) => {
+                let kept = temporary.map_or(String::new(), |t| {
+                    format!("; the recording is in {}", t.display())
+                });
+                Err(Fatal(anyhow::anyhow!(
+                    "{}: cannot write: {e}{kept}",
+                    self.path.display()
+                ))
+                .into())
+            }
+        }
+    }
+
+    /// A recording that cannot be written ends the run: a restart would meet the same disk.
+    fn failed(&mut self, e: std::io::Error) -> anyhow::Error {
+        let what = format!("{}: cannot write: {e}", self.path.display());
+        Fatal(anyhow::anyhow!(self.keep_partial(what))).into()
+    }
 }
 
-/// A recording that cannot be written ends the run: a restart would meet the same disk.
+/// The recording cannot be started: the run ends.
 fn write_error(path: &Path, e: std::io::Error) -> anyhow::Error {
     Fatal(anyhow::anyhow!("{}: cannot write: {e}", path.display())).into()
 }
@@ -159,28 +228,39 @@ impl Stage for Recorder {
             }
             push_rows(text, batch, lost);
         })?;
-        self.file
-            .write_all(self.text.as_bytes())
-            .map_err(|e| write_error(&self.path, e))?;
-        self.state.bytes += self.text.len() as u64;
-        self.text.clear();
+        if !self.text.is_empty() {
+            let Some(file) = &mut self.file else {
+                anyhow::bail!("samples came after the recording was complete");
+            };
+            if let Err(e) = file.append(self.text.as_bytes()) {
+                return Err(self.failed(e));
+            }
+            self.text.clear();
+        }
         Ok(Step::done_if(self.input.ended()))
     }
 
     fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
-        let path = &self.path;
-        self.file.flush().map_err(|e| write_error(path, e))?;
-        self.file
-            .get_ref()
-            .sync_all()
-            .map_err(|e| write_error(path, e))?;
-        tracing::info!(records = self.input.counters().records, path = %path.display(), "recording closed");
+        self.complete()
+    }
+
+    fn interrupted(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        if self.file.is_none() {
+            return Ok(());
+        }
+        // Stopped by the user, a recording ends there (a live source ends no other way); a
+        // run that failed leaves the user's file as it was.
+        if !crate::runtime::checkpoint::run_failed() {
+            return self.complete();
+        }
+        let line = self.keep_partial("the run failed before the stream ended".into());
+        tracing::warn!("{line}");
         Ok(())
     }
 
     fn state(&mut self) -> anyhow::Result<&Checkpointed> {
-        // At most a checkpoint period of samples is ever only in memory.
-        self.file.flush().map_err(|e| write_error(&self.path, e))?;
+        // Every row is written as it comes: the checkpoint counts whole rows on disk.
+        self.state.file = self.file.as_ref().map(|f| f.progress().clone());
         self.state.next_seq = self.input.next_seq().unwrap_or(0);
         Ok(&self.state)
     }

@@ -12,6 +12,7 @@ use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::calib::calibrator::{Calibrator, CalibratorConfig};
 use crate::calib::params::ModelKind;
 use crate::io::references::{self, Reference};
+use crate::io::streamed::previous_name;
 use std::rc::Rc;
 
 use iceoryx2::port::listener::Listener;
@@ -315,7 +316,7 @@ impl Rls {
                             tracing::info!(
                                 "{}: a saved estimate, not resumed (set `resume = true` to add this session to it); it is kept as {} once this session has its own",
                                 path.display(),
-                                saved::previous(path).display()
+                                previous_name(path).display()
                             );
                         }
                         Calibrator::new(calibrator_config(&config, &source)?)
@@ -535,12 +536,13 @@ impl SessionKeys {
 
 /// The estimator's file named by `state`: what a later session resumes from, explicitly.
 mod saved {
-    use std::path::{Path, PathBuf};
+    use std::path::Path;
 
     use serde::{Deserialize, Serialize};
 
     use super::SessionKeys;
     use crate::calib::calibrator::Calibrator;
+    use crate::io::streamed::previous_name;
 
     /// Version of the file's layout.
     const FORMAT: u32 = 2;
@@ -554,20 +556,13 @@ mod saved {
         calibrator: Calibrator,
     }
 
-    /// `NAME.prev` beside `path`.
-    pub fn previous(path: &Path) -> PathBuf {
-        let mut name = path.file_name().unwrap_or_default().to_os_string();
-        name.push(".prev");
-        path.with_file_name(name)
-    }
-
     /// Renames `path`, if it exists, to `NAME.prev`, replacing an older one.
     pub fn keep_previous(path: &Path) -> anyhow::Result<()> {
-        match std::fs::rename(path, previous(path)) {
+        match std::fs::rename(path, previous_name(path)) {
             Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(anyhow::anyhow!(
                 "{}: cannot keep it as {}: {e}",
                 path.display(),
-                previous(path).display()
+                previous_name(path).display()
             )),
             _ => Ok(()),
         }

@@ -162,12 +162,32 @@ pub fn is_running(listing: &str, stage: &str) -> bool {
     stage_row(listing, stage).is_some_and(|row| row.get(3) == Some(&"running"))
 }
 
-/// Polls a recording until it has at least `n` rows, which it returns.
+/// Where a recording of `path` is while it is being made: the temporary beside it
+/// (`.NAME.XXXXXX.tmp`, renamed over `path` once the stream ends), else `path` itself.
+pub fn recording_so_far(path: &Path) -> PathBuf {
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    let prefix = format!(".{name}.");
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|entry| entry.path())
+        .find(|p| {
+            let file = p.file_name().unwrap_or_default().to_string_lossy();
+            file.starts_with(&prefix) && file.ends_with(".tmp")
+        })
+        .unwrap_or_else(|| path.to_path_buf())
+}
+
+/// Polls a recording being made until it has at least `n` rows, which it returns.
 pub fn wait_rows(path: &Path, n: usize) -> Vec<Vec<f64>> {
     let mut rows = Vec::new();
     let ok = eventually(Duration::from_secs(10), || {
-        if path.exists() {
-            rows = read_recording(path);
+        let so_far = recording_so_far(path);
+        // Renamed between the look and the read: it is at `path` the next time.
+        if let Ok(text) = std::fs::read_to_string(so_far) {
+            rows = recording_rows(&text);
         }
         rows.len() >= n
     });
@@ -302,9 +322,11 @@ pub fn write_csv(path: &Path, n: usize, rate: f64, f: impl Fn(f64) -> [f64; 3]) 
 
 /// Reads a recording (`t,ax,ay,az,temp,seq,flags`) as rows of numbers.
 pub fn read_recording(path: &Path) -> Vec<Vec<f64>> {
-    std::fs::read_to_string(path)
-        .expect("read recording")
-        .lines()
+    recording_rows(&std::fs::read_to_string(path).expect("read recording"))
+}
+
+fn recording_rows(text: &str) -> Vec<Vec<f64>> {
+    text.lines()
         .skip(1)
         .map(|l| {
             l.split(',')
