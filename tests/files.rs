@@ -8,6 +8,7 @@ mod common;
 use std::os::unix::fs::{FileTypeExt, MetadataExt, PermissionsExt};
 use std::path::Path;
 use std::process::{Command, Output};
+use std::time::Duration;
 
 use common::*;
 
@@ -158,7 +159,7 @@ fn a_fifo_output_is_written_through_to_its_reader() {
     let out = apply_to(dir.path(), "pipe");
     assert!(out.status.success(), "{}", stderr(&out));
     let read = rx
-        .recv_timeout(std::time::Duration::from_secs(20))
+        .recv_timeout(Duration::from_secs(20))
         .expect("the FIFO's reader got the samples");
     assert_corrected_csv(&read);
     assert!(std::fs::symlink_metadata(&fifo)
@@ -661,5 +662,53 @@ fn a_stage_error_gives_each_reason_once() {
         .find(|l| l.contains("not-a-tty: cannot open"))
         .unwrap_or_else(|| panic!("no open error in:\n{err}"));
     assert_eq!(line.matches("Not a typewriter").count(), 1, "{line}");
+    assert_clean(&name);
+}
+
+/// A full disk under a `record` stage ends the run: exit non-zero, one error line naming the
+/// stage and the disk's error, no restart, and the previous recording as it was (the rows
+/// recorded in `session.partial.csv`). Before, five restarts, exit 0 and a header-only file.
+#[test]
+fn a_full_disk_under_a_record_stage_fails_the_run_and_keeps_the_previous_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let disk = FullDisk::at(&dir.path().join("disk"));
+    let path = disk.file("session.csv");
+    let previous = "t,ax,ay,az\n0,0,0,9.81\n";
+    if let FullDisk::Tmpfs(_) = disk {
+        std::fs::write(&path, previous).unwrap();
+    }
+    let pipeline = dir.path().join("full.toml");
+    std::fs::write(
+        &pipeline,
+        format!(
+            "[stages.source]\nkind = \"sim\"\nscenario = \"rail\"\nspeed = 0\n\n[stages.sink]\nkind = \"record\"\ninput = \"source\"\npath = {:?}\n",
+            path.display().to_string()
+        ),
+    )
+    .unwrap();
+    let name = unique_name("fulldisk");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the run ends");
+    let log = run.stderr();
+    assert!(!status.success(), "{log}");
+    // The run's error names the stage, the stage's own line says why, once.
+    let errors: Vec<&str> = log.lines().filter(|l| l.starts_with("error:")).collect();
+    assert_eq!(errors.len(), 1, "{log}");
+    assert!(errors[0].contains("`sink`"), "{log}");
+    let why: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("No space left on device"))
+        .collect();
+    assert_eq!(why.len(), 1, "{log}");
+    assert!(
+        !log.contains("restarting"),
+        "a full disk is no crash: {log}"
+    );
+    if let FullDisk::Tmpfs(_) = disk {
+        assert!(why[0].contains("session.partial.csv"), "{log}");
+    }
+    assert_full_disk_kept_the_previous(&disk, &path, previous);
     assert_clean(&name);
 }

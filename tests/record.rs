@@ -165,3 +165,33 @@ fn a_killed_recording_is_valid_to_its_last_line() {
     calflow::runtime::launcher::clean_stale_resources();
     assert_clean(&name);
 }
+
+/// `calflow record --output` on a full disk exits non-zero in one line and leaves the
+/// previous recording as it was, its rows so far in `out.partial.csv`.
+#[test]
+fn a_full_disk_fails_the_recording_and_keeps_the_previous_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let disk = FullDisk::at(&dir.path().join("disk"));
+    let path = disk.file("out.csv");
+    let previous = "t,ax,ay,az\n0,0,0,9.81\n";
+    if let FullDisk::Tmpfs(_) = disk {
+        std::fs::write(&path, previous).unwrap();
+    }
+    let run = start(dir.path(), "rec_full");
+    let mut recorder = record(dir.path(), &run.name, path.to_str().unwrap(), &[]);
+    let status = recorder
+        .wait_timeout(Duration::from_secs(20))
+        .expect("ends");
+    let log = recorder.stderr();
+    assert!(!status.success(), "{log}");
+    let lines: Vec<&str> = log.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {log}");
+    assert!(lines[0].contains("No space left on device"), "{log}");
+    if let FullDisk::Tmpfs(_) = disk {
+        assert!(lines[0].contains("out.partial.csv"), "{log}");
+    }
+    assert_full_disk_kept_the_previous(&disk, &path, previous);
+    let name = run.name.clone();
+    drop(run);
+    assert_clean(&name);
+}

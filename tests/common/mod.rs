@@ -501,3 +501,80 @@ pub fn equations(path: &Path) -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     json["equations"].clone()
 }
+
+/// Where a test fills the disk: a 64 KiB tmpfs mounted in a directory of its own (as root),
+/// unmounted when dropped even if the test fails; else `/dev/full`, which fails every write.
+pub enum FullDisk {
+    Tmpfs(PathBuf),
+    DevFull,
+}
+
+impl FullDisk {
+    /// A tmpfs at `dir` (made here) if this process may mount one, else `/dev/full`. Says
+    /// on stderr which the test runs on.
+    pub fn at(dir: &Path) -> Self {
+        let mounted = unsafe { libc::geteuid() } == 0
+            && std::fs::create_dir(dir).is_ok()
+            && Command::new("mount")
+                .args(["-t", "tmpfs", "-o", "size=64k", "tmpfs"])
+                .arg(dir)
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+        let disk = match mounted {
+            true => FullDisk::Tmpfs(dir.to_path_buf()),
+            false => FullDisk::DevFull,
+        };
+        match &disk {
+            FullDisk::Tmpfs(dir) => eprintln!("full disk: a 64 KiB tmpfs at {}", dir.display()),
+            FullDisk::DevFull => eprintln!("full disk: /dev/full (no tmpfs could be mounted)"),
+        }
+        disk
+    }
+
+    /// The path to write `name` to on this disk.
+    pub fn file(&self, name: &str) -> PathBuf {
+        match self {
+            FullDisk::Tmpfs(dir) => dir.join(name),
+            FullDisk::DevFull => PathBuf::from("/dev/full"),
+        }
+    }
+}
+
+impl Drop for FullDisk {
+    fn drop(&mut self) {
+        if let FullDisk::Tmpfs(dir) = self {
+            // Lazily: a process of the test may still hold a file open on it.
+            let _ = Command::new("umount").arg("-l").arg(&*dir).status();
+        }
+    }
+}
+
+/// What a run that met a full disk must leave: the previous file at `path` as it was, its
+/// rows so far in `partial` (whole lines, the header first), no temporary. On `/dev/full`,
+/// the device still a device.
+pub fn assert_full_disk_kept_the_previous(disk: &FullDisk, path: &Path, previous: &str) {
+    use std::os::unix::fs::FileTypeExt;
+    match disk {
+        FullDisk::Tmpfs(dir) => {
+            assert_eq!(std::fs::read_to_string(path).unwrap(), previous);
+            let partial = std::fs::read_to_string(path.with_file_name(format!(
+                "{}.partial.csv",
+                path.file_stem().unwrap().to_string_lossy()
+            )))
+            .expect("the rows recorded kept");
+            assert!(partial.starts_with("t,ax,ay,az,"), "{partial:.100}");
+            assert!(partial.ends_with('\n') && partial.lines().count() > 1);
+            let names: Vec<_> = std::fs::read_dir(dir)
+                .unwrap()
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect();
+            assert_eq!(names.len(), 2, "no temporary left: {names:?}");
+        }
+        FullDisk::DevFull => {
+            let kind = std::fs::metadata("/dev/full").unwrap().file_type();
+            assert!(kind.is_char_device(), "/dev/full is still a device");
+        }
+    }
+}
