@@ -160,16 +160,8 @@ impl Recorder {
     }
 
     /// The recording ends here: it replaces the path, whose previous file is kept as
-    /// `NAME.prev`. A hole in it (the driver would fail the run) means it is no session's
-    /// whole recording: it does not replace the user's file.
+    /// `NAME.prev`.
     fn complete(&mut self) -> anyhow::Result<()> {
-        let lost = self.input.counters().lost;
-        if lost > 0 {
-            let what = format!(
-                "{lost} samples sent to this stage never reached it (a stage upstream restarted and could not send them again)"
-            );
-            return Err(Fatal(anyhow::anyhow!(self.keep_partial(what))).into());
-        }
         let Some(file) = self.file.take() else {
             return Ok(());
         };
@@ -241,6 +233,15 @@ impl Stage for Recorder {
     }
 
     fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        // A finished stream with a hole fails the run (the driver's rule): no session's whole
+        // recording, it does not replace the user's file.
+        let lost = self.input.counters().lost;
+        if lost > 0 {
+            let what = format!(
+                "{lost} samples sent to this stage never reached it (a stage upstream restarted and could not send them again)"
+            );
+            return Err(Fatal(anyhow::anyhow!(self.keep_partial(what))).into());
+        }
         self.complete()
     }
 
@@ -248,8 +249,9 @@ impl Stage for Recorder {
         if self.file.is_none() {
             return Ok(());
         }
-        // Stopped by the user, a recording ends there (a live source ends no other way); a
-        // run that failed leaves the user's file as it was.
+        // Stopped by the user, a recording ends there (a live source ends no other way), its
+        // holes (a device's, across a restart) flagged GAP; a run that failed leaves the
+        // user's file as it was.
         if !crate::runtime::checkpoint::run_failed() {
             return self.complete();
         }
