@@ -103,7 +103,7 @@ fn a_recorder_that_falls_behind_reports_every_hole_and_fails() {
     recorder.signal(libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(600));
     recorder.signal(libc::SIGCONT);
-    let before = read_recording(&path).len();
+    let before = read_recording(&recording_so_far(&path)).len();
     wait_rows(&path, before + 100);
     recorder.signal(libc::SIGINT);
     let status = recorder
@@ -111,8 +111,9 @@ fn a_recorder_that_falls_behind_reports_every_hole_and_fails() {
         .expect("stops");
     let log = recorder.stderr();
     assert!(!status.success(), "a lossy recording fails: {log}");
+    assert!(!path.exists(), "an incomplete recording replaces nothing");
 
-    let rows = seqs_and_flags(&path);
+    let rows = seqs_and_flags(&dir.path().join("out.partial.csv"));
     let mut holes = Vec::new();
     for pair in rows.windows(2) {
         let ((before, _), (seq, flags)) = (pair[0], pair[1]);
@@ -153,12 +154,44 @@ fn a_killed_recording_is_valid_to_its_last_line() {
     recorder
         .wait_timeout(Duration::from_secs(5))
         .expect("killed");
-    let rows = seqs_and_flags(&path);
+    // What a killed recorder wrote stays in its temporary, beside an output it never touched.
+    assert!(!path.exists());
+    let rows = seqs_and_flags(&recording_so_far(&path));
     assert!(rows.len() >= 400);
     assert_contiguous(&rows);
     let name = run.name.clone();
     drop(run);
     // The recorder's node died with it.
     calflow::runtime::launcher::clean_stale_resources();
+    assert_clean(&name);
+}
+
+/// `calflow record --output` on a full disk exits non-zero in one line and leaves the
+/// previous recording as it was, its rows so far in `out.partial.csv`.
+#[test]
+fn a_full_disk_fails_the_recording_and_keeps_the_previous_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let disk = FullDisk::at(&dir.path().join("disk"));
+    let path = disk.file("out.csv");
+    let previous = "t,ax,ay,az\n0,0,0,9.81\n";
+    if let FullDisk::Tmpfs(_) = disk {
+        std::fs::write(&path, previous).unwrap();
+    }
+    let run = start(dir.path(), "rec_full");
+    let mut recorder = record(dir.path(), &run.name, path.to_str().unwrap(), &[]);
+    let status = recorder
+        .wait_timeout(Duration::from_secs(20))
+        .expect("ends");
+    let log = recorder.stderr();
+    assert!(!status.success(), "{log}");
+    let lines: Vec<&str> = log.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {log}");
+    assert!(lines[0].contains("No space left on device"), "{log}");
+    if let FullDisk::Tmpfs(_) = disk {
+        assert!(lines[0].contains("out.partial.csv"), "{log}");
+    }
+    assert_full_disk_kept_the_previous(&disk, &path, previous);
+    let name = run.name.clone();
+    drop(run);
     assert_clean(&name);
 }
