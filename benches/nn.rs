@@ -23,7 +23,7 @@ const EPOCHS: usize = 300;
 /// A seed no test uses: the sensor of both table runs.
 const SEED: u64 = 11;
 
-fn table(run: TableRun) -> Vec<calflow::io::csv::TableRow> {
+fn table(run: TableRun) -> Vec<calflow::runtime::records::Sample> {
     let config = TableConfig {
         seed: SEED,
         ..TableConfig::default()
@@ -113,7 +113,7 @@ fn main() {
 
 /// Runs `nn_reference.py` on the same rows; returns its training seconds and inference rate.
 fn reference(
-    rows: &[calflow::io::csv::TableRow],
+    rows: &[calflow::runtime::records::Sample],
     config: &TrainConfig,
 ) -> Result<(f64, f64), String> {
     let python = std::env::var("CALFLOW_PYTHON").unwrap_or_else(|_| "python3".into());

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use calflow::calib::model::Model;
 use calflow::nn::{self, file, Activation, Mode, Network, TrainConfig, TrainMode};
+use calflow::runtime::records::Sample;
 use nalgebra::Vector3;
 
 #[path = "support/nn_table.rs"]
@@ -137,7 +138,7 @@ fn batched_inference_equals_a_naive_forward_pass() {
     ] {
         let network = nn::train(&rows, &config(mode, 3), cal).unwrap().network;
         // 37 samples: two full blocks and a partial one.
-        let input: Vec<[f64; 3]> = rows.iter().step_by(25).take(37).map(|r| r.a).collect();
+        let input: Vec<[f64; 3]> = rows.iter().step_by(25).take(37).map(Sample::a).collect();
         let mut output = vec![[0.0; 3]; input.len()];
         network.infer_batch(&input, &mut output);
         for (e, y) in input.iter().zip(&output) {

@@ -213,6 +213,28 @@ fn the_table_pipeline_runs_a_trained_network_live() {
     let raw = mse(&|i| [rows[i][1], rows[i][2], rows[i][3]]);
     let network = mse(&|i| [corrected[i][1], corrected[i][2], corrected[i][3]]);
     assert!(network < raw / 3.0, "network MSE {network} vs raw {raw}");
+    // The table's reference came through the stream, past the network, into the recording
+    // (`ref_ax,ref_ay,ref_az` are its last three columns)...
+    for (recorded, simulated) in corrected.iter().zip(&rows) {
+        let reference = &recorded[recorded.len() - 3..];
+        assert!((0..3).all(|k| (reference[k] - simulated[4 + k]).abs() < 1e-8));
+    }
+    // ...so the live session's recording trains.
+    let session = format!("{name}-session.csv");
+    let trained = calflow(
+        dir.path(),
+        &[
+            "train",
+            "--input",
+            &session,
+            "--output",
+            "session-net.json",
+            "--epochs",
+            "5",
+        ],
+    );
+    ok(trained);
+    assert!(dir.path().join("session-net.json").is_file());
     assert_clean(&name);
 }
 

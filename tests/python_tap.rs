@@ -175,22 +175,22 @@ fn parse_rows(stdout: &str) -> Vec<Row> {
     let mut lines = stdout.lines();
     assert_eq!(
         lines.next(),
-        Some("seq,t,ax,ay,az,flags"),
+        Some(calflow::io::csv::Layout::stream().header().as_str()),
         "the tap's first line is the CSV header\n{stdout}"
     );
     lines
         .map(|line| {
             let f: Vec<&str> = line.split(',').collect();
-            assert_eq!(f.len(), 6, "six columns in `{line}`");
+            assert_eq!(f.len(), 11, "eleven columns in `{line}`");
             let num = |s: &str| -> f64 {
                 s.parse()
                     .unwrap_or_else(|_| panic!("`{s}` in `{line}` is not a number"))
             };
             Row {
-                seq: f[0].parse().expect("seq"),
-                t: num(f[1]),
-                a: [num(f[2]), num(f[3]), num(f[4])],
-                flags: f[5].parse().expect("flags"),
+                t: num(f[0]),
+                a: [num(f[1]), num(f[2]), num(f[3])],
+                seq: f[5].parse().expect("seq"),
+                flags: f[6].parse().expect("flags"),
             }
         })
         .collect()
@@ -273,7 +273,7 @@ fn ctypes_twins_have_the_rust_sizes() {
             std::mem::align_of::<Sample>()
         )
     );
-    assert_eq!(std::mem::size_of::<Sample>(), 56);
+    assert_eq!(std::mem::size_of::<Sample>(), 80);
     assert_eq!(
         lines[1],
         format!(
@@ -282,7 +282,10 @@ fn ctypes_twins_have_the_rust_sizes() {
             std::mem::align_of::<CalibrationRecord>()
         )
     );
-    assert_eq!(lines[2], "seq t ax ay az temp flags segment");
+    assert_eq!(
+        lines[2],
+        "seq t ax ay az temp flags segment ref_ax ref_ay ref_az"
+    );
     assert_eq!(
         lines[3],
         "seq t equations rejected t_matrix s_matrix b std_t std_s std_b g unobservable model references motions"

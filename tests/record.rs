@@ -49,9 +49,9 @@ fn seqs_and_flags(path: &Path) -> Vec<(u64, u32)> {
     );
     let rows = read_recording(path);
     for row in &rows {
-        // temp is NaN (a replay has none), every other field a number.
+        // temp and the reference are NaN (this replay has none), every other field a number.
         let numbers = row.iter().filter(|v| v.is_finite()).count();
-        assert!(row.len() == 7 && numbers == 6, "row {row:?}");
+        assert!(row.len() == 11 && numbers == 7, "row {row:?}");
     }
     rows.iter().map(|r| (r[5] as u64, r[6] as u32)).collect()
 }
@@ -161,4 +161,72 @@ fn a_killed_recording_is_valid_to_its_last_line() {
     // The recorder's node died with it.
     calflow::runtime::launcher::clean_stale_resources();
     assert_clean(&name);
+}
+
+/// A stream's samples have one header whichever command writes them: `calflow tap`, `calflow
+/// record` and a `record` stage.
+#[test]
+fn every_writer_of_a_stream_writes_the_same_header() {
+    let dir = tempfile::tempdir().unwrap();
+    write_csv(&dir.path().join("in.csv"), 2000, 1000.0, input_signal);
+    let pipeline = dir.path().join("replay.toml");
+    std::fs::write(
+        &pipeline,
+        "name = \"replay\"\n\n[stages.source]\nkind = \"replay\"\npath = \"in.csv\"\nloop = true\n\n\
+         [stages.keep]\nkind = \"record\"\ninput = \"source\"\npath = \"stage.csv\"\n",
+    )
+    .unwrap();
+    let name = unique_name("rec_header");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    wait_listing(dir.path(), &name, "the source running", |l| {
+        is_running(l, "source")
+    });
+    let tapped = calflow(
+        dir.path(),
+        &[
+            "tap",
+            "source",
+            "--pipeline",
+            &name,
+            "--count",
+            "5",
+            "--timeout",
+            "5",
+        ],
+    );
+    assert!(
+        tapped.status.success(),
+        "{}",
+        String::from_utf8_lossy(&tapped.stderr)
+    );
+    let mut recorder = record(dir.path(), &name, "cli.csv", &["--count", "5"]);
+    let status = recorder
+        .wait_timeout(Duration::from_secs(10))
+        .expect("ends");
+    assert!(status.success(), "{}", recorder.stderr());
+    wait_rows(&dir.path().join("stage.csv"), 5);
+    run.signal(libc::SIGINT);
+    assert!(run
+        .wait_timeout(Duration::from_secs(10))
+        .is_some_and(|s| s.success()));
+    assert_clean(&name);
+
+    let first_line = |text: &str| text.lines().next().unwrap_or_default().to_string();
+    let tap_header = first_line(&String::from_utf8_lossy(&tapped.stdout));
+    assert_eq!(tap_header, calflow::io::csv::Layout::stream().header());
+    assert!(tap_header.starts_with("t,ax,ay,az,"), "{tap_header}");
+    for file in ["cli.csv", "stage.csv"] {
+        let text = std::fs::read_to_string(dir.path().join(file)).unwrap();
+        assert_eq!(first_line(&text), tap_header, "{file}");
+    }
+    // The tap's rows are in those columns too: the same values as the file replayed.
+    let row = String::from_utf8_lossy(&tapped.stdout)
+        .lines()
+        .nth(1)
+        .unwrap()
+        .to_string();
+    let values: Vec<f64> = row.split(',').map(|v| v.parse().unwrap()).collect();
+    let t_in_file = (values[0] % 2.0 * 1000.0).round() / 1000.0;
+    let a = input_signal(t_in_file);
+    assert!((0..3).all(|i| (values[1 + i] - a[i]).abs() < 1e-9), "{row}");
 }

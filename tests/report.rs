@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use calflow::io::calibration_file::CalibrationFile;
-use calflow::io::csv::{read_samples, Units};
+use calflow::io::csv::{read_readings, Units};
 use calflow::nn::metrics::Metrics;
 use calflow::sim::Truth;
 use common::calflow;
@@ -164,7 +164,7 @@ fn report_has_every_figure_and_the_library_numbers() {
     );
 
     // Table 1: the MSE the library computes, and the calibration beats the raw readings.
-    let readings = read_samples(&d.join("r.csv"), Units::default()).unwrap();
+    let readings = read_readings(&d.join("r.csv"), Units::default()).unwrap();
     let truth = Truth::load(&d.join("t.json")).unwrap();
     let model = CalibrationFile::load(&d.join("c.json")).unwrap().model();
     let reference: Vec<[f64; 3]> = readings
@@ -337,8 +337,8 @@ fn report_puts_a_network_beside_the_calibration() {
     // Its MSE is the library's evaluation of the same network on the same data.
     let network = calflow::nn::file::load(&d.join("net.json")).unwrap();
     let rows = calflow::io::csv::read_table(&d.join("verify.csv")).unwrap();
-    let predicted: Vec<[f64; 3]> = rows.iter().map(|r| network.correct(r.a)).collect();
-    let reference: Vec<[f64; 3]> = rows.iter().map(|r| r.reference).collect();
+    let predicted: Vec<[f64; 3]> = rows.iter().map(|r| network.correct(r.a())).collect();
+    let reference: Vec<[f64; 3]> = rows.iter().map(|r| r.reference()).collect();
     let m = Metrics::of(&predicted, &reference);
     assert!(
         row.starts_with(&format!(

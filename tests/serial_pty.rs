@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use calflow::io::frame::{encode, Frame, Values};
-use calflow::io::line::SourceSample;
 use calflow::io::serial::{BadInputSnapshot, SerialConfig, SerialSource};
+use calflow::runtime::records::Sample;
 use common::pty::{axes, text_stream, Device};
 
 struct Bench {
@@ -31,7 +31,7 @@ fn config(link: &Path, keys: &str) -> SerialConfig {
 }
 
 /// Receives `n` samples, failing after `timeout` in total.
-fn receive(source: &SerialSource, n: usize, timeout: Duration) -> Vec<SourceSample> {
+fn receive(source: &SerialSource, n: usize, timeout: Duration) -> Vec<Sample> {
     let deadline = Instant::now() + timeout;
     let mut out = Vec::with_capacity(n);
     while out.len() < n {
@@ -53,19 +53,19 @@ fn micros(k: u64) -> u64 {
     ((1u64 << 32) - 5_000_000 + 1000 * k) % (1u64 << 32)
 }
 
-fn check_text_samples(samples: &[SourceSample], first: u64) {
+fn check_text_samples(samples: &[Sample], first: u64) {
     let t0 = micros(0) as f64 * 1e-6;
     for (i, s) in samples.iter().enumerate() {
         let k = first + i as u64;
         // Exact values: the text carries round-trip decimal representations.
-        assert_eq!(s.a, axes(k), "sample {k}");
+        assert_eq!(s.a(), axes(k), "sample {k}");
         // Unwrapped across the counter wrap at k = 5000: 1 ms steps from t0.
         assert!(
             (s.t - (t0 + k as f64 * 1e-3)).abs() < 1e-6,
             "t {} at {k}",
             s.t
         );
-        assert!(!s.gap_before, "no gap at {k}");
+        assert!(!s.gap(), "no gap at {k}");
     }
 }
 
@@ -125,7 +125,7 @@ fn a_device_that_goes_away_is_reopened_and_the_gap_marked() {
         );
         std::thread::sleep(Duration::from_millis(5));
     }
-    let mut rest: Vec<SourceSample> = source.samples().try_iter().collect();
+    let mut rest: Vec<Sample> = source.samples().try_iter().collect();
     rest.splice(0..0, before);
     check_text_samples(&rest, 0);
     let last = rest.last().expect("samples before the cut").t;
@@ -135,17 +135,17 @@ fn a_device_that_goes_away_is_reopened_and_the_gap_marked() {
     device.write(b"t,ax,ay,az\n100,1,2,3\n1100,4,5,6\n");
     let after = receive(&source, 2, Duration::from_secs(5));
     assert!(
-        after[0].gap_before,
+        after[0].gap(),
         "the first sample after the reopen marks the gap"
     );
-    assert!(!after[1].gap_before);
+    assert!(!after[1].gap());
     assert!(
         after[0].t >= last,
         "time continues: {} after {last}",
         after[0].t
     );
     assert!((after[1].t - after[0].t - 1e-3).abs() < 1e-9);
-    assert_eq!(after[1].a, [4.0, 5.0, 6.0]);
+    assert_eq!(after[1].a(), [4.0, 5.0, 6.0]);
     let stats = source.stats().snapshot();
     assert_eq!(stats.reconnects, 1);
     assert!(stats.connected);
@@ -210,7 +210,7 @@ fn frames_at_full_speed_resynchronise_after_garbage() {
     let elapsed = start.elapsed().as_secs_f64();
     let _device = writer.join().expect("writer");
     for (k, (s, a)) in samples.iter().zip(&expected).enumerate() {
-        assert_eq!(s.a, *a, "frame {k}");
+        assert_eq!(s.a(), *a, "frame {k}");
         // 500 µs apart, across the wrap of the 32-bit counter at k = 2000.
         let t = (k as f64 * 500.0 - 1_000_000.0 + 4_294_967_296.0) * 1e-6;
         assert!((s.t - t).abs() < 1e-6, "t {} at {k}", s.t);

@@ -6,7 +6,7 @@ use std::path::Path;
 use calflow::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineConfig};
 use calflow::calib::model::Model;
 use calflow::calib::params::ModelKind;
-use calflow::io::csv::{read_samples, Units};
+use calflow::io::csv::{read_readings, Units};
 
 const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/xsens_acc.mat");
 /// Local gravity used by imu_tk for this recording.
@@ -30,7 +30,7 @@ fn calibrates_the_xsens_recording() {
         scale: [COUNTS_PER_MPS2; 3],
         offset: [ZERO; 3],
     };
-    let readings = read_samples(Path::new(DATA), units).expect("xsens data");
+    let readings = read_readings(Path::new(DATA), units).expect("xsens data");
     let config = OfflineConfig {
         calibrator: CalibratorConfig {
             model: ModelKind::Linear,

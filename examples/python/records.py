@@ -21,7 +21,7 @@ EVENT_END_OF_STREAM = 1  # the writer has sent its last record
 
 
 class Sample(ctypes.Structure):
-    """One accelerometer sample: Rust `calflow::runtime::records::Sample`, 56 bytes."""
+    """One accelerometer sample: Rust `calflow::runtime::records::Sample`, 80 bytes."""
 
     _fields_ = [
         ("seq", ctypes.c_uint64),  # sequence number on this port, +1 per record
@@ -32,6 +32,9 @@ class Sample(ctypes.Structure):
         ("temp", ctypes.c_double),  # temperature, degC; NaN when the source has none
         ("flags", ctypes.c_uint32),  # FLAG_* bits
         ("segment", ctypes.c_uint32),  # index of the rest/motion segment (detector)
+        ("ref_ax", ctypes.c_double),  # reference specific force, m/s^2; NaN when unknown
+        ("ref_ay", ctypes.c_double),
+        ("ref_az", ctypes.c_double),
     ]
 
     @staticmethod
@@ -41,7 +44,8 @@ class Sample(ctypes.Structure):
     def __str__(self) -> str:
         return (
             f"Sample {{ seq: {self.seq}, t: {self.t}, a: [{self.ax}, {self.ay}, {self.az}], "
-            f"temp: {self.temp}, flags: {self.flags:#x}, segment: {self.segment} }}"
+            f"temp: {self.temp}, flags: {self.flags:#x}, segment: {self.segment}, "
+            f"reference: [{self.ref_ax}, {self.ref_ay}, {self.ref_az}] }}"
         )
 
 

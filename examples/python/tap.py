@@ -6,8 +6,10 @@
 Opens the public stream `calflow/<PIPELINE>/<STAGE>/<PORT>` (PORT defaults to `samples`), a
 publish-subscribe service of `Slice[Sample]`, and the event service of the same name that
 signals new data (event id 0) and the end of the stream (event id 1). Prints one CSV line
-`seq,t,ax,ay,az,flags` per sample on stdout (floats in Python's shortest round-trip form, so
-they parse back to the exact f64 the pipeline sent), reports gaps in `seq` on stderr, and stops
+per sample in the sample CSV's columns, those of `calflow tap` and `calflow record`
+(`t,ax,ay,az,temp,seq,flags,segment,ref_ax,ref_ay,ref_az`, docs/formats.md) on stdout (floats
+in Python's shortest round-trip form, so they parse back to the exact f64 the pipeline sent;
+an unknown value as `NaN`), reports gaps in `seq` on stderr, and stops
 after N samples or when the stream ends. `--stall-after N` is a stalled reader to test a
 pipeline against: after N samples it reads nothing more but stays subscribed until stopped.
 Exit status 0 on success, 1 on any error (one line on stderr), 130 on Ctrl-C or SIGTERM.
@@ -18,6 +20,7 @@ WaitSet also turns SIGINT/SIGTERM into a clean return. It never touches the pipe
 """
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -39,6 +42,21 @@ except ImportError:
 # than the service allows fails.
 TAP_BUFFER = 256
 
+# The sample CSV's columns (docs/formats.md), as `calflow tap` and `calflow record` write them.
+HEADER = "t,ax,ay,az,temp,seq,flags,segment,ref_ax,ref_ay,ref_az\n"
+
+
+def number(v: float) -> str:
+    """A float that parses back to the same f64; an unknown one (NaN) as calflow writes it."""
+    return "NaN" if math.isnan(v) else repr(v)
+
+
+def row(s: records.Sample) -> str:
+    values = [number(v) for v in (s.t, s.ax, s.ay, s.az, s.temp)]
+    values += [str(s.seq), str(s.flags), str(s.segment)]
+    values += [number(v) for v in (s.ref_ax, s.ref_ay, s.ref_az)]
+    return ",".join(values) + "\n"
+
 
 class TapError(Exception):
     """An error the user can act on, printed as one line."""
@@ -46,7 +64,7 @@ class TapError(Exception):
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(
-        prog="tap.py", description="Print a calflow stream as CSV: seq,t,ax,ay,az,flags"
+        prog="tap.py", description="Print a calflow stream of samples as CSV"
     )
     parser.add_argument("pipeline", help="the pipeline's `name`")
     parser.add_argument("stream", help="STAGE or STAGE/PORT (PORT defaults to `samples`)")
@@ -177,7 +195,7 @@ class Printer:
             if s.flags & records.FLAG_GAP:
                 print(f"tap: the writer lost samples upstream of seq {s.seq}", file=sys.stderr)
             expected = s.seq + 1
-            lines.append(f"{s.seq},{s.t!r},{s.ax!r},{s.ay!r},{s.az!r},{s.flags}\n")
+            lines.append(row(s))
             self.printed += 1
         self.next_seq = view[n - 1].seq + 1
         self.out.write("".join(lines))
@@ -214,7 +232,7 @@ def run(args):
     out = sys.stdout
     printer = Printer(out, args.count if args.stall_after is None else args.stall_after)
     if not args.no_header:
-        out.write("seq,t,ax,ay,az,flags\n")
+        out.write(HEADER)
     status = 0
     ended = False
     last_data = time.monotonic()

@@ -10,7 +10,7 @@ use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineCon
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::calib::params::ModelKind;
 use crate::io::calibration_file::{CalibrationFile, SessionInfo};
-use crate::io::csv::{read_samples, Units};
+use crate::io::csv::{read_readings, Units};
 use crate::io::references;
 
 /// How the numbers in the input file become m/s^2.
@@ -103,7 +103,7 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
         &[("--output", Some(&args.output))],
     )
     .map_err(|m| anyhow!("calflow calibrate: {m}"))?;
-    let readings = read_samples(&args.input, args.units()?)?;
+    let readings = read_readings(&args.input, args.units()?)?;
     let refs = match &args.references {
         Some(path) => references::load(path)?,
         None => Vec::new(),
@@ -152,7 +152,8 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use crate::calib::testkit::{error_rms, rail_slides, six_face_tumble, true_sensor, Recording};
-    use crate::io::csv::write_samples;
+    use crate::io::csv::{write_samples, Layout};
+    use crate::runtime::records::Sample;
 
     fn args(dir: &std::path::Path, references: bool) -> CalibrateArgs {
         CalibrateArgs {
@@ -175,7 +176,8 @@ mod tests {
         let mut rec = Recording::new(true_sensor(), 200.0, 0.02, 21);
         rail_slides(&mut rec, 4);
         six_face_tumble(&mut rec, 6.0);
-        write_samples(&dir.path().join("run.csv"), &rec.readings).unwrap();
+        let samples: Vec<Sample> = rec.readings.iter().map(Sample::from).collect();
+        write_samples(&dir.path().join("run.csv"), &Layout::readings(), &samples).unwrap();
         std::fs::write(
             dir.path().join("refs.toml"),
             references::to_toml(&rec.references),

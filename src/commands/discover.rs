@@ -4,8 +4,7 @@ use iceoryx2::prelude::*;
 
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
 
-use crate::runtime::records::{CalibrationRecord, Record, Sample};
-use crate::runtime::status::{LauncherStatus, StageStats, LAUNCHER, STATS_PORT, STATUS_PORT};
+use crate::runtime::status::{LauncherStatus, LAUNCHER, STATS_PORT, STATUS_PORT};
 
 /// A public stream of a running pipeline.
 #[derive(Debug, Clone, PartialEq)]
@@ -21,23 +20,7 @@ impl Stream {
     /// Writers and readers now connected, or `None` if the stream is gone or of a type
     /// calflow does not know.
     pub fn connections(&self, node: &Node<ipc::Service>) -> Option<(usize, usize)> {
-        fn count<T: Record>(node: &Node<ipc::Service>, service: &str) -> Option<(usize, usize)> {
-            let name = ServiceName::new(service).ok()?;
-            let s = node
-                .service_builder(&name)
-                .publish_subscribe::<[T]>()
-                .open()
-                .ok()?;
-            let d = s.dynamic_config();
-            Some((d.number_of_publishers(), d.number_of_subscribers()))
-        }
-        match self.type_name.as_str() {
-            Sample::TYPE_NAME => count::<Sample>(node, &self.service),
-            CalibrationRecord::TYPE_NAME => count::<CalibrationRecord>(node, &self.service),
-            StageStats::TYPE_NAME => count::<StageStats>(node, &self.service),
-            LauncherStatus::TYPE_NAME => count::<LauncherStatus>(node, &self.service),
-            _ => None,
-        }
+        (super::known::known(&self.type_name)?.connections)(node, &self.service)
     }
 }
 

@@ -3,6 +3,7 @@
 pub mod apply;
 pub mod calibrate;
 pub mod discover;
+pub mod known;
 pub mod list;
 pub mod logs;
 pub mod mark;

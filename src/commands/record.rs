@@ -13,8 +13,9 @@ use std::path::{Path, PathBuf};
 
 use super::discover;
 use super::tap::{follow, Joint};
+use crate::io::csv::Layout;
 use crate::runtime::records::{Record, Sample};
-use crate::stages::record::{push_rows, HEADER};
+use crate::stages::record::push_rows;
 
 #[derive(clap::Args, Debug)]
 pub struct RecordArgs {
@@ -76,7 +77,7 @@ impl Recording {
             first: None,
             holes: 0,
             lost: 0,
-            text: format!("{HEADER}\n"),
+            text: format!("{}\n", Layout::stream().header()),
         };
         recording.write()?;
         Ok(recording)

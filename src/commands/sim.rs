@@ -8,6 +8,7 @@ use anyhow::{anyhow, bail};
 
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::{atomic, csv, references};
+use crate::runtime::records::Sample;
 use crate::sim::{self, Axis, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
 
 /// The experiment to simulate.
@@ -90,7 +91,8 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
                 ..defaults
             };
             let scenario = sim::rail(&config).map_err(invalid)?;
-            csv::write_samples(&args.out, &scenario.readings)?;
+            let samples: Vec<Sample> = scenario.readings.iter().map(Sample::from).collect();
+            csv::write_samples(&args.out, &csv::Layout::readings(), &samples)?;
             if let Some(path) = &args.refs {
                 let text = references::to_toml(&scenario.references);
                 atomic::write(path, text.as_bytes())
@@ -172,7 +174,8 @@ mod tests {
             "rail --seed 4 --out {d}/r.csv --truth {d}/t.json --refs {d}/r.toml --no-tumble --rails x,z --slides 2"
         )))
         .unwrap();
-        let readings = csv::read_samples(&dir.path().join("r.csv"), csv::Units::default()).unwrap();
+        let readings =
+            csv::read_readings(&dir.path().join("r.csv"), csv::Units::default()).unwrap();
         let refs = references::load(&dir.path().join("r.toml")).unwrap();
         let truth = Truth::load(&dir.path().join("t.json")).unwrap();
         assert_eq!(refs.len(), 4, "two slides on each of two rails, no tumble");

@@ -10,9 +10,9 @@ use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::prelude::*;
 
 use super::discover;
+use crate::io::fields;
 use crate::runtime::port::{event, Flavour, Input};
-use crate::runtime::records::{CalibrationRecord, Record, Sample};
-use crate::runtime::status::StageStats;
+use crate::runtime::records::Record;
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Format {
@@ -40,52 +40,26 @@ pub struct TapArgs {
 pub fn run(args: &TapArgs) -> anyhow::Result<()> {
     let node = discover::tool_node("tap")?;
     let stream = discover::stream(&node, args.pipeline.as_deref(), &args.stream)?;
-    let mut out = std::io::stdout().lock();
-    match stream.type_name.as_str() {
-        Sample::TYPE_NAME => tap::<Sample>(&node, &stream.service, args, &mut out),
-        CalibrationRecord::TYPE_NAME => {
-            tap::<CalibrationRecord>(&node, &stream.service, args, &mut out)
-        }
-        StageStats::TYPE_NAME => tap::<StageStats>(&node, &stream.service, args, &mut out),
-        other => anyhow::bail!(
-            "`{}` carries {other} records, which tap cannot print",
-            stream.service
-        ),
-    }
+    let Some(known) = super::known::known(&stream.type_name) else {
+        anyhow::bail!(
+            "`{}` carries {} records, which tap cannot print",
+            stream.service,
+            stream.type_name
+        );
+    };
+    (known.tap)(&node, &stream.service, args, &mut std::io::stdout().lock())
 }
 
-fn json_of<T: Record>(record: &T) -> String {
-    let header: Vec<&str> = T::csv_header().split(',').collect();
-    let row = record.csv_row();
-    let fields: Vec<String> = header
-        .iter()
-        .zip(row.split(','))
-        .map(|(k, v)| {
-            let value = if v.parse::<f64>().is_ok() {
-                v.to_string()
-            } else {
-                format!("\"{v}\"")
-            };
-            let value = if value == "NaN" {
-                "null".to_string()
-            } else {
-                value
-            };
-            format!("\"{k}\":{value}")
-        })
-        .collect();
-    format!("{{{}}}", fields.join(","))
-}
-
-/// Prints records of `service` until `--count` is reached, the stream ends, or Ctrl-C.
+/// Prints records of `service` until `--count` is reached, the stream ends, or Ctrl-C: their
+/// fields as CSV (a stream of samples in the sample CSV's columns) or one JSON object a line.
 pub fn tap<T: Record>(
     node: &Node<ipc::Service>,
     service: &str,
     args: &TapArgs,
-    out: &mut impl Write,
+    out: &mut dyn Write,
 ) -> anyhow::Result<()> {
     if args.format == Format::Csv {
-        writeln!(out, "{}", T::csv_header())?;
+        writeln!(out, "{}", fields::csv_header(&T::default().fields()))?;
     }
     let wanted = args.count.unwrap_or(u64::MAX);
     let mut printed = 0u64;
@@ -101,8 +75,8 @@ pub fn tap<T: Record>(
         let written = batch[..take]
             .iter()
             .try_for_each(|record| match args.format {
-                Format::Csv => writeln!(out, "{}", record.csv_row()),
-                Format::Json => writeln!(out, "{}", json_of(record)),
+                Format::Csv => writeln!(out, "{}", fields::csv_row(&record.fields())),
+                Format::Json => writeln!(out, "{}", fields::json_object(&record.fields())),
             })
             .and_then(|()| out.flush());
         printed += take as u64;

@@ -1,21 +1,15 @@
-//! Sample and table CSV files (docs/formats.md): `t,ax,ay,az[,temp,...]` and
-//! `t,ax,ay,az,ref_ax,ref_ay,ref_az`. Header optional, comma or whitespace separated, extra
-//! columns allowed. Every error names the file and the line.
+//! The sample CSV (docs/formats.md): `t,ax,ay,az` first, then named optional columns, the
+//! fields of [`Sample`] (`temp`, `seq`, `flags`, `segment`, `ref_ax`, `ref_ay`, `ref_az`), then
+//! any others, kept as text. The one reader and the one writer of every command and stage.
+//! Header optional, comma or whitespace separated, columns in any order after a header. Every
+//! error names the file and the line.
 
-use std::fmt::Write as _;
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter};
 use std::path::{Path, PathBuf};
 
 use crate::calib::model::Reading;
-
-/// A reading of a table run: the sensor's output and the table's reference specific force.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TableRow {
-    pub t: f64,
-    pub a: [f64; 3],
-    pub reference: [f64; 3],
-}
+use crate::runtime::records::{Record, Sample};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CsvError {
@@ -71,107 +65,245 @@ pub fn fields(line: &str) -> impl Iterator<Item = &str> {
         .filter(|f| !f.is_empty())
 }
 
-/// One parsed line: time, the three axes, and the reference of a table file.
-pub type Row = (f64, [f64; 3], Option<[f64; 3]>);
-
-/// Which column holds which quantity.
+/// The columns of a sample file: some of [`Sample`]'s fields, in the order of its `fields`
+/// (`t,ax,ay,az` always, first), then columns calflow does not know, in the file's order.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Columns {
-    pub t: usize,
-    pub a: [usize; 3],
-    pub temp: Option<usize>,
-    pub reference: Option<[usize; 3]>,
+pub struct Layout {
+    /// Indices into [`sample_columns`], ascending.
+    known: Vec<usize>,
+    extra: Vec<String>,
 }
 
-impl Default for Columns {
-    fn default() -> Self {
+/// The names of [`Sample`]'s fields, which are the sample columns calflow knows.
+pub fn sample_columns() -> Vec<&'static str> {
+    Sample::default().fields().iter().map(|f| f.name).collect()
+}
+
+impl Layout {
+    fn of(names: &[&str]) -> Self {
+        let all = sample_columns();
         Self {
-            t: 0,
-            a: [1, 2, 3],
-            temp: None,
-            reference: None,
+            known: (0..all.len())
+                .filter(|&i| names.contains(&all[i]))
+                .collect(),
+            extra: Vec::new(),
         }
     }
+
+    /// `t,ax,ay,az`: readings and nothing else (`calflow sim`'s rail run).
+    pub fn readings() -> Self {
+        Self::of(&["t", "ax", "ay", "az"])
+    }
+
+    /// `t,ax,ay,az,ref_ax,ref_ay,ref_az`: a table run with its reference.
+    pub fn table() -> Self {
+        Self::of(&["t", "ax", "ay", "az", "ref_ax", "ref_ay", "ref_az"])
+    }
+
+    /// Every field of the record: a recorded or tapped stream.
+    pub fn stream() -> Self {
+        Self::of(&sample_columns())
+    }
+
+    pub fn has(&self, name: &str) -> bool {
+        let all = sample_columns();
+        self.known.iter().any(|&i| all[i] == name)
+    }
+
+    pub fn header(&self) -> String {
+        let all = sample_columns();
+        let known = self.known.iter().map(|&i| all[i]);
+        let names: Vec<&str> = known.chain(self.extra.iter().map(String::as_str)).collect();
+        names.join(",")
+    }
+
+    /// Appends one line: `sample`'s values in these columns, then `extra`'s.
+    pub fn push_row(&self, line: &mut String, sample: &Sample, extra: &[String]) {
+        let fields = sample.fields();
+        for (n, &i) in self.known.iter().enumerate() {
+            if n > 0 {
+                line.push(',');
+            }
+            crate::io::fields::push_csv(line, &fields[i].value);
+        }
+        for value in extra {
+            line.push(',');
+            line.push_str(value);
+        }
+        line.push('\n');
+    }
+}
+
+/// A sample file in memory: its layout, its samples (fields it has no column for keep their
+/// defaults) and the text of its other columns, row by row (empty when it has none).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleFile {
+    pub layout: Layout,
+    pub samples: Vec<Sample>,
+    pub extra: Vec<Vec<String>>,
+}
+
+impl SampleFile {
+    pub fn new(layout: Layout, samples: Vec<Sample>) -> Self {
+        Self {
+            layout,
+            samples,
+            extra: Vec::new(),
+        }
+    }
+
+    pub fn readings(&self) -> Vec<Reading> {
+        self.samples.iter().map(Sample::reading).collect()
+    }
+}
+
+/// Where each field of a line goes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Target {
+    Known(&'static str),
+    Extra,
+}
+
+/// A line's fields to targets: from the header, or the layout's columns for a file without one
+/// (fields past them ignored).
+#[derive(Debug, Clone, PartialEq)]
+struct Columns {
+    targets: Vec<Target>,
+    layout: Layout,
 }
 
 impl Columns {
+    fn headerless(layout: &Layout) -> Self {
+        let all = sample_columns();
+        Self {
+            targets: layout
+                .known
+                .iter()
+                .map(|&i| Target::Known(all[i]))
+                .collect(),
+            layout: Layout {
+                known: layout.known.clone(),
+                extra: Vec::new(),
+            },
+        }
+    }
+
     /// Reads a header line; `None` if the line is data (its first field is a number).
-    pub fn from_header(line: &str) -> Option<Result<Self, String>> {
-        let names: Vec<String> = fields(line)
-            .map(|f| f.trim().to_ascii_lowercase())
-            .collect();
+    fn from_header(line: &str) -> Option<Result<Self, String>> {
+        let names: Vec<&str> = fields(line).collect();
         if names.is_empty() || names[0].parse::<f64>().is_ok() {
             return None;
         }
-        let find = |n: &str| names.iter().position(|x| x == n);
-        let need = |n: &str| find(n).ok_or_else(|| format!("header has no column `{n}`"));
-        Some((|| {
-            let t = need("t")?;
-            let a = [need("ax")?, need("ay")?, need("az")?];
-            let reference = match (find("ref_ax"), find("ref_ay"), find("ref_az")) {
-                (Some(x), Some(y), Some(z)) => Some([x, y, z]),
-                _ => None,
+        let all = sample_columns();
+        let mut targets = Vec::new();
+        let mut extra = Vec::new();
+        for name in &names {
+            let lower = name.to_ascii_lowercase();
+            let target = match all.iter().find(|known| **known == lower) {
+                Some(known) => Target::Known(known),
+                None => {
+                    extra.push(name.to_string());
+                    Target::Extra
+                }
             };
-            Ok(Columns {
-                t,
-                a,
-                temp: find("temp"),
-                reference,
-            })
-        })())
-    }
-
-    fn width(&self) -> usize {
-        let mut w = self.t.max(self.a[0]).max(self.a[1]).max(self.a[2]);
-        if let Some(r) = self.reference {
-            w = w.max(r[0]).max(r[1]).max(r[2]);
+            if target != Target::Extra && targets.contains(&target) {
+                return Some(Err(format!("column `{lower}` appears twice")));
+            }
+            targets.push(target);
         }
-        w + 1
+        let layout = Layout {
+            extra,
+            ..Layout::of(&names_of(&targets))
+        };
+        for need in ["t", "ax", "ay", "az"] {
+            if !layout.has(need) {
+                return Some(Err(format!("header has no column `{need}`")));
+            }
+        }
+        Some(Ok(Self { targets, layout }))
     }
 
-    /// Parses one data line.
-    pub fn parse(&self, line: &str) -> Result<Row, String> {
+    /// Parses one data line into a sample and the text of its other columns.
+    fn parse(&self, line: &str) -> Result<(Sample, Vec<String>), String> {
         let values: Vec<&str> = fields(line).collect();
-        if values.len() < self.width() {
+        if values.len() < self.targets.len() {
             return Err(format!(
                 "expected at least {} fields, found {}",
-                self.width(),
+                self.targets.len(),
                 values.len()
             ));
         }
-        let num = |i: usize| -> Result<f64, String> {
-            let quoted = crate::io::text::quoted(values[i]);
-            let v: f64 = values[i]
-                .parse()
-                .map_err(|_| format!("field {} `{quoted}` is not a number", i + 1))?;
-            if !v.is_finite() {
-                Err(format!("field {} `{quoted}` is not finite", i + 1))
-            } else if v.abs() > MAX_VALUE {
-                Err(format!(
-                    "field {} `{quoted}` is out of range (beyond ±{MAX_VALUE:e})",
-                    i + 1
-                ))
-            } else {
-                Ok(v)
+        let mut sample = Sample::default();
+        let mut extra = Vec::new();
+        for (i, (target, text)) in self.targets.iter().zip(&values).enumerate() {
+            match target {
+                Target::Known(name) => set(&mut sample, name, text)
+                    .map_err(|m| format!("field {} `{}` {m}", i + 1, super::text::quoted(text)))?,
+                Target::Extra => extra.push(text.to_string()),
             }
-        };
-        let t = num(self.t)?;
-        let a = [num(self.a[0])?, num(self.a[1])?, num(self.a[2])?];
-        let reference = match self.reference {
-            Some(r) => Some([num(r[0])?, num(r[1])?, num(r[2])?]),
-            None => None,
-        };
-        Ok((t, a, reference))
+        }
+        Ok((sample, extra))
     }
 }
 
-/// Calls `row` for every data line of a file, with the columns from its header (or the
-/// defaults), checking that time never goes backwards.
-fn for_each_row(
+fn names_of(targets: &[Target]) -> Vec<&'static str> {
+    let known = targets.iter().filter_map(|t| match t {
+        Target::Known(name) => Some(*name),
+        Target::Extra => None,
+    });
+    known.collect()
+}
+
+/// Sets the field `name` of `sample` from its text: time and readings must be finite, the
+/// temperature and the reference may be `NaN` (unknown), the counters are integers.
+fn set(sample: &mut Sample, name: &str, text: &str) -> Result<(), String> {
+    let number = |unknown_allowed: bool| -> Result<f64, String> {
+        let v: f64 = text.parse().map_err(|_| "is not a number".to_string())?;
+        if v.is_nan() && unknown_allowed {
+            Ok(v)
+        } else if !v.is_finite() {
+            Err("is not finite".into())
+        } else if v.abs() > MAX_VALUE {
+            Err(format!("is out of range (beyond ±{MAX_VALUE:e})"))
+        } else {
+            Ok(v)
+        }
+    };
+    let integer = || -> Result<u64, String> {
+        text.parse()
+            .map_err(|_| "is not a whole number".to_string())
+    };
+    let small = || -> Result<u32, String> {
+        integer()?
+            .try_into()
+            .map_err(|_| "is out of range (beyond 2^32)".to_string())
+    };
+    match name {
+        "t" => sample.t = number(false)?,
+        "ax" => sample.ax = number(false)?,
+        "ay" => sample.ay = number(false)?,
+        "az" => sample.az = number(false)?,
+        "temp" => sample.temp = number(true)?,
+        "seq" => sample.seq = integer()?,
+        "flags" => sample.flags = small()?,
+        "segment" => sample.segment = small()?,
+        "ref_ax" => sample.ref_ax = number(true)?,
+        "ref_ay" => sample.ref_ay = number(true)?,
+        "ref_az" => sample.ref_az = number(true)?,
+        other => return Err(format!("is in column `{other}`, which calflow cannot read")),
+    }
+    Ok(())
+}
+
+/// Reads a sample file with the columns of its header (or, without one, those of
+/// `headerless`), converting the readings with `units` and checking that time never goes
+/// backwards; `check` may refuse a sample.
+fn read_with(
     path: &Path,
-    default_columns: Columns,
-    mut row: impl FnMut(usize, f64, [f64; 3], Option<[f64; 3]>) -> Result<(), String>,
-) -> Result<(), CsvError> {
+    units: Units,
+    headerless: &Layout,
+    mut check: impl FnMut(&Layout, &Sample) -> Result<(), String>,
+) -> Result<SampleFile, CsvError> {
     let file = File::open(path).map_err(|source| CsvError::Open {
         path: path.into(),
         source,
@@ -182,6 +314,8 @@ fn for_each_row(
         message,
     };
     let mut columns: Option<Columns> = None;
+    let mut samples = Vec::new();
+    let mut extras = Vec::new();
     let mut last_t = f64::NEG_INFINITY;
     for (index, line) in BufReader::new(file).lines().enumerate() {
         let number = index + 1;
@@ -201,75 +335,115 @@ fn for_each_row(
                     columns = Some(header.map_err(|m| line_error(number, m))?);
                     continue;
                 }
-                None => columns.insert(default_columns.clone()),
+                None => columns.insert(Columns::headerless(headerless)),
             },
         };
-        let (t, a, reference) = cols.parse(text).map_err(|m| line_error(number, m))?;
-        if t < last_t {
+        let (mut sample, extra) = cols.parse(text).map_err(|m| line_error(number, m))?;
+        if sample.t < last_t {
+            let t = sample.t;
             return Err(line_error(
                 number,
                 format!("time goes backwards ({t} after {last_t})"),
             ));
         }
-        last_t = t;
-        row(number, t, a, reference).map_err(|m| line_error(number, m))?;
-    }
-    Ok(())
-}
-
-/// Reads a sample CSV, converting each reading with `units`.
-pub fn read_samples(path: &Path, units: Units) -> Result<Vec<Reading>, CsvError> {
-    let mut out = Vec::new();
-    for_each_row(path, Columns::default(), |_, t, a, _| {
-        let a = units.convert(a);
+        last_t = sample.t;
+        let a = units.convert(sample.a());
         if let Some(v) = a.iter().find(|v| v.is_nan() || v.abs() > MAX_VALUE) {
-            return Err(format!(
-                "acceleration {v:e} m/s^2 (after units) is out of range (beyond ±{MAX_VALUE:e})"
+            return Err(line_error(
+                number,
+                format!(
+                    "acceleration {v:e} m/s^2 (after units) is out of range (beyond ±{MAX_VALUE:e})"
+                ),
             ));
         }
-        out.push(Reading::new(t, a));
-        Ok(())
-    })?;
-    if out.is_empty() {
+        sample.set_a(a);
+        check(&cols.layout, &sample).map_err(|m| line_error(number, m))?;
+        samples.push(sample);
+        if !extra.is_empty() {
+            extras.push(extra);
+        }
+    }
+    if samples.is_empty() {
         return Err(CsvError::File {
             path: path.into(),
             message: "no samples".into(),
         });
     }
-    Ok(out)
+    let layout = columns.map_or_else(Layout::readings, |c| c.layout);
+    Ok(SampleFile {
+        layout,
+        samples,
+        extra: extras,
+    })
 }
 
-/// Reads a table CSV (`t,ax,ay,az,ref_ax,ref_ay,ref_az`).
-pub fn read_table(path: &Path) -> Result<Vec<TableRow>, CsvError> {
-    let columns = Columns {
-        reference: Some([4, 5, 6]),
-        ..Columns::default()
-    };
-    let mut out = Vec::new();
-    for_each_row(path, columns, |_, t, a, reference| {
-        let reference = reference.ok_or("no reference columns ref_ax, ref_ay, ref_az")?;
-        out.push(TableRow { t, a, reference });
-        Ok(())
-    })?;
-    if out.is_empty() {
-        return Err(CsvError::File {
-            path: path.into(),
-            message: "no samples".into(),
-        });
-    }
-    Ok(out)
+/// Reads a sample file, converting each reading with `units`.
+pub fn read(path: &Path, units: Units) -> Result<SampleFile, CsvError> {
+    read_with(path, units, &Layout::readings(), |_, _| Ok(()))
 }
 
-/// Writes `header` and then one line per row; the file appears complete or not at all.
-fn write_rows<I: IntoIterator<Item = String>>(
+/// Reads a sample file's readings, converted with `units`.
+pub fn read_readings(path: &Path, units: Units) -> Result<Vec<Reading>, CsvError> {
+    Ok(read(path, units)?.readings())
+}
+
+/// Reads a table run: every sample with its reference (`ref_ax,ref_ay,ref_az`; without a
+/// header, the columns 5 to 7).
+pub fn read_table(path: &Path) -> Result<Vec<Sample>, CsvError> {
+    let file = read_with(
+        path,
+        Units::MetresPerSecond2,
+        &Layout::table(),
+        |layout, s| {
+            if !layout.has("ref_ax") {
+                Err(
+                    "no reference columns ref_ax, ref_ay, ref_az: a table run needs the table's \
+                 reference on every row (docs/table.md)"
+                        .into(),
+                )
+            } else if !s.has_reference() {
+                Err(
+                    "no reference (ref_ax, ref_ay, ref_az unknown): the source of this recording \
+                 did not know the table's reference (docs/table.md)"
+                        .into(),
+                )
+            } else {
+                Ok(())
+            }
+        },
+    )?;
+    Ok(file.samples)
+}
+
+/// Writes a sample file; it appears complete or not at all.
+pub fn write(path: &Path, file: &SampleFile) -> Result<(), CsvError> {
+    write_rows(path, &file.layout, &file.samples, &file.extra)
+}
+
+/// Writes `samples` in the columns of `layout`.
+pub fn write_samples(path: &Path, layout: &Layout, samples: &[Sample]) -> Result<(), CsvError> {
+    write_rows(path, layout, samples, &[])
+}
+
+/// Writes a table run: every sample with its reference.
+pub fn write_table(path: &Path, samples: &[Sample]) -> Result<(), CsvError> {
+    write_samples(path, &Layout::table(), samples)
+}
+
+fn write_rows(
     path: &Path,
-    header: &str,
-    rows: I,
+    layout: &Layout,
+    samples: &[Sample],
+    extra: &[Vec<String>],
 ) -> Result<(), CsvError> {
     crate::io::atomic::write_with(path, |w| {
-        writeln!(w, "{header}")?;
-        for row in rows {
-            writeln!(w, "{row}")?;
+        writeln!(w, "{}", layout.header())?;
+        let mut line = String::new();
+        for (i, sample) in samples.iter().enumerate() {
+            let extra = extra.get(i).map_or(&[][..], Vec::as_slice);
+            layout.push_row(&mut line, sample, extra);
+            w.write_all(line.as_bytes())?;
+            line.clear();
         }
         Ok(())
     })
@@ -277,37 +451,6 @@ fn write_rows<I: IntoIterator<Item = String>>(
         path: path.into(),
         source,
     })
-}
-
-pub fn write_samples(path: &Path, readings: &[Reading]) -> Result<(), CsvError> {
-    write_rows(
-        path,
-        "t,ax,ay,az",
-        readings
-            .iter()
-            .map(|r| format_row(r.t, &[r.a.x, r.a.y, r.a.z])),
-    )
-}
-
-pub fn write_table(path: &Path, rows: &[TableRow]) -> Result<(), CsvError> {
-    write_rows(
-        path,
-        "t,ax,ay,az,ref_ax,ref_ay,ref_az",
-        rows.iter().map(|r| {
-            let mut v = r.a.to_vec();
-            v.extend_from_slice(&r.reference);
-            format_row(r.t, &v)
-        }),
-    )
-}
-
-/// `t,v0,v1,...` with enough digits to round-trip.
-pub fn format_row(t: f64, values: &[f64]) -> String {
-    let mut s = format!("{t:.6}");
-    for v in values {
-        let _ = write!(s, ",{v:.9}");
-    }
-    s
 }
 
 /// A buffered writer for streaming CSV output.
@@ -318,4 +461,89 @@ pub fn create_writer(path: &Path) -> Result<BufWriter<File>, CsvError> {
             path: path.into(),
             source,
         })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::records::flags;
+
+    fn file_with(text: &str) -> (tempfile::TempDir, PathBuf) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.csv");
+        std::fs::write(&path, text).unwrap();
+        (dir, path)
+    }
+
+    /// Every field of the record survives a write and a read: the writer and the reader agree
+    /// on every column.
+    #[test]
+    fn a_stream_round_trips_through_a_file() {
+        let mut sample = Sample::with_reference(1.25, [0.5, -0.25, 9.75], [0.0, 0.1, 9.8]);
+        sample.temp = 23.5;
+        sample.seq = 7;
+        sample.flags = flags::GAP | flags::MOTION;
+        sample.segment = 3;
+        let plain = Sample::new(1.5, [1.0, 2.0, 3.0]);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.csv");
+        write_samples(&path, &Layout::stream(), &[sample, plain]).unwrap();
+        let back = read(&path, Units::default()).unwrap();
+        assert_eq!(back.layout, Layout::stream());
+        assert_eq!(back.samples[0], sample);
+        assert!(back.samples[1].temp.is_nan() && !back.samples[1].has_reference());
+        assert_eq!(back.samples[1].a(), plain.a());
+    }
+
+    /// After a header, columns are found by name in any order, and unknown ones are kept.
+    #[test]
+    fn columns_in_any_order_and_unknown_ones_kept() {
+        let (_dir, path) = file_with("Label,AZ,seq,t,ax,ay\nfirst,9.8,4,0.5,0.1,0.2\n");
+        let file = read(&path, Units::default()).unwrap();
+        assert_eq!(file.layout.header(), "t,ax,ay,az,seq,Label");
+        assert_eq!(file.samples[0].a(), [0.1, 0.2, 9.8]);
+        assert_eq!((file.samples[0].t, file.samples[0].seq), (0.5, 4));
+        assert_eq!(file.extra, vec![vec!["first".to_string()]]);
+    }
+
+    #[test]
+    fn errors_name_the_file_the_line_and_the_field() {
+        let cases = [
+            ("t,ax,ay\n0,1,2\n", "s.csv:1: header has no column `az`"),
+            ("t,ax,ay,az,ax\n", "s.csv:1: column `ax` appears twice"),
+            (
+                "t,ax,ay,az,seq\n0,1,2,3,4\n0.1,1,2,3,x\n",
+                "s.csv:3: field 5 `x` is not a whole number",
+            ),
+            (
+                "t,ax,ay,az\n0,1,NaN,3\n",
+                "s.csv:2: field 3 `NaN` is not finite",
+            ),
+            ("# only a comment\n", "s.csv: no samples"),
+        ];
+        for (text, expected) in cases {
+            let (_dir, path) = file_with(text);
+            let e = read(&path, Units::default()).unwrap_err().to_string();
+            assert!(e.ends_with(expected), "{e}");
+        }
+    }
+
+    /// A table run needs a known reference on every row, and says which row lacks it.
+    #[test]
+    fn a_table_run_needs_the_reference_on_every_row() {
+        let (_dir, path) = file_with("t,ax,ay,az\n0,0,0,9.8\n");
+        let e = read_table(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("s.csv:2: no reference columns ref_ax, ref_ay, ref_az"),
+            "{e}"
+        );
+        let (_dir, path) = file_with(
+            "t,ax,ay,az,ref_ax,ref_ay,ref_az\n0,0,0,9.8,0,0,9.81\n0.01,0,0,9.8,NaN,NaN,NaN\n",
+        );
+        let e = read_table(&path).unwrap_err().to_string();
+        assert!(e.contains("s.csv:3: no reference"), "{e}");
+        // Without a header, the reference is in columns 5 to 7.
+        let (_dir, path) = file_with("0 0 0 9.8 0 0 9.81\n");
+        assert_eq!(read_table(&path).unwrap()[0].reference(), [0.0, 0.0, 9.81]);
+    }
 }

@@ -18,7 +18,8 @@
 //! The axes are converted with the source's `units` (raw counts for i16 usually).
 
 use crate::io::csv::Units;
-use crate::io::line::{BadInput, Counter, SourceSample, Timeline};
+use crate::io::line::{device_sample, BadInput, Counter, Timeline};
+use crate::runtime::records::Sample;
 
 pub const SYNC: [u8; 2] = [0xA5, 0x5A];
 /// Sync, length byte and CRC around the payload.
@@ -151,7 +152,7 @@ impl FrameDecoder {
         &mut self,
         bytes: &[u8],
         received: f64,
-        mut sink: impl FnMut(Result<SourceSample, BadInput>),
+        mut sink: impl FnMut(Result<Sample, BadInput>),
     ) {
         self.buffer.extend_from_slice(bytes);
         let mut pos = 0;
@@ -210,7 +211,7 @@ impl FrameDecoder {
         self.after_reject = true;
     }
 
-    fn sample(&mut self, frame: &Frame, received: f64) -> Result<SourceSample, BadInput> {
+    fn sample(&mut self, frame: &Frame, received: f64) -> Result<Sample, BadInput> {
         let (raw, temp) = match frame.values {
             Values::Int { a, temp_centi } => (
                 a.map(f64::from),
@@ -230,12 +231,7 @@ impl FrameDecoder {
             .seconds(u64::from(frame.micros))
             .expect("a u32 fits the 32-bit counter");
         let (t, gap_before) = self.timeline.place(device_t, received)?;
-        Ok(SourceSample {
-            t,
-            a: self.units.convert(raw),
-            temp,
-            gap_before,
-        })
+        Ok(device_sample(t, self.units.convert(raw), temp, gap_before))
     }
 
     /// Samples may be missing before the next frame: a partial frame is dropped.
@@ -265,7 +261,7 @@ mod tests {
         out
     }
 
-    fn decode_all(stream: &[u8], chunk: usize) -> Vec<Result<SourceSample, BadInput>> {
+    fn decode_all(stream: &[u8], chunk: usize) -> Vec<Result<Sample, BadInput>> {
         let mut decoder = FrameDecoder::new(Units::MetresPerSecond2);
         let mut out = Vec::new();
         for piece in stream.chunks(chunk.max(1)) {
@@ -338,13 +334,13 @@ mod tests {
         });
         let times: Vec<f64> = out.iter().map(|s| s.t).collect();
         assert_eq!(times, [1e-3, 2e-3, 3e-3, 4e-3]);
-        assert_eq!(out[0].a, [1.0, -2.0, 163.84]);
+        assert_eq!(out[0].a(), [1.0, -2.0, 163.84]);
         assert!(out[0].temp.is_nan());
-        assert_eq!(out[1].a, [-327.68, 327.67, 0.0]);
+        assert_eq!(out[1].a(), [-327.68, 327.67, 0.0]);
         assert_eq!(out[1].temp, 23.5);
         // f32 values are converted exactly, then scaled.
         assert_eq!(
-            out[2].a,
+            out[2].a(),
             [
                 0.005,
                 f64::from(-9.80665f32) / 100.0,
@@ -376,7 +372,7 @@ mod tests {
             let kinds: Vec<_> = out
                 .iter()
                 .map(|r| match r {
-                    Ok(s) => Ok(s.a[0]),
+                    Ok(s) => Ok(s.a()[0]),
                     Err(e) => Err(e.clone()),
                 })
                 .collect();
@@ -422,9 +418,9 @@ mod tests {
         decoder.gap();
         // The device restarted its counter: time continues with the receive clock.
         decoder.push(&stream[21..], 3.0, |r| out.push(r));
-        let samples: Vec<SourceSample> = out.into_iter().map(|r| r.expect("good")).collect();
+        let samples: Vec<Sample> = out.into_iter().map(|r| r.expect("good")).collect();
         assert_eq!(samples.len(), 2);
-        assert!(samples[1].gap_before);
+        assert!(samples[1].gap());
         assert!((samples[1].t - 7.0).abs() < 1e-9, "t {}", samples[1].t);
     }
 
@@ -476,7 +472,7 @@ mod tests {
             }
             let got: Vec<_> = decode_all(&stream, chunk)
                 .into_iter()
-                .map(|r| r.map(|s| ([s.t], s.a.map(f64::to_bits))))
+                .map(|r| r.map(|s| ([s.t], s.a().map(f64::to_bits))))
                 .collect();
             prop_assert_eq!(got, expected);
         }

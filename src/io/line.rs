@@ -6,17 +6,16 @@
 //! nothing here panics or stops on any byte sequence.
 
 use crate::io::csv::{fields, Units};
+use crate::runtime::records::Sample;
 
-/// One accelerometer sample from a live source, in m/s^2.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SourceSample {
-    /// Seconds on the stream's clock: never decreasing, continuous across reconnects.
-    pub t: f64,
-    pub a: [f64; 3],
-    /// Degrees Celsius; NaN when the device sends none.
-    pub temp: f64,
-    /// Samples may be missing right before this one (the device was reopened or restarted).
-    pub gap_before: bool,
+/// A sample decoded from a device: `t` on the stream's clock (never decreasing, continuous
+/// across reconnects), `a` in m/s^2, `temp` NaN when the device sends none, flagged GAP when
+/// samples may be missing right before it (the device was reopened or restarted).
+pub fn device_sample(t: f64, a: [f64; 3], temp: f64, gap_before: bool) -> Sample {
+    let mut sample = Sample::new(t, a);
+    sample.temp = temp;
+    Sample::flag_gap(std::slice::from_mut(&mut sample), gap_before);
+    sample
 }
 
 /// Why a line or a frame was dropped. Each variant is one kind of count.
@@ -380,7 +379,7 @@ impl LineParser {
 
     /// One line (without its line break) received at `received` seconds. `Ok(None)` for blank
     /// lines, `#` comments and headers.
-    pub fn parse(&mut self, line: &[u8], received: f64) -> Result<Option<SourceSample>, BadInput> {
+    pub fn parse(&mut self, line: &[u8], received: f64) -> Result<Option<Sample>, BadInput> {
         // Invalid UTF-8 becomes U+FFFD, which no number or column name contains.
         let text = String::from_utf8_lossy(line);
         let mut values = [""; MAX_COLUMNS];
@@ -406,7 +405,7 @@ impl LineParser {
         values: &[&str; MAX_COLUMNS],
         found: usize,
         received: f64,
-    ) -> Result<SourceSample, BadInput> {
+    ) -> Result<Sample, BadInput> {
         let columns = &self.layout.columns;
         if found != columns.len() {
             return Err(BadInput::FieldCount {
@@ -444,12 +443,12 @@ impl LineParser {
             (None, _) => self.clock.stamp(received),
         };
         let (t, gap_before) = self.timeline.place(device_t, received)?;
-        Ok(SourceSample {
+        Ok(device_sample(
             t,
-            a: self.format.units.convert(raw),
+            self.format.units.convert(raw),
             temp,
             gap_before,
-        })
+        ))
     }
 }
 
@@ -496,7 +495,7 @@ impl LineDecoder {
         &mut self,
         mut bytes: &[u8],
         received: f64,
-        mut sink: impl FnMut(Result<SourceSample, BadInput>),
+        mut sink: impl FnMut(Result<Sample, BadInput>),
     ) {
         while let Some(end) = bytes.iter().position(|&b| b == b'\n') {
             let (head, rest) = (&bytes[..end], &bytes[end + 1..]);
@@ -552,7 +551,7 @@ mod tests {
         }
     }
 
-    fn sample(p: &mut LineParser, line: &str, received: f64) -> SourceSample {
+    fn sample(p: &mut LineParser, line: &str, received: f64) -> Sample {
         match p.parse(line.as_bytes(), received) {
             Ok(Some(s)) => s,
             other => panic!("`{line}` gave {other:?}"),
@@ -566,9 +565,9 @@ mod tests {
         let mut p = parser(LineFormat::default(), 100.0);
         for k in 0..50 {
             let s = sample(&mut p, "0.5 -1.25 9.75", k as f64 / 100.0);
-            assert_eq!(s.a, [0.5, -1.25, 9.75]);
+            assert_eq!(s.a(), [0.5, -1.25, 9.75]);
             assert!(s.temp.is_nan());
-            assert!(!s.gap_before);
+            assert!(!s.gap());
             // Receive times exactly on the rate's grid leave nothing to smooth.
             assert!((s.t - k as f64 / 100.0).abs() < 1e-12, "t {} at {k}", s.t);
         }
@@ -607,7 +606,7 @@ mod tests {
         );
         assert_eq!(p.parse(b"az,ay,ax,temp,t", 0.0), Ok(None));
         let s = sample(&mut p, "9.5,0.25,-0.5,23.5,1000000", 0.0);
-        assert_eq!(s.a, [-0.5, 0.25, 9.5]);
+        assert_eq!(s.a(), [-0.5, 0.25, 9.5]);
         assert_eq!(s.temp, 23.5);
         assert_eq!(s.t, 1.0);
         // The default t-first layout no longer applies.
@@ -628,7 +627,7 @@ mod tests {
         };
         let mut p = parser(format, 10.0);
         assert_eq!(p.parse(b"ax ay az", 0.0), Ok(None));
-        assert_eq!(sample(&mut p, "7 1 2 3", 0.0).a, [1.0, 2.0, 3.0]);
+        assert_eq!(sample(&mut p, "7 1 2 3", 0.0).a(), [1.0, 2.0, 3.0]);
     }
 
     #[test]
@@ -640,7 +639,10 @@ mod tests {
             },
             10.0,
         );
-        assert_eq!(sample(&mut g, "0 0 1", 0.0).a, [0.0, 0.0, STANDARD_GRAVITY]);
+        assert_eq!(
+            sample(&mut g, "0 0 1", 0.0).a(),
+            [0.0, 0.0, STANDARD_GRAVITY]
+        );
         let counts = Units::Counts {
             scale: [1000.0, 2000.0, 4000.0],
             offset: [10.0, -20.0, 0.0],
@@ -652,7 +654,7 @@ mod tests {
             },
             10.0,
         );
-        assert_eq!(sample(&mut c, "1010 1980 -4000", 0.0).a, [1.0, 1.0, -1.0]);
+        assert_eq!(sample(&mut c, "1010 1980 -4000", 0.0).a(), [1.0, 1.0, -1.0]);
     }
 
     #[test]
@@ -730,15 +732,15 @@ mod tests {
         assert_eq!(before.t, 50.0);
         // The device rebooted (counter from zero) without the port closing: 2 s later.
         let restarted = sample(&mut p, "1000 0 0 0", 12.0);
-        assert!(restarted.gap_before);
+        assert!(restarted.gap());
         assert!((restarted.t - 52.0).abs() < 1e-9, "t {}", restarted.t);
         let next = sample(&mut p, "11000 0 0 0", 12.01);
-        assert!(!next.gap_before);
+        assert!(!next.gap());
         assert!((next.t - 52.01).abs() < 1e-9);
         // A reopen whose device clock kept running keeps the device's time.
         p.gap();
         let reopened = sample(&mut p, "3011000 0 0 0", 15.0);
-        assert!(reopened.gap_before);
+        assert!(reopened.gap());
         assert!((reopened.t - 55.01).abs() < 1e-9, "t {}", reopened.t);
     }
 
@@ -752,7 +754,7 @@ mod tests {
         stream.extend_from_slice(&long);
         stream.extend_from_slice(b"\n7 8 9\n1 2");
         for chunk in stream.chunks(4) {
-            d.push(chunk, 0.0, |r| out.push(r.map(|s| s.a)));
+            d.push(chunk, 0.0, |r| out.push(r.map(|s| s.a())));
         }
         assert_eq!(
             out,
@@ -766,7 +768,7 @@ mod tests {
         // A gap drops the partial line `1 2`.
         d.gap();
         out.clear();
-        d.push(b" 3\n", 1.0, |r| out.push(r.map(|s| s.a)));
+        d.push(b" 3\n", 1.0, |r| out.push(r.map(|s| s.a())));
         assert_eq!(
             out,
             vec![Err(BadInput::FieldCount {
@@ -829,7 +831,7 @@ mod tests {
             let mut last = f64::NEG_INFINITY;
             for (i, chunk) in chunks.iter().enumerate() {
                 d.push(chunk, i as f64 * 0.01, |r| if let Ok(s) = r {
-                    assert!(s.t >= last && s.t.is_finite() && s.a.iter().all(|v| v.is_finite()));
+                    assert!(s.t >= last && s.t.is_finite() && s.a().iter().all(|v| v.is_finite()));
                     last = s.t;
                 });
             }
@@ -857,7 +859,7 @@ mod tests {
             }
             let mut got = Vec::new();
             for piece in text.as_bytes().chunks(chunk) {
-                d.push(piece, 0.0, |r| got.push(r.map(|s| (s.t, s.a, s.temp))));
+                d.push(piece, 0.0, |r| got.push(r.map(|s| (s.t, s.a(), s.temp))));
             }
             prop_assert_eq!(got, expected.into_iter().map(Ok).collect::<Vec<_>>());
         }

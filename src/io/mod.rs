@@ -3,6 +3,7 @@
 pub mod atomic;
 pub mod calibration_file;
 pub mod csv;
+pub mod fields;
 pub mod frame;
 pub mod line;
 pub mod paths;

@@ -1,4 +1,4 @@
-//! A serial-port source: a reader thread decodes lines or frames into [`SourceSample`]s on a
+//! A serial-port source: a reader thread decodes lines or frames into [`Sample`]s on a
 //! bounded channel, counts bad input by kind, and reopens a vanished device with backoff.
 //!
 //! Pipeline keys (all but `port` and `rate` optional; see docs/serial.md):
@@ -38,8 +38,9 @@ use crate::io::csv::Units;
 use crate::io::frame::FrameDecoder;
 use crate::io::line::{
     check_rate, check_units, BadInput, Column, FormatError, LineDecoder, LineFormat, LineParser,
-    SourceSample, Timestamp,
+    Timestamp,
 };
+use crate::runtime::records::Sample;
 
 /// What the device sends.
 #[derive(Debug, Clone, PartialEq)]
@@ -441,7 +442,7 @@ const POLL: Duration = Duration::from_millis(100);
 /// A running serial source. Samples arrive on [`SerialSource::samples`]; dropping the source
 /// stops it.
 pub struct SerialSource {
-    samples: Receiver<SourceSample>,
+    samples: Receiver<Sample>,
     stats: Arc<SerialStats>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
@@ -482,7 +483,7 @@ impl SerialSource {
     }
 
     /// Decoded samples, in order. Disconnected once the source has stopped.
-    pub fn samples(&self) -> &Receiver<SourceSample> {
+    pub fn samples(&self) -> &Receiver<Sample> {
         &self.samples
     }
 
@@ -540,12 +541,7 @@ impl Decoder {
         })
     }
 
-    fn push(
-        &mut self,
-        bytes: &[u8],
-        received: f64,
-        sink: impl FnMut(Result<SourceSample, BadInput>),
-    ) {
+    fn push(&mut self, bytes: &[u8], received: f64, sink: impl FnMut(Result<Sample, BadInput>)) {
         match self {
             Decoder::Text(d) => d.push(bytes, received, sink),
             Decoder::Binary(d) => d.push(bytes, received, sink),
@@ -599,7 +595,7 @@ impl BadInputLog {
 struct Reader {
     config: SerialConfig,
     decoder: Decoder,
-    sender: Sender<SourceSample>,
+    sender: Sender<Sample>,
     stats: Arc<SerialStats>,
     stop: Arc<AtomicBool>,
     epoch: Instant,
@@ -698,7 +694,7 @@ enum Lost {
 
 /// Blocks while the channel is full (the calibration path loses no sample); `false` once the
 /// source is stopping or nobody listens.
-fn send(sender: &Sender<SourceSample>, mut sample: SourceSample, stop: &AtomicBool) -> bool {
+fn send(sender: &Sender<Sample>, mut sample: Sample, stop: &AtomicBool) -> bool {
     loop {
         match sender.send_timeout(sample, POLL) {
             Ok(()) => return true,

@@ -12,7 +12,7 @@ use nalgebra::Vector3;
 
 use super::network::Network;
 use crate::calib::model::Model;
-use crate::io::csv::TableRow;
+use crate::runtime::records::Sample;
 
 /// The paper's Table 1: MSE of X, Y, Z and the correlation coefficient.
 pub const PAPER_TABLE1: Metrics = Metrics {
@@ -79,9 +79,9 @@ pub struct Evaluation {
 }
 
 /// Runs `network` (and `calibration`, if given) over `rows` and compares with the reference.
-pub fn evaluate(network: &Network, rows: &[TableRow], calibration: Option<&Model>) -> Evaluation {
-    let readings: Vec<[f64; 3]> = rows.iter().map(|r| r.a).collect();
-    let reference: Vec<[f64; 3]> = rows.iter().map(|r| r.reference).collect();
+pub fn evaluate(network: &Network, rows: &[Sample], calibration: Option<&Model>) -> Evaluation {
+    let readings: Vec<[f64; 3]> = rows.iter().map(|r| r.a()).collect();
+    let reference: Vec<[f64; 3]> = rows.iter().map(|r| r.reference()).collect();
     let mut corrected = vec![[0.0; 3]; rows.len()];
     network.infer_batch(&readings, &mut corrected);
     let calibration = calibration.map(|model| {

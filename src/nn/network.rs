@@ -4,7 +4,8 @@
 use nalgebra::Vector3;
 
 use super::kernel::{self, Kernel, Lanes, Simd, BLOCK};
-use crate::calib::model::{Model, Reading};
+use crate::calib::model::Model;
+use crate::runtime::records::Sample;
 
 /// The widest layer a network may have: inference keeps two layers of a block on the stack.
 pub const MAX_WIDTH: usize = 128;
@@ -231,16 +232,12 @@ impl Network {
         out[0]
     }
 
-    /// Corrects every reading of a recording, keeping the times.
-    pub fn correct_readings(&self, readings: &[Reading]) -> Vec<Reading> {
-        let input: Vec<[f64; 3]> = readings.iter().map(|r| r.a.into()).collect();
+    /// The corrected readings of every sample of a recording, in order.
+    pub fn correct_batch(&self, samples: &[Sample]) -> Vec<[f64; 3]> {
+        let input: Vec<[f64; 3]> = samples.iter().map(|s| s.a()).collect();
         let mut output = vec![[0.0; 3]; input.len()];
         self.infer_batch(&input, &mut output);
-        readings
-            .iter()
-            .zip(output)
-            .map(|(r, a)| Reading::new(r.t, a))
-            .collect()
+        output
     }
 
     /// The network's raw outputs for a block of normalised inputs (`block[..3]`), left in

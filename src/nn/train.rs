@@ -11,7 +11,7 @@ use super::kernel::{self, Kernel, Lanes, Simd, BLOCK};
 use super::metrics::{evaluate, Evaluation};
 use super::network::{Activation, Layer, Mode, Network, NetworkError, Normalisation};
 use crate::calib::model::Model;
-use crate::io::csv::TableRow;
+use crate::runtime::records::Sample;
 use nalgebra::Vector3;
 
 /// The paper's hidden layers: two of 50 tanh units.
@@ -123,7 +123,7 @@ impl TrainConfig {
 /// Trains the paper's network (3 → 50 tanh → 50 tanh → 3 linear) on `rows`. Residual
 /// mode needs `calibration`; paper mode uses it, when given, only as a comparison row.
 pub fn train(
-    rows: &[TableRow],
+    rows: &[Sample],
     config: &TrainConfig,
     calibration: Option<&Model>,
 ) -> Result<TrainReport, TrainError> {
@@ -143,7 +143,7 @@ pub fn train(
     }
     for (index, row) in rows.iter().enumerate() {
         let finite = |v: &[f64; 3]| v.iter().all(|x| x.is_finite());
-        let what = match (finite(&row.a), finite(&row.reference)) {
+        let what = match (finite(&row.a()), finite(&row.reference())) {
             (true, true) => continue,
             (false, _) => "the reading",
             (true, false) => "the reference",
@@ -156,18 +156,18 @@ pub fn train(
 
     let mut rng = SplitMix64(config.seed);
     let (training, holdout) = split(rows, config.holdout_fraction, &mut rng);
-    let target = |row: &TableRow| match &mode {
-        Mode::Paper => row.reference,
+    let target = |row: &Sample| match &mode {
+        Mode::Paper => row.reference(),
         Mode::Residual { calibration } => {
-            (Vector3::from(row.reference) - calibration.apply(&Vector3::from(row.a))).into()
+            (Vector3::from(row.reference()) - calibration.apply(&Vector3::from(row.a()))).into()
         }
     };
-    let input_norm = Normalisation::fit(training.iter().map(|r| r.a));
+    let input_norm = Normalisation::fit(training.iter().map(|r| r.a()));
     let output_norm = Normalisation::fit(training.iter().map(target));
     let samples = Samples {
         inputs: training
             .iter()
-            .map(|r| normalise(&input_norm, r.a))
+            .map(|r| normalise(&input_norm, r.a()))
             .collect(),
         targets: training
             .iter()
@@ -244,7 +244,7 @@ pub fn train(
 
 /// The rows for training and the held-back rows: `fraction` of [`SPLIT_BLOCKS`]
 /// contiguous blocks (at least one), chosen by the seed.
-fn split(rows: &[TableRow], fraction: f64, rng: &mut SplitMix64) -> (Vec<TableRow>, Vec<TableRow>) {
+fn split(rows: &[Sample], fraction: f64, rng: &mut SplitMix64) -> (Vec<Sample>, Vec<Sample>) {
     let mut blocks: Vec<usize> = (0..SPLIT_BLOCKS).collect();
     shuffle(&mut blocks, rng);
     let held = ((fraction * SPLIT_BLOCKS as f64).round() as usize).max(1);
@@ -256,7 +256,7 @@ fn split(rows: &[TableRow], fraction: f64, rng: &mut SplitMix64) -> (Vec<TableRo
         .iter()
         .enumerate()
         .partition(|(i, _)| is_held[i * SPLIT_BLOCKS / rows.len()]);
-    let strip = |v: Vec<(usize, &TableRow)>| v.into_iter().map(|(_, r)| *r).collect();
+    let strip = |v: Vec<(usize, &Sample)>| v.into_iter().map(|(_, r)| *r).collect();
     (strip(training), strip(holdout))
 }
 

@@ -13,7 +13,7 @@ use crate::calib::model::{Model, Reading};
 use crate::calib::params::ModelKind;
 use crate::calib::rls::Rls;
 use crate::io::calibration_file::CalibrationFile;
-use crate::io::csv::{read_samples, read_table, Units};
+use crate::io::csv::{read_readings, read_table, Units};
 use crate::io::references;
 use crate::nn::metrics::Metrics;
 use crate::sim::Truth;
@@ -199,7 +199,7 @@ fn replay(
     kind: ModelKind,
     file: &CalibrationFile,
 ) -> anyhow::Result<Session> {
-    let readings = read_samples(recording, Units::default())?;
+    let readings = read_readings(recording, Units::default())?;
     let refs = match references {
         Some(path) => references::load(path)?,
         None => Vec::new(),
@@ -363,7 +363,7 @@ type Known = (Vec<f64>, Vec<Vector3<f64>>, Vec<[f64; 3]>);
 fn known_readings(data: &VerifyData) -> anyhow::Result<Known> {
     Ok(match data {
         VerifyData::Truth { samples, truth } => {
-            let readings = read_samples(samples, Units::default())?;
+            let readings = read_readings(samples, Units::default())?;
             let truth = Truth::load(truth)?;
             (
                 readings.iter().map(|r| r.t).collect(),
@@ -378,8 +378,8 @@ fn known_readings(data: &VerifyData) -> anyhow::Result<Known> {
             let rows = read_table(path)?;
             (
                 rows.iter().map(|r| r.t).collect(),
-                rows.iter().map(|r| Vector3::from(r.a)).collect(),
-                rows.iter().map(|r| r.reference).collect(),
+                rows.iter().map(|r| Vector3::from(r.a())).collect(),
+                rows.iter().map(|r| r.reference()).collect(),
             )
         }
     })

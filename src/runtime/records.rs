@@ -13,11 +13,48 @@ pub trait Record: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {
     fn set_seq(&mut self, seq: u64);
     /// Time of the record, seconds.
     fn time(&self) -> f64;
-    /// Column names for `calflow tap --format csv`.
-    fn csv_header() -> &'static str;
-    /// One CSV line of values, in the order of `csv_header`.
-    fn csv_row(&self) -> String;
+    /// The record's fields by name, as `calflow tap` prints them in CSV and JSON.
+    fn fields(&self) -> Vec<Field>;
 }
+
+/// One named value of a record, for printing.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Field {
+    pub name: &'static str,
+    pub value: Value,
+}
+
+/// A printed value: integers and words as they are, floats with a fixed number of decimals
+/// (or `NaN` when unknown).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value {
+    Integer(u64),
+    Fixed(f64, usize),
+    /// Floats in scientific notation with this many decimals: regressors span many decades.
+    Scientific(f64, usize),
+    Word(&'static str),
+    /// A list of words (the unobservable parameters); CSV joins them with spaces.
+    Names(Vec<String>),
+}
+
+/// `name = value` pairs, for the records' `fields`.
+pub fn field(name: &'static str, value: Value) -> Field {
+    Field { name, value }
+}
+
+/// The names of the 21 parameters in the order of the calibration record's `unobservable` bits:
+/// `T` row-major, `S` row-major, `b`.
+pub const PARAMETER_NAMES: [&str; 21] = [
+    "T_xx", "T_xy", "T_xz", "T_yx", "T_yy", "T_yz", "T_zx", "T_zy", "T_zz", "S_xx", "S_xy", "S_xz",
+    "S_yx", "S_yy", "S_yz", "S_zx", "S_zy", "S_zz", "b_x", "b_y", "b_z",
+];
+
+/// The standard deviations' names, in the same order.
+const STD_NAMES: [&str; 21] = [
+    "std_T_xx", "std_T_xy", "std_T_xz", "std_T_yx", "std_T_yy", "std_T_yz", "std_T_zx", "std_T_zy",
+    "std_T_zz", "std_S_xx", "std_S_xy", "std_S_xz", "std_S_yx", "std_S_yy", "std_S_yz", "std_S_zx",
+    "std_S_zy", "std_S_zz", "std_b_x", "std_b_y", "std_b_z",
+];
 
 /// The `seq` accessors of [`Record`], for a record whose field is named `seq`.
 macro_rules! seq_accessors {
@@ -42,7 +79,7 @@ pub mod flags {
     pub const CORRECTED: u32 = 1 << 2;
 }
 
-/// One accelerometer sample. 56 bytes.
+/// One accelerometer sample. 80 bytes.
 ///
 /// | field   | type | ctypes     | meaning                                        |
 /// |---------|------|------------|------------------------------------------------|
@@ -52,6 +89,10 @@ pub mod flags {
 /// | temp    | f64  | c_double   | temperature, °C; NaN when the source has none  |
 /// | flags   | u32  | c_uint32   | [`flags`] bits                                 |
 /// | segment | u32  | c_uint32   | index of the rest/motion segment (detector)    |
+/// | ref_ax..ref_az | f64 | c_double | the reference specific force, m/s^2, when the source knows it (a table); NaN otherwise |
+///
+/// It is also the in-memory row of a sample CSV (`crate::io::csv`), whose columns are these
+/// fields.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("calflow::Sample")]
@@ -64,6 +105,9 @@ pub struct Sample {
     pub temp: f64,
     pub flags: u32,
     pub segment: u32,
+    pub ref_ax: f64,
+    pub ref_ay: f64,
+    pub ref_az: f64,
 }
 
 impl Default for Sample {
@@ -77,6 +121,9 @@ impl Default for Sample {
             temp: f64::NAN,
             flags: 0,
             segment: 0,
+            ref_ax: f64::NAN,
+            ref_ay: f64::NAN,
+            ref_az: f64::NAN,
         }
     }
 }
@@ -92,12 +139,42 @@ impl Sample {
         }
     }
 
+    /// A reading with the reference the source knew (a table run).
+    pub fn with_reference(t: f64, a: [f64; 3], reference: [f64; 3]) -> Self {
+        let mut sample = Self::new(t, a);
+        sample.set_reference(reference);
+        sample
+    }
+
     pub fn a(&self) -> [f64; 3] {
         [self.ax, self.ay, self.az]
     }
 
     pub fn set_a(&mut self, a: [f64; 3]) {
         [self.ax, self.ay, self.az] = a;
+    }
+
+    /// The reference specific force; NaN where the source did not know it.
+    pub fn reference(&self) -> [f64; 3] {
+        [self.ref_ax, self.ref_ay, self.ref_az]
+    }
+
+    pub fn has_reference(&self) -> bool {
+        self.reference().iter().all(|v| v.is_finite())
+    }
+
+    pub fn set_reference(&mut self, reference: [f64; 3]) {
+        [self.ref_ax, self.ref_ay, self.ref_az] = reference;
+    }
+
+    /// The reading the calibration maths takes.
+    pub fn reading(&self) -> crate::calib::model::Reading {
+        crate::calib::model::Reading::new(self.t, self.a())
+    }
+
+    /// Whether samples were lost just before this one.
+    pub fn gap(&self) -> bool {
+        self.flags & flags::GAP != 0
     }
 
     /// The one GAP rule: the first sample after a hole in a stream (records lost upstream, a
@@ -109,20 +186,34 @@ impl Sample {
     }
 }
 
+impl From<&crate::calib::model::Reading> for Sample {
+    fn from(r: &crate::calib::model::Reading) -> Self {
+        Self::new(r.t, r.a.into())
+    }
+}
+
 impl Record for Sample {
     const TYPE_NAME: &'static str = "calflow::Sample";
     seq_accessors!();
     fn time(&self) -> f64 {
         self.t
     }
-    fn csv_header() -> &'static str {
-        "seq,t,ax,ay,az,temp,flags,segment"
-    }
-    fn csv_row(&self) -> String {
-        format!(
-            "{},{:.6},{:.9},{:.9},{:.9},{},{},{}",
-            self.seq, self.t, self.ax, self.ay, self.az, self.temp, self.flags, self.segment
-        )
+    /// The columns of the sample CSV layout, `t,ax,ay,az` first.
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer};
+        vec![
+            field("t", Fixed(self.t, 6)),
+            field("ax", Fixed(self.ax, 9)),
+            field("ay", Fixed(self.ay, 9)),
+            field("az", Fixed(self.az, 9)),
+            field("temp", Fixed(self.temp, 3)),
+            field("seq", Integer(self.seq)),
+            field("flags", Integer(self.flags.into())),
+            field("segment", Integer(self.segment.into())),
+            field("ref_ax", Fixed(self.ref_ax, 9)),
+            field("ref_ay", Fixed(self.ref_ay, 9)),
+            field("ref_az", Fixed(self.ref_az, 9)),
+        ]
     }
 }
 
@@ -210,6 +301,24 @@ impl CalibrationRecord {
         self.motions.saturating_sub(self.references)
     }
 
+    /// The `model` code's name, as the calibration file writes it.
+    pub fn model_name(&self) -> &'static str {
+        match self.model {
+            0 => "linear",
+            1 => "quadratic",
+            2 => "full",
+            _ => "unknown",
+        }
+    }
+
+    /// The parameters whose `unobservable` bit is set.
+    pub fn unobservable_names(&self) -> Vec<&'static str> {
+        (0..PARAMETER_NAMES.len())
+            .filter(|i| self.unobservable & (1 << i) != 0)
+            .map(|i| PARAMETER_NAMES[i])
+            .collect()
+    }
+
     pub fn model(&self) -> crate::calib::model::Model {
         crate::calib::model::Model {
             t: nalgebra::Matrix3::from_row_slice(&self.t_matrix),
@@ -225,22 +334,36 @@ impl Record for CalibrationRecord {
     fn time(&self) -> f64 {
         self.t
     }
-    fn csv_header() -> &'static str {
-        "seq,t,equations,rejected,T00,T01,T02,T10,T11,T12,T20,T21,T22,S00,S11,S22,bx,by,bz"
-    }
-    fn csv_row(&self) -> String {
-        let mut values: Vec<f64> = self.t_matrix.to_vec();
-        values.extend([self.s_matrix[0], self.s_matrix[4], self.s_matrix[8]]);
-        values.extend(self.b);
-        let values: Vec<String> = values.iter().map(|v| format!("{v:.9}")).collect();
-        format!(
-            "{},{:.6},{},{},{}",
-            self.seq,
-            self.t,
-            self.equations,
-            self.rejected,
-            values.join(",")
-        )
+    /// The calibration with its σ, gravity, model and unobservable set.
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer, Names, Word};
+        let mut out = vec![
+            field("seq", Integer(self.seq)),
+            field("t", Fixed(self.t, 6)),
+            field("equations", Integer(self.equations)),
+            field("rejected", Integer(self.rejected)),
+            field("references", Integer(self.references)),
+            field("motions", Integer(self.motions)),
+            field("model", Word(self.model_name())),
+            field("g", Fixed(self.g, 6)),
+        ];
+        let values = self.t_matrix.iter().chain(&self.s_matrix).chain(&self.b);
+        let stds = self.std_t.iter().chain(&self.std_s).chain(&self.std_b);
+        out.extend(
+            PARAMETER_NAMES
+                .iter()
+                .zip(values)
+                .map(|(n, v)| field(n, Value::Scientific(*v, 9))),
+        );
+        out.extend(
+            STD_NAMES
+                .iter()
+                .zip(stds)
+                .map(|(n, v)| field(n, Value::Scientific(*v, 3))),
+        );
+        let unobservable = self.unobservable_names().into_iter().map(String::from);
+        out.push(field("unobservable", Names(unobservable.collect())));
+        out
     }
 }
 
@@ -293,6 +416,13 @@ impl From<&RestFields> for crate::calib::detector::RestSummary {
 pub mod segment_kind {
     pub const REST: u32 = 0;
     pub const MOTION: u32 = 1;
+
+    pub fn name(kind: u32) -> &'static str {
+        match kind {
+            REST => "rest",
+            _ => "motion",
+        }
+    }
 }
 
 /// A rest or a motion, published by the detector as soon as it has ended. 112 bytes.
@@ -364,30 +494,24 @@ impl Record for SegmentRecord {
     fn time(&self) -> f64 {
         self.t1
     }
-    fn csv_header() -> &'static str {
-        "seq,kind,index,t0,t1,n,mean_x,mean_y,mean_z,std_x,std_y,std_z"
-    }
-    fn csv_row(&self) -> String {
-        let kind = if self.kind == segment_kind::REST {
-            "rest"
-        } else {
-            "motion"
-        };
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer, Word};
         let r = &self.rest;
-        format!(
-            "{},{kind},{},{:.4},{:.4},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
-            self.seq,
-            self.index,
-            self.t0,
-            self.t1,
-            r.n,
-            r.mean[0],
-            r.mean[1],
-            r.mean[2],
-            r.std[0],
-            r.std[1],
-            r.std[2]
-        )
+        vec![
+            field("seq", Integer(self.seq)),
+            field("kind", Word(segment_kind::name(self.kind))),
+            field("index", Integer(self.index.into())),
+            field("t0", Fixed(self.t0, 4)),
+            field("t1", Fixed(self.t1, 4)),
+            field("after_seq", Integer(self.after_seq)),
+            field("n", Integer(r.n)),
+            field("mean_x", Fixed(r.mean[0], 6)),
+            field("mean_y", Fixed(r.mean[1], 6)),
+            field("mean_z", Fixed(r.mean[2], 6)),
+            field("std_x", Fixed(r.std[0], 6)),
+            field("std_y", Fixed(r.std[1], 6)),
+            field("std_z", Fixed(r.std[2], 6)),
+        ]
     }
 }
 
@@ -486,29 +610,22 @@ impl Record for RegressorRecord {
     fn time(&self) -> f64 {
         self.t1
     }
-    fn csv_header() -> &'static str {
-        "seq,kind,index,t0,t1,samples,px,py,pz,vx,vy,vz"
-    }
-    fn csv_row(&self) -> String {
-        let kind = if self.kind == segment_kind::REST {
-            "rest"
-        } else {
-            "motion"
-        };
-        format!(
-            "{},{kind},{},{:.4},{:.4},{},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}",
-            self.seq,
-            self.index,
-            self.t0,
-            self.t1,
-            self.samples,
-            self.p[0],
-            self.p[1],
-            self.p[2],
-            self.v[0],
-            self.v[1],
-            self.v[2]
-        )
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer, Scientific, Word};
+        vec![
+            field("seq", Integer(self.seq)),
+            field("kind", Word(segment_kind::name(self.kind))),
+            field("index", Integer(self.index.into())),
+            field("t0", Fixed(self.t0, 4)),
+            field("t1", Fixed(self.t1, 4)),
+            field("samples", Integer(self.samples)),
+            field("px", Scientific(self.p[0], 6)),
+            field("py", Scientific(self.p[1], 6)),
+            field("pz", Scientific(self.p[2], 6)),
+            field("vx", Scientific(self.v[0], 6)),
+            field("vy", Scientific(self.v[1], 6)),
+            field("vz", Scientific(self.v[2], 6)),
+        ]
     }
 }
 
@@ -586,21 +703,18 @@ impl Record for ReferenceRecord {
     fn time(&self) -> f64 {
         self.t
     }
-    fn csv_header() -> &'static str {
-        "seq,t,kind,ux,uy,uz,distance,id"
-    }
-    fn csv_row(&self) -> String {
-        format!(
-            "{},{:.3},{},{},{},{},{},{:016x}",
-            self.seq,
-            self.t,
-            self.kind,
-            self.direction[0],
-            self.direction[1],
-            self.direction[2],
-            self.distance,
-            self.id
-        )
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer};
+        vec![
+            field("seq", Integer(self.seq)),
+            field("t", Fixed(self.t, 3)),
+            field("kind", Integer(self.kind.into())),
+            field("ux", Fixed(self.direction[0], 6)),
+            field("uy", Fixed(self.direction[1], 6)),
+            field("uz", Fixed(self.direction[2], 6)),
+            field("distance", Fixed(self.distance, 6)),
+            field("id", Integer(self.id)),
+        ]
     }
 }
 
@@ -651,13 +765,16 @@ impl Record for MarkAck {
     fn time(&self) -> f64 {
         self.t1
     }
-    fn csv_header() -> &'static str {
-        "seq,id,reference,motions,t0,t1,repeated"
-    }
-    fn csv_row(&self) -> String {
-        format!(
-            "{},{:016x},{},{},{:.3},{:.3},{}",
-            self.seq, self.id, self.reference, self.motions, self.t0, self.t1, self.repeated
-        )
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer};
+        vec![
+            field("seq", Integer(self.seq)),
+            field("id", Integer(self.id)),
+            field("reference", Integer(self.reference)),
+            field("motions", Integer(self.motions)),
+            field("t0", Fixed(self.t0, 3)),
+            field("t1", Fixed(self.t1, 3)),
+            field("repeated", Integer(self.repeated.into())),
+        ]
     }
 }

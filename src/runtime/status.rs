@@ -6,7 +6,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use iceoryx2::prelude::*;
 
 use super::port::{Flavour, Output, PortCounters, PortError};
-use super::records::{seq_accessors, Record};
+use super::records::{field, seq_accessors, Field, Record, Value};
 
 /// Name of the port on which every stage publishes its [`StageStats`].
 pub const STATS_PORT: &str = "_stats";
@@ -58,22 +58,19 @@ impl Record for StageStats {
     fn time(&self) -> f64 {
         self.t
     }
-    fn csv_header() -> &'static str {
-        "seq,t,records_in,records_out,gaps,lost,bad_input,rate_in,rate_out"
-    }
-    fn csv_row(&self) -> String {
-        format!(
-            "{},{:.3},{},{},{},{},{},{:.1},{:.1}",
-            self.seq,
-            self.t,
-            self.records_in,
-            self.records_out,
-            self.gaps,
-            self.lost,
-            self.bad_input,
-            self.rate_in,
-            self.rate_out
-        )
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer};
+        vec![
+            field("seq", Integer(self.seq)),
+            field("t", Fixed(self.t, 3)),
+            field("records_in", Integer(self.records_in)),
+            field("records_out", Integer(self.records_out)),
+            field("gaps", Integer(self.gaps)),
+            field("lost", Integer(self.lost)),
+            field("bad_input", Integer(self.bad_input)),
+            field("rate_in", Fixed(self.rate_in, 1)),
+            field("rate_out", Fixed(self.rate_out, 1)),
+        ]
     }
 }
 
@@ -215,29 +212,18 @@ impl Record for LauncherStatus {
     fn time(&self) -> f64 {
         self.t
     }
-    fn csv_header() -> &'static str {
-        "seq,t,stage,pid,state,restarts,last_exit"
-    }
-    fn csv_row(&self) -> String {
-        self.stages()
-            .iter()
-            .map(|s| {
-                let state = StageState::from_u32(s.state)
-                    .map(|s| s.label())
-                    .unwrap_or("?");
-                format!(
-                    "{},{:.3},{},{},{},{},{}",
-                    self.seq,
-                    self.t,
-                    text_of(&s.name),
-                    s.pid,
-                    state,
-                    s.restarts,
-                    s.last_exit
-                )
-            })
-            .collect::<Vec<_>>()
-            .join("\n")
+    /// One row per status: each stage as `name:state:pid:restarts:last_exit`.
+    fn fields(&self) -> Vec<Field> {
+        let stages = self.stages().iter().map(|s| {
+            let state = StageState::from_u32(s.state).map_or("?", |s| s.label());
+            let name = text_of(&s.name);
+            format!("{name}:{state}:{}:{}:{}", s.pid, s.restarts, s.last_exit)
+        });
+        vec![
+            field("seq", Value::Integer(self.seq)),
+            field("t", Value::Fixed(self.t, 3)),
+            field("stages", Value::Names(stages.collect())),
+        ]
     }
 }
 

@@ -16,7 +16,7 @@ use super::sensor::{Sensor, SensorConfig};
 use super::truth::{MotionKind, MotionTime, Truth};
 use super::{duration, positive, sample_rate, ConfigError, Stream};
 use crate::calib::model::STANDARD_GRAVITY;
-use crate::io::csv::TableRow;
+use crate::runtime::records::Sample;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TableRun {
@@ -71,7 +71,7 @@ impl TableConfig {
 /// A simulated table run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TableScenario {
-    pub rows: Vec<TableRow>,
+    pub rows: Vec<Sample>,
     pub truth: Truth,
 }
 
@@ -157,11 +157,7 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
     let mut row = |t: f64, state: TableState| {
         let reference = state.specific_force(config.radius, config.gravity);
         let a = sensor.read(&reference);
-        TableRow {
-            t,
-            a: [a.x, a.y, a.z],
-            reference: [reference.x, reference.y, reference.z],
-        }
+        Sample::with_reference(t, [a.x, a.y, a.z], [reference.x, reference.y, reference.z])
     };
 
     let (rows, motions) = match run {
@@ -169,7 +165,7 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
             let per_experiment =
                 ((config.experiment_duration * config.rate).round() as usize).max(1);
             let states = training_states(config);
-            let rows: Vec<TableRow> = (0..states.len() * per_experiment)
+            let rows: Vec<Sample> = (0..states.len() * per_experiment)
                 .map(|i| row(i as f64 / config.rate, states[i / per_experiment]))
                 .collect();
             let motions = (0..states.len())
@@ -182,7 +178,7 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
             (rows, motions)
         }
         TableRun::Verify => {
-            let rows: Vec<TableRow> = super::sample_times(config.rate, config.verify_duration)
+            let rows: Vec<Sample> = super::sample_times(config.rate, config.verify_duration)
                 .map(|t| row(t, verification_state(t, config)))
                 .collect();
             let motions = vec![MotionTime {
@@ -242,11 +238,11 @@ mod tests {
         assert_eq!(scenario.truth.motions.len(), 24);
         let mut per_level = [0; 4];
         for (k, state) in training_states(&TableConfig::default()).iter().enumerate() {
-            let expected = scenario.rows[k * 800].reference;
+            let expected = scenario.rows[k * 800].reference();
             let expected = Vector3::from(expected);
             for r in &scenario.rows[k * 800..(k + 1) * 800] {
                 assert_eq!(
-                    Vector3::from(r.reference),
+                    Vector3::from(r.reference()),
                     expected,
                     "constant within experiment"
                 );
@@ -269,7 +265,7 @@ mod tests {
         let largest = scenario
             .rows
             .iter()
-            .map(|r| Vector3::from(r.reference).norm())
+            .map(|r| Vector3::from(r.reference()).norm())
             .fold(0.0, f64::max);
         assert!((largest - 1.5 * g).abs() < 1e-9, "{largest}");
     }
@@ -279,8 +275,8 @@ mod tests {
         for run in [TableRun::Train, TableRun::Verify] {
             let scenario = noiseless(2, run);
             for r in &scenario.rows {
-                let back = scenario.truth.model.apply(&Vector3::from(r.a));
-                assert!((back - Vector3::from(r.reference)).norm() < 1e-9);
+                let back = scenario.truth.model.apply(&Vector3::from(r.a()));
+                assert!((back - Vector3::from(r.reference())).norm() < 1e-9);
             }
         }
     }
@@ -297,11 +293,11 @@ mod tests {
             let expected =
                 (g * g + (s.spin_rate.powi(2) * 0.2).powi(2) + (s.spin_acceleration * 0.2).powi(2))
                     .sqrt();
-            assert!((Vector3::from(r.reference).norm() - expected).abs() < 1e-9);
+            assert!((Vector3::from(r.reference()).norm() - expected).abs() < 1e-9);
         }
         // it really varies: each axis swings over more than 1 g
         for axis in 0..3 {
-            let values = scenario.rows.iter().map(|r| r.reference[axis]);
+            let values = scenario.rows.iter().map(|r| r.reference()[axis]);
             let (lo, hi) = values.fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(v), hi.max(v)));
             assert!(hi - lo > g, "axis {axis}: {lo}..{hi}");
         }
@@ -316,7 +312,14 @@ mod tests {
         let train = table(&config, TableRun::Train).unwrap();
         let verify = table(&config, TableRun::Verify).unwrap();
         assert_eq!(train.truth.model, verify.truth.model);
-        assert_eq!(train, table(&config, TableRun::Train).unwrap());
+        // Fields compared one by one: an unknown temperature is NaN, never equal to itself.
+        let values = |s: &TableScenario| -> Vec<_> {
+            let rows = s.rows.iter();
+            rows.map(|r| (r.t, r.a(), r.reference())).collect()
+        };
+        let again = table(&config, TableRun::Train).unwrap();
+        assert_eq!(values(&train), values(&again));
+        assert_eq!(train.truth, again.truth);
         let other = table(&TableConfig { seed: 10, ..config }, TableRun::Train).unwrap();
         assert_ne!(train.truth.model, other.truth.model);
         // and the rail of the same seed has the same sensor too

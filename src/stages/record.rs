@@ -15,6 +15,7 @@ use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use crate::io::csv::Layout;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, OutputPort};
@@ -54,25 +55,15 @@ impl Keys for Config {
     }
 }
 
-/// Header of a recording: replayable (`t,ax,ay,az` first), with what the stream said of each
-/// sample after it.
-pub const HEADER: &str = "t,ax,ay,az,temp,seq,flags";
-
-pub fn row(s: &Sample) -> String {
-    format!(
-        "{:.6},{:.9},{:.9},{:.9},{},{},{}",
-        s.t, s.ax, s.ay, s.az, s.temp, s.seq, s.flags
-    )
-}
-
-/// Appends the rows of `batch` to `text`, flagging the first one GAP when `lost` samples are
-/// missing before it, so that the file itself says where it has a hole.
+/// Appends the rows of `batch` to `text` in the columns of a recorded stream (every field of
+/// the record, `t,ax,ay,az` first, so it replays), flagging the first one GAP when `lost`
+/// samples are missing before it, so that the file itself says where it has a hole.
 pub fn push_rows(text: &mut String, batch: &[Sample], lost: u64) {
+    let layout = Layout::stream();
     for (i, s) in batch.iter().enumerate() {
         let mut s = *s;
         Sample::flag_gap(std::slice::from_mut(&mut s), i == 0 && lost > 0);
-        text.push_str(&row(&s));
-        text.push('\n');
+        layout.push_row(text, &s, &[]);
     }
 }
 
@@ -120,10 +111,11 @@ impl Recorder {
             ),
             None => {
                 let mut file = crate::io::csv::create_writer(&path)?;
-                writeln!(file, "{HEADER}").map_err(|e| write_error(&path, e))?;
+                let header = Layout::stream().header();
+                writeln!(file, "{header}").map_err(|e| write_error(&path, e))?;
                 file.flush().map_err(|e| write_error(&path, e))?;
                 let fresh = Checkpointed {
-                    bytes: HEADER.len() as u64 + 1,
+                    bytes: header.len() as u64 + 1,
                     next_seq: 0,
                 };
                 (file, fresh)
@@ -214,7 +206,7 @@ mod tests {
         assert_eq!(stage.finish().unwrap(), Ending::Finished);
         let text = std::fs::read_to_string(&path).unwrap();
         let rows: Vec<&str> = text.lines().collect();
-        assert_eq!(rows[0], HEADER);
+        assert_eq!(rows[0], Layout::stream().header());
         assert_eq!(rows.len(), samples.len() + 1);
         assert!(rows[2999 + 1].starts_with("14.995000,2999.0"));
     }

@@ -4,15 +4,15 @@
 use serde::Deserialize;
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
-use crate::io::csv::{read_samples, Units};
+use crate::io::csv::{read, Units};
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::Ending;
-use crate::runtime::records::{Record, Sample};
+use crate::runtime::records::{flags, Record, Sample};
 use crate::runtime::stage::StageContext;
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "replay",
-    summary: "replays a sample CSV file (t,ax,ay,az) at its recorded rate",
+    summary: "replays a sample CSV file (t,ax,ay,az first) at its recorded rate",
     inputs: &[],
     outputs: &[PortSpec {
         name: "samples",
@@ -75,10 +75,19 @@ impl Keys for Config {
 
 fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
     let config: Config = ctx.config()?;
-    let readings = read_samples(std::path::Path::new(&config.path), Units::MetresPerSecond2)?;
-    let samples: Vec<Sample> = readings
+    let file = read(std::path::Path::new(&config.path), Units::MetresPerSecond2)?;
+    // What the source knew of each sample replays with it (temperature, reference, where
+    // samples were lost); what later stages added (seq, motion, segment, correction) is theirs
+    // to add again.
+    let samples: Vec<Sample> = file
+        .samples
         .iter()
-        .map(|r| Sample::new(r.t, [r.a.x, r.a.y, r.a.z]))
+        .map(|s| Sample {
+            seq: 0,
+            flags: s.flags & flags::GAP,
+            segment: 0,
+            ..*s
+        })
         .collect();
     // One mean sample period between the end of one pass and the start of the next.
     let period = (samples[samples.len() - 1].t - samples[0].t) / (samples.len().max(2) - 1) as f64;

@@ -184,13 +184,6 @@ impl Serial {
     }
 }
 
-fn to_sample(s: crate::io::line::SourceSample) -> Sample {
-    let mut sample = Sample::new(s.t, s.a);
-    sample.temp = s.temp;
-    Sample::flag_gap(std::slice::from_mut(&mut sample), s.gap_before);
-    sample
-}
-
 impl Stage for Serial {
     type State = SourceCheckpoint;
 
@@ -211,11 +204,11 @@ impl Stage for Serial {
         let samples = self.source.as_ref().expect("started").samples();
         match samples.recv_timeout(POLL) {
             Ok(first) => {
-                self.pending.push(to_sample(first));
+                self.pending.push(first);
                 // Whatever else has arrived goes in the same batch.
                 while self.pending.len() < self.batch {
                     match samples.try_recv() {
-                        Ok(s) => self.pending.push(to_sample(s)),
+                        Ok(s) => self.pending.push(s),
                         Err(_) => break,
                     }
                 }

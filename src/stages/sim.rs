@@ -163,11 +163,7 @@ fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)
                 )
                 .map_err(|e| anyhow::anyhow!("{path}: cannot write: {e}"))?;
             }
-            let samples = scenario
-                .readings
-                .iter()
-                .map(|r| Sample::new(r.t, [r.a.x, r.a.y, r.a.z]))
-                .collect();
+            let samples = scenario.readings.iter().map(Sample::from).collect();
             Ok((samples, scenario.truth))
         }
         Some(run) => {
@@ -185,12 +181,8 @@ fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)
                 run,
             )
             .map_err(invalid)?;
-            let samples = scenario
-                .rows
-                .iter()
-                .map(|r| Sample::new(r.t, r.a))
-                .collect();
-            Ok((samples, scenario.truth))
+            // The table's reference travels with every sample, so a recording can train.
+            Ok((scenario.rows, scenario.truth))
         }
     }
 }

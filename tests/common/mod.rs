@@ -300,7 +300,7 @@ pub fn write_csv(path: &Path, n: usize, rate: f64, f: impl Fn(f64) -> [f64; 3]) 
     std::fs::write(path, text).expect("write csv");
 }
 
-/// Reads a recording (`t,ax,ay,az,temp,seq,flags`) as rows of numbers.
+/// Reads a recording (`t,ax,ay,az,temp,seq,flags,segment,ref_ax,ref_ay,ref_az`) as rows of numbers.
 pub fn read_recording(path: &Path) -> Vec<Vec<f64>> {
     std::fs::read_to_string(path)
         .expect("read recording")

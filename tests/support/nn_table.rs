@@ -3,7 +3,7 @@
 //! through scale, cross-axis, quadratic and bias errors with seeded white noise.
 
 use calflow::calib::model::Model;
-use calflow::io::csv::TableRow;
+use calflow::runtime::records::Sample;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 pub const G: f64 = 9.80665;
@@ -37,7 +37,7 @@ fn read(a: Vector3<f64>, rng: &mut Rng) -> [f64; 3] {
 }
 
 /// `experiments` constant specific forces (random directions, 1 to 1.5 g), `per` samples each.
-pub fn table_train(experiments: usize, per: usize, seed: u64) -> Vec<TableRow> {
+pub fn table_train(experiments: usize, per: usize, seed: u64) -> Vec<Sample> {
     let mut rng = Rng(seed);
     let mut rows = Vec::new();
     for _ in 0..experiments {
@@ -47,18 +47,14 @@ pub fn table_train(experiments: usize, per: usize, seed: u64) -> Vec<TableRow> {
         let a = direction * G * (1.0 + 0.5 * rng.unit());
         for _ in 0..per {
             let t = rows.len() as f64 * 0.01;
-            rows.push(TableRow {
-                t,
-                a: read(a, &mut rng),
-                reference: a.into(),
-            });
+            rows.push(Sample::with_reference(t, read(a, &mut rng), a.into()));
         }
     }
     rows
 }
 
 /// A periodically varying specific force sweeping the sphere, magnitude 1 to 1.5 g.
-pub fn table_verify(samples: usize, seed: u64) -> Vec<TableRow> {
+pub fn table_verify(samples: usize, seed: u64) -> Vec<Sample> {
     let mut rng = Rng(seed);
     (0..samples)
         .map(|i| {
@@ -71,17 +67,13 @@ pub fn table_verify(samples: usize, seed: u64) -> Vec<TableRow> {
                     theta.sin() * phi.sin(),
                     theta.cos(),
                 );
-            TableRow {
-                t,
-                a: read(a, &mut rng),
-                reference: a.into(),
-            }
+            Sample::with_reference(t, read(a, &mut rng), a.into())
         })
         .collect()
 }
 
 /// The least-squares linear calibration `a = T·E + diag(S)·(E∘E) + b` of `rows`.
-pub fn fit_calibration(rows: &[TableRow]) -> Model {
+pub fn fit_calibration(rows: &[Sample]) -> Model {
     let design = DMatrix::from_fn(rows.len(), 7, |r, c| {
         let e = rows[r].a;
         match c {
@@ -92,7 +84,7 @@ pub fn fit_calibration(rows: &[TableRow]) -> Model {
     });
     let mut model = Model::identity();
     for axis in 0..3 {
-        let target = DVector::from_fn(rows.len(), |r, _| rows[r].reference[axis]);
+        let target = DVector::from_fn(rows.len(), |r, _| rows[r].reference()[axis]);
         let theta = design
             .clone()
             .svd(true, true)

@@ -1,0 +1,69 @@
+//! The record types calflow's tools know on a stream, and what they do with each: one table,
+//! so that a record type is added to `tap`, `list` and the discovery in one place.
+
+use std::io::Write;
+
+use iceoryx2::prelude::*;
+
+use super::tap::{tap, TapArgs};
+use crate::runtime::records::{
+    CalibrationRecord, MarkAck, Record, ReferenceRecord, RegressorRecord, Sample, SegmentRecord,
+};
+use crate::runtime::status::{LauncherStatus, StageStats};
+
+pub struct KnownRecord {
+    pub type_name: &'static str,
+    /// Writers and readers now connected to a stream of this type, or `None` if it is gone.
+    pub connections: fn(&Node<ipc::Service>, &str) -> Option<(usize, usize)>,
+    /// Prints a stream of this type (`calflow tap`).
+    pub tap: fn(&Node<ipc::Service>, &str, &TapArgs, &mut dyn Write) -> anyhow::Result<()>,
+}
+
+const fn entry<T: Record>() -> KnownRecord {
+    KnownRecord {
+        type_name: T::TYPE_NAME,
+        connections: connections::<T>,
+        tap: tap::<T>,
+    }
+}
+
+static KNOWN: [KnownRecord; 8] = [
+    entry::<Sample>(),
+    entry::<SegmentRecord>(),
+    entry::<RegressorRecord>(),
+    entry::<CalibrationRecord>(),
+    entry::<ReferenceRecord>(),
+    entry::<MarkAck>(),
+    entry::<StageStats>(),
+    entry::<LauncherStatus>(),
+];
+
+/// The entry for the iceoryx2 type name `type_name`, if calflow knows it.
+pub fn known(type_name: &str) -> Option<&'static KnownRecord> {
+    KNOWN.iter().find(|k| k.type_name == type_name)
+}
+
+fn connections<T: Record>(node: &Node<ipc::Service>, service: &str) -> Option<(usize, usize)> {
+    let name = ServiceName::new(service).ok()?;
+    let s = node
+        .service_builder(&name)
+        .publish_subscribe::<[T]>()
+        .open()
+        .ok()?;
+    let d = s.dynamic_config();
+    Some((d.number_of_publishers(), d.number_of_subscribers()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every type has one entry, found by its name.
+    #[test]
+    fn each_type_is_known_once() {
+        for entry in &KNOWN {
+            assert!(std::ptr::eq(known(entry.type_name).unwrap(), entry));
+        }
+        assert!(known("calflow::Nothing").is_none());
+    }
+}
