@@ -458,6 +458,7 @@ const FIXTURES: &[&str] = &[
     "table-verify.csv",
     "table-net.json",
     "IN.csv",
+    "table-session.csv",
 ];
 
 fn calflow(dir: &Path, args: &[String]) -> std::process::Output {
@@ -541,6 +542,11 @@ fn make_fixtures(dir: &Path) {
         ],
     );
     std::fs::copy(dir.join("session.csv"), dir.join("IN.csv")).unwrap();
+    // What `pipelines/table.toml` records, in its columns: a table run with its reference
+    // (tests/pipelines.rs records the real one and trains on it).
+    let verify = calflow::io::csv::read_table(&dir.join("table-verify.csv")).unwrap();
+    let stream = calflow::io::csv::Layout::stream();
+    calflow::io::csv::write_samples(&dir.join("table-session.csv"), &stream, &verify).unwrap();
 }
 
 /// Subcommands that need no running pipeline and finish in seconds.
