@@ -312,6 +312,9 @@ fn ctypes_twins_have_the_rust_sizes() {
         &s.temp as *const f64 as usize,
         &s.flags as *const u32 as usize,
         &s.segment as *const u32 as usize,
+        &s.ref_ax as *const f64 as usize,
+        &s.ref_ay as *const f64 as usize,
+        &s.ref_az as *const f64 as usize,
     ]
     .map(|p| (p - base).to_string());
     assert_eq!(lines[0], sample_offsets.join(" "));

@@ -120,7 +120,7 @@ class MarkAck(ctypes.Structure):
 
 
 # The Rust sizes (`core::mem::size_of`), checked by tests/python_tap.rs on the Rust side too.
-assert ctypes.sizeof(Sample) == 56, ctypes.sizeof(Sample)
+assert ctypes.sizeof(Sample) == 80, ctypes.sizeof(Sample)
 assert ctypes.alignment(Sample) == 8
 assert ctypes.sizeof(CalibrationRecord) == 400, ctypes.sizeof(CalibrationRecord)
 assert ctypes.alignment(CalibrationRecord) == 8
