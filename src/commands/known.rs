@@ -11,10 +11,13 @@ use crate::runtime::records::{
 };
 use crate::runtime::status::{LauncherStatus, StageStats};
 
+/// Writers and readers now connected to a stream (a node, the service name), or `None` if it
+/// is gone.
+type Connections = fn(&Node<ipc::Service>, &str) -> Option<(usize, usize)>;
+
 pub struct KnownRecord {
     pub type_name: &'static str,
-    /// Writers and readers now connected to a stream of this type, or `None` if it is gone.
-    pub connections: fn(&Node<ipc::Service>, &str) -> Option<(usize, usize)>,
+    pub connections: Connections,
     /// Prints a stream of this type (`calflow tap`).
     pub tap: fn(&Node<ipc::Service>, &str, &TapArgs, &mut dyn Write) -> anyhow::Result<()>,
 }

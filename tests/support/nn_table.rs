@@ -75,7 +75,7 @@ pub fn table_verify(samples: usize, seed: u64) -> Vec<Sample> {
 /// The least-squares linear calibration `a = T·E + diag(S)·(E∘E) + b` of `rows`.
 pub fn fit_calibration(rows: &[Sample]) -> Model {
     let design = DMatrix::from_fn(rows.len(), 7, |r, c| {
-        let e = rows[r].a;
+        let e = rows[r].a();
         match c {
             0..=2 => e[c],
             3..=5 => e[c - 3] * e[c - 3],
