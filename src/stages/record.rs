@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::streamed::{Progress, Streamed};
+use crate::io::csv::Layout;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, OutputPort};
@@ -54,25 +55,15 @@ impl Keys for Config {
     }
 }
 
-/// Header of a recording: replayable (`t,ax,ay,az` first), with what the stream said of each
-/// sample after it.
-pub const HEADER: &str = "t,ax,ay,az,temp,seq,flags";
-
-pub fn row(s: &Sample) -> String {
-    format!(
-        "{:.6},{:.9},{:.9},{:.9},{},{},{}",
-        s.t, s.ax, s.ay, s.az, s.temp, s.seq, s.flags
-    )
-}
-
-/// Appends the rows of `batch` to `text`, flagging the first one GAP when `lost` samples are
-/// missing before it, so that the file itself says where it has a hole.
+/// Appends the rows of `batch` to `text` in the columns of a recorded stream (every field of
+/// the record, `t,ax,ay,az` first, so it replays), flagging the first one GAP when `lost`
+/// samples are missing before it, so that the file itself says where it has a hole.
 pub fn push_rows(text: &mut String, batch: &[Sample], lost: u64) {
+    let layout = Layout::stream();
     for (i, s) in batch.iter().enumerate() {
         let mut s = *s;
         Sample::flag_gap(std::slice::from_mut(&mut s), i == 0 && lost > 0);
-        text.push_str(&row(&s));
-        text.push('\n');
+        layout.push_row(text, &s, &[]);
     }
 }
 
@@ -117,7 +108,7 @@ impl Recorder {
             }
             None => {
                 let mut file = Streamed::create(&path).map_err(|e| write_error(&path, e))?;
-                file.append(format!("{HEADER}\n").as_bytes())
+                file.append(format!("{}\n", Layout::stream().header()).as_bytes())
                     .map_err(|e| write_error(&path, e))?;
                 if let Some(temporary) = file.temporary() {
                     tracing::info!(
@@ -296,7 +287,7 @@ mod tests {
         assert_eq!(stage.finish().unwrap(), Ending::Finished);
         let text = std::fs::read_to_string(&path).unwrap();
         let rows: Vec<&str> = text.lines().collect();
-        assert_eq!(rows[0], HEADER);
+        assert_eq!(rows[0], Layout::stream().header());
         assert_eq!(rows.len(), samples.len() + 1);
         assert!(rows[2999 + 1].starts_with("14.995000,2999.0"));
     }
