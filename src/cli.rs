@@ -9,12 +9,13 @@ use crate::commands;
 #[command(
     name = "calflow",
     version,
-    about = "Online calibration of MEMS accelerometers"
+    about = "Online calibration of MEMS accelerometers",
+    // `calflow` alone is a usage error that shows what there is to do.
+    arg_required_else_help = true
 )]
 pub struct Cli {
-    /// Without a command, `calflow` runs the default pipeline (`calflow run`).
     #[command(subcommand)]
-    pub command: Option<Command>,
+    pub command: Command,
 }
 
 #[derive(Subcommand, Debug)]
@@ -49,8 +50,7 @@ pub enum Command {
 impl Cli {
     /// Runs the parsed command.
     pub fn execute(&self) -> anyhow::Result<()> {
-        let default_run = Command::Run(commands::run::RunArgs::default());
-        match self.command.as_ref().unwrap_or(&default_run) {
+        match &self.command {
             Command::Run(args) => commands::run::run(args),
             Command::List(args) => commands::list::run(args),
             Command::Tap(args) => commands::tap::run(args),
@@ -64,5 +64,70 @@ impl Cli {
             Command::Report(args) => commands::report::run(args),
             Command::Stage(args) => commands::stage::run(args),
         }
+    }
+}
+
+/// A usage error in one line, as every error a user can cause is: clap's message with its
+/// tip, and where the usage is (`error: unexpected argument '--cout' found; tip: a similar
+/// argument exists: '--count' (see `calflow tap --help`)`).
+pub fn usage_error_line(error: &clap::Error) -> String {
+    let text = error.to_string();
+    let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty());
+    let mut out = lines
+        .next()
+        .unwrap_or("error: bad command line")
+        .to_string();
+    let mut command = "calflow".to_string();
+    for line in lines {
+        if let Some(tip) = line.strip_prefix("tip:") {
+            out.push_str(&format!("; tip:{tip}"));
+        } else if let Some(usage) = line.strip_prefix("Usage:") {
+            let words = usage.split_whitespace();
+            let words: Vec<&str> = words
+                .take_while(|w| !w.starts_with(['[', '<', '-']))
+                .collect();
+            command = words.join(" ");
+        }
+    }
+    format!("{out} (see `{command} --help`)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn usage_error(args: &[&str]) -> String {
+        let error = Cli::try_parse_from(args).expect_err("a usage error");
+        usage_error_line(&error)
+    }
+
+    #[test]
+    fn usage_errors_are_one_line_naming_the_help() {
+        assert_eq!(
+            usage_error(&["calflow", "tap", "correct", "--cout", "5"]),
+            "error: unexpected argument '--cout' found; tip: a similar argument exists: \
+             '--count' (see `calflow tap --help`)"
+        );
+        let missing = usage_error(&["calflow", "mark", "slide", "--axis", "x"]);
+        assert!(
+            missing.starts_with("error: the following required arguments were not provided:"),
+            "{missing}"
+        );
+        assert!(!missing.contains('\n'), "{missing}");
+        assert!(
+            missing.ends_with("(see `calflow mark slide --help`)"),
+            "{missing}"
+        );
+    }
+
+    #[test]
+    fn calflow_alone_shows_the_help() {
+        let error = Cli::try_parse_from(["calflow"]).expect_err("no command");
+        assert_eq!(
+            error.kind(),
+            clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+        );
+        assert_eq!(error.exit_code(), 2);
+        assert!(error.to_string().contains("Commands:"), "{error}");
     }
 }
