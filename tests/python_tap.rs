@@ -285,7 +285,9 @@ fn ctypes_twins_have_the_rust_sizes() {
     assert_eq!(lines[2], "seq t ax ay az temp flags segment");
     assert_eq!(
         lines[3],
-        "seq t equations rejected t_matrix s_matrix b std_t std_s std_b g unobservable model references motions"
+        "seq t equations rejected t_matrix s_matrix b std_t std_s std_b g unobservable model references motions \
+         suspects suspect_reference suspect_t0 suspect_t1 suspect_direction suspect_distance \
+         suspect_residual suspect_score"
     );
     // Field offsets agree too (the order, not just the total, matters).
     let offsets = "import sys; sys.path.insert(0, sys.argv[1]); import records as r; \
@@ -330,6 +332,14 @@ fn ctypes_twins_have_the_rust_sizes() {
         &c.model as *const u32 as usize,
         &c.references as *const u64 as usize,
         &c.motions as *const u64 as usize,
+        &c.suspects as *const u64 as usize,
+        &c.suspect_reference as *const u64 as usize,
+        &c.suspect_t0 as *const f64 as usize,
+        &c.suspect_t1 as *const f64 as usize,
+        c.suspect_direction.as_ptr() as usize,
+        &c.suspect_distance as *const f64 as usize,
+        &c.suspect_residual as *const f64 as usize,
+        &c.suspect_score as *const f64 as usize,
     ]
     .map(|p| (p - base).to_string());
     assert_eq!(lines[1], cal_offsets.join(" "));

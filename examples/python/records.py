@@ -46,7 +46,7 @@ class Sample(ctypes.Structure):
 
 
 class CalibrationRecord(ctypes.Structure):
-    """The estimator's current calibration: Rust `CalibrationRecord`, 400 bytes.
+    """The estimator's current calibration: Rust `CalibrationRecord`, 480 bytes.
 
     `a = T·E + S·(E∘E) + b` with `T` and `S` row-major.
     """
@@ -67,6 +67,14 @@ class CalibrationRecord(ctypes.Structure):
         ("model", ctypes.c_uint32),  # 0 linear, 1 quadratic, 2 full
         ("references", ctypes.c_uint64),  # references received so far (file or marks)
         ("motions", ctypes.c_uint64),  # motions the detector has reported so far
+        ("suspects", ctypes.c_uint64),  # slides whose residual is an outlier
+        ("suspect_reference", ctypes.c_uint64),  # the worst of them, from 1 (0: none)
+        ("suspect_t0", ctypes.c_double),  # its motion's start, s
+        ("suspect_t1", ctypes.c_double),  # its motion's end, s
+        ("suspect_direction", ctypes.c_double * 3),  # its reference's rail direction
+        ("suspect_distance", ctypes.c_double),  # its reference's distance, m
+        ("suspect_residual", ctypes.c_double),  # its position residual, m
+        ("suspect_score", ctypes.c_double),  # its modified z-score among the slides
     ]
 
     @staticmethod
@@ -118,7 +126,7 @@ class MarkAck(ctypes.Structure):
 # The Rust sizes (`core::mem::size_of`), checked by tests/python_tap.rs on the Rust side too.
 assert ctypes.sizeof(Sample) == 56, ctypes.sizeof(Sample)
 assert ctypes.alignment(Sample) == 8
-assert ctypes.sizeof(CalibrationRecord) == 400, ctypes.sizeof(CalibrationRecord)
+assert ctypes.sizeof(CalibrationRecord) == 480, ctypes.sizeof(CalibrationRecord)
 assert ctypes.alignment(CalibrationRecord) == 8
 assert ctypes.sizeof(ReferenceRecord) == 64, ctypes.sizeof(ReferenceRecord)
 assert ctypes.sizeof(MarkAck) == 56, ctypes.sizeof(MarkAck)

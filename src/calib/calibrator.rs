@@ -14,6 +14,7 @@ use crate::calib::equations::{gravity_row, pose_rows, slide_rows, ExtraNoise, Ro
 use crate::calib::integrate::{Integrator, IntegratorConfig, MotionRegressors};
 use crate::calib::model::{Model, Reading, STANDARD_GRAVITY};
 use crate::calib::observability;
+use crate::calib::outliers;
 use crate::calib::params::{ModelKind, Prior};
 use crate::calib::references::{check_slide, Matched, ReferenceQueue, RejectionBound};
 use crate::calib::rls::{Rls, UpdateError};
@@ -57,6 +58,55 @@ impl Default for CalibratorConfig {
 struct Equation {
     row: Row,
     gravity_of_rest: Option<usize>,
+    /// The slide (index into `slides`) a slide row comes from.
+    #[serde(default)]
+    slide: Option<usize>,
+}
+
+/// A slide that gave equations: its motion and its reference.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct UsedSlide {
+    /// The motion's position in the stream, from 0 (its reference has the same).
+    pub motion: usize,
+    pub t0: f64,
+    pub t1: f64,
+    pub direction: Vector3<f64>,
+    pub distance: f64,
+}
+
+/// A slide whose residual is an outlier against the other slides' (see `calib::outliers`):
+/// most likely a misread caliper or a knock.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SuspectSlide {
+    pub slide: UsedSlide,
+    /// Its position residual `d·u − (T·P + S·P2)` at the current estimate, m.
+    pub residual: Vector3<f64>,
+    /// Its modified z-score among the slides.
+    pub score: f64,
+}
+
+impl SuspectSlide {
+    /// One line for the operator, naming the slide by its reference (numbered from 1, as
+    /// marks are) and saying how to drop it.
+    pub fn describe(&self) -> String {
+        let s = &self.slide;
+        let reference = Reference::Slide {
+            direction: s.direction,
+            distance: s.distance,
+        };
+        format!(
+            "suspect reference {n} ({}; motion {n}, {:.2}-{:.2} s): residual {:.4} m, an outlier \
+             among the slides (modified z {:.1} > {}); if misread, make reference {n} `ignore` \
+             and calibrate again",
+            crate::io::references::describe(&reference),
+            s.t0,
+            s.t1,
+            self.residual.norm(),
+            self.score,
+            outliers::THRESHOLD,
+            n = s.motion + 1,
+        )
+    }
 }
 
 /// A slide that contradicted its reference.
@@ -91,6 +141,8 @@ pub struct Calibrator {
     queue: ReferenceQueue,
     equations: Vec<Equation>,
     rejections: Vec<Rejection>,
+    #[serde(default)]
+    slides: Vec<UsedSlide>,
     /// No more motions or references will come.
     finished: bool,
 }
@@ -105,6 +157,7 @@ impl Calibrator {
             queue: ReferenceQueue::default(),
             equations: Vec::new(),
             rejections: Vec::new(),
+            slides: Vec::new(),
             finished: false,
         }
     }
@@ -180,7 +233,7 @@ impl Calibrator {
                 rls.update(&row)?;
                 equations.push(Equation {
                     row,
-                    gravity_of_rest: equation.gravity_of_rest,
+                    ..equation.clone()
                 });
             }
             self.rls = rls;
@@ -208,6 +261,7 @@ impl Calibrator {
         self.equations.push(Equation {
             row,
             gravity_of_rest,
+            slide: None,
         });
         Ok(())
     }
@@ -239,10 +293,64 @@ impl Calibrator {
             });
             return Ok(());
         }
+        let slide = self.slides.len();
+        self.slides.push(UsedSlide {
+            motion: matched.index,
+            t0: motion.t0,
+            t1: motion.t1,
+            direction,
+            distance,
+        });
         for row in slide_rows(c.model, motion, &direction, distance, &c.noise) {
+            let position = row.kind == RowKind::Slide;
             self.update(row, None)?;
+            if position {
+                self.equations.last_mut().expect("just pushed").slide = Some(slide);
+            }
         }
         Ok(())
+    }
+
+    /// Every slide that gave equations, in order.
+    pub fn slides(&self) -> &[UsedSlide] {
+        &self.slides
+    }
+
+    /// Each slide's position residual at the current estimate, with its noise (the norm of
+    /// its rows' standard deviations), m.
+    fn slide_residuals(&self) -> Vec<(Vector3<f64>, f64)> {
+        let theta = self.rls.theta();
+        let mut out = vec![(Vector3::zeros(), 0.0_f64); self.slides.len()];
+        let mut axis = vec![0; self.slides.len()];
+        for equation in &self.equations {
+            let Some(slide) = equation.slide else {
+                continue;
+            };
+            let row = &equation.row;
+            let fitted: f64 = row.h.iter().zip(&theta).map(|(h, t)| h * t).sum();
+            let (residual, sigma) = &mut out[slide];
+            residual[axis[slide].min(2)] = row.y - fitted;
+            *sigma = sigma.hypot(row.sigma);
+            axis[slide] += 1;
+        }
+        out
+    }
+
+    /// The slides whose residual, over its noise, is an outlier among the slides'.
+    pub fn suspect_slides(&self) -> Vec<SuspectSlide> {
+        let residuals = self.slide_residuals();
+        let normalised: Vec<f64> = residuals
+            .iter()
+            .map(|(r, sigma)| r.norm() / sigma)
+            .collect();
+        outliers::outliers(&normalised)
+            .into_iter()
+            .map(|o| SuspectSlide {
+                slide: self.slides[o.index],
+                residual: residuals[o.index].0,
+                score: o.score,
+            })
+            .collect()
     }
 
     /// Gives each rest its equations, in order, as soon as its orientation is decided.
@@ -362,6 +470,15 @@ impl Calibrator {
             "references": self.queue.references(),
             "motions_without_reference": self.queue.unmatched_motions(),
             "rejected": self.rejections,
+            "suspect": self.suspect_slides().iter().map(|s| json!({
+                "reference": s.slide.motion + 1,
+                "t0": s.slide.t0,
+                "t1": s.slide.t1,
+                "axis": crate::io::references::axis_name(&s.slide.direction),
+                "distance": s.slide.distance,
+                "residual": s.residual.norm(),
+                "score": s.score,
+            })).collect::<Vec<_>>(),
         });
         file.extra.insert("model".into(), json!(kind.name()));
         file.extra
@@ -443,6 +560,9 @@ impl Calibrator {
                 r.t1,
                 r.reason
             );
+        }
+        for suspect in self.suspect_slides() {
+            let _ = writeln!(out, "{}", suspect.describe());
         }
         for hint in &status.hints {
             let _ = writeln!(out, "poorly determined: {hint}");
@@ -678,6 +798,52 @@ mod tests {
         assert_eq!(file.equations["rejected"][0]["motion"], 3);
         // Without the bad slide the calibration is still good.
         assert!(error_rms(&rec.sensor, &calibrator.model(), 3).max() <= 1e-3);
+    }
+
+    /// The issue's caliper digit swap: the fifth slide (+y, 0.250 m) given as 0.205 m passes
+    /// the rejection bound but stands out among the slides; made `ignore`, the calibration
+    /// is the clean one's again, and a clean session has no suspect.
+    #[test]
+    fn a_misread_caliper_is_a_suspect_slide_until_ignored() {
+        let clean = calibrate(&rail_and_tumble(17), ModelKind::Quadratic);
+        assert!(clean.suspect_slides().is_empty(), "{}", clean.summary());
+        assert_eq!(clean.calibration_file().equations["suspect"], json!([]));
+
+        let mut rec = rail_and_tumble(17);
+        let Reference::Slide { distance, .. } = &mut rec.references[4] else {
+            panic!("the fifth motion is a slide");
+        };
+        assert_eq!(*distance, 0.25);
+        *distance = 0.205;
+        let swapped = calibrate(&rec, ModelKind::Quadratic);
+        assert!(swapped.rejections().is_empty(), "{}", swapped.summary());
+        let suspects = swapped.suspect_slides();
+        assert_eq!(suspects.len(), 1, "{}", swapped.summary());
+        let suspect = &suspects[0];
+        assert_eq!(suspect.slide.motion, 4);
+        assert_eq!(suspect.slide.distance, 0.205);
+        assert!(
+            (suspect.residual.norm() - 0.045).abs() < 0.005,
+            "{suspect:?}"
+        );
+        assert!(
+            swapped
+                .summary()
+                .contains("suspect reference 5 (slide +y, 0.205 m; motion 5, "),
+            "{}",
+            swapped.summary()
+        );
+        let file = swapped.calibration_file();
+        assert_eq!(file.equations["suspect"][0]["reference"], 5);
+        assert_eq!(file.equations["suspect"][0]["axis"], "+y");
+
+        rec.references[4] = Reference::Ignore;
+        let ignored = calibrate(&rec, ModelKind::Quadratic);
+        assert!(ignored.suspect_slides().is_empty(), "{}", ignored.summary());
+        let (a, b, truth) = (clean.model(), ignored.model(), &rec.sensor);
+        let from_clean = (a.t - b.t).abs().max().max((a.b - b.b).abs().max());
+        assert!(from_clean < 1e-6, "{from_clean}");
+        assert!(error_rms(truth, &b, 3).max() <= 1e-3);
     }
 
     /// References may arrive before or after their motions, and a calibrator restored from

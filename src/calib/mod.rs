@@ -7,6 +7,7 @@ pub mod equations;
 pub mod integrate;
 pub mod model;
 pub mod observability;
+pub mod outliers;
 pub mod params;
 pub mod references;
 pub mod rls;

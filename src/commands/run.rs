@@ -162,7 +162,8 @@ impl<T: Record> Follow<T> {
 /// The estimator the view reports on: the pipeline's (first) `rls` stage.
 struct Estimator {
     record: Follow<CalibrationRecord>,
-    /// Its calibration JSON (`rls.output`), for the hints and the unmatched motions.
+    /// Its calibration JSON (`rls.output`), read only when the run ended before any record
+    /// reached the view.
     file: Option<PathBuf>,
 }
 
@@ -320,11 +321,6 @@ impl StatusView {
         let Some(estimator) = self.estimator.as_mut() else {
             return (Vec::new(), None);
         };
-        // Best effort: the file may not exist yet, or be from an older run.
-        let file = estimator
-            .file
-            .as_deref()
-            .and_then(|p| CalibrationFile::load(p).ok());
         let polled = estimator.record.poll(self.node.as_ref()).copied();
         // A run shorter than a status period ends before its estimate reaches the view (its
         // writer is gone); its calibration file, rewritten by this run, then says the same.
@@ -334,10 +330,10 @@ impl StatusView {
                 .is_ok_and(|t| t >= self.started)
         };
         let from_file = || {
-            let fresh = estimator.file.as_deref().is_some_and(written_by_this_run);
-            file.as_ref()
-                .filter(|_| self.finished && fresh)
-                .map(record_of)
+            let path = estimator.file.as_deref().filter(|_| self.finished)?;
+            // Best effort: the file may not exist, or be from an older run.
+            let file = CalibrationFile::load(path).ok()?;
+            written_by_this_run(path).then(|| record_of(&file))
         };
         let Some(record) = polled.or_else(from_file) else {
             return (
@@ -348,12 +344,9 @@ impl StatusView {
         let record = &record;
         let mut lines = vec![progress_line(record)];
         lines.extend(estimate_table(record));
+        lines.extend(suspect_line(record));
         let worst = worst_error(record);
-        let hints: Vec<String> = file
-            .as_ref()
-            .and_then(|f| f.extra.get("observability"))
-            .and_then(|v| serde_json::from_value(v.clone()).ok())
-            .unwrap_or_default();
+        let hints = record.hints();
         let converged = record.unobservable == 0 && worst < self.target_std;
         match hints.as_slice() {
             [] if record.unobservable != 0 => {
@@ -423,6 +416,32 @@ fn record_of(file: &CalibrationFile) -> CalibrationRecord {
         }
     }
     r
+}
+
+/// The most suspect slide (see `calib::outliers`), named as the operator gave it, with what
+/// to do about it.
+fn suspect_line(record: &CalibrationRecord) -> Option<String> {
+    if record.suspects == 0 {
+        return None;
+    }
+    let reference = crate::io::references::Reference::Slide {
+        direction: record.suspect_direction.into(),
+        distance: record.suspect_distance,
+    };
+    let more = match record.suspects {
+        1 => String::new(),
+        n => format!(" (and {} more)", n - 1),
+    };
+    Some(format!(
+        "suspect: reference {n} ({}; motion {n}, {:.2}-{:.2} s) residual {:.4} m, an outlier \
+         among the slides (modified z {:.1}){more}; if misread, make it `ignore` and calibrate again",
+        crate::io::references::describe(&reference),
+        record.suspect_t0,
+        record.suspect_t1,
+        record.suspect_residual,
+        record.suspect_score,
+        n = record.suspect_reference,
+    ))
 }
 
 /// Motions, references and equations so far, as the estimator last published them: it

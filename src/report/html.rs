@@ -38,6 +38,7 @@ pub fn page(report: &Report, figures: &[(Figure, String)]) -> String {
     );
     header(report, &mut out);
     summary(report, &mut out);
+    suspects(report, &mut out);
     if let Some(verify) = &report.verify {
         let _ = writeln!(
             out,
@@ -276,7 +277,8 @@ fn equations(equations: &Value, out: &mut String) {
             let _ = writeln!(
                 out,
                 "<li>motion {} ({:.2}–{:.2} s): {}</li>",
-                r["motion"],
+                // Numbered from 1, as the marks are.
+                r["motion"].as_u64().map_or(0, |m| m + 1),
                 r["t0"].as_f64().unwrap_or(f64::NAN),
                 r["t1"].as_f64().unwrap_or(f64::NAN),
                 escape(r["reason"].as_str().unwrap_or(""))
@@ -284,6 +286,47 @@ fn equations(equations: &Value, out: &mut String) {
         }
         out.push_str("</ul>\n");
     }
+}
+
+/// The slides whose residual is an outlier among the slides' (docs/method.md, suspect
+/// slides), each named as the operator gave it, with how to drop it if it was misread.
+fn suspects(report: &Report, out: &mut String) {
+    let suspects = report.calibration.equations["suspect"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    if suspects.is_empty() {
+        return;
+    }
+    let recording = report
+        .session
+        .as_ref()
+        .map_or("SESSION.csv".into(), |s| s.recording.display().to_string());
+    out.push_str(
+        "<section id=\"suspect\"><h2>Suspect slides</h2>\n<p>These slides' residuals are \
+         outliers among the slides' (modified z-score above 3.5): check their caliper readings. \
+         A misread one still weighs on the estimate; to drop it, make its entry in the references \
+         file <code>kind = \"ignore\"</code> and calibrate again.</p>\n<ul>\n",
+    );
+    for s in &suspects {
+        let number = s["reference"].as_u64().unwrap_or(0);
+        let _ = writeln!(
+            out,
+            "<li>reference {number} (slide {}, {} m; motion {number}, {:.2}–{:.2} s): residual \
+             {:.4} m, modified z {:.1}. Drop it: make <code>[[reference]]</code> number {number} \
+             <code>kind = \"ignore\"</code>, then <code>calflow calibrate --input {} \
+             --references REFS.toml --output {}</code></li>",
+            escape(s["axis"].as_str().unwrap_or("?")),
+            s["distance"].as_f64().unwrap_or(f64::NAN),
+            s["t0"].as_f64().unwrap_or(f64::NAN),
+            s["t1"].as_f64().unwrap_or(f64::NAN),
+            s["residual"].as_f64().unwrap_or(f64::NAN),
+            s["score"].as_f64().unwrap_or(f64::NAN),
+            escape(&recording),
+            escape(&report.calibration_path.display().to_string()),
+        );
+    }
+    out.push_str("</ul></section>\n");
 }
 
 /// Per-axis MSE and the correlation coefficient: raw, corrected, the network's and the paper's.

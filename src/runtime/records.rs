@@ -165,6 +165,17 @@ pub struct CalibrationRecord {
     pub model: u32,
     pub references: u64,
     pub motions: u64,
+    /// Slides whose residual is an outlier among the slides' (`calib::outliers`).
+    pub suspects: u64,
+    /// The most suspect of them, by its reference (from 1; 0: none), with its motion's
+    /// times, its reference and its residual (m) and modified z-score.
+    pub suspect_reference: u64,
+    pub suspect_t0: f64,
+    pub suspect_t1: f64,
+    pub suspect_direction: [f64; 3],
+    pub suspect_distance: f64,
+    pub suspect_residual: f64,
+    pub suspect_score: f64,
 }
 
 impl Default for CalibrationRecord {
@@ -201,6 +212,14 @@ impl CalibrationRecord {
             model: 0,
             references: 0,
             motions: 0,
+            suspects: 0,
+            suspect_reference: 0,
+            suspect_t0: 0.0,
+            suspect_t1: 0.0,
+            suspect_direction: [0.0; 3],
+            suspect_distance: 0.0,
+            suspect_residual: 0.0,
+            suspect_score: 0.0,
         }
     }
 
@@ -208,6 +227,37 @@ impl CalibrationRecord {
     /// the motions past the last reference.
     pub fn motions_without_reference(&self) -> u64 {
         self.motions.saturating_sub(self.references)
+    }
+
+    /// The model kind the estimate was fitted with (`model`).
+    pub fn model_kind(&self) -> crate::calib::params::ModelKind {
+        use crate::calib::params::ModelKind;
+        [ModelKind::Linear, ModelKind::Quadratic, ModelKind::Full]
+            .into_iter()
+            .find(|k| *k as u32 == self.model)
+            .unwrap_or_default()
+    }
+
+    /// What would determine the parameters still undetermined, in words
+    /// (`calib::observability::hints` of the `unobservable` bits).
+    pub fn hints(&self) -> Vec<String> {
+        let kind = self.model_kind();
+        let set = |bit: usize| self.unobservable & (1 << bit) != 0;
+        let mut poorly = Vec::new();
+        for row in 0..3 {
+            for col in 0..3 {
+                if set(3 * row + col) {
+                    poorly.push(kind.t_index(row, col));
+                }
+                if let Some(i) = kind.s_index(row, col).filter(|_| set(9 + 3 * row + col)) {
+                    poorly.push(i);
+                }
+            }
+            if set(18 + row) {
+                poorly.push(kind.b_index(row));
+            }
+        }
+        crate::calib::observability::hints(kind, &poorly)
     }
 
     pub fn model(&self) -> crate::calib::model::Model {

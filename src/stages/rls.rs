@@ -277,6 +277,18 @@ fn record(state: &State, t: f64) -> CalibrationRecord {
         r.std_b[row] = status.std[i];
         bit(i, 18 + row, &mut r);
     }
+    let suspects = calibrator.suspect_slides();
+    r.suspects = suspects.len() as u64;
+    if let Some(worst) = suspects.iter().max_by(|a, b| a.score.total_cmp(&b.score)) {
+        let slide = &worst.slide;
+        r.suspect_reference = slide.motion as u64 + 1;
+        r.suspect_t0 = slide.t0;
+        r.suspect_t1 = slide.t1;
+        r.suspect_direction = slide.direction.into();
+        r.suspect_distance = slide.distance;
+        r.suspect_residual = worst.residual.norm();
+        r.suspect_score = worst.score;
+    }
     r
 }
 
