@@ -393,7 +393,7 @@ fn every_command_in_the_docs_parses() {
                 e.to_string().lines().next().unwrap_or_default()
             )),
             Ok(parsed) => {
-                if let Some(calflow::cli::Command::Run(run)) = &parsed.command {
+                if let calflow::cli::Command::Run(run) = &parsed.command {
                     for o in &run.overrides {
                         check_set(&stage_kinds, &c.at(), &o.stage, &o.key[0]);
                     }

@@ -122,8 +122,19 @@ pub fn stream(
     name: &str,
 ) -> anyhow::Result<Stream> {
     let streams = streams()?;
-    let pipeline = choose_pipeline(node, pipeline, &streams)?;
     let (stage, port) = name.split_once('/').unwrap_or((name, "samples"));
+    let has_it = |p: &str| {
+        streams
+            .iter()
+            .any(|s| s.pipeline == p && s.stage == stage && s.port == port)
+    };
+    let pipeline = match pipeline.map(String::from) {
+        None => match only_one_with(&running_pipelines(node, &streams), has_it) {
+            Some(only) => only,
+            None => choose_pipeline(node, None, &streams)?,
+        },
+        given => choose_pipeline(node, given.as_deref(), &streams)?,
+    };
     if let Some(found) = streams
         .iter()
         .find(|s| s.pipeline == pipeline && s.stage == stage && s.port == port)
@@ -139,6 +150,14 @@ pub fn stream(
         "pipeline `{pipeline}` has no stream `{stage}/{port}` (streams: {})",
         known.join(", ")
     )
+}
+
+/// Of several pipelines running, the only one that has a stream is the one meant.
+fn only_one_with(running: &[String], has_it: impl Fn(&str) -> bool) -> Option<String> {
+    match &running.iter().filter(|p| has_it(p)).collect::<Vec<_>>()[..] {
+        [only] => Some(only.to_string()),
+        _ => None,
+    }
 }
 
 /// A short-lived node for a command-line tool.
@@ -162,4 +181,22 @@ pub fn launcher_status(
         &service,
         std::time::Duration::from_millis(1500),
     )?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_only_pipeline_with_the_stream_is_meant() {
+        let running = ["demo".to_string(), "p_r0".to_string()];
+        let with_correct = |p: &str| p == "demo";
+        assert_eq!(
+            only_one_with(&running, with_correct).as_deref(),
+            Some("demo")
+        );
+        // Both or neither have it: the caller asks for --pipeline.
+        assert_eq!(only_one_with(&running, |_| true), None);
+        assert_eq!(only_one_with(&running, |_| false), None);
+    }
 }
