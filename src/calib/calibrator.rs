@@ -15,10 +15,13 @@ use crate::calib::integrate::{Integrator, IntegratorConfig, MotionRegressors};
 use crate::calib::model::{Model, Reading, STANDARD_GRAVITY};
 use crate::calib::observability;
 use crate::calib::params::{ModelKind, Prior};
-use crate::calib::references::{check_slide, Matched, ReferenceQueue, RejectionBound};
+use crate::calib::references::{
+    check_slide, rest_face, FaceSource, Faces, Matched, ReferenceQueue, RejectionBound, RestFace,
+    DEFAULT_FACE_ANGLE,
+};
 use crate::calib::rls::{Rls, UpdateError};
 use crate::io::calibration_file::CalibrationFile;
-use crate::io::references::Reference;
+use crate::io::references::{axis_name, Reference};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CalibratorConfig {
@@ -35,6 +38,16 @@ pub struct CalibratorConfig {
     pub rail_up: Option<Vector3<f64>>,
     pub rejection: RejectionBound,
     pub noise: ExtraNoise,
+    /// Whether a rest no reference declares is declared the face its mean points to.
+    #[serde(default)]
+    pub faces: Faces,
+    /// How far, degrees, a rest's mean may point from a sensor axis for `Faces::Auto`.
+    #[serde(default = "default_face_angle")]
+    pub face_angle: f64,
+}
+
+fn default_face_angle() -> f64 {
+    DEFAULT_FACE_ANGLE
 }
 
 impl Default for CalibratorConfig {
@@ -48,6 +61,8 @@ impl Default for CalibratorConfig {
             rail_up: Some(Vector3::z()),
             rejection: RejectionBound::default(),
             noise: ExtraNoise::default(),
+            faces: Faces::default(),
+            face_angle: DEFAULT_FACE_ANGLE,
         }
     }
 }
@@ -88,6 +103,9 @@ pub struct Calibrator {
     rests: Vec<RestSummary>,
     /// Rests before this index have given their equations.
     rests_done: usize,
+    /// The face of every rest done, in order.
+    #[serde(default)]
+    faces: Vec<RestFace>,
     queue: ReferenceQueue,
     equations: Vec<Equation>,
     rejections: Vec<Rejection>,
@@ -102,6 +120,7 @@ impl Calibrator {
             config,
             rests: Vec::new(),
             rests_done: 0,
+            faces: Vec::new(),
             queue: ReferenceQueue::default(),
             equations: Vec::new(),
             rejections: Vec::new(),
@@ -119,6 +138,11 @@ impl Calibrator {
 
     pub fn rests(&self) -> &[RestSummary] {
         &self.rests
+    }
+
+    /// The face of each rest whose orientation is decided, in order.
+    pub fn faces(&self) -> &[RestFace] {
+        &self.faces
     }
 
     /// Motions seen so far, with or without their reference.
@@ -249,11 +273,13 @@ impl Calibrator {
     fn process_rests(&mut self) -> Result<(), UpdateError> {
         while self.rests_done < self.rests.len() {
             let index = self.rests_done;
-            let Some(up) = self.orientation(index) else {
+            let Some(declared) = self.orientation(index) else {
                 break;
             };
             let c = self.config;
-            match up {
+            let face = rest_face(&self.rests[index].mean, declared, c.faces, c.face_angle);
+            self.faces.push(face);
+            match face.declared() {
                 Some(up) => {
                     for row in pose_rows(c.model, &self.rests[index], &up, c.gravity, &c.noise) {
                         self.update(row, None)?;
@@ -270,9 +296,10 @@ impl Calibrator {
         Ok(())
     }
 
-    /// The face up of rest `index` (between motions `index − 1` and `index`): `Some(Some)`
-    /// declared, `Some(None)` unknown, `None` not decidable until a reference arrives.
-    fn orientation(&self, index: usize) -> Option<Option<Vector3<f64>>> {
+    /// The face up of rest `index` (between motions `index − 1` and `index`) as its
+    /// references declare it: `Some(Some)` declared, `Some(None)` not by them, `None` not
+    /// decidable until a reference arrives.
+    fn orientation(&self, index: usize) -> Option<Option<(Vector3<f64>, FaceSource)>> {
         if !self.config.references {
             return Some(None);
         }
@@ -282,13 +309,13 @@ impl Calibrator {
             None if self.finished => Some(None),
             None => None,
         };
-        let rail = self.config.rail_up;
+        let rail = self.config.rail_up.map(|up| (up, FaceSource::Rail));
         let before = match index {
             0 => None,
             _ => known(index - 1)?,
         };
         match before {
-            Some(Reference::Pose { up }) => return Some(Some(up)),
+            Some(Reference::Pose { up }) => return Some(Some((up, FaceSource::Marked))),
             Some(Reference::Slide { .. }) => return Some(rail),
             _ => {}
         }
@@ -302,10 +329,13 @@ impl Calibrator {
         let std = self.rls.std();
         let poorly = observability::poorly_determined(&std, self.rls.prior_std());
         let names = self.config.model.names();
+        let declared: Option<Vec<Vector3<f64>>> = (self.config.references
+            || self.config.faces == Faces::Auto)
+            .then(|| self.faces.iter().filter_map(RestFace::declared).collect());
         Status {
             model: self.model(),
             unobservable: poorly.iter().map(|&i| names[i].clone()).collect(),
-            hints: observability::hints(self.config.model, &poorly),
+            hints: observability::hints(self.config.model, &poorly, declared.as_deref()),
             std,
             updates: self.rls.updates(),
         }
@@ -364,6 +394,11 @@ impl Calibrator {
             "rejected": self.rejections,
         });
         file.extra.insert("model".into(), json!(kind.name()));
+        file.extra.insert(
+            "faces".into(),
+            json!({"mode": self.config.faces.name(), "max_angle": self.config.face_angle}),
+        );
+        file.extra.insert("rests".into(), self.rests_json());
         file.extra
             .insert("unobservable".into(), json!(status.unobservable));
         file.extra
@@ -378,7 +413,52 @@ impl Calibrator {
         file
     }
 
-    /// A human-readable account of the estimate and what it rests on.
+    /// Every rest with its face, as the calibration file lists them.
+    fn rests_json(&self) -> Value {
+        let rests = self.rests.iter().enumerate().map(|(i, rest)| {
+            let face = self.faces.get(i);
+            json!({
+                "t0": rest.t0,
+                "t1": rest.t1,
+                // `null` while a reference may still decide it.
+                "face": face.map(|f| axis_name(&f.up)),
+                "by": face.map(|f| f.source.name()),
+                "angle": face.and_then(|f| f.angle),
+            })
+        });
+        Value::Array(rests.collect())
+    }
+
+    /// Rests by how they came by their face, and the undeclared ones (numbered from 1).
+    fn faces_line(&self) -> String {
+        let count = |source| self.faces.iter().filter(|f| f.source == source).count();
+        let undeclared: Vec<String> = self
+            .faces
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| f.source == FaceSource::Undeclared)
+            .map(|(i, f)| match f.angle {
+                Some(angle) => format!("{} ({angle:.1}° off {})", i + 1, axis_name(&f.up)),
+                None => format!("{} (no direction)", i + 1),
+            })
+            .collect();
+        let mut line = format!(
+            "faces ({}): {} marked, {} rail, {} auto, {} undeclared",
+            self.config.faces,
+            count(FaceSource::Marked),
+            count(FaceSource::Rail),
+            count(FaceSource::Auto),
+            undeclared.len(),
+        );
+        if !undeclared.is_empty() {
+            line.push_str(&format!(
+                "; gravity magnitude only: rest {}",
+                undeclared.join(", ")
+            ));
+        }
+        line
+    }
+
     /// More references than motions: the last ones matched nothing (a file of another
     /// session, or motions the detector did not see).
     pub fn unused_references(&self) -> Option<String> {
@@ -391,6 +471,7 @@ impl Calibrator {
         })
     }
 
+    /// A human-readable account of the estimate and what it rests on.
     pub fn summary(&self) -> String {
         let status = self.status();
         let names = self.config.model.names();
@@ -422,10 +503,13 @@ impl Calibrator {
             self.gravity_residual_rms(&Model::identity()),
             self.gravity_residual_rms(&status.model),
         );
+        let _ = writeln!(out, "{}", self.faces_line());
         if let Some(warning) = self.unused_references() {
             let _ = writeln!(out, "{warning}");
         }
-        if !self.config.references {
+        if !self.config.references && self.config.faces == Faces::Auto {
+            let _ = writeln!(out, "no references: rests only, faces found from the data");
+        } else if !self.config.references {
             let _ = writeln!(out, "no references: rests only, all of unknown orientation");
         } else if self.queue.unmatched_motions() > 0 {
             let _ = writeln!(
@@ -727,6 +811,147 @@ mod tests {
             (a.b - b.b).abs().max(),
         ];
         assert!(difference.iter().all(|d| *d < 1e-12), "{difference:?}");
+    }
+
+    fn with_faces(faces: Faces, references: bool) -> OfflineConfig {
+        OfflineConfig {
+            calibrator: CalibratorConfig {
+                faces,
+                references,
+                ..CalibratorConfig::default()
+            },
+            ..OfflineConfig::default()
+        }
+    }
+
+    fn largest_difference(a: &Model, b: &Model) -> f64 {
+        [
+            (a.t - b.t).abs().max(),
+            (a.s - b.s).abs().max(),
+            (a.b - b.b).abs().max(),
+        ]
+        .into_iter()
+        .fold(0.0, f64::max)
+    }
+
+    /// The simulator's six-face tumble without a single reference gives the calibration its
+    /// pose references give: every face found is the face marked.
+    #[test]
+    fn a_tumble_without_references_finds_the_faces_its_references_mark() {
+        let scenario = crate::sim::rail(&crate::sim::RailConfig {
+            seed: 31,
+            slides_per_rail: 0,
+            ..crate::sim::RailConfig::default()
+        })
+        .unwrap();
+        let readings = &scenario.readings;
+        let found = calibrate_recording(readings, &[], &with_faces(Faces::Auto, false)).unwrap();
+        // The rest before the first motion is the one no reference can mark: `auto` declares
+        // it in both runs, and the marks decide every other.
+        let marked = calibrate_recording(
+            readings,
+            &scenario.references,
+            &with_faces(Faces::Auto, true),
+        )
+        .unwrap();
+        let sources = |c: &Calibrator| c.faces().iter().map(|f| f.source).collect::<Vec<_>>();
+        assert_eq!(sources(&found), vec![FaceSource::Auto; 7]);
+        let mut expected = vec![FaceSource::Marked; 7];
+        expected[0] = FaceSource::Auto;
+        assert_eq!(sources(&marked), expected);
+        let ups = |c: &Calibrator| c.faces().iter().map(|f| f.up).collect::<Vec<_>>();
+        assert_eq!(ups(&found), ups(&marked));
+        let difference = largest_difference(&found.model(), &marked.model());
+        assert!(difference <= 1e-6, "{difference:e}");
+        // The faces are the tumble's, so the calibration is the truth's, up to the noise.
+        let error = error_rms(&scenario.truth.model, &found.model(), 6);
+        assert!(error.max() <= 1e-2, "{error}\n{}", found.summary());
+        assert_eq!(found.count(RowKind::Gravity), 0);
+        let summary = found.summary();
+        assert!(
+            summary.contains("0 marked, 0 rail, 7 auto, 0 undeclared"),
+            "{summary}"
+        );
+        // Without `auto` the first rest counts by the magnitude of gravity only.
+        let plain = calibrate_recording(
+            readings,
+            &scenario.references,
+            &with_faces(Faces::Marked, true),
+        )
+        .unwrap();
+        assert_eq!(plain.faces()[0].source, FaceSource::Undeclared);
+        assert_eq!(plain.count(RowKind::Gravity), 1);
+    }
+
+    /// On a rail tilted beyond the face angle the rail's rests stay gravity-magnitude rows;
+    /// the tumble's square faces are still found.
+    #[test]
+    fn a_tilted_rail_leaves_its_rests_undeclared() {
+        let tilt = 15.0;
+        let scenario = crate::sim::rail(&crate::sim::RailConfig {
+            seed: 32,
+            tilt,
+            ..crate::sim::RailConfig::default()
+        })
+        .unwrap();
+        let calibrator =
+            calibrate_recording(&scenario.readings, &[], &with_faces(Faces::Auto, false)).unwrap();
+        let motions = &scenario.truth.motions;
+        let faces = calibrator.faces();
+        assert_eq!(faces.len(), motions.len() + 1, "{}", calibrator.summary());
+        // Rest i follows motion i − 1: the rail's rests are those up to the first turn.
+        let first_turn = motions
+            .iter()
+            .position(|m| m.kind == crate::sim::MotionKind::Turn)
+            .unwrap();
+        for (i, face) in faces.iter().enumerate() {
+            if i <= first_turn {
+                assert_eq!(face.source, FaceSource::Undeclared, "rest {i}: {face:?}");
+                assert_eq!(face.up, Vector3::z());
+                // The sensor's own misalignment and bias move it by well under a degree.
+                assert!(
+                    (face.angle.unwrap() - tilt).abs() < 1.0,
+                    "rest {i}: {face:?}"
+                );
+            } else {
+                assert_eq!(face.source, FaceSource::Auto, "rest {i}: {face:?}");
+            }
+        }
+        assert_eq!(calibrator.count(RowKind::Gravity), first_turn + 1);
+        let summary = calibrator.summary();
+        assert!(
+            summary.contains(&format!(
+                "{} undeclared; gravity magnitude only: rest 1 (",
+                first_turn + 1
+            )),
+            "{summary}"
+        );
+        let file = calibrator.calibration_file();
+        assert_eq!(file.extra["rests"][0]["by"], "undeclared");
+        assert_eq!(file.extra["rests"][first_turn + 1]["by"], "auto");
+        assert_eq!(file.extra["faces"]["mode"], "auto");
+    }
+
+    /// Slides with their marks work as before: every rest is declared by a reference, so
+    /// `auto` finds nothing to declare and changes nothing.
+    #[test]
+    fn auto_faces_change_nothing_when_the_references_declare_every_rest() {
+        let rec = rail_and_tumble(17);
+        let marked = calibrate_recording(
+            &rec.readings,
+            &rec.references,
+            &with_faces(Faces::Marked, true),
+        )
+        .unwrap();
+        let auto = calibrate_recording(
+            &rec.readings,
+            &rec.references,
+            &with_faces(Faces::Auto, true),
+        )
+        .unwrap();
+        assert_eq!(largest_difference(&marked.model(), &auto.model()), 0.0);
+        assert!(auto.faces().iter().all(|f| f.source != FaceSource::Auto));
+        assert_eq!(auto.count(RowKind::Slide), marked.count(RowKind::Slide));
     }
 
     #[test]

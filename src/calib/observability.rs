@@ -1,6 +1,9 @@
 //! What the data have not yet determined, and which motion would determine it, in words.
 
+use nalgebra::Vector3;
+
 use crate::calib::params::ModelKind;
+use crate::calib::references::nearest_axis;
 
 /// A parameter is poorly determined while the data have not at least halved its prior
 /// standard deviation (a parameter the data pin down ends far below that).
@@ -19,8 +22,28 @@ pub fn poorly_determined(std: &[f64], prior_std: &[f64]) -> Vec<usize> {
         .collect()
 }
 
-/// One hint per group of poorly determined parameters.
-pub fn hints(kind: ModelKind, poorly: &[usize]) -> Vec<String> {
+/// The faces of `axis` no rest has had declared up yet, as `; no rest with -y up yet`.
+/// `declared`: the faces declared so far, `None` when no rest can have one (no references
+/// and faces not found from the data), where naming a face would only mislead.
+fn missing_faces(axis: usize, declared: Option<&[Vector3<f64>]>) -> String {
+    let Some(declared) = declared else {
+        return String::new();
+    };
+    let mut missing = String::new();
+    for sign in [1.0, -1.0] {
+        let mut face = Vector3::zeros();
+        face[axis] = sign;
+        if !declared.iter().any(|up| nearest_axis(up) == Some(face)) {
+            let sign = if sign > 0.0 { '+' } else { '-' };
+            missing.push_str(&format!("; no rest with {sign}{} up yet", AXES[axis]));
+        }
+    }
+    missing
+}
+
+/// One hint per group of poorly determined parameters; those that rests on other faces
+/// would determine name the faces still missing among `declared` (see [`missing_faces`]).
+pub fn hints(kind: ModelKind, poorly: &[usize], declared: Option<&[Vector3<f64>]>) -> Vec<String> {
     let mut poor: Vec<bool> = (0..kind.len()).map(|i| poorly.contains(&i)).collect();
     let mut hints = Vec::new();
     // Both of T_ij and T_ji open: a rotation of the output about the third axis, which
@@ -53,7 +76,8 @@ pub fn hints(kind: ModelKind, poorly: &[usize]) -> Vec<String> {
     for (r, axis) in AXES.iter().enumerate() {
         if poor[kind.b_index(r)] {
             hints.push(format!(
-                "bias {axis}: rest on another face (with {axis} level, and with {axis} up and down)"
+                "bias {axis}: rest on another face (with {axis} level, and with {axis} up and down){}",
+                missing_faces(r, declared)
             ));
         }
     }
@@ -61,7 +85,8 @@ pub fn hints(kind: ModelKind, poorly: &[usize]) -> Vec<String> {
         if (0..3).any(|r| kind.s_index(r, c).is_some_and(|i| poor[i])) {
             hints.push(format!(
                 "second order in sensor {axis} (S column {axis}): rest with {axis} up and with \
-                 {axis} down, and with {axis} level"
+                 {axis} down, and with {axis} level{}",
+                missing_faces(c, declared)
             ));
         }
     }
@@ -80,7 +105,7 @@ mod tests {
             kind.b_index(2),
             kind.s_index(0, 0).unwrap(),
         ];
-        let hints = hints(kind, &poorly);
+        let hints = hints(kind, &poorly, None);
         assert_eq!(hints.len(), 3, "{hints:?}");
         assert!(hints[0].contains("no slide along y"), "{hints:?}");
         assert!(
@@ -88,10 +113,32 @@ mod tests {
             "{hints:?}"
         );
         assert!(hints[2].contains("sensor x"), "{hints:?}");
-        assert!(super::hints(kind, &[]).is_empty());
-        let rotation = super::hints(kind, &[kind.t_index(0, 1), kind.t_index(1, 0)]);
+        assert!(super::hints(kind, &[], None).is_empty());
+        let rotation = super::hints(kind, &[kind.t_index(0, 1), kind.t_index(1, 0)], None);
         assert_eq!(rotation.len(), 1, "{rotation:?}");
         assert!(rotation[0].starts_with("rotation about z"), "{rotation:?}");
+    }
+
+    #[test]
+    fn hints_name_the_faces_still_missing() {
+        let kind = ModelKind::Quadratic;
+        let poorly = [kind.b_index(1), kind.s_index(0, 0).unwrap()];
+        let declared = [
+            Vector3::z(),
+            Vector3::y(),
+            -Vector3::x(),
+            Vector3::new(0.1, 0.0, 0.99),
+        ];
+        let hints = hints(kind, &poorly, Some(&declared));
+        assert_eq!(hints.len(), 2, "{hints:?}");
+        assert!(hints[0].starts_with("bias y:"), "{hints:?}");
+        assert!(hints[0].ends_with("; no rest with -y up yet"), "{hints:?}");
+        assert!(hints[1].ends_with("; no rest with +x up yet"), "{hints:?}");
+        // Every face of the axis seen: nothing to add.
+        let all = [Vector3::x(), -Vector3::x(), Vector3::y(), -Vector3::y()];
+        assert!(super::hints(kind, &poorly, Some(&all))
+            .iter()
+            .all(|h| !h.contains("no rest with")));
     }
 
     #[test]

@@ -58,6 +58,10 @@ pub struct SimArgs {
     /// Rail only: slides on each rail, alternately forwards and back [default: 4].
     #[arg(long)]
     pub slides: Option<usize>,
+    /// Rail only: the rail tilted by this many degrees about the fixture's y axis, so that
+    /// its rests are not square to gravity [default: 0, level].
+    #[arg(long, allow_negative_numbers = true)]
+    pub tilt: Option<f64>,
 }
 
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
@@ -87,6 +91,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
                 rails: args.rails.clone().unwrap_or(defaults.rails.clone()),
                 slides_per_rail: args.slides.unwrap_or(defaults.slides_per_rail),
                 tumble: !args.no_tumble,
+                tilt: args.tilt.unwrap_or(defaults.tilt),
                 ..defaults
             };
             let scenario = sim::rail(&config).map_err(invalid)?;
@@ -137,6 +142,7 @@ fn refuse_rail_options(args: &SimArgs) -> anyhow::Result<()> {
         ("--no-tumble", args.no_tumble),
         ("--rails", args.rails.is_some()),
         ("--slides", args.slides.is_some()),
+        ("--tilt", args.tilt.is_some()),
     ];
     if let Some((flag, _)) = given.iter().find(|(_, given)| *given) {
         bail!(

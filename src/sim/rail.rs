@@ -55,6 +55,9 @@ pub struct RailConfig {
     pub lateral_play: f64,
     /// Largest peak acceleration of the knocks at the start and stop of a slide, m/s^2.
     pub knock: f64,
+    /// How far the rail is tilted about the fixture's y axis, degrees: its rests have
+    /// `up = (sin, 0, cos)` of the tilt instead of `+z`. The tumble's faces stay square.
+    pub tilt: f64,
 }
 
 impl Default for RailConfig {
@@ -70,6 +73,7 @@ impl Default for RailConfig {
             tumble: true,
             lateral_play: 5e-4,
             knock: 0.5,
+            tilt: 0.0,
         }
     }
 }
@@ -86,6 +90,8 @@ impl RailConfig {
         super::require("slides per rail", slides, "at most 1000", slides <= 1000.0)?;
         non_negative("lateral play", self.lateral_play)?;
         non_negative("knock acceleration", self.knock)?;
+        let tilt = self.tilt;
+        super::require("tilt", tilt, "within ±45 degrees", tilt.abs() <= 45.0)?;
         Ok(())
     }
 }
@@ -221,6 +227,13 @@ impl Segment {
     }
 }
 
+/// The direction up at the rail's rests, in the fixture frame, for a rail tilted by `degrees`
+/// about y: exactly `+z` when level.
+fn tilted_rail(degrees: f64) -> Vector3<f64> {
+    let (sin, cos) = degrees.to_radians().sin_cos();
+    Vector3::new(sin, 0.0, cos)
+}
+
 /// The drawn timeline and the references that describe it.
 struct Plan {
     segments: Vec<Segment>,
@@ -235,7 +248,7 @@ impl Plan {
             segments: Vec::new(),
             references: Vec::new(),
             end: 0.0,
-            up: Vector3::z(),
+            up: tilted_rail(config.tilt),
         };
         plan.push(config.initial_rest, Motion::Rest);
         for round in 0..config.slides_per_rail {
@@ -491,6 +504,50 @@ mod tests {
             rail(&bad).unwrap_err().to_string(),
             "sample rate must be finite, > 0 and <= 100000 Hz, got 0"
         );
+    }
+
+    #[test]
+    fn a_tilted_rail_tilts_its_rests_and_not_the_tumble() {
+        let tilt = 12.0_f64;
+        let scenario = rail(&RailConfig {
+            seed: 12,
+            sensor: SensorConfig::noiseless(),
+            tilt,
+            ..RailConfig::default()
+        })
+        .unwrap();
+        let forces = true_forces(&scenario);
+        let g = scenario.truth.gravity;
+        let motions = &scenario.truth.motions;
+        let at_rest_after = |i: usize| {
+            let until = motions.get(i + 1).map_or(f64::INFINITY, |m| m.t0);
+            let t = (motions[i].t1 + until.min(motions[i].t1 + 1.0)) / 2.0;
+            forces.iter().find(|(at, _)| *at >= t).unwrap().1
+        };
+        let angle_off_z = |a: Vector3<f64>| a.angle(&Vector3::z()).to_degrees();
+        // Before the first motion and after every slide, the rail's tilt.
+        assert!((angle_off_z(forces[0].1) - tilt).abs() < 1e-9);
+        let first_turn = motions
+            .iter()
+            .position(|m| m.kind == MotionKind::Turn)
+            .unwrap();
+        for i in 0..first_turn {
+            assert!(
+                (angle_off_z(at_rest_after(i)) - tilt).abs() < 1e-9,
+                "rest {i}"
+            );
+        }
+        // The tumble's faces are square again, down to the last one, +z.
+        for i in first_turn..motions.len() {
+            let a = at_rest_after(i);
+            assert!((a.norm() - g).abs() < 1e-9);
+            assert!(a.amax() > g * (1.0 - 1e-12), "rest after motion {i}: {a}");
+        }
+        assert!(rail(&RailConfig {
+            tilt: 50.0,
+            ..RailConfig::default()
+        })
+        .is_err());
     }
 
     #[test]
