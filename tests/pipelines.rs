@@ -148,6 +148,104 @@ fn the_demo_calibrates_online_as_the_offline_command_does() {
     assert_clean(&name);
 }
 
+/// The demo without a single reference, its faces found from the data (`faces = "auto"`):
+/// live through the binary as `calflow calibrate --faces auto` does offline, every rest
+/// declared, and the status view lists each rest with its face.
+#[test]
+fn the_demo_finds_its_faces_online_as_the_offline_command_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = unique_name("faces");
+    let pipeline = Path::new(MANIFEST).join("pipelines/demo.toml");
+    let mut run = Running::spawn(
+        dir.path(),
+        &[
+            "run",
+            &pipeline.display().to_string(),
+            "--name",
+            &name,
+            "--status-every",
+            "1",
+            "--set",
+            "source.speed=0",
+            "--set",
+            "source.seed=7",
+            "--set",
+            "rls.references=none",
+            "--set",
+            "rls.faces=auto",
+        ],
+        &name,
+    );
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the demo ends by itself");
+    let log = run.stderr();
+    assert!(status.success(), "{log}");
+    let online =
+        CalibrationFile::load(&dir.path().join(format!("{name}-calibration.json"))).unwrap();
+    let rests = online.extra["rests"].as_array().unwrap().clone();
+    // 12 slides and 6 turns: 19 rests, on the level rail and the tumble's square faces.
+    assert_eq!(rests.len(), 19, "{log}");
+    assert!(rests.iter().all(|r| r["by"] == "auto"), "{rests:?}");
+    assert_eq!(online.equations["gravity"], 0);
+    assert_eq!(online.equations["pose"], 3 * 19);
+    // The final view lists them: the first of them and the summary's count.
+    assert!(
+        log.contains(&format!("[{name}] rests  1 +z auto ")),
+        "{log}"
+    );
+    assert!(
+        log.contains("0 marked, 0 rail, 19 auto, 0 undeclared"),
+        "{log}"
+    );
+
+    let ok = |out: std::process::Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    ok(calflow(
+        dir.path(),
+        &["sim", "rail", "--seed", "7", "--out", "rail.csv"],
+    ));
+    ok(calflow(
+        dir.path(),
+        &[
+            "calibrate",
+            "--input",
+            "rail.csv",
+            "--faces",
+            "auto",
+            "--output",
+            "offline.json",
+        ],
+    ));
+    let offline = CalibrationFile::load(&dir.path().join("offline.json")).unwrap();
+    let offline_rests = offline.extra["rests"].as_array().unwrap();
+    assert_eq!(offline_rests.len(), rests.len());
+    for (a, b) in rests.iter().zip(offline_rests) {
+        assert_eq!((&a["face"], &a["by"]), (&b["face"], &b["by"]));
+        // The CSV keeps 9 decimals: the means, and so the angles, agree to about that.
+        let angle = |r: &serde_json::Value| r["angle"].as_f64().unwrap();
+        assert!((angle(a) - angle(b)).abs() < 1e-9, "{a} vs {b}");
+    }
+    let (t, s, b) = max_abs_diff(&online, &offline);
+    assert!(
+        t < 1e-9 && s < 1e-9 && b < 1e-9,
+        "online vs offline: T {t:e}, S {s:e}, b {b:e}"
+    );
+    // Without `--faces auto` the same file has no face at all: gravity magnitudes only.
+    ok(calflow(
+        dir.path(),
+        &["calibrate", "--input", "rail.csv", "--output", "plain.json"],
+    ));
+    let plain = CalibrationFile::load(&dir.path().join("plain.json")).unwrap();
+    assert_eq!(plain.equations["pose"], 0);
+    assert_clean(&name);
+}
+
 /// The table workflow: simulate a table-train session, train the paper's network, then run
 /// the table pipeline with it: the live inference corrects the verify run far better than
 /// the raw sensor.

@@ -9,6 +9,7 @@ use anyhow::{anyhow, bail};
 use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineConfig};
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::calib::params::ModelKind;
+use crate::calib::references::{check_face_angle, Faces, DEFAULT_FACE_ANGLE};
 use crate::io::calibration_file::{CalibrationFile, SessionInfo};
 use crate::io::csv::{read_samples, Units};
 use crate::io::references;
@@ -57,6 +58,13 @@ pub struct CalibrateArgs {
     /// The sensor's id, written into the calibration file.
     #[arg(long)]
     pub sensor: Option<String>,
+    /// `auto`: a rest no reference declares is declared the face its mean points to, when
+    /// within `--face-angle` of a sensor axis (`marked`: only references declare faces).
+    #[arg(long, default_value_t = Faces::default())]
+    pub faces: Faces,
+    /// With `--faces auto`: how far a rest's mean may point from a sensor axis, degrees.
+    #[arg(long, default_value_t = DEFAULT_FACE_ANGLE)]
+    pub face_angle: f64,
 }
 
 fn three(values: &Option<Vec<f64>>, option: &str) -> anyhow::Result<[f64; 3]> {
@@ -95,6 +103,7 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     if !(args.forgetting > 0.0 && args.forgetting <= 1.0) {
         bail!("--forgetting must be in (0, 1]");
     }
+    check_face_angle(args.face_angle).map_err(|m| anyhow!("--face-angle {m}"))?;
     crate::io::paths::check_distinct(
         &[
             ("--input", Some(&args.input)),
@@ -114,6 +123,8 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
             gravity: args.gravity,
             forgetting: args.forgetting,
             references: args.references.is_some(),
+            faces: args.faces,
+            face_angle: args.face_angle,
             ..CalibratorConfig::default()
         },
         ..OfflineConfig::default()
@@ -166,6 +177,8 @@ mod tests {
             offset: None,
             forgetting: 1.0,
             sensor: Some("imu-7".into()),
+            faces: Faces::Marked,
+            face_angle: DEFAULT_FACE_ANGLE,
         }
     }
 

@@ -348,6 +348,7 @@ impl StatusView {
         let record = &record;
         let mut lines = vec![progress_line(record)];
         lines.extend(estimate_table(record));
+        lines.extend(file.as_ref().map(rest_face_lines).unwrap_or_default());
         let worst = worst_error(record);
         let hints: Vec<String> = file
             .as_ref()
@@ -423,6 +424,48 @@ fn record_of(file: &CalibrationFile) -> CalibrationRecord {
         }
     }
     r
+}
+
+/// Every rest with its face (`3 +x auto 0.4°`), six to a line, then the undeclared ones, from
+/// the calibration file's `rests`: what the operator checks against the faces really turned up.
+fn rest_face_lines(file: &CalibrationFile) -> Vec<String> {
+    let Some(rests) = file.extra.get("rests").and_then(|r| r.as_array()) else {
+        return Vec::new();
+    };
+    let mut undeclared = Vec::new();
+    let entries: Vec<String> = rests
+        .iter()
+        .enumerate()
+        .map(|(i, rest)| {
+            let (face, by) = (rest["face"].as_str(), rest["by"].as_str());
+            let angle = rest["angle"]
+                .as_f64()
+                .map_or("–".into(), |a| format!("{a:.1}°"));
+            match (face, by) {
+                (Some(face), Some("undeclared")) => {
+                    undeclared.push((i + 1).to_string());
+                    format!("{} none ({angle} off {face})", i + 1)
+                }
+                (Some(face), Some(by)) => format!("{} {face} {by} {angle}", i + 1),
+                _ => format!("{} waiting", i + 1),
+            }
+        })
+        .collect();
+    let mut lines: Vec<String> = entries
+        .chunks(6)
+        .enumerate()
+        .map(|(k, chunk)| {
+            let label = if k == 0 { "rests" } else { "" };
+            format!("{label:<6} {}", chunk.join(", "))
+        })
+        .collect();
+    if !undeclared.is_empty() {
+        lines.push(format!(
+            "undeclared (gravity magnitude only): rest {}",
+            undeclared.join(", ")
+        ));
+    }
+    lines
 }
 
 /// Motions, references and equations so far, as the estimator last published them: it

@@ -209,7 +209,7 @@ fn replay(
             model: kind,
             gravity: file.g,
             references: references.is_some(),
-            ..CalibratorConfig::default()
+            ..faces_of(file)
         },
         ..OfflineConfig::default()
     };
@@ -270,6 +270,22 @@ fn replay(
         samples: thin(&readings),
         disagreement,
     })
+}
+
+/// The defaults, with the faces the file was made with (`faces`; absent: marked).
+fn faces_of(file: &CalibrationFile) -> CalibratorConfig {
+    let defaults = CalibratorConfig::default();
+    let faces = &file.extra.get("faces");
+    CalibratorConfig {
+        faces: faces
+            .and_then(|f| f["mode"].as_str())
+            .and_then(|m| m.parse().ok())
+            .unwrap_or(defaults.faces),
+        face_angle: faces
+            .and_then(|f| f["max_angle"].as_f64())
+            .unwrap_or(defaults.face_angle),
+        ..defaults
+    }
 }
 
 /// The face pointing up at a rest: the axis along which the specific force mostly lies.

@@ -198,6 +198,7 @@ fn summary(report: &Report, out: &mut String) {
     }
     out.push_str("</table>\n");
     equations(&file.equations, out);
+    rest_faces(file, out);
     if let Some(Value::Array(hints)) = file.extra.get("observability") {
         match hints.as_slice() {
             [] => out.push_str("<p id=\"observability\">every parameter is determined</p>\n"),
@@ -319,6 +320,46 @@ fn table1(verify: &super::data::Verify, out: &mut String) {
             m.mse[1],
             m.mse[2],
             m.correlation
+        );
+    }
+    out.push_str("</table>\n");
+}
+
+/// Every rest with its face, how it was declared and its angle off that face, from the
+/// file's `rests`; the undeclared ones counted by the magnitude of gravity only.
+fn rest_faces(file: &crate::io::calibration_file::CalibrationFile, out: &mut String) {
+    let Some(rests) = file.extra.get("rests").and_then(Value::as_array) else {
+        return;
+    };
+    let faces = file.extra.get("faces");
+    let mode = faces.and_then(|f| f["mode"].as_str()).unwrap_or("marked");
+    let _ = writeln!(
+        out,
+        "<h3>Rests and their faces</h3>\n<p>faces {}{}; an undeclared rest counts by the \
+         magnitude of gravity only, its face is the sensor axis nearest its mean</p>\n\
+         <table id=\"rests\"><tr><th>rest</th><th>t0 (s)</th><th>t1 (s)</th>\
+         <th class=\"name\">face</th><th class=\"name\">declared by</th>\
+         <th>angle off the face (°)</th></tr>",
+        escape(mode),
+        match faces.and_then(|f| f["max_angle"].as_f64()) {
+            Some(angle) if mode == "auto" => format!(" (within {angle}° of an axis)"),
+            _ => String::new(),
+        }
+    );
+    let number =
+        |v: &Value, digits: usize| v.as_f64().map_or("–".into(), |v| format!("{v:.digits$}"));
+    for (i, rest) in rests.iter().enumerate() {
+        let text = |key: &str| escape(rest[key].as_str().unwrap_or("–"));
+        let _ = writeln!(
+            out,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td class=\"name\">{}</td>\
+             <td class=\"name\">{}</td><td>{}</td></tr>",
+            i + 1,
+            number(&rest["t0"], 2),
+            number(&rest["t1"], 2),
+            text("face"),
+            text("by"),
+            number(&rest["angle"], 2)
         );
     }
     out.push_str("</table>\n");

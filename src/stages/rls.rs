@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::calib::calibrator::{Calibrator, CalibratorConfig};
 use crate::calib::params::ModelKind;
+use crate::calib::references::{check_face_angle, Faces};
 use crate::io::references::{self, Reference};
 use std::rc::Rc;
 
@@ -61,7 +62,7 @@ pub const SPEC: KindSpec = KindSpec {
         KeySpec {
             name: "resume",
             default: KeyDefault::Bool(false),
-            help: "start from the estimate saved in `state` (made under the same model, gravity, forgetting and rail_up) instead of afresh",
+            help: "start from the estimate saved in `state` (made under the same model, gravity, forgetting, rail_up, faces and face_angle) instead of afresh",
         },
         KeySpec {
             name: "model",
@@ -88,6 +89,16 @@ pub const SPEC: KindSpec = KindSpec {
             default: KeyDefault::Str("+z"),
             help: "the face up at the rests of the rail, or `unknown`",
         },
+        KeySpec {
+            name: "faces",
+            default: KeyDefault::Str("marked"),
+            help: "`marked`: only references declare a rest's face; `auto`: a rest no reference declares is declared the face its mean points to, when within `face_angle` of a sensor axis",
+        },
+        KeySpec {
+            name: "face_angle",
+            default: KeyDefault::Float(crate::calib::references::DEFAULT_FACE_ANGLE),
+            help: "`faces = \"auto\"`: how far a rest's mean may point from a sensor axis, degrees (at most 45)",
+        },
     ],
     check: super::check::<Config>,
     paths: &[
@@ -113,6 +124,8 @@ struct Config {
     forgetting: f64,
     rail_up: String,
     sensor: Option<String>,
+    faces: String,
+    face_angle: f64,
 }
 
 impl Config {
@@ -210,6 +223,8 @@ fn calibrator_config(config: &Config, source: &Source) -> Result<CalibratorConfi
             format!("must be in (0, 1], not {}", config.forgetting),
         ));
     }
+    let faces: Faces = config.faces.parse().map_err(|e: String| bad("faces", e))?;
+    check_face_angle(config.face_angle).map_err(|m| bad("face_angle", m))?;
     let rail_up = match config.rail_up.as_str() {
         "unknown" => None,
         face => Some(references::parse_axis(face).map_err(|m| bad("rail_up", m))?),
@@ -220,6 +235,8 @@ fn calibrator_config(config: &Config, source: &Source) -> Result<CalibratorConfi
         forgetting: config.forgetting,
         references: !matches!(source, Source::None),
         rail_up,
+        faces,
+        face_angle: config.face_angle,
         ..CalibratorConfig::default()
     })
 }
@@ -520,6 +537,19 @@ struct SessionKeys {
     gravity: f64,
     forgetting: f64,
     rail_up: String,
+    /// Saved before faces could be found from the data: `marked`.
+    #[serde(default = "marked")]
+    faces: String,
+    #[serde(default = "default_face_angle")]
+    face_angle: f64,
+}
+
+fn marked() -> String {
+    Faces::Marked.name().into()
+}
+
+fn default_face_angle() -> f64 {
+    crate::calib::references::DEFAULT_FACE_ANGLE
 }
 
 impl SessionKeys {
@@ -529,6 +559,8 @@ impl SessionKeys {
             gravity: config.gravity,
             forgetting: config.forgetting,
             rail_up: config.rail_up.clone(),
+            faces: config.faces.clone(),
+            face_angle: config.face_angle,
         }
     }
 }
@@ -629,6 +661,16 @@ mod saved {
         if saved.keys.rail_up != keys.rail_up {
             return Err(differ("rail_up", saved.keys.rail_up, keys.rail_up.clone()));
         }
+        if saved.keys.faces != keys.faces {
+            return Err(differ("faces", saved.keys.faces, keys.faces.clone()));
+        }
+        if saved.keys.face_angle != keys.face_angle {
+            return Err(differ(
+                "face_angle",
+                saved.keys.face_angle.to_string(),
+                keys.face_angle.to_string(),
+            ));
+        }
         tracing::info!(
             "resuming the estimate saved in {} ({} equations): this session's add to it",
             path.display(),
@@ -692,9 +734,28 @@ mod tests {
     #[test]
     fn resuming_needs_a_state_file() {
         let table: toml::Table = toml::from_str(
-            "references = \"live\"\nmodel = \"quadratic\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nresume = true",
+            "references = \"live\"\nmodel = \"quadratic\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nfaces = \"marked\"\nface_angle = 10.0\nresume = true",
         )
         .unwrap();
         assert_eq!(Config::parse(&table).unwrap_err().key, "resume");
+    }
+
+    #[test]
+    fn faces_and_their_angle_are_checked_by_key() {
+        let keys = |faces: &str, angle: f64| {
+            let text = format!(
+                "references = \"none\"\nmodel = \"quadratic\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nresume = false\nfaces = \"{faces}\"\nface_angle = {angle:?}"
+            );
+            Config::parse(&toml::from_str(&text).unwrap())
+        };
+        let config = keys("auto", 5.0).unwrap();
+        let calibrator = calibrator_config(&config, &config.source()).unwrap();
+        assert_eq!(calibrator.faces, Faces::Auto);
+        assert_eq!(calibrator.face_angle, 5.0);
+        let err = keys("cube", 10.0).unwrap_err();
+        assert_eq!(err.key, "faces");
+        assert!(err.message.contains("marked or auto"), "{err}");
+        assert_eq!(keys("auto", 60.0).unwrap_err().key, "face_angle");
+        assert_eq!(keys("auto", 0.0).unwrap_err().key, "face_angle");
     }
 }
