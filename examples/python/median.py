@@ -30,15 +30,19 @@ def median(batch, lost):
         history = np.empty((0, 3))  # a gap upstream: start afresh
     readings = np.stack([batch[axis] for axis in AXES], axis=1)
     padded = np.concatenate((history, readings))
-    # Row i of `padded` is sample i - len(history) of this batch.
+    # Sample i of the batch is row len(history) + i of `padded`; its window ends there.
+    ends = np.arange(len(history), len(padded)) + 1
+    medians = np.empty_like(readings)
+    short = ends < window  # the first samples after a start or a gap: what there is
+    for i in np.flatnonzero(short):
+        medians[i] = np.median(padded[: ends[i]], axis=0)
+    if not short.all():
+        windows = np.lib.stride_tricks.sliding_window_view(padded, window, axis=0)
+        medians[~short] = np.median(windows[ends[~short] - window], axis=-1)
     out = batch.copy()
-    first = len(history)
-    for i in range(len(batch)):
-        end = first + i + 1
-        out_row = np.median(padded[max(0, end - window):end], axis=0)
-        for axis, value in zip(AXES, out_row):
-            out[axis][i] = value
-    history = padded[-(window - 1):] if window > 1 else np.empty((0, 3))
+    for k, axis in enumerate(AXES):
+        out[axis] = medians[:, k]
+    history = padded[len(padded) - (window - 1):] if window > 1 else np.empty((0, 3))
     return out
 
 

@@ -48,6 +48,17 @@ pub struct Running {
 
 impl Running {
     pub fn start(dir: &Path, pipeline: &Path, name: &str, extra: &[&str]) -> Self {
+        Self::start_with(dir, pipeline, name, extra, |_| {})
+    }
+
+    /// Like [`Running::start`], with `setup` applied to the command first (its environment).
+    pub fn start_with(
+        dir: &Path,
+        pipeline: &Path,
+        name: &str,
+        extra: &[&str],
+        setup: impl FnOnce(&mut Command),
+    ) -> Self {
         let mut args: Vec<String> = vec![
             "run".into(),
             pipeline.display().to_string(),
@@ -57,18 +68,28 @@ impl Running {
             "0".into(),
         ];
         args.extend(extra.iter().map(|s| s.to_string()));
-        Self::spawn(dir, &args, name)
+        Self::spawn_with(dir, &args, name, setup)
     }
 
     /// `calflow ARGS` in the background: a `run` of pipeline `name`, or a tool reading it.
     pub fn spawn(dir: &Path, args: &[impl AsRef<std::ffi::OsStr>], name: &str) -> Self {
-        let child = Command::new(CALFLOW)
+        Self::spawn_with(dir, args, name, |_| {})
+    }
+
+    fn spawn_with(
+        dir: &Path,
+        args: &[impl AsRef<std::ffi::OsStr>],
+        name: &str,
+        setup: impl FnOnce(&mut Command),
+    ) -> Self {
+        let mut command = Command::new(CALFLOW);
+        command
             .args(args)
             .current_dir(dir)
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start calflow");
+            .stderr(Stdio::piped());
+        setup(&mut command);
+        let child = command.spawn().expect("start calflow");
         Self {
             child,
             name: name.to_string(),
@@ -244,10 +265,16 @@ pub fn stage_pid(launcher: i32, stage: &str) -> Option<i32> {
 
 /// SIGKILL to `stage`; returns once the supervisor has started its successor.
 pub fn kill_stage(run: &Running, stage: &str) {
+    kill_child(run, stage, |launcher| stage_pid(launcher, stage));
+}
+
+/// SIGKILL to the child of the launcher that `find` finds (`what` names it); returns once
+/// the supervisor has started its successor.
+pub fn kill_child(run: &Running, what: &str, find: impl Fn(i32) -> Option<i32>) {
     // It may be between a crash and its restart.
     let mut pid = None;
     eventually(Duration::from_secs(10), || {
-        pid = stage_pid(run.pid(), stage);
+        pid = find(run.pid());
         pid.is_some()
     });
     let pid = pid.unwrap_or_else(|| {
@@ -255,13 +282,13 @@ pub fn kill_stage(run: &Running, stage: &str) {
             .iter()
             .map(|p| std::fs::read_to_string(format!("/proc/{p}/cmdline")).unwrap_or_default())
             .collect();
-        panic!("{stage} does not run; the launcher's children: {children:?}")
+        panic!("{what} does not run; the launcher's children: {children:?}")
     });
     unsafe { libc::kill(pid, libc::SIGKILL) };
     assert!(
-        eventually(Duration::from_secs(10), || stage_pid(run.pid(), stage)
+        eventually(Duration::from_secs(10), || find(run.pid())
             .is_some_and(|p| p != pid)),
-        "{stage} was not restarted"
+        "{what} was not restarted"
     );
 }
 
@@ -349,6 +376,24 @@ pub fn python() -> PathBuf {
         ),
         Err(e) => panic!("no Python at {} ({e}): {setup}", candidate.display()),
     }
+}
+
+/// The Python package of this work tree (`python/`): `command` gets it on `PYTHONPATH`, and
+/// [`python`]'s directory first on `PATH`, so that a stage's `#!/usr/bin/env python3` is the
+/// Python with iceoryx2 and numpy. The tests so run the package as it is in the tree, not a
+/// copy installed earlier.
+pub fn with_python_package(command: &mut Command) {
+    let python = python();
+    let bin = python.parent().expect("python's directory");
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    let mut dirs = vec![bin.to_path_buf()];
+    dirs.extend(std::env::split_paths(&path));
+    command
+        .env("PATH", std::env::join_paths(dirs).expect("PATH"))
+        .env(
+            "PYTHONPATH",
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("python"),
+        );
 }
 
 /// A child process that is stopped (SIGTERM, then SIGKILL of its whole process group) when the
