@@ -11,6 +11,10 @@ if ! .venv/bin/python -c "import iceoryx2" 2>/dev/null; then
   python3 -m venv .venv
   .venv/bin/pip install --quiet --disable-pip-version-check iceoryx2==0.10.0
 fi
+# The Python package tests run the calflow package (python/), which needs numpy; installed
+# again every run (it is pure Python, and pip keeps numpy) so .venv has the tree's version.
+.venv/bin/pip install --quiet --disable-pip-version-check ./python
+rm -rf python/build python/*.egg-info
 export CALFLOW_PYTHON="$PWD/.venv/bin/python"
 
 # The iox2 test lists a running pipeline's services with iceoryx2's own tool.

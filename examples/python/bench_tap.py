@@ -62,8 +62,13 @@ def cli_tap(calflow_exe, name, seconds):
             break
         received += chunk.count(b"\n")
     wall = time.perf_counter() - start
+    tap.stdout.close()  # a tap blocked on a full pipe then gets EPIPE and stops
     tap.terminate()
-    tap.wait()
+    try:
+        tap.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        tap.kill()
+        tap.wait()
     return received / wall
 
 
