@@ -49,6 +49,9 @@ pub struct SimArgs {
     /// Gravity, m/s^2.
     #[arg(long, default_value_t = STANDARD_GRAVITY)]
     pub gravity: f64,
+    /// table-train only: the pose set, 0 for the designed grid, others for jittered grids [default: 0].
+    #[arg(long)]
+    pub poses: Option<u64>,
     /// Rail only: leave out the six-face tumble.
     #[arg(long)]
     pub no_tumble: bool,
@@ -77,6 +80,9 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     };
     let invalid = |e: sim::ConfigError| anyhow!("calflow sim: {e}");
     let (truth, samples): (Truth, usize) = match args.scenario {
+        SimScenario::Rail | SimScenario::TableVerify if args.poses.is_some() => {
+            bail!("calflow sim: --poses applies to table-train only; the other runs have no poses")
+        }
         SimScenario::Rail => {
             let defaults = RailConfig::default();
             let config = RailConfig {
@@ -103,6 +109,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
             let defaults = TableConfig::default();
             let config = TableConfig {
                 seed: args.seed,
+                pose_set: args.poses.unwrap_or(defaults.pose_set),
                 rate: args.rate.unwrap_or(defaults.rate),
                 gravity: args.gravity,
                 sensor,

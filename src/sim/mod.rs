@@ -74,6 +74,7 @@ enum Stream {
     RailNoise = 2,
     TableTrainNoise = 3,
     TableVerifyNoise = 4,
+    TablePoses = 5,
 }
 
 fn rng(seed: u64, stream: Stream) -> ChaCha8Rng {

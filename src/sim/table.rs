@@ -6,11 +6,14 @@
 //! `Train` is 24 constant-acceleration experiments (gravity projected by the angles plus the
 //! centripetal `ω²r`, up to 1.5 g); `Verify` varies the angles and the spin periodically.
 //! The seed selects the sensor and the run selects the motion, so a network trained on one
-//! run of a seed can be checked on the other.
+//! run of a seed can be checked on the other. `pose_set` selects the 24 training poses: 0 is
+//! the designed grid, any other value the same grid with every pose moved at random within
+//! its cell, so that a network can be checked on sessions that did not share their poses.
 
 use std::f64::consts::PI;
 
 use nalgebra::{Rotation3, Vector3};
+use rand::RngExt;
 
 use super::sensor::{Sensor, SensorConfig};
 use super::truth::{MotionKind, MotionTime, Truth};
@@ -30,6 +33,8 @@ pub enum TableRun {
 pub struct TableConfig {
     /// Selects the sensor's truth and the noise.
     pub seed: u64,
+    /// Selects the training poses: 0 for the designed grid, others for jittered grids.
+    pub pose_set: u64,
     /// Sample rate, Hz.
     pub rate: f64,
     /// m/s^2.
@@ -47,6 +52,7 @@ impl Default for TableConfig {
     fn default() -> Self {
         Self {
             seed: 0,
+            pose_set: 0,
             rate: 100.0,
             gravity: STANDARD_GRAVITY,
             sensor: SensorConfig::default(),
@@ -108,12 +114,20 @@ const ROLLS_DEG: [f64; 6] = [0.0, 60.0, 120.0, 180.0, 240.0, 300.0];
 const PITCHES_DEG: [f64; 4] = [-75.0, -25.0, 25.0, 75.0];
 
 /// The 24 training experiments: every roll with every pitch, the spin level cycling so that
-/// it is not tied to either angle.
+/// it is not tied to either angle. A pose set other than 0 moves each pose to a random place
+/// in its grid cell (roll within its 60°, pitch within the band halfway to its neighbours).
 fn training_states(config: &TableConfig) -> Vec<TableState> {
+    let mut jitter = super::rng(config.pose_set, Stream::TablePoses);
+    let mut offset = |half_width: f64| match config.pose_set {
+        0 => 0.0,
+        _ => half_width * jitter.random_range(-1.0..1.0),
+    };
     let mut states = Vec::with_capacity(ROLLS_DEG.len() * PITCHES_DEG.len());
     for (i, roll) in ROLLS_DEG.iter().enumerate() {
         for (j, pitch) in PITCHES_DEG.iter().enumerate() {
             let centripetal = SPIN_LEVELS[(i + j) % SPIN_LEVELS.len()] * config.gravity;
+            let roll = roll + offset(30.0);
+            let pitch = pitch + offset(25.0);
             states.push(TableState {
                 roll: roll.to_radians(),
                 pitch: pitch.to_radians(),
