@@ -6,6 +6,7 @@ use std::path::Path;
 
 use calflow::calib::model::Model;
 use calflow::nn::{self, file, Activation, Mode, Network, TrainConfig, TrainMode};
+use calflow::sim::{self, TableConfig, TableRun};
 use nalgebra::Vector3;
 
 #[path = "support/nn_table.rs"]
@@ -38,6 +39,44 @@ fn paper_mode_lowers_the_error_far_below_the_raw_sensor() {
         "{verify:?}"
     );
     assert!(verify.network.correlation > 0.999, "{verify:?}");
+}
+
+/// The training before issue 17: a constant learning rate of 0.1 for up to 300 epochs, the
+/// network of the best held-back epoch kept as it is (trained without the held-back poses).
+fn held_back_only() -> TrainConfig {
+    TrainConfig {
+        learning_rate: 0.1,
+        final_rate_fraction: 1.0,
+        refit: false,
+        ..config(TrainMode::Paper, 300)
+    }
+}
+
+#[test]
+fn paper_mode_generalises_to_unseen_table_motion_better_than_held_back_training_alone() {
+    // Simulated sessions of different sensors and pose sets; the verify run is motion the
+    // network never saw. The baseline is the same network trained as before issue 17.
+    for (seed, pose_set) in [(11, 0), (31, 2)] {
+        let table = TableConfig {
+            seed,
+            pose_set,
+            ..TableConfig::default()
+        };
+        let train = sim::table(&table, TableRun::Train).unwrap().rows;
+        let verify = sim::table(&table, TableRun::Verify).unwrap().rows;
+        let verify_mse = |config: &TrainConfig| {
+            let report = nn::train(&train, config, None).unwrap();
+            nn::evaluate(&report.network, &verify, None).network.mse
+        };
+        let baseline = verify_mse(&held_back_only());
+        let trained = verify_mse(&TrainConfig::default());
+        for axis in 0..3 {
+            assert!(
+                trained[axis] < 0.95 * baseline[axis],
+                "session {seed}:{pose_set} axis {axis}: {trained:?} vs baseline {baseline:?}"
+            );
+        }
+    }
 }
 
 #[test]

@@ -84,6 +84,13 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         "trained on {} samples: best held-back MSE at epoch {} of {}",
         report.train_samples, report.best_epoch, report.epochs_run
     );
+    if report.refit {
+        println!(
+            "trained again on all {} samples for {} epochs",
+            rows.len(),
+            report.best_epoch
+        );
+    }
     if report.fell_back {
         println!(
             "the residual network was worse than the linear calibration on the held-back rows: \

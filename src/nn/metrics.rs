@@ -1,10 +1,10 @@
 //! Accuracy figures in the layout of the paper's Table 1: per-axis MSE and the correlation
 //! coefficient between corrected readings and the reference.
 //!
-//! The paper reports one correlation coefficient for three axes, so it is defined here as
-//! Pearson's r over the values of all three axes pooled (3·n pairs). Pooled over axes it is
-//! dominated by how the reference varies between axes and poses; the per-axis MSE is the
-//! sharper figure.
+//! The paper's R is the correlation coefficient of the network's output with its target,
+//! Pearson's r; it is given here per axis (n pairs each) and over the three axes pooled (3·n
+//! pairs), the paper's single figure. Pooled over axes it is dominated by how the reference
+//! varies between axes; the per-axis figures, and the MSE, are the sharper ones.
 
 use std::fmt::Write as _;
 
@@ -18,6 +18,7 @@ use crate::io::csv::TableRow;
 pub const PAPER_TABLE1: Metrics = Metrics {
     mse: [0.00145, 0.00576, 0.0315],
     correlation: 0.979,
+    axis_correlation: [f64::NAN; 3],
     samples: 0,
 };
 
@@ -27,6 +28,8 @@ pub struct Metrics {
     pub mse: [f64; 3],
     /// Pearson's r over all axes pooled; NaN when either side is constant.
     pub correlation: f64,
+    /// Pearson's r of each axis; NaN when either side is constant (or not known).
+    pub axis_correlation: [f64; 3],
     pub samples: usize,
 }
 
@@ -47,18 +50,11 @@ impl Metrics {
                 mse[c] += (p[c] - r[c]).powi(2) / n;
             }
         }
-        let count = 3.0 * n;
-        let (mean_p, mean_r) =
-            pairs().fold((0.0, 0.0), |(a, b), (p, r)| (a + p / count, b + r / count));
-        let (mut cov, mut var_p, mut var_r) = (0.0, 0.0, 0.0);
-        for (p, r) in pairs() {
-            cov += (p - mean_p) * (r - mean_r);
-            var_p += (p - mean_p).powi(2);
-            var_r += (r - mean_r).powi(2);
-        }
         Self {
             mse,
-            correlation: cov / (var_p * var_r).sqrt(),
+            correlation: pearson(pairs()),
+            axis_correlation: [0, 1, 2]
+                .map(|c| pearson(predicted.iter().zip(reference).map(|(p, r)| (&p[c], &r[c])))),
             samples,
         }
     }
@@ -67,6 +63,21 @@ impl Metrics {
     pub fn mean_mse(&self) -> f64 {
         self.mse.iter().sum::<f64>() / 3.0
     }
+}
+
+/// Pearson's r of the pairs; NaN when either side is constant or there are none.
+fn pearson<'a>(pairs: impl Iterator<Item = (&'a f64, &'a f64)> + Clone) -> f64 {
+    let count = pairs.clone().count() as f64;
+    let (mean_p, mean_r) = pairs
+        .clone()
+        .fold((0.0, 0.0), |(a, b), (p, r)| (a + p / count, b + r / count));
+    let (mut cov, mut var_p, mut var_r) = (0.0, 0.0, 0.0);
+    for (p, r) in pairs {
+        cov += (p - mean_p) * (r - mean_r);
+        var_p += (p - mean_p).powi(2);
+        var_r += (r - mean_r).powi(2);
+    }
+    cov / (var_p * var_r).sqrt()
 }
 
 /// One data set judged three ways: the network, the raw readings, and (when known) the
@@ -108,14 +119,18 @@ impl Evaluation {
         );
         let _ = writeln!(
             out,
-            "{:<20} {:>11} {:>11} {:>11} {:>9}",
-            "", "MSE X", "MSE Y", "MSE Z", "R"
+            "{:<20} {:>11} {:>11} {:>11} {:>9} {:>9} {:>9} {:>9}",
+            "", "MSE X", "MSE Y", "MSE Z", "R X", "R Y", "R Z", "R"
         );
         let mut row = |name: &str, m: &Metrics| {
+            let r = m.axis_correlation.map(|r| match r.is_nan() {
+                true => "-".to_string(),
+                false => format!("{r:.5}"),
+            });
             let _ = writeln!(
                 out,
-                "{name:<20} {:>11.5} {:>11.5} {:>11.5} {:>9.5}",
-                m.mse[0], m.mse[1], m.mse[2], m.correlation
+                "{name:<20} {:>11.5} {:>11.5} {:>11.5} {:>9} {:>9} {:>9} {:>9.5}",
+                m.mse[0], m.mse[1], m.mse[2], r[0], r[1], r[2], m.correlation
             );
         };
         row("network", &self.network);

@@ -1,5 +1,10 @@
-//! Training: mini-batch back-propagation with momentum on a table recording, a held-back
-//! split for early stopping, deterministic for a seed.
+//! Training: mini-batch back-propagation with momentum on a table recording, the learning
+//! rate falling along a half cosine, a held-back split that chooses the number of epochs,
+//! then (paper mode) the same training again on every row; deterministic for a seed.
+//!
+//! The table gives few poses (24 in the paper), so the network interpolates between them:
+//! leaving a tenth of them out of the final network costs more on unseen motion than the
+//! held-back split's choice of epochs gains, hence the second pass on every row.
 //!
 //! The held-back split is made of contiguous blocks of rows, not random samples: a table
 //! file runs experiment by experiment, so neighbouring rows share one acceleration and one
@@ -42,19 +47,29 @@ pub struct TrainConfig {
     pub holdout_fraction: f64,
     /// Epochs without a better held-back MSE before training stops.
     pub patience: usize,
+    /// The learning rate falls from `learning_rate` to this fraction of it along a half
+    /// cosine over `epochs`: large steps to get near, small ones to settle, in (0, 1].
+    pub final_rate_fraction: f64,
+    /// Paper mode: once the held-back rows have chosen the number of epochs, train again
+    /// from the same start on every row for that many, so that no pose is left out of the
+    /// network. Residual mode keeps the network its held-back rows judged against the
+    /// calibration, so that it is never worse.
+    pub refit: bool,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             mode: TrainMode::Paper,
-            learning_rate: 0.1,
+            learning_rate: 0.2,
             momentum: 0.65,
-            epochs: 300,
+            epochs: 60,
             batch_size: 32,
             seed: 0,
             holdout_fraction: 0.1,
             patience: 30,
+            final_rate_fraction: 0.01,
+            refit: true,
         }
     }
 }
@@ -82,11 +97,15 @@ pub enum TrainError {
 /// What training produced and how well it does on the held-back rows.
 #[derive(Debug, Clone)]
 pub struct TrainReport {
-    /// The weights of the epoch with the best held-back MSE.
+    /// The weights of the epoch with the best held-back MSE (refitted on every row when
+    /// `refit`).
     pub network: Network,
     pub epochs_run: usize,
     pub best_epoch: usize,
+    /// Rows trained on beside the held-back ones.
     pub train_samples: usize,
+    /// The network was trained again on every row for `best_epoch` epochs.
+    pub refit: bool,
     pub holdout: Evaluation,
     /// Residual mode only: the network was worse than the calibration on the held-back
     /// rows, so its output was set to zero.
@@ -102,6 +121,10 @@ impl TrainConfig {
                 self.learning_rate.to_string(),
                 "must be > 0",
             );
+        }
+        if !(self.final_rate_fraction > 0.0 && self.final_rate_fraction <= 1.0) {
+            let value = self.final_rate_fraction.to_string();
+            return fail("final rate fraction", value, "must be in (0, 1]");
         }
         if !(0.0..1.0).contains(&self.momentum) {
             return fail("momentum", self.momentum.to_string(), "must be in [0, 1)");
@@ -164,25 +187,20 @@ pub fn train(
     };
     let input_norm = Normalisation::fit(training.iter().map(|r| r.a));
     let output_norm = Normalisation::fit(training.iter().map(target));
-    let samples = Samples {
-        inputs: training
-            .iter()
-            .map(|r| normalise(&input_norm, r.a))
-            .collect(),
-        targets: training
+    let samples_of = |rows: &[TableRow]| Samples {
+        inputs: rows.iter().map(|r| normalise(&input_norm, r.a)).collect(),
+        targets: rows
             .iter()
             .map(|r| normalise(&output_norm, target(r)))
             .collect(),
     };
 
     let widths = [3, HIDDEN_LAYERS[0], HIDDEN_LAYERS[1], 3];
-    let mut layers: Vec<TrainedLayer> = widths
+    let start: Vec<TrainedLayer> = widths
         .windows(2)
         .enumerate()
         .map(|(i, w)| TrainedLayer::new(w[0], w[1], i + 2 < widths.len(), &mut rng))
         .collect();
-    let mut buffers = Buffers::new(&widths, config.batch_size);
-    let mut order: Vec<usize> = (0..training.len()).collect();
     let snapshot = |layers: &[TrainedLayer]| {
         Network::new(
             layers.iter().map(TrainedLayer::to_layer).collect(),
@@ -193,25 +211,15 @@ pub fn train(
     };
     let holdout_mse = |network: &Network| evaluate(network, &holdout, None).network.mean_mse();
 
-    let mut best = snapshot(&layers)?;
+    let mut descent = Descent::new(&widths, config, start.clone(), rng.clone());
+    let mut best = snapshot(&descent.layers)?;
     let mut best_mse = holdout_mse(&best);
     let (mut best_epoch, mut epochs_run) = (0, 0);
+    let samples = samples_of(&training);
     for epoch in 1..=config.epochs {
-        shuffle(&mut order, &mut rng);
-        let loss = kernel::dispatch(Epoch {
-            layers: &mut layers,
-            buffers: &mut buffers,
-            samples: &samples,
-            order: &order,
-            batch_size: config.batch_size,
-            learning_rate: config.learning_rate as f32,
-            momentum: config.momentum as f32,
-        });
+        descent.epoch(&samples, epoch)?;
         epochs_run = epoch;
-        if !loss.is_finite() {
-            return Err(TrainError::Diverged { epoch });
-        }
-        let network = snapshot(&layers)?;
+        let network = snapshot(&descent.layers)?;
         let mse = holdout_mse(&network);
         if mse < best_mse {
             (best, best_mse, best_epoch) = (network, mse, epoch);
@@ -219,12 +227,25 @@ pub fn train(
             break;
         }
     }
+    let chosen_holdout = evaluate(&best, &holdout, None).network;
+    let refit = config.refit && matches!(mode, Mode::Paper);
+    if refit {
+        let mut descent = Descent::new(&widths, config, start, rng);
+        let everything = samples_of(rows);
+        for epoch in 1..=best_epoch {
+            descent.epoch(&everything, epoch)?;
+        }
+        best = snapshot(&descent.layers)?;
+    }
 
     let reference_calibration = match &mode {
         Mode::Residual { calibration } => Some(calibration),
         Mode::Paper => calibration,
     };
+    // The held-back figures are those of the network trained without the held-back rows:
+    // a refitted network has seen them.
     let mut holdout_eval = evaluate(&best, &holdout, reference_calibration);
+    holdout_eval.network = chosen_holdout;
     let calibration_mse = holdout_eval.calibration.as_ref().map(|m| m.mean_mse());
     let fell_back = matches!(mode, Mode::Residual { .. })
         && calibration_mse.is_some_and(|c| holdout_eval.network.mean_mse() > c);
@@ -237,9 +258,64 @@ pub fn train(
         epochs_run,
         best_epoch,
         train_samples: training.len(),
+        refit,
         holdout: holdout_eval,
         fell_back,
     })
+}
+
+/// Mini-batch descent from given weights: the layers, their scratch and the shuffling.
+struct Descent<'a> {
+    config: &'a TrainConfig,
+    layers: Vec<TrainedLayer>,
+    buffers: Buffers,
+    rng: SplitMix64,
+}
+
+impl<'a> Descent<'a> {
+    fn new(
+        widths: &[usize],
+        config: &'a TrainConfig,
+        layers: Vec<TrainedLayer>,
+        rng: SplitMix64,
+    ) -> Self {
+        let buffers = Buffers::new(widths, config.batch_size);
+        Self {
+            config,
+            layers,
+            buffers,
+            rng,
+        }
+    }
+
+    /// One pass over `samples` in a fresh order, at the learning rate of `epoch` (from 1).
+    fn epoch(&mut self, samples: &Samples, epoch: usize) -> Result<(), TrainError> {
+        let mut order: Vec<usize> = (0..samples.inputs.len()).collect();
+        shuffle(&mut order, &mut self.rng);
+        let learning_rate = self.learning_rate(epoch) as f32;
+        let loss = kernel::dispatch(Epoch {
+            layers: &mut self.layers,
+            buffers: &mut self.buffers,
+            samples,
+            order: &order,
+            batch_size: self.config.batch_size,
+            learning_rate,
+            momentum: self.config.momentum as f32,
+        });
+        if loss.is_finite() {
+            Ok(())
+        } else {
+            Err(TrainError::Diverged { epoch })
+        }
+    }
+
+    /// A half cosine from the initial to the final rate over the most epochs.
+    fn learning_rate(&self, epoch: usize) -> f64 {
+        let first = self.config.learning_rate;
+        let last = first * self.config.final_rate_fraction;
+        let progress = (epoch - 1) as f64 / self.config.epochs.max(2).saturating_sub(1) as f64;
+        last + (first - last) * (1.0 + (std::f64::consts::PI * progress).cos()) / 2.0
+    }
 }
 
 /// The rows for training and the held-back rows: `fraction` of [`SPLIT_BLOCKS`]
@@ -290,6 +366,7 @@ struct Samples {
 }
 
 /// A layer's parameters with what back-propagation keeps beside them.
+#[derive(Clone)]
 struct TrainedLayer {
     inputs: usize,
     outputs: usize,
@@ -540,6 +617,7 @@ fn backward<S: Simd>(s: S, layers: &mut [TrainedLayer], buffers: &mut Buffers, b
 
 /// SplitMix64: a small, fast generator whose stream is fixed by this code, so a seed
 /// gives the same network on every build.
+#[derive(Clone)]
 struct SplitMix64(u64);
 
 impl SplitMix64 {
