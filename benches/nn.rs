@@ -1,16 +1,21 @@
-//! Benchmark of the paper's network (not a timed test): training time in paper mode on the
-//! simulator's 24-experiment table set (table-train, 19,200 samples, 300 epochs) and inference samples per second on
-//! one core, beside scikit-learn's MLPRegressor running the same network on the same data
-//! (`benches/nn_reference.py`) when Python with scikit-learn is available. Then the accuracy
-//! of both modes on the simulator's table-verify run of the same sensor, in the layout of the
-//! paper's Table 1.
+//! Benchmark of the paper's network (not a timed test): on several simulated table sessions
+//! (sensor seed and pose set), `calflow train --mode paper`'s training against scikit-learn's
+//! MLPRegressor with the same network (`benches/nn_reference.py`: two hidden layers of 50
+//! tanh units, SGD with momentum 0.65, learning rate 0.01, up to 300 passes, standardised
+//! inputs and outputs), in the same run: training CPU time, and per axis the MSE and the paper's
+//! R (the correlation of output and reference) on the session's table-verify run, motion
+//! neither network saw. Then inference samples per second on one core, and residual mode
+//! on the first session beside the linear calibration and the noise floor.
 //!
 //!     cargo bench --bench nn        # CALFLOW_PYTHON=/path/to/python to choose the interpreter
+//!
+//! scikit-learn is optional: without it the benchmark says so and measures calflow alone.
 
+use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
-use calflow::io::csv::write_table;
+use calflow::io::csv::{write_table, TableRow};
 use calflow::nn::{self, TrainConfig, TrainMode};
 use calflow::sim::{self, SensorConfig, TableConfig, TableRun};
 
@@ -19,13 +24,13 @@ use calflow::sim::{self, SensorConfig, TableConfig, TableRun};
 #[path = "../tests/support/nn_table.rs"]
 mod nn_table;
 
-const EPOCHS: usize = 300;
-/// A seed no test uses: the sensor of both table runs.
-const SEED: u64 = 11;
+/// (sensor seed, pose set): the designed grid and two jittered ones.
+const SESSIONS: [(u64, u64); 3] = [(12, 0), (13, 3), (14, 4)];
 
-fn table(run: TableRun) -> Vec<calflow::io::csv::TableRow> {
+fn table(seed: u64, pose_set: u64, run: TableRun) -> Vec<TableRow> {
     let config = TableConfig {
-        seed: SEED,
+        seed,
+        pose_set,
         ..TableConfig::default()
     };
     sim::table(&config, run)
@@ -33,73 +38,116 @@ fn table(run: TableRun) -> Vec<calflow::io::csv::TableRow> {
         .rows
 }
 
-fn main() {
-    let rows = table(TableRun::Train);
-    let config = TrainConfig {
-        mode: TrainMode::Paper,
-        epochs: EPOCHS,
-        // Every epoch runs, as in the reference.
-        patience: EPOCHS,
-        ..TrainConfig::default()
+/// CPU seconds this process has used: on a machine shared with other work, training time
+/// is compared in CPU time, which the others' load changes far less than wall time.
+fn cpu_seconds() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
     };
-    let start = Instant::now();
-    let report = match nn::train(&rows, &config, None) {
-        Ok(report) => report,
-        Err(e) => {
-            eprintln!("training failed: {e}");
-            std::process::exit(1);
-        }
-    };
-    let train_seconds = start.elapsed().as_secs_f64();
+    // SAFETY: `t` is a valid timespec for clock_gettime to fill.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
 
-    let input: Vec<[f64; 3]> = (0..1 << 20).map(|i| rows[i % rows.len()].a).collect();
+/// What one trainer did on one session.
+struct Outcome {
+    /// Training, CPU seconds.
+    seconds: f64,
+    mse: [f64; 3],
+    r: [f64; 3],
+}
+
+fn main() {
+    let python = std::env::var("CALFLOW_PYTHON").unwrap_or_else(|_| "python3".into());
+    let sklearn = Command::new(&python)
+        .args(["-c", "import sklearn"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !sklearn {
+        println!("scikit-learn not run: `{python}` cannot import sklearn (set CALFLOW_PYTHON)");
+    }
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let config = TrainConfig::default();
+    let mut time_ratios = Vec::new();
+    println!(
+        "{:<8} {:<14} {:>11} {:>9} {:>9} {:>9} {:>8} {:>8} {:>8}",
+        "session", "", "train CPU s", "MSE X", "MSE Y", "MSE Z", "R X", "R Y", "R Z"
+    );
+    for (seed, pose_set) in SESSIONS {
+        let (train, verify) = (
+            table(seed, pose_set, TableRun::Train),
+            table(seed, pose_set, TableRun::Verify),
+        );
+        let start = cpu_seconds();
+        let report = nn::train(&train, &config, None).expect("training succeeds");
+        let seconds = cpu_seconds() - start;
+        let metrics = nn::evaluate(&report.network, &verify, None).network;
+        let calflow = Outcome {
+            seconds,
+            mse: metrics.mse,
+            r: metrics.axis_correlation,
+        };
+        let session = format!("{seed}:{pose_set}");
+        print_row(&session, "calflow", &calflow);
+        if !sklearn {
+            continue;
+        }
+        match reference(&python, dir.path(), &train, &verify) {
+            Ok(reference) => {
+                print_row(&session, "scikit-learn", &reference);
+                let ratio = [0, 1, 2].map(|c| calflow.mse[c] / reference.mse[c]);
+                println!(
+                    "{session:<8} {:<14} {:>10.1}x {:>9.2} {:>9.2} {:>9.2}",
+                    "calflow/sklearn",
+                    calflow.seconds / reference.seconds,
+                    ratio[0],
+                    ratio[1],
+                    ratio[2]
+                );
+                time_ratios.push(calflow.seconds / reference.seconds);
+            }
+            Err(why) => println!("{session:<8} scikit-learn failed: {why}"),
+        }
+    }
+    if !time_ratios.is_empty() {
+        time_ratios.sort_by(f64::total_cmp);
+        println!(
+            "training CPU time, calflow / scikit-learn, median of sessions: {:.2}",
+            time_ratios[time_ratios.len() / 2]
+        );
+    }
+
+    let (seed, pose_set) = SESSIONS[0];
+    let (train, verify) = (
+        table(seed, pose_set, TableRun::Train),
+        table(seed, pose_set, TableRun::Verify),
+    );
+    let report = nn::train(&train, &config, None).expect("training succeeds");
+    let input: Vec<[f64; 3]> = (0..1 << 20).map(|i| train[i % train.len()].a).collect();
     let mut output = vec![[0.0; 3]; input.len()];
     report.network.infer_batch(&input, &mut output); // warm up
-    let repeats = 5;
-    let start = Instant::now();
-    for _ in 0..repeats {
-        report.network.infer_batch(&input, &mut output);
-    }
-    let infer_rate = (repeats * input.len()) as f64 / start.elapsed().as_secs_f64();
+    let mut rates: Vec<f64> = (0..5)
+        .map(|_| {
+            let start = Instant::now();
+            report.network.infer_batch(&input, &mut output);
+            input.len() as f64 / start.elapsed().as_secs_f64()
+        })
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    println!("\ninference, median of 5: {:.3e} samples/s", rates[2]);
 
-    println!(
-        "{} samples, {EPOCHS} epochs, batch {}, learning rate {}",
-        rows.len(),
-        config.batch_size,
-        config.learning_rate
-    );
-    println!("{:<24} {:>12} {:>18}", "", "train (s)", "infer (samples/s)");
-    println!(
-        "{:<24} {train_seconds:>12.2} {infer_rate:>18.3e}",
-        "calflow (Rust)"
-    );
-    match reference(&rows, &config) {
-        Ok((seconds, rate)) => {
-            println!("{:<24} {seconds:>12.2} {rate:>18.3e}", "scikit-learn");
-            println!(
-                "{:<24} {:>11.1}x {:>17.1}x",
-                "speed-up",
-                seconds / train_seconds,
-                infer_rate / rate
-            );
-        }
-        Err(why) => println!("reference not run: {why}"),
-    }
-
-    let verify = table(TableRun::Verify);
-    let calibration = nn_table::fit_calibration(&rows);
-    let paper = nn::evaluate(&report.network, &verify, Some(&calibration));
-    print!("\n{}", paper.table1("paper mode, verification sweep"));
+    let calibration = nn_table::fit_calibration(&train);
     let residual = TrainConfig {
         mode: TrainMode::Residual,
         ..TrainConfig::default()
     };
-    match nn::train(&rows, &residual, Some(&calibration)) {
+    match nn::train(&train, &residual, Some(&calibration)) {
         Ok(report) => {
             let evaluation = nn::evaluate(&report.network, &verify, Some(&calibration));
             print!(
                 "\n{}",
-                evaluation.table1("residual mode, verification sweep")
+                evaluation.table1(&format!("residual mode, session {seed}:{pose_set} verify"))
             );
             println!(
                 "sensor noise variance {:.5}; residual fell back to the calibration: {}",
@@ -111,30 +159,29 @@ fn main() {
     }
 }
 
-/// Runs `nn_reference.py` on the same rows; returns its training seconds and inference rate.
+fn print_row(session: &str, who: &str, o: &Outcome) {
+    println!(
+        "{session:<8} {who:<14} {:>11.2} {:>9.5} {:>9.5} {:>9.5} {:>8.5} {:>8.5} {:>8.5}",
+        o.seconds, o.mse[0], o.mse[1], o.mse[2], o.r[0], o.r[1], o.r[2]
+    );
+}
+
+/// Runs `nn_reference.py` on the session's rows: its training time and verification figures.
 fn reference(
-    rows: &[calflow::io::csv::TableRow],
-    config: &TrainConfig,
-) -> Result<(f64, f64), String> {
-    let python = std::env::var("CALFLOW_PYTHON").unwrap_or_else(|_| "python3".into());
-    let probe = Command::new(&python)
-        .args(["-c", "import sklearn"])
-        .output();
-    if !probe.is_ok_and(|o| o.status.success()) {
-        return Err(format!(
-            "`{python}` cannot import sklearn (set CALFLOW_PYTHON)"
-        ));
-    }
-    let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
-    let table = dir.path().join("train.csv");
-    write_table(&table, rows).map_err(|e| e.to_string())?;
+    python: &str,
+    dir: &Path,
+    train: &[TableRow],
+    verify: &[TableRow],
+) -> Result<Outcome, String> {
+    let (train_csv, verify_csv) = (dir.join("train.csv"), dir.join("verify.csv"));
+    write_table(&train_csv, train).map_err(|e| e.to_string())?;
+    write_table(&verify_csv, verify).map_err(|e| e.to_string())?;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/nn_reference.py");
-    let output = Command::new(&python)
+    let output = Command::new(python)
         .arg(script)
-        .arg(&table)
-        .args(["--epochs", &config.epochs.to_string()])
-        .args(["--learning-rate", &config.learning_rate.to_string()])
-        .args(["--batch-size", &config.batch_size.to_string()])
+        .arg(&train_csv)
+        .arg("--verify")
+        .arg(&verify_csv)
         // One core, as the Rust side uses.
         .env("OMP_NUM_THREADS", "1")
         .env("OPENBLAS_NUM_THREADS", "1")
@@ -146,13 +193,19 @@ fn reference(
     }
     let line = String::from_utf8_lossy(&output.stdout);
     let json: serde_json::Value = serde_json::from_str(line.trim()).map_err(|e| e.to_string())?;
-    let number = |key: &str| {
-        json[key]
-            .as_f64()
+    let three = |key: &str| -> Result<[f64; 3], String> {
+        let values: Option<Vec<f64>> = json[key]
+            .as_array()
+            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect());
+        values
+            .and_then(|v| v.try_into().ok())
             .ok_or(format!("reference printed no `{key}`"))
     };
-    Ok((
-        number("train_seconds")?,
-        number("infer_samples_per_second")?,
-    ))
+    Ok(Outcome {
+        seconds: json["train_cpu_seconds"]
+            .as_f64()
+            .ok_or("reference printed no `train_cpu_seconds`")?,
+        mse: three("verify_mse")?,
+        r: three("verify_r")?,
+    })
 }
