@@ -353,7 +353,12 @@ impl StatusView {
             .and_then(|p| CalibrationFile::load(p).ok());
         lines.extend(this_runs_file.as_ref().map(rest_face_lines).unwrap_or_default());
         let worst = worst_error(record);
-        let hints = record.hints();
+        // The file's hints also name the faces still missing, which the record cannot carry.
+        let hints: Vec<String> = this_runs_file
+            .as_ref()
+            .and_then(|f| f.extra.get("observability"))
+            .and_then(|v| serde_json::from_value(v.clone()).ok())
+            .unwrap_or_else(|| record.hints());
         let converged = record.unobservable == 0 && worst < self.target_std;
         match hints.as_slice() {
             [] if record.unobservable != 0 => {
