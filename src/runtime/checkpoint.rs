@@ -129,6 +129,29 @@ impl RunDir {
     }
 }
 
+/// The file in which a stage that ends the run leaves its reason for the launcher.
+fn fatal_reason_file(run_dir: &Path, stage: &str) -> PathBuf {
+    run_dir.join(format!("{stage}.fatal"))
+}
+
+/// Leaves `reason` (one line) for the launcher, which ends the run with it: the run's last
+/// line then says what happened, not only which stage ended it. Best effort, and nothing
+/// without a launcher.
+pub fn leave_fatal_reason(stage: &str, reason: &str) {
+    if let Some(dir) = std::env::var_os(RUN_DIR_ENV) {
+        let _ = std::fs::write(fatal_reason_file(Path::new(&dir), stage), reason);
+    }
+}
+
+impl RunDir {
+    /// What a stage that ended the run left as its reason (see [`leave_fatal_reason`]).
+    pub fn fatal_reason(&self, stage: &str) -> Option<String> {
+        let text = std::fs::read_to_string(fatal_reason_file(&self.path, stage)).ok()?;
+        let line = text.lines().next()?.trim();
+        (!line.is_empty()).then(|| line.to_string())
+    }
+}
+
 /// Whether this stage's run is being stopped because it failed (never, without a launcher).
 pub fn run_failed() -> bool {
     std::env::var_os(RUN_DIR_ENV).is_some_and(|dir| Path::new(&dir).join(FAILED_MARK).exists())

@@ -288,8 +288,9 @@ pub fn drive<S: Stage>(
     // order would be paired wrongly from there on. Never end such a run as a success.
     let lost = stage.stats().lost;
     if lost > 0 {
+        let by = writers(ctx);
         return Err(Fatal(anyhow::anyhow!(
-            "{lost} records sent to this stage never reached it (a stage upstream restarted and could not send them again): what it made rests on less than the stream"
+            "{lost} records sent to this stage by {by} never reached it ({by} restarted and could not send them again): what it made rests on less than the stream"
         ))
         .into());
     }
@@ -303,6 +304,23 @@ pub fn drive<S: Stage>(
         return Ok(Ending::Terminated);
     }
     Ok(Ending::Finished)
+}
+
+/// The stages writing this one's inputs, named for a message: "`a`", "`a` or `b`".
+pub fn writers(ctx: &StageContext) -> String {
+    let mut names: Vec<String> = ctx
+        .spec()
+        .inputs
+        .values()
+        .map(|producer| producer.split('/').next().unwrap_or(producer))
+        .map(|stage| format!("`{stage}`"))
+        .collect();
+    names.sort();
+    names.dedup();
+    match names.len() {
+        0 => "a stage upstream".into(),
+        _ => names.join(" or "),
+    }
 }
 
 fn terminate<S: Stage>(
@@ -341,7 +359,7 @@ fn linger(ctx: &StageContext, outputs: &[&dyn OutputPort]) -> Ending {
             next_end = Instant::now() + LINGER_END_AGAIN;
             for output in outputs {
                 output.update_connections();
-                output.end();
+                output.remind_end();
             }
         }
         let mut all_alone = true;

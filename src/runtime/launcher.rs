@@ -47,7 +47,7 @@ pub enum RunError {
     Port(#[from] PortError),
     #[error("stage `{stage}` did not start: {reason}")]
     Start { stage: String, reason: String },
-    #[error("stage `{stage}` stopped the run: {reason} (its error is above)")]
+    #[error("stage `{stage}` stopped the run: {reason}")]
     Fatal { stage: String, reason: String },
     #[error("stage `{stage}` failed {crashes} times in a row (last: {last}); giving up")]
     GaveUp {
@@ -153,6 +153,13 @@ fn describe(status: ExitStatus) -> (String, i32) {
         (None, Some(sig)) => (format!("killed by signal {sig}"), -sig),
         _ => ("unknown exit".into(), -1),
     }
+}
+
+/// Why `stage` ended the run: the line it left, else how it exited (`text`).
+fn fatal_reason(run_dir: &RunDir, stage: &str, text: &str) -> String {
+    run_dir
+        .fatal_reason(stage)
+        .unwrap_or_else(|| format!("{text} (its error is above)"))
 }
 
 /// Removes what crashed calflow processes (or any iceoryx2 process) left in shared memory.
@@ -438,8 +445,8 @@ impl Launcher {
                 }
                 Exit::Fatal => {
                     return Err(RunError::Fatal {
+                        reason: fatal_reason(&self.run_dir, &name, &text),
                         stage: name,
-                        reason: text,
                     })
                 }
                 Exit::Finished | Exit::Terminated => {
@@ -551,8 +558,8 @@ impl Launcher {
                 Exit::Fatal => {
                     s.state = StageState::Failed;
                     let err = RunError::Fatal {
+                        reason: fatal_reason(&self.run_dir, &name, &text),
                         stage: name,
-                        reason: text,
                     };
                     self.shutdown();
                     return Err(err);

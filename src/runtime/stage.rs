@@ -219,9 +219,13 @@ pub fn exit_code(body: impl FnOnce(&mut StageContext) -> anyhow::Result<Ending>)
         Ok(Ending::Finished) => code(exit::FINISHED),
         Ok(Ending::Terminated) => code(exit::TERMINATED),
         Err(e) => {
-            tracing::error!("{}", crate::io::text::error_line(&e));
+            let line = crate::io::text::error_line(&e);
+            tracing::error!("{line}");
             // What fails before the ports are up fails again on a restart.
             let fatal = !ctx.is_ready() || e.chain().any(|c| c.is::<super::driver::Fatal>());
+            if fatal {
+                super::checkpoint::leave_fatal_reason(ctx.name(), &line);
+            }
             code(if fatal { exit::FATAL } else { exit::FAILED })
         }
     }

@@ -17,7 +17,7 @@ use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::streamed::{Progress, Streamed};
 use crate::io::csv::Layout;
 use crate::pipeline::{Access, PathKey};
-use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
+use crate::runtime::driver::{drive, stats, writers, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, OutputPort};
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
@@ -223,13 +223,14 @@ impl Stage for Recorder {
         Ok(Step::done_if(self.input.ended()))
     }
 
-    fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
+    fn finish(&mut self, ctx: &StageContext) -> anyhow::Result<()> {
         // A finished stream with a hole fails the run (the driver's rule): no session's whole
         // recording, it does not replace the user's file.
         let lost = self.input.counters().lost;
         if lost > 0 {
+            let by = writers(ctx);
             let what = format!(
-                "{lost} samples sent to this stage never reached it (a stage upstream restarted and could not send them again)"
+                "{lost} samples sent to this stage by {by} never reached it ({by} restarted and could not send them again)"
             );
             return Err(Fatal(anyhow::anyhow!(self.keep_partial(what))).into());
         }

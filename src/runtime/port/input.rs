@@ -14,7 +14,7 @@ use iceoryx2::prelude::*;
 use super::open::{data_service, event_service, open_error, Flavour, Presence};
 use super::qos::REPLAY_WAIT;
 use super::replay::replay_service;
-use super::sequence::Sequence;
+use super::sequence::{end_count, Sequence};
 use super::{event, PortCounters, PortError, Qos};
 use crate::runtime::records::Record;
 
@@ -185,11 +185,19 @@ impl<T: Record> Input<T> {
                 batch(records, lost);
             }
         })?;
+        let mut sequence = self.sequence.borrow_mut();
+        if let Some(count) = events.count {
+            sequence.end_at(count);
+        }
         if events.replay_done {
             // The replay was sent before its marker, so it has been received above.
-            self.sequence.borrow_mut().stop_awaiting();
+            sequence.stop_awaiting();
         }
-        if events.end || self.writer_gone.get() {
+        // An end seen while a replay is awaited is the live stream's: the replay comes
+        // first, and its writer ends the stream again after it.
+        let ends = events.end && !sequence.awaiting_replay(Instant::now());
+        if (ends || self.writer_gone.get()) && !self.ended.get() {
+            sequence.close();
             self.ended.set(true);
         }
         Ok(received)
@@ -226,7 +234,10 @@ impl<T: Record> Input<T> {
             .receive()
             .map_err(|e| self.receive_error(e))?
         {
-            each(sample.payload());
+            match sample.payload() {
+                [only] if end_count(only.seq()).is_some() => markers.count = end_count(only.seq()),
+                records => each(records),
+            }
         }
         Ok(markers)
     }
@@ -246,4 +257,6 @@ struct Markers {
     end: bool,
     /// The answer to a replay request.
     replay_done: bool,
+    /// The record count of the stream, from its writer's end record.
+    count: Option<u64>,
 }

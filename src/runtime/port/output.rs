@@ -14,6 +14,7 @@ use super::names::{lossless_name, public_name};
 use super::open::{data_service, event_service, open_error, Flavour, Presence};
 use super::qos::{LINGER_GRACE, UNDELIVERED_RETRY, UNDELIVERED_TIMEOUT};
 use super::replay::ReplayRing;
+use super::sequence::end_number;
 use super::{event, PortCounters, PortError, Qos};
 use crate::runtime::records::{PublicCopy, Record};
 
@@ -267,7 +268,7 @@ impl<T: Record> Output<T> {
         // that, see the integrate stage).
         self.lossless.signal(event::REPLAY_DONE);
         if self.ended.get() {
-            self.lossless.end();
+            self.end_lossless();
         }
         Ok(())
     }
@@ -285,11 +286,29 @@ impl<T: Record> Output<T> {
         self.public.end();
     }
 
-    /// Tells every reader that the stream has ended.
+    /// Tells every reader that the stream has ended, and the pipeline's readers how many
+    /// records it had (see [`super::sequence`]).
     pub fn end(&self) {
         self.ended.set(true);
+        self.end_lossless();
+        self.public.end();
+    }
+
+    /// Tells the readers again that the stream has ended (a reader restarted meanwhile).
+    pub fn remind_end(&self) {
         self.lossless.end();
         self.public.end();
+    }
+
+    /// The end record, then the end marker, on the lossless edge.
+    fn end_lossless(&self) {
+        let mut end = T::default();
+        end.set_seq(end_number(self.next_seq));
+        // Best effort, as the marker: without it a reader that missed the tail cannot tell.
+        if let Err(WriteError::Failed(detail)) = self.lossless.send_with(1, &|_| end, |_| {}) {
+            tracing::warn!(port = %self.name, "cannot send the end record: {detail}");
+        }
+        self.lossless.end();
     }
 
     /// How long a finished writer stays after its last reader went: one that keeps a replay
@@ -311,6 +330,7 @@ pub trait OutputPort {
     fn serve_replays(&self) -> Result<(), SendError>;
     fn update_connections(&self);
     fn end(&self);
+    fn remind_end(&self);
     fn end_public(&self);
     fn readers(&self) -> usize;
     fn linger_grace(&self) -> Duration;
@@ -328,6 +348,9 @@ impl<T: Record> OutputPort for Output<T> {
     }
     fn end(&self) {
         Output::end(self)
+    }
+    fn remind_end(&self) {
+        Output::remind_end(self)
     }
     fn end_public(&self) {
         Output::end_public(self)

@@ -4,10 +4,28 @@
 //! Every record carries its port's sequence number (from 0, +1 per record). A reader drops
 //! records numbered below the one it is owed next (a batch resent to a reader that attached
 //! late, a replay), and counts a jump past it as a gap.
+//!
+//! A writer's last record on a pipeline edge is an end record, whose number is [`END_MARK`]
+//! plus the count of records its stream had: a reader that never got the stream's tail (its
+//! writer died with the records still queued, and the successor, resumed past them, cannot
+//! send them again) has no later record to show the jump, and counts the hole at the end.
 
 use std::time::Instant;
 
 use super::PortCounters;
+
+/// Set in the number of an end record; the rest of the number is the stream's record count.
+pub(super) const END_MARK: u64 = 1 << 63;
+
+/// The number of an end record for a stream of `count` records.
+pub(super) fn end_number(count: u64) -> u64 {
+    END_MARK | count
+}
+
+/// The record count an end record's number carries; `None` for any other record.
+pub(super) fn end_count(seq: u64) -> Option<u64> {
+    (seq & END_MARK != 0).then_some(seq & !END_MARK)
+}
 
 /// What an input knows about its stream's numbering.
 #[derive(Debug, Default)]
@@ -17,6 +35,8 @@ pub(super) struct Sequence {
     /// Until when records past `next` are set aside for a replay that was asked for (they
     /// come again in it).
     awaiting_replay: Option<Instant>,
+    /// How many records the stream had, from its writer's end record.
+    end: Option<u64>,
     counters: PortCounters,
 }
 
@@ -93,6 +113,22 @@ impl Sequence {
         self.next = Some(last.wrapping_add(1));
         self.count(records.len());
         Some((records, lost))
+    }
+
+    /// The writer says its stream had `count` records (a replay's end record may say it again).
+    pub(super) fn end_at(&mut self, count: u64) {
+        self.end = Some(self.end.map_or(count, |had| had.max(count)));
+    }
+
+    /// The stream has ended: what its writer's count says was never received is lost.
+    pub(super) fn close(&mut self) {
+        if let (Some(count), Some(next)) = (self.end, self.next) {
+            if count > next {
+                self.counters.gaps += 1;
+                self.counters.lost += count - next;
+                self.next = Some(count);
+            }
+        }
     }
 
     /// Counts a batch of a stream whose numbering is not followed (several writers that each
@@ -232,6 +268,42 @@ mod tests {
             Some((vec![10, 11, 12], 0))
         );
         assert!(!sequence.awaiting_replay(now));
+    }
+
+    #[test]
+    fn an_end_record_carries_the_count_and_is_no_record() {
+        assert_eq!(end_count(end_number(19_580)), Some(19_580));
+        assert_eq!(end_count(end_number(0)), Some(0));
+        assert_eq!(end_count(19_580), None);
+        assert_eq!(end_count(u64::MAX >> 1), None);
+    }
+
+    #[test]
+    fn a_stream_that_ends_short_of_its_count_lost_its_tail() {
+        let mut sequence = Sequence::starting_at(Some(0));
+        admit(&mut sequence, &[0, 1, 2]);
+        sequence.end_at(5);
+        sequence.close();
+        let counters = sequence.counters();
+        assert_eq!((counters.gaps, counters.lost), (1, 2));
+        // Closed again (a reminder of the end): nothing more is lost.
+        sequence.close();
+        assert_eq!(sequence.counters().lost, 2);
+    }
+
+    #[test]
+    fn a_stream_received_whole_loses_nothing_at_its_end() {
+        let mut sequence = Sequence::starting_at(Some(0));
+        admit(&mut sequence, &[0, 1, 2]);
+        sequence.end_at(2);
+        sequence.end_at(3);
+        sequence.close();
+        assert_eq!(sequence.counters().lost, 0);
+        // A stream that ended without an end record (an older writer) is taken as it came.
+        let mut sequence = Sequence::starting_at(Some(0));
+        admit(&mut sequence, &[0, 1]);
+        sequence.close();
+        assert_eq!(sequence.counters().lost, 0);
     }
 
     #[test]

@@ -1,0 +1,88 @@
+//! Ports over real iceoryx2 shared memory in one process: what a reader knows at the end of a
+//! stream whose writer was replaced by a successor.
+
+mod common;
+
+use std::time::Duration;
+
+use calflow::runtime::port::{lossless_name, Flavour, Input, Output};
+use calflow::runtime::records::Sample;
+use common::*;
+use iceoryx2::prelude::*;
+
+fn node(name: &str) -> Node<ipc::Service> {
+    NodeBuilder::new()
+        .name(&NodeName::new(name).unwrap())
+        .create::<ipc::Service>()
+        .unwrap()
+}
+
+fn samples(n: usize) -> Vec<Sample> {
+    (0..n)
+        .map(|i| Sample::new(i as f64 * 0.01, [0.0, 0.0, 9.81]))
+        .collect()
+}
+
+/// Drains `input` until its stream ends; the number of records received.
+fn drain_to_end(input: &Input<Sample>) -> usize {
+    let mut received = 0;
+    let ended = eventually(Duration::from_secs(5), || {
+        received += input.drain(|batch, _| assert!(!batch.is_empty())).unwrap();
+        input.ended()
+    });
+    assert!(ended, "the stream never ended");
+    received
+}
+
+/// A writer's successor resumed past records its reader never got (they went with the dead
+/// writer): no later record shows the jump, so the end does.
+#[test]
+fn a_reader_that_missed_the_tail_counts_it_at_the_end() {
+    let pipeline = unique_name("ports_tail");
+    let node = node(&format!("calflow/{pipeline}/test"));
+    let input = Input::<Sample>::open(
+        &node,
+        &lossless_name(&pipeline, "writer", "samples"),
+        Flavour::Lossless,
+    )
+    .unwrap();
+    {
+        let mut writer = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
+        writer.send(&mut samples(10)).unwrap();
+        assert!(eventually(Duration::from_secs(5), || {
+            input.drain(|_, _| {}).unwrap();
+            input.next_seq() == Some(10)
+        }));
+    }
+    // The successor numbers on from its checkpoint, 15: records 10 to 14 never came.
+    let mut successor = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
+    successor.resume_at(15);
+    successor.end();
+    assert_eq!(drain_to_end(&input), 0);
+    let counters = input.counters();
+    assert_eq!((counters.gaps, counters.lost), (1, 5));
+    assert_eq!(counters.records, 10, "the end record is no record");
+}
+
+/// A stream received whole ends without a loss, and its end record reaches no stage.
+#[test]
+fn a_stream_received_whole_ends_without_a_loss() {
+    let pipeline = unique_name("ports_whole");
+    let node = node(&format!("calflow/{pipeline}/test"));
+    let input = Input::<Sample>::open(
+        &node,
+        &lossless_name(&pipeline, "writer", "samples"),
+        Flavour::Lossless,
+    )
+    .unwrap();
+    let mut writer = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
+    writer.send(&mut samples(10)).unwrap();
+    writer.end();
+    assert_eq!(drain_to_end(&input), 10);
+    let counters = input.counters();
+    assert_eq!((counters.records, counters.gaps, counters.lost), (10, 0, 0));
+    // Told again (a writer reminds its readers while it lingers): still nothing lost.
+    writer.remind_end();
+    input.drain(|_, _| panic!("nothing more")).unwrap();
+    assert_eq!(input.counters().lost, 0);
+}
