@@ -63,10 +63,12 @@ macro_rules! layout {
 #[test]
 fn records_have_the_rust_layouts() {
     let rust = [
-        layout!(Sample::TYPE_NAME, Sample; seq, t, ax, ay, az, temp, flags, segment),
+        layout!(Sample::TYPE_NAME, Sample; seq, t, ax, ay, az, temp, flags, segment, ref_ax,
+            ref_ay, ref_az),
         layout!(CalibrationRecord::TYPE_NAME, CalibrationRecord; seq, t, equations, rejected,
             t_matrix, s_matrix, b, std_t, std_s, std_b, g, unobservable, model, references,
-            motions),
+            motions, suspects, suspect_reference, suspect_t0, suspect_t1, suspect_direction,
+            suspect_distance, suspect_residual, suspect_score),
         layout!("calflow::Rest", RestFields; t0, t1, n, mean, std),
         layout!(SegmentRecord::TYPE_NAME, SegmentRecord; seq, after_seq, kind, index, t0, t1,
             rest),
@@ -314,6 +316,11 @@ fn median_example_runs_and_is_tapped() {
     let name = unique_name("pymedian");
     let pipeline = example_script("median.toml");
     let mut run = Running::start_with(dir.path(), &pipeline, &name, &[], with_python_package);
+    // The tap needs the stream to exist: the Python stage takes a while to start (longer on
+    // a loaded machine, where the tap came first).
+    wait_listing(dir.path(), &name, "the median stage running", |l| {
+        is_running(l, "median")
+    });
     let mut tap = Command::new(python());
     tap.arg(example_script("numpy_tap.py"))
         .args([&name, "median", "--count", "500", "--timeout", "30"])
@@ -370,7 +377,10 @@ fn median_example_runs_and_is_tapped() {
 
     // The tap's rows: the header, then 500 consecutive samples that are the recording's.
     let mut lines = tapped.lines();
-    assert_eq!(lines.next(), Some("seq,t,ax,ay,az,temp,flags,segment"));
+    assert_eq!(
+        lines.next(),
+        Some("seq,t,ax,ay,az,temp,flags,segment,ref_ax,ref_ay,ref_az")
+    );
     let rows: Vec<Vec<f64>> = lines
         .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
         .collect();

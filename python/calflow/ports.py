@@ -10,6 +10,7 @@ restarted reader asks for what it missed.
 """
 
 import ctypes
+import sys
 import time
 
 import iceoryx2 as iox2
@@ -30,6 +31,9 @@ UNDELIVERED_RETRY = 0.001
 LINGER_GRACE = 0.25  # s a finished writer with a replay waits for a crashed reader's successor
 REPLAY_LOOK = 0.010  # s between looks for replay requests
 REPLAY_WAIT = 6.0  # s a resumed reader sets newer records aside while its replay comes
+# A writer's last record on a lossless edge is an end record: its seq is END_MARK plus the
+# number of records the stream had, so that a reader that missed the tail sees the hole.
+END_MARK = 1 << 63
 
 
 class PortError(Exception):
@@ -172,11 +176,13 @@ class Input:
         # A pipeline reader starts before its writer, so the first record it is owed is seq
         # 0; a tap joins whenever it likes and counts gaps from its first record on.
         self.next_seq = 0 if lossless else None
+        self.lossless = lossless
         self.ended = False
         self.counters = Counters()
         self._awaiting_replay = None
         self._writer_gone = False
         self._replay_request = None
+        self._end_count = None  # the stream's record count, from its writer's end record
 
     def resume(self, node, from_seq):
         """Makes this reader one that survives a crash (the writer keeps a replay ring from
@@ -193,18 +199,16 @@ class Input:
         self._writer_gone = True
         self._awaiting_replay = None
 
-    def _end_seen(self):
+    def _events(self):
         try:
-            return any(
-                a.id.as_value == records.EVENT_END_OF_STREAM for a in self.listener.try_wait()
-            )
+            return {a.id.as_value for a in self.listener.try_wait()}
         except Exception as e:
             raise PortError(f"cannot receive on `{self.name}`: {e}") from None
 
     def drain(self):
         """Takes the pending notifications, then yields every waiting batch with the number
         of records lost just before it (0 when the sequence is unbroken)."""
-        end_seen = self._end_seen()
+        events = self._events()
         while True:
             try:
                 sample = self.subscriber.receive()
@@ -216,11 +220,32 @@ class Input:
                 batch = read_batch(sample, self.record)
             finally:
                 sample.delete()
+            # Only a pipeline edge carries end records.
+            if self.lossless and len(batch) == 1 and int(batch["seq"][0]) & END_MARK:
+                count = int(batch["seq"][0]) & ~END_MARK
+                self._end_count = max(count, self._end_count or 0)
+                continue
             batch = self._fresh(batch)
             if batch is not None and len(batch):
                 yield batch, self._track(batch)
-        if end_seen or self._writer_gone:
+        if records.EVENT_REPLAY_DONE in events:
+            # The replay was sent before its marker, so it has been received above.
+            self._awaiting_replay = None
+        # An end seen while a replay is awaited is the live stream's: the replay comes first,
+        # and its writer ends the stream again after it.
+        awaiting = self._awaiting_replay is not None and time.monotonic() < self._awaiting_replay
+        ends = records.EVENT_END_OF_STREAM in events and not awaiting
+        if (ends or self._writer_gone) and not self.ended:
+            self._close()
             self.ended = True
+
+    def _close(self):
+        """The stream has ended: what its writer's count says never came is lost."""
+        if self._end_count is not None and self.next_seq is not None:
+            if self._end_count > self.next_seq:
+                self.counters.gaps += 1
+                self.counters.lost += self._end_count - self.next_seq
+                self.next_seq = self._end_count
 
     def _fresh(self, batch):
         """What of `batch` this reader did not have yet; None for a batch set aside while a
@@ -443,8 +468,10 @@ class Output:
         again = self._replay.since(seq)
         for start in range(0, len(again), MAX_BATCH):
             self._lossless.send(again[start:start + MAX_BATCH])
+        # Even an empty replay is answered: the reader then has all that came before.
+        self._lossless.notify(records.EVENT_REPLAY_DONE)
         if self._ended:
-            self._lossless.end()
+            self._end_lossless()
 
     def update_connections(self):
         self._lossless.update_connections()
@@ -455,10 +482,25 @@ class Output:
         self._public.end()
 
     def end(self):
-        """Tells every reader the stream has ended."""
+        """Tells every reader the stream has ended, and the pipeline's readers how many
+        records it had."""
         self._ended = True
+        self._end_lossless()
+        self._public.end()
+
+    def remind_end(self):
+        """Tells the readers again that the stream has ended (a reader restarted meanwhile)."""
         self._lossless.end()
         self._public.end()
+
+    def _end_lossless(self):
+        end = np.zeros(1, dtype=self.record.dtype)
+        end["seq"] = END_MARK | self.next_seq
+        try:  # best effort, as the marker
+            self._lossless.send(end)
+        except (PortError, Stopped) as e:
+            print(f"cannot send the end record on `{self.name}`: {e}", file=sys.stderr)
+        self._lossless.end()
 
     def linger_grace(self):
         return LINGER_GRACE if self._replay is not None and self._replay.ring is not None else 0.0

@@ -20,6 +20,7 @@ FLAG_CORRECTED = 1 << 2  # values corrected by a calibration or a network
 # Event ids on a stream's paired event service (`calflow::runtime::port::event`).
 EVENT_DATA = 0
 EVENT_END_OF_STREAM = 1
+EVENT_REPLAY_DONE = 2  # the writer has answered a replay request
 EVENT_MAX = 3  # the largest id in use: sizes the event service
 
 U64, U32, I32, F64, U8 = "u64", "u32", "i32", "f64", "u8"
@@ -29,13 +30,16 @@ U64, U32, I32, F64, U8 = "u64", "u32", "i32", "f64", "u8"
 DESCRIPTIONS = {
     "Sample": ("calflow::Sample", [
         ("seq", U64), ("t", F64), ("ax", F64), ("ay", F64), ("az", F64), ("temp", F64),
-        ("flags", U32), ("segment", U32),
+        ("flags", U32), ("segment", U32), ("ref_ax", F64), ("ref_ay", F64), ("ref_az", F64),
     ]),
     "CalibrationRecord": ("calflow::Calibration", [
         ("seq", U64), ("t", F64), ("equations", U64), ("rejected", U64),
         ("t_matrix", (F64, 9)), ("s_matrix", (F64, 9)), ("b", (F64, 3)),
         ("std_t", (F64, 9)), ("std_s", (F64, 9)), ("std_b", (F64, 3)), ("g", F64),
         ("unobservable", U32), ("model", U32), ("references", U64), ("motions", U64),
+        ("suspects", U64), ("suspect_reference", U64), ("suspect_t0", F64), ("suspect_t1", F64),
+        ("suspect_direction", (F64, 3)), ("suspect_distance", F64), ("suspect_residual", F64),
+        ("suspect_score", F64),
     ]),
     "RestFields": ("calflow::Rest", [
         ("t0", F64), ("t1", F64), ("n", U64), ("mean", (F64, 3)), ("std", (F64, 3)),

@@ -295,6 +295,8 @@ class Stage:
             where = _origin(e)
             print(f"stage `{self.name}`: {e}{where}", file=sys.stderr)
             fatal = not self.ready or isinstance(e, Fatal)
+            if fatal:
+                _leave_fatal_reason(self.name, f"{e}{where}")
             return EXIT_FATAL if fatal else EXIT_FAILED
 
     def _drive(self, step, save, finish):
@@ -340,8 +342,10 @@ class Stage:
         lost = self._counts(0)[3]
         if lost:
             # What this stage made rests on less than the stream: never a success.
-            raise Fatal(f"{lost} records sent to this stage never reached it (a stage "
-                        "upstream restarted and could not send them again)")
+            by = self._writers()
+            raise Fatal(f"{lost} records sent to this stage by {by} never reached it ({by} "
+                        "restarted and could not send them again): what it made rests on "
+                        "less than the stream")
         self._checkpoint.save(self._state(save))
         self._publish_stats()
         for output in self._outputs.values():
@@ -349,6 +353,11 @@ class Stage:
         if not self._linger():
             return EXIT_TERMINATED
         return EXIT_FINISHED
+
+    def _writers(self):
+        """The stages writing this one's inputs, named for a message: "`a`", "`a` or `b`"."""
+        names = sorted({f"`{p.split('/')[0]}`" for p in self.spec.get("inputs", {}).values()})
+        return " or ".join(names) or "a stage upstream"
 
     def _terminate(self, save, saving):
         # Stopped in the middle of a send, the state is not that of a step's end: the last
@@ -374,7 +383,7 @@ class Stage:
                 next_end = time.monotonic() + LINGER_END_AGAIN
                 for output in outputs:
                     output.update_connections()
-                    output.end()
+                    output.remind_end()
             all_alone = True
             for i, output in enumerate(outputs):
                 try:
@@ -472,3 +481,15 @@ def _origin(error):
 def _die(code, message):
     print(message, file=sys.stderr)
     sys.exit(code)
+
+
+def _leave_fatal_reason(stage, reason):
+    """Leaves the one-line reason this stage ends the run for, which the launcher's last line
+    then gives (`runtime::checkpoint::leave_fatal_reason`). Best effort."""
+    run_dir = os.environ.get(RUN_DIR_ENV)
+    if run_dir:
+        try:
+            with open(os.path.join(run_dir, f"{stage}.fatal"), "w") as f:
+                f.write(reason.splitlines()[0] if reason else "")
+        except OSError:
+            pass

@@ -41,6 +41,8 @@ pub struct Input<T: Record> {
     /// until the writer reads it.
     replay_request: RefCell<Option<Publisher<ipc::Service, u64, ()>>>,
     ended: Cell<bool>,
+    /// A pipeline edge's reader (not a tap's).
+    lossless: bool,
     _record: PhantomData<T>,
 }
 
@@ -98,6 +100,7 @@ impl<T: Record> Input<T> {
             replay_request: RefCell::new(None),
             writer_gone: Cell::new(false),
             ended: Cell::new(false),
+            lossless: flavour == Flavour::Lossless,
             _record: PhantomData,
         })
     }
@@ -235,7 +238,10 @@ impl<T: Record> Input<T> {
             .map_err(|e| self.receive_error(e))?
         {
             match sample.payload() {
-                [only] if end_count(only.seq()).is_some() => markers.count = end_count(only.seq()),
+                // Only a pipeline edge carries end records.
+                [only] if self.lossless && end_count(only.seq()).is_some() => {
+                    markers.count = end_count(only.seq())
+                }
                 records => each(records),
             }
         }
