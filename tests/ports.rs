@@ -23,6 +23,16 @@ fn samples(n: usize) -> Vec<Sample> {
         .collect()
 }
 
+/// A pipeline edge `writer/samples` of a fresh pipeline tagged `tag`: its node, the pipeline's
+/// name and the edge's reader (a writer opens later, as in a pipeline).
+fn edge(tag: &str) -> (Node<ipc::Service>, String, Input<Sample>) {
+    let pipeline = unique_name(tag);
+    let node = node(&format!("calflow/{pipeline}/test"));
+    let service = lossless_name(&pipeline, "writer", "samples");
+    let input = Input::<Sample>::open(&node, &service, Flavour::Lossless).unwrap();
+    (node, pipeline, input)
+}
+
 /// Drains `input` until its stream ends; the number of records received.
 fn drain_to_end(input: &Input<Sample>) -> usize {
     let mut received = 0;
@@ -38,14 +48,7 @@ fn drain_to_end(input: &Input<Sample>) -> usize {
 /// writer): no later record shows the jump, so the end does.
 #[test]
 fn a_reader_that_missed_the_tail_counts_it_at_the_end() {
-    let pipeline = unique_name("ports_tail");
-    let node = node(&format!("calflow/{pipeline}/test"));
-    let input = Input::<Sample>::open(
-        &node,
-        &lossless_name(&pipeline, "writer", "samples"),
-        Flavour::Lossless,
-    )
-    .unwrap();
+    let (node, pipeline, input) = edge("ports_tail");
     {
         let mut writer = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
         writer.send(&mut samples(10)).unwrap();
@@ -67,14 +70,7 @@ fn a_reader_that_missed_the_tail_counts_it_at_the_end() {
 /// A stream received whole ends without a loss, and its end record reaches no stage.
 #[test]
 fn a_stream_received_whole_ends_without_a_loss() {
-    let pipeline = unique_name("ports_whole");
-    let node = node(&format!("calflow/{pipeline}/test"));
-    let input = Input::<Sample>::open(
-        &node,
-        &lossless_name(&pipeline, "writer", "samples"),
-        Flavour::Lossless,
-    )
-    .unwrap();
+    let (node, pipeline, input) = edge("ports_whole");
     let mut writer = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
     writer.send(&mut samples(10)).unwrap();
     writer.end();
