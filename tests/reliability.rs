@@ -420,7 +420,11 @@ fn a_sleeping_python_subscriber_costs_the_pipeline_nothing() {
     let mut stdout = std::io::BufReader::new(tap.0.stdout.take().unwrap());
     let mut header = String::new();
     stdout.read_line(&mut header).unwrap();
-    assert_eq!(header, "seq,t,ax,ay,az,flags\n", "the tap has subscribed");
+    assert_eq!(
+        header.trim_end(),
+        calflow::io::csv::Layout::stream().header(),
+        "the tap has subscribed"
+    );
     drop(creator);
     drop(node);
 
@@ -438,8 +442,11 @@ fn a_sleeping_python_subscriber_costs_the_pipeline_nothing() {
         .read_to_string(&mut stderr)
         .unwrap();
     assert_eq!(status.code(), Some(130), "stopped by SIGTERM: {stderr}");
+    let header = calflow::io::csv::Layout::stream().header();
+    let seq_column = header.split(',').position(|c| c == "seq").unwrap();
+    let first_seq = rows.lines().next().map(|r| r.split(',').nth(seq_column));
     assert!(
-        rows.starts_with("0,") && rows.lines().count() == 1,
+        first_seq == Some(Some("0")) && rows.lines().count() == 1,
         "the tap read the first batch's first sample and no more: {rows}"
     );
     assert!(stderr.contains("stalled after 1 samples"), "{stderr}");

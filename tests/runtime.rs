@@ -175,7 +175,8 @@ fn tap_list_and_a_clean_ctrl_c() {
     );
     let text = String::from_utf8_lossy(&out.stdout);
     let mut lines = text.lines();
-    assert_eq!(lines.next(), Some("seq,t,ax,ay,az,temp,flags,segment"));
+    let header = calflow::io::csv::Layout::stream().header();
+    assert_eq!(lines.next(), Some(header.as_str()));
     let rows: Vec<Vec<f64>> = lines
         .map(|l| {
             l.split(',')
@@ -186,11 +187,11 @@ fn tap_list_and_a_clean_ctrl_c() {
     assert_eq!(rows.len(), 20);
     for row in &rows {
         // The replay loops every 2 s; the file's time is t mod 2.
-        let t_in_file = row[1] % 2.0;
+        let t_in_file = row[0] % 2.0;
         let expected = corrected(input_signal(t_in_file));
         for k in 0..3 {
             assert!(
-                (row[2 + k] - expected[k]).abs() < 1e-6,
+                (row[1 + k] - expected[k]).abs() < 1e-6,
                 "tap row {row:?} axis {k}"
             );
         }

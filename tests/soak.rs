@@ -13,8 +13,8 @@ use common::*;
 const SECONDS: u32 = 20;
 
 /// RSS growth allowed between the mean of the first and of the last third of the samples.
-/// The two means are about 13 s apart: a stage that kept one 56-byte record per sample would
-/// grow ~730 KiB in that time, a batch or a chunk per send far more. What is seen without a
+/// The two means are about 13 s apart: a stage that kept one 80-byte record per sample would
+/// grow ~1 MiB in that time, a batch or a chunk per send far more. What is seen without a
 /// leak is the heap warming up (vectors doubling, the estimator's first equations): at most
 /// 170 KiB, once, in a step.
 const MAX_GROWTH_KIB: f64 = 512.0;
@@ -107,7 +107,9 @@ fn a_short_soak_is_flat_in_memory_and_cpu() {
     );
     for (stage, rows) in &stages {
         assert!(rows.len() >= 15, "{stage}: only {} samples", rows.len());
-        let rss: Vec<f64> = rows.iter().map(|r| r.rss_kib).collect();
+        // The first sample is taken as the stage starts, before its writer has allocated its
+        // replay ring (4 MiB, once): growth is judged from the second on.
+        let rss: Vec<f64> = rows[1..].iter().map(|r| r.rss_kib).collect();
         let third = rss.len() / 3;
         let growth = mean(&rss[rss.len() - third..]) - mean(&rss[..third]);
         assert!(

@@ -128,7 +128,8 @@ fn the_view_redraws_cleanly_and_ends_with_the_whole_summary() {
         lines[at + 1].starts_with("gravity residual RMS over the rests:"),
         "{screen}"
     );
-    assert!(lines[at + 2].starts_with("logs: "), "{screen}");
+    assert!(lines[at + 2].starts_with("faces (marked): "), "{screen}");
+    assert!(lines[at + 3].starts_with("logs: "), "{screen}");
     // Every line is a line of the block, the summary or the converged line above it.
     for (i, line) in lines.iter().enumerate() {
         if i < header {

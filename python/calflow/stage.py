@@ -293,10 +293,10 @@ class Stage:
             return self._terminate(save, saving=False)
         except Exception as e:  # one line; what fails before the ports are up ends the run
             where = _origin(e)
-            print(f"stage `{self.name}`: {e}{where}", file=sys.stderr)
             fatal = not self.ready or isinstance(e, Fatal)
-            if fatal:
-                _leave_fatal_reason(self.name, f"{e}{where}")
+            # The reason of an error that ends the run is the launcher's last line: said once.
+            if not (fatal and _leave_fatal_reason(self.name, f"{e}{where}")):
+                print(f"stage `{self.name}`: {e}{where}", file=sys.stderr)
             return EXIT_FATAL if fatal else EXIT_FAILED
 
     def _drive(self, step, save, finish):
@@ -485,11 +485,13 @@ def _die(code, message):
 
 def _leave_fatal_reason(stage, reason):
     """Leaves the one-line reason this stage ends the run for, which the launcher's last line
-    then gives (`runtime::checkpoint::leave_fatal_reason`). Best effort."""
+    then gives (`runtime::checkpoint::leave_fatal_reason`); whether it was left."""
     run_dir = os.environ.get(RUN_DIR_ENV)
-    if run_dir:
-        try:
-            with open(os.path.join(run_dir, f"{stage}.fatal"), "w") as f:
-                f.write(reason.splitlines()[0] if reason else "")
-        except OSError:
-            pass
+    if not run_dir:
+        return False
+    try:
+        with open(os.path.join(run_dir, f"{stage}.fatal"), "w") as f:
+            f.write(reason.splitlines()[0] if reason else "")
+        return True
+    except OSError:
+        return False

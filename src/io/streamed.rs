@@ -91,8 +91,9 @@ impl Streamed {
         })
     }
 
-    /// Appends `rows` in one write. On an error the temporary is cut back to the rows before
-    /// them, so that it stays whole rows to its last line.
+    /// Appends `rows` in one write. On an error (which ends the recording) the temporary is
+    /// cut back to the last whole row that reached it, so that it keeps what was recorded and
+    /// stays whole rows to its last line.
     pub fn append(&mut self, rows: &[u8]) -> io::Result<()> {
         match self.file.write_all(rows) {
             Ok(()) => {
@@ -101,6 +102,13 @@ impl Streamed {
             }
             Err(e) => {
                 if self.progress.temporary.is_some() {
+                    let on_disk = self.file.stream_position().unwrap_or(self.progress.bytes);
+                    let written = on_disk.saturating_sub(self.progress.bytes) as usize;
+                    let whole = rows[..written.min(rows.len())]
+                        .iter()
+                        .rposition(|&b| b == b'\n')
+                        .map_or(0, |i| i + 1);
+                    self.progress.bytes += whole as u64;
                     let _ = self.file.set_len(self.progress.bytes);
                     let _ = self.file.seek(SeekFrom::Start(self.progress.bytes));
                 }

@@ -135,12 +135,12 @@ fn fatal_reason_file(run_dir: &Path, stage: &str) -> PathBuf {
 }
 
 /// Leaves `reason` (one line) for the launcher, which ends the run with it: the run's last
-/// line then says what happened, not only which stage ended it. Best effort, and nothing
-/// without a launcher.
-pub fn leave_fatal_reason(stage: &str, reason: &str) {
-    if let Some(dir) = std::env::var_os(RUN_DIR_ENV) {
-        let _ = std::fs::write(fatal_reason_file(Path::new(&dir), stage), reason);
-    }
+/// line then says what happened, not only which stage ended it. Whether it was left (not
+/// without a launcher, or if the run directory cannot be written).
+pub fn leave_fatal_reason(stage: &str, reason: &str) -> bool {
+    std::env::var_os(RUN_DIR_ENV).is_some_and(|dir| {
+        std::fs::write(fatal_reason_file(Path::new(&dir), stage), reason).is_ok()
+    })
 }
 
 impl RunDir {

@@ -220,11 +220,11 @@ pub fn exit_code(body: impl FnOnce(&mut StageContext) -> anyhow::Result<Ending>)
         Ok(Ending::Terminated) => code(exit::TERMINATED),
         Err(e) => {
             let line = crate::io::text::error_line(&e);
-            tracing::error!("{line}");
             // What fails before the ports are up fails again on a restart.
             let fatal = !ctx.is_ready() || e.chain().any(|c| c.is::<super::driver::Fatal>());
-            if fatal {
-                super::checkpoint::leave_fatal_reason(ctx.name(), &line);
+            // The reason of an error that ends the run is the launcher's last line: said once.
+            if !(fatal && super::checkpoint::leave_fatal_reason(ctx.name(), &line)) {
+                tracing::error!("{line}");
             }
             code(if fatal { exit::FATAL } else { exit::FAILED })
         }
