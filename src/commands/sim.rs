@@ -1,6 +1,6 @@
-//! `calflow sim rail|table-train|table-verify --seed N --out FILE.csv [--truth FILE.json]
-//! [--refs FILE.toml]`: writes a simulated run, the truth it was made from and, for the rail,
-//! the references a perfect operator would write.
+//! `calflow sim rail|table-train|table-verify|static --seed N --out FILE.csv [--truth
+//! FILE.json] [--refs FILE.toml]`: writes a simulated run, the truth it was made from and, for
+//! the rail, the references a perfect operator would write.
 
 use std::path::PathBuf;
 
@@ -8,7 +8,7 @@ use anyhow::{anyhow, bail};
 
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::{atomic, csv, references};
-use crate::sim::{self, Axis, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
+use crate::sim::{self, Axis, RailConfig, RestConfig, SensorConfig, TableConfig, TableRun, Truth};
 
 /// The experiment to simulate.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -19,6 +19,8 @@ pub enum SimScenario {
     TableTrain,
     /// A periodically varying acceleration on the two-axis table.
     TableVerify,
+    /// The sensor at rest, +z up, for its noise figures (`calflow allan`).
+    Static,
 }
 
 #[derive(clap::Args, Debug)]
@@ -37,12 +39,21 @@ pub struct SimArgs {
     /// Also write the references of every motion (references TOML; rail only).
     #[arg(long)]
     pub refs: Option<PathBuf>,
-    /// Sample rate, Hz [default: 200 for the rail, 100 for the table].
+    /// Sample rate, Hz [default: 200 for the rail, 100 for the table and static].
     #[arg(long)]
     pub rate: Option<f64>,
     /// Sensor white noise, standard deviation in m/s^2.
     #[arg(long, default_value_t = SensorConfig::default().noise_std)]
     pub noise: f64,
+    /// More white noise as a density, m/s^2/√Hz (its `N`; per sample N·√rate).
+    #[arg(long, default_value_t = SensorConfig::default().noise_density)]
+    pub noise_density: f64,
+    /// Bias random walk, m/s^3/√Hz (its `K`; per sample a step of K/√rate).
+    #[arg(long, default_value_t = SensorConfig::default().bias_walk)]
+    pub bias_walk: f64,
+    /// Static only: length of the recording, s [default: 3600].
+    #[arg(long)]
+    pub duration: Option<f64>,
     /// Quantisation step of the readings, m/s^2 (0 for none).
     #[arg(long, default_value_t = SensorConfig::default().quantisation)]
     pub quantisation: f64,
@@ -72,11 +83,30 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     .map_err(|m| anyhow!("calflow sim: {m}"))?;
     let sensor = SensorConfig {
         noise_std: args.noise,
+        noise_density: args.noise_density,
+        bias_walk: args.bias_walk,
         quantisation: args.quantisation,
         ..SensorConfig::default()
     };
     let invalid = |e: sim::ConfigError| anyhow!("calflow sim: {e}");
+    if args.duration.is_some() && args.scenario != SimScenario::Static {
+        bail!("calflow sim: --duration applies to static only; the other runs last as their motions do");
+    }
     let (truth, samples): (Truth, usize) = match args.scenario {
+        SimScenario::Static => {
+            refuse_rail_options(args, "a static run has no motions")?;
+            let defaults = RestConfig::default();
+            let config = RestConfig {
+                seed: args.seed,
+                rate: args.rate.unwrap_or(defaults.rate),
+                duration: args.duration.unwrap_or(defaults.duration),
+                gravity: args.gravity,
+                sensor,
+            };
+            let scenario = sim::rest(&config).map_err(invalid)?;
+            csv::write_samples(&args.out, &scenario.readings)?;
+            (scenario.truth, scenario.readings.len())
+        }
         SimScenario::Rail => {
             let defaults = RailConfig::default();
             let config = RailConfig {
@@ -99,7 +129,10 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
             (scenario.truth, scenario.readings.len())
         }
         SimScenario::TableTrain | SimScenario::TableVerify => {
-            refuse_rail_options(args)?;
+            refuse_rail_options(
+                args,
+                "a table run has no rail motions (every row of its CSV carries its reference)",
+            )?;
             let defaults = TableConfig::default();
             let config = TableConfig {
                 seed: args.seed,
@@ -130,8 +163,8 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A table run has no motions to reference (each row carries its reference) and no rails.
-fn refuse_rail_options(args: &SimArgs) -> anyhow::Result<()> {
+/// A table or static run has no motions to reference and no rails; `why` says so.
+fn refuse_rail_options(args: &SimArgs, why: &str) -> anyhow::Result<()> {
     let given = [
         ("--refs", args.refs.is_some()),
         ("--no-tumble", args.no_tumble),
@@ -139,10 +172,7 @@ fn refuse_rail_options(args: &SimArgs) -> anyhow::Result<()> {
         ("--slides", args.slides.is_some()),
     ];
     if let Some((flag, _)) = given.iter().find(|(_, given)| *given) {
-        bail!(
-            "calflow sim: {flag} applies to the rail only; a table run has no rail motions \
-             (every row of its CSV carries its reference)"
-        );
+        bail!("calflow sim: {flag} applies to the rail only; {why}");
     }
     Ok(())
 }
@@ -202,6 +232,38 @@ mod tests {
             assert_eq!(file.kind, generated.kind);
             assert!((file.t0 - generated.t0).abs() + (file.t1 - generated.t1).abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn static_runs_carry_the_noise_figures_in_their_truth() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().display();
+        run(&args(&format!(
+            "static --seed 2 --out {d}/s.csv --truth {d}/s.json --duration 20 --rate 50 \
+             --noise 0 --noise-density 0.001 --bias-walk 0.0002"
+        )))
+        .unwrap();
+        let readings = csv::read_samples(&dir.path().join("s.csv"), csv::Units::default()).unwrap();
+        assert_eq!(readings.len(), 1000, "20 s at 50 Hz");
+        let truth = Truth::load(&dir.path().join("s.json")).unwrap();
+        assert_eq!((truth.noise_density, truth.bias_walk), (0.001, 0.0002));
+        assert_eq!(truth.rate, 50.0);
+        let err = run(&args(&format!(
+            "rail --seed 1 --out {d}/r.csv --duration 5"
+        )))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.starts_with("calflow sim: --duration applies to static only"),
+            "{err}"
+        );
+        let err = run(&args(&format!(
+            "static --seed 1 --out {d}/r.csv --slides 2"
+        )))
+        .unwrap_err()
+        .to_string();
+        assert!(err.ends_with("a static run has no motions"), "{err}");
+        assert!(!dir.path().join("r.csv").exists());
     }
 
     #[test]

@@ -1,14 +1,16 @@
 //! The simulator: a sensor with a known true calibration, slid along the rail and tumbled
-//! (`rail`), or tilted and spun on a two-axis table (`table`). Everything is drawn from one
+//! (`rail`), tilted and spun on a two-axis table (`table`), or left at rest (`rest`). Everything is drawn from one
 //! seed, so a run can be repeated exactly and its result checked against the truth.
 
 mod profile;
 pub mod rail;
+pub mod rest;
 pub mod sensor;
 pub mod table;
 pub mod truth;
 
 pub use rail::{rail, Axis, RailConfig, Scenario};
+pub use rest::{rest, RestConfig, RestScenario};
 pub use sensor::{Sensor, SensorConfig};
 pub use table::{table, TableConfig, TableRun, TableScenario};
 pub use truth::{MotionKind, MotionTime, Truth, TruthError};
@@ -74,6 +76,7 @@ enum Stream {
     RailNoise = 2,
     TableTrainNoise = 3,
     TableVerifyNoise = 4,
+    RestNoise = 5,
 }
 
 fn rng(seed: u64, stream: Stream) -> ChaCha8Rng {

@@ -116,6 +116,7 @@ pub fn rail(config: &RailConfig) -> Result<Scenario, ConfigError> {
     config.validate()?;
     let mut sensor = Sensor::draw(
         &config.sensor,
+        config.rate,
         &mut super::rng(config.seed, Stream::Truth),
         super::rng(config.seed, Stream::RailNoise),
     )?;
@@ -158,6 +159,8 @@ pub fn rail(config: &RailConfig) -> Result<Scenario, ConfigError> {
             model: *sensor.truth(),
             gravity: config.gravity,
             noise_std: config.sensor.noise_std,
+            noise_density: config.sensor.noise_density,
+            bias_walk: config.sensor.bias_walk,
             quantisation: config.sensor.quantisation,
             rate: config.rate,
             seed: config.seed,

@@ -1,7 +1,7 @@
 //! The simulated accelerometer. Its truth is a calibration in the model's own form: the
 //! noiseless reading `E` of a specific force `a` satisfies `a = T·E + S·(E∘E) + b` exactly, so
-//! a perfect calibration recovers the truth itself. A reading adds white noise and
-//! quantisation to that `E`.
+//! a perfect calibration recovers the truth itself. A reading adds white noise, a bias that
+//! walks at random, and quantisation to that `E`.
 
 use nalgebra::{Matrix3, Vector3};
 use rand::rngs::ChaCha8Rng;
@@ -16,6 +16,12 @@ use crate::calib::model::Model;
 pub struct SensorConfig {
     /// White noise on each axis, standard deviation in m/s^2.
     pub noise_std: f64,
+    /// More white noise, given as a density in m/s^2/√Hz (a standard deviation of
+    /// `density·√rate` per sample): the Allan deviation's `N`.
+    pub noise_density: f64,
+    /// Bias random walk on each axis, m/s^3/√Hz (a step of `walk/√rate` per sample): the
+    /// Allan deviation's `K`.
+    pub bias_walk: f64,
     /// Quantisation step of the output, m/s^2; 0 for none.
     pub quantisation: f64,
     /// Largest scale error: `T_ii` is drawn in `1 ± scale_error`.
@@ -32,6 +38,8 @@ impl Default for SensorConfig {
     fn default() -> Self {
         Self {
             noise_std: 0.02,
+            noise_density: 0.0,
+            bias_walk: 0.0,
             quantisation: 0.001,
             scale_error: 0.02,
             misalignment: 0.01,
@@ -52,6 +60,8 @@ impl SensorConfig {
     }
 
     fn validate(&self) -> Result<(), ConfigError> {
+        non_negative("sensor noise density", self.noise_density)?;
+        non_negative("sensor bias random walk", self.bias_walk)?;
         non_negative("sensor bias range", self.bias)?;
         non_negative("sensor second-order range (low)", self.second_order[0])?;
         non_negative("sensor second-order range (high)", self.second_order[1])?;
@@ -109,18 +119,28 @@ pub struct Sensor {
     noise_std: f64,
     quantisation: f64,
     noise: ChaCha8Rng,
+    /// Per-sample standard deviation of the noise density, m/s^2.
+    density_std: f64,
+    /// Per-sample standard deviation of the bias walk's step, m/s^2.
+    walk_step: f64,
+    /// How far the bias has walked, m/s^2.
+    walked: Vector3<f64>,
 }
 
 impl Sensor {
-    /// Draws the truth from `truth_rng` and the noise from `noise`.
+    /// Draws the truth from `truth_rng` and the noise from `noise`, for readings at `rate` Hz.
     pub(super) fn draw(
         config: &SensorConfig,
+        rate: f64,
         truth_rng: &mut ChaCha8Rng,
         noise: ChaCha8Rng,
     ) -> Result<Self, ConfigError> {
         config.validate()?;
         let truth = config.draw_truth(truth_rng);
-        Self::new(truth, config.noise_std, config.quantisation, noise)
+        let mut sensor = Self::new(truth, config.noise_std, config.quantisation, noise)?;
+        sensor.density_std = config.noise_density * rate.sqrt();
+        sensor.walk_step = config.bias_walk / rate.sqrt();
+        Ok(sensor)
     }
 
     /// A sensor with a given truth (`T` must be invertible), its noise drawn from `noise_seed`.
@@ -153,6 +173,9 @@ impl Sensor {
             noise_std,
             quantisation,
             noise,
+            density_std: 0.0,
+            walk_step: 0.0,
+            walked: Vector3::zeros(),
         })
     }
 
@@ -182,13 +205,24 @@ impl Sensor {
         e
     }
 
-    /// One reading of the specific force `a`: noiseless reading, plus noise, quantised.
+    /// One reading of the specific force `a`: noiseless reading, plus noise and the walked
+    /// bias, quantised. Noise sources that are off draw nothing, so the readings of a sensor
+    /// without them stay those it always gave.
     pub fn read(&mut self, a: &Vector3<f64>) -> Vector3<f64> {
         let mut e = self.noiseless(a);
-        if self.noise_std > 0.0 {
-            for v in e.iter_mut() {
+        for std in [self.noise_std, self.density_std] {
+            if std > 0.0 {
+                for v in e.iter_mut() {
+                    let z: f64 = self.noise.sample(StandardNormal);
+                    *v += std * z;
+                }
+            }
+        }
+        if self.walk_step > 0.0 {
+            e += self.walked;
+            for w in self.walked.iter_mut() {
                 let z: f64 = self.noise.sample(StandardNormal);
-                *v += self.noise_std * z;
+                *w += self.walk_step * z;
             }
         }
         if self.quantisation > 0.0 {
@@ -204,7 +238,13 @@ mod tests {
 
     fn sensor(config: &SensorConfig, seed: u64) -> Sensor {
         let mut truth_rng = ChaCha8Rng::seed_from_u64(seed);
-        Sensor::draw(config, &mut truth_rng, ChaCha8Rng::seed_from_u64(seed + 1)).unwrap()
+        Sensor::draw(
+            config,
+            100.0,
+            &mut truth_rng,
+            ChaCha8Rng::seed_from_u64(seed + 1),
+        )
+        .unwrap()
     }
 
     #[test]
@@ -276,7 +316,7 @@ mod tests {
             noise_std: -1.0,
             ..SensorConfig::default()
         };
-        let err = Sensor::draw(&bad, &mut truth_rng, noise()).unwrap_err();
+        let err = Sensor::draw(&bad, 100.0, &mut truth_rng, noise()).unwrap_err();
         assert_eq!(
             err.to_string(),
             "sensor noise standard deviation must be finite and >= 0, got -1"
@@ -286,7 +326,7 @@ mod tests {
             misalignment: 0.2,
             ..SensorConfig::default()
         };
-        assert!(Sensor::draw(&bad, &mut truth_rng, noise()).is_err());
+        assert!(Sensor::draw(&bad, 100.0, &mut truth_rng, noise()).is_err());
         let singular = Model {
             t: Matrix3::zeros(),
             ..Model::identity()

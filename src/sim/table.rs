@@ -151,6 +151,7 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
     };
     let mut sensor = Sensor::draw(
         &config.sensor,
+        config.rate,
         &mut super::rng(config.seed, Stream::Truth),
         super::rng(config.seed, noise),
     )?;
@@ -199,6 +200,8 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
             model: *sensor.truth(),
             gravity: config.gravity,
             noise_std: config.sensor.noise_std,
+            noise_density: config.sensor.noise_density,
+            bias_walk: config.sensor.bias_walk,
             quantisation: config.sensor.quantisation,
             rate: config.rate,
             seed: config.seed,

@@ -38,6 +38,10 @@ pub struct Truth {
     /// Gravity used by the simulation, m/s^2.
     pub gravity: f64,
     pub noise_std: f64,
+    /// White-noise density, m/s^2/√Hz, on top of `noise_std`.
+    pub noise_density: f64,
+    /// Bias random walk, m/s^3/√Hz.
+    pub bias_walk: f64,
     pub quantisation: f64,
     /// Sample rate, Hz.
     pub rate: f64,
@@ -49,6 +53,11 @@ pub struct Truth {
 #[derive(Debug, Serialize, Deserialize)]
 struct Extra {
     noise_std: f64,
+    // absent from truth files written before the simulator had them: zero
+    #[serde(default)]
+    noise_density: f64,
+    #[serde(default)]
+    bias_walk: f64,
     quantisation: f64,
     rate: f64,
     seed: u64,
@@ -69,6 +78,8 @@ impl Truth {
         let mut file = CalibrationFile::from_model(&self.model, self.gravity);
         let extra = Extra {
             noise_std: self.noise_std,
+            noise_density: self.noise_density,
+            bias_walk: self.bias_walk,
             quantisation: self.quantisation,
             rate: self.rate,
             seed: self.seed,
@@ -93,6 +104,8 @@ impl Truth {
             model: file.model(),
             gravity: file.g,
             noise_std: extra.noise_std,
+            noise_density: extra.noise_density,
+            bias_walk: extra.bias_walk,
             quantisation: extra.quantisation,
             rate: extra.rate,
             seed: extra.seed,
@@ -125,6 +138,8 @@ mod tests {
             model,
             gravity: 9.81,
             noise_std: 0.02,
+            noise_density: 1e-3,
+            bias_walk: 2e-4,
             quantisation: 0.001,
             rate: 200.0,
             seed: u64::MAX,
