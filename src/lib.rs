@@ -5,6 +5,7 @@ pub mod cli;
 pub mod commands;
 pub mod io;
 pub mod nn;
+pub mod noise;
 pub mod pipeline;
 pub mod report;
 pub mod runtime;
