@@ -35,6 +35,8 @@ pub enum Command {
     Train(commands::train::TrainArgs),
     /// Simulate an experiment: rail slides and tumble, or the two-axis table.
     Sim(commands::sim::SimArgs),
+    /// Noise figures of a static recording: Allan deviation, noise density, random walk.
+    Allan(commands::allan::AllanArgs),
     /// Write an HTML report of a calibration: convergence, residuals, accuracy, figures.
     Report(commands::report::ReportArgs),
     /// Tell the estimator what the last motion was: a slide, a turn, or neither.
@@ -62,6 +64,7 @@ impl Cli {
             Command::Logs(args) => commands::logs::run(args),
             Command::Calibrate(args) => commands::calibrate::run(args),
             Command::Report(args) => commands::report::run(args),
+            Command::Allan(args) => commands::allan::run(args),
             Command::Stage(args) => commands::stage::run(args),
         }
     }

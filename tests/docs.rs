@@ -544,7 +544,7 @@ fn make_fixtures(dir: &Path) {
 }
 
 /// Subcommands that need no running pipeline and finish in seconds.
-const OFFLINE: &[&str] = &["sim", "calibrate", "apply", "train", "report"];
+const OFFLINE: &[&str] = &["sim", "calibrate", "apply", "train", "allan", "report"];
 
 #[test]
 fn the_offline_commands_in_the_docs_run() {

@@ -1,5 +1,6 @@
 //! The bodies of the subcommands. Each file is one command; `main.rs` only parses arguments.
 
+pub mod allan;
 pub mod apply;
 pub mod calibrate;
 pub mod discover;

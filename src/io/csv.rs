@@ -220,6 +220,21 @@ fn for_each_row(
 /// Reads a sample CSV, converting each reading with `units`.
 pub fn read_samples(path: &Path, units: Units) -> Result<Vec<Reading>, CsvError> {
     let mut out = Vec::new();
+    for_each_sample(path, units, |reading| {
+        out.push(reading);
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// Hands each reading of a sample CSV to `sample` as it is read, converted with `units`,
+/// without holding the file in memory; an error `sample` returns is reported at its line.
+pub fn for_each_sample(
+    path: &Path,
+    units: Units,
+    mut sample: impl FnMut(Reading) -> Result<(), String>,
+) -> Result<(), CsvError> {
+    let mut any = false;
     for_each_row(path, Columns::default(), |_, t, a, _| {
         let a = units.convert(a);
         if let Some(v) = a.iter().find(|v| v.is_nan() || v.abs() > MAX_VALUE) {
@@ -227,16 +242,16 @@ pub fn read_samples(path: &Path, units: Units) -> Result<Vec<Reading>, CsvError>
                 "acceleration {v:e} m/s^2 (after units) is out of range (beyond ±{MAX_VALUE:e})"
             ));
         }
-        out.push(Reading::new(t, a));
-        Ok(())
+        any = true;
+        sample(Reading::new(t, a))
     })?;
-    if out.is_empty() {
+    if !any {
         return Err(CsvError::File {
             path: path.into(),
             message: "no samples".into(),
         });
     }
-    Ok(out)
+    Ok(())
 }
 
 /// Reads a table CSV (`t,ax,ay,az,ref_ax,ref_ay,ref_az`).

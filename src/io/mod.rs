@@ -1,9 +1,11 @@
-//! Files and wire formats: CSV, calibration and network files, serial lines and frames.
+//! Files and wire formats: CSV, calibration, network and noise files, serial lines and frames.
 
+pub mod allan_file;
 pub mod atomic;
 pub mod calibration_file;
 pub mod csv;
 pub mod frame;
+pub mod kalibr;
 pub mod line;
 pub mod paths;
 pub mod references;

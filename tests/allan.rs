@@ -1,0 +1,247 @@
+//! Noise figures from the Allan deviation (docs/noise.md): on simulated static recordings of
+//! known white-noise density N and bias random walk K, the estimates lie near the truth and
+//! within their stated uncertainties; `calflow allan` writes ALLAN.json and the Kalibr yaml,
+//! and refuses, writing nothing, what would give figures the data does not.
+
+mod common;
+
+use calflow::io::allan_file::AllanFile;
+use calflow::noise::Recording;
+use calflow::sim::{rest, RestConfig, SensorConfig};
+
+const N: f64 = 1e-3;
+const K: f64 = 1e-4;
+
+/// The figures of a one-hour static recording at 100 Hz of the sensor of `seed`.
+fn one_hour(seed: u64) -> AllanFile {
+    let scenario = rest(&RestConfig {
+        seed,
+        rate: 100.0,
+        duration: 3600.0,
+        sensor: SensorConfig {
+            noise_std: 0.0,
+            noise_density: N,
+            bias_walk: K,
+            ..SensorConfig::default()
+        },
+        ..RestConfig::default()
+    })
+    .unwrap();
+    let mut recording = Recording::new(1000.0);
+    for r in &scenario.readings {
+        recording.push(r.t, [r.a.x, r.a.y, r.a.z]).unwrap();
+    }
+    AllanFile::of(&recording)
+}
+
+#[test]
+fn one_hour_gives_n_and_k_within_their_bounds_and_intervals() {
+    let seeds = [31, 32, 33, 34, 35];
+    let (mut n_inside, mut k_inside, mut checks) = (0, 0, 0);
+    for seed in seeds {
+        let allan = one_hour(seed);
+        for (axis, figures) in allan.axes.iter() {
+            let n = figures.noise_density.expect("white noise seen");
+            let k = figures.random_walk.expect("random walk seen");
+            eprintln!(
+                "seed {seed} {axis}: N {:.4e} ± {:.1e} ({:+.2} %), K {:.4e} ± {:.1e} ({:+.1} %)",
+                n.value,
+                n.std,
+                100.0 * (n.value / N - 1.0),
+                k.value,
+                k.std,
+                100.0 * (k.value / K - 1.0)
+            );
+            assert!(
+                (n.value / N - 1.0).abs() < 0.10,
+                "seed {seed} {axis}: N {n:?}"
+            );
+            assert!(
+                (k.value / K - 1.0).abs() < 0.25,
+                "seed {seed} {axis}: K {k:?}"
+            );
+            // about 95 % intervals: twice the standard deviation
+            n_inside += ((n.value - N).abs() <= 2.0 * n.std) as usize;
+            k_inside += ((k.value - K).abs() <= 2.0 * k.std) as usize;
+            checks += 1;
+            // the minimum of N²/τ + K²τ/3 lies at √3·N/K ≈ 17 s
+            let b = figures
+                .bias_instability
+                .expect("a minimum inside the curve");
+            assert!((5.0..60.0).contains(&b.tau), "seed {seed} {axis}: {b:?}");
+        }
+    }
+    assert!(
+        n_inside * 5 >= checks * 4,
+        "N inside 2σ in {n_inside} of {checks}"
+    );
+    assert!(
+        k_inside * 5 >= checks * 4,
+        "K inside 2σ in {k_inside} of {checks}"
+    );
+}
+
+fn text(output: &std::process::Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+#[test]
+fn the_command_writes_allan_json_and_the_kalibr_yaml() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = common::calflow(
+        dir.path(),
+        &[
+            "sim",
+            "static",
+            "--seed",
+            "3",
+            "--out",
+            "rest.csv",
+            "--duration",
+            "600",
+            "--rate",
+            "100",
+            "--noise",
+            "0",
+            "--noise-density",
+            "0.002",
+            "--bias-walk",
+            "0.002",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let out = common::calflow(
+        dir.path(),
+        &[
+            "allan",
+            "--input",
+            "rest.csv",
+            "--output",
+            "allan.json",
+            "--kalibr",
+            "imu.yaml",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let stderr = text(&out);
+    assert!(stderr.contains("x: N "), "{stderr}");
+    let allan = AllanFile::load(&dir.path().join("allan.json")).unwrap();
+    assert_eq!(allan.curve.samples, 60_000);
+    let yaml = std::fs::read_to_string(dir.path().join("imu.yaml")).unwrap();
+    let value = |key: &str| -> f64 {
+        let line = yaml
+            .lines()
+            .find(|l| l.starts_with(&format!("{key}:")))
+            .unwrap_or_else(|| panic!("no {key} in {yaml}"));
+        line.split(':')
+            .nth(1)
+            .unwrap()
+            .split('#')
+            .next()
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    };
+    // the larger axis figure, so at least every axis's
+    let largest = |f: &dyn Fn(&calflow::noise::AxisFigures) -> f64| {
+        allan.axes.iter().map(|(_, a)| f(a)).fold(0.0, f64::max)
+    };
+    let density = value("accelerometer_noise_density");
+    let walk = value("accelerometer_random_walk");
+    assert!((density / largest(&|a| a.noise_density.unwrap().value) - 1.0).abs() < 1e-5);
+    assert!((walk / largest(&|a| a.random_walk.unwrap().value) - 1.0).abs() < 1e-5);
+    assert!((density / 0.002 - 1.0).abs() < 0.1, "{yaml}");
+    assert!((walk / 0.002 - 1.0).abs() < 0.35, "{yaml}");
+    assert_eq!(value("update_rate"), 100.0);
+}
+
+#[test]
+fn what_would_give_figures_the_data_does_not_is_refused_and_nothing_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("allan.json"), "previous").unwrap();
+    std::fs::write(d.join("imu.yaml"), "previous").unwrap();
+    let unchanged = || {
+        assert_eq!(
+            std::fs::read_to_string(d.join("allan.json")).unwrap(),
+            "previous"
+        );
+        assert_eq!(
+            std::fs::read_to_string(d.join("imu.yaml")).unwrap(),
+            "previous"
+        );
+    };
+    let refused = |args: &[&str]| {
+        let out = common::calflow(d, args);
+        let stderr = text(&out);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {stderr}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
+        stderr
+    };
+    let allan = [
+        "allan",
+        "--input",
+        "rest.csv",
+        "--output",
+        "allan.json",
+        "--kalibr",
+        "imu.yaml",
+    ];
+
+    // white noise alone: no random walk to give Kalibr
+    let out = common::calflow(
+        d,
+        &[
+            "sim",
+            "static",
+            "--seed",
+            "1",
+            "--out",
+            "rest.csv",
+            "--duration",
+            "60",
+            "--noise",
+            "0.01",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let err = refused(&allan);
+    assert!(err.contains("random walk"), "{err}");
+    assert!(err.contains("imu.yaml not written"), "{err}");
+    unchanged();
+
+    // a sample missing: the deviation of a broken recording is no deviation
+    let csv = std::fs::read_to_string(d.join("rest.csv")).unwrap();
+    let mut lines: Vec<&str> = csv.lines().collect();
+    lines.remove(1000);
+    std::fs::write(d.join("rest.csv"), lines.join("\n")).unwrap();
+    let err = refused(&allan);
+    assert!(
+        err.starts_with("error: rest.csv:1001: gap of 0.020000 s"),
+        "{err}"
+    );
+    unchanged();
+
+    let err = refused(&[
+        "allan",
+        "--input",
+        "rest.csv",
+        "--output",
+        "allan.json",
+        "--max-tau",
+        "0",
+    ]);
+    assert!(
+        err.starts_with("error: calflow allan: --max-tau must be above 0"),
+        "{err}"
+    );
+    let err = refused(&["allan", "--input", "rest.csv", "--output", "rest.csv"]);
+    assert!(err.starts_with("error: calflow allan:"), "{err}");
+    unchanged();
+    let leftovers: Vec<_> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(leftovers.len(), 3, "no temporary left: {leftovers:?}");
+}
