@@ -1,6 +1,7 @@
 //! The stage kinds. Each file is one kind: its [`KindSpec`] (ports and keys, used to validate
 //! pipeline files and to write the reference in `docs/pipeline.md`) and its loop.
 
+pub mod allan;
 pub mod command;
 pub mod correct;
 pub mod infer;
@@ -285,6 +286,7 @@ pub fn kinds() -> &'static [&'static KindSpec] {
         &infer::SPEC,
         &correct::SPEC,
         &record::SPEC,
+        &allan::SPEC,
         &command::SPEC,
     ]
 }
