@@ -1,6 +1,6 @@
 //! `calflow report --calibration CAL.json [--recording REC.csv [--references REFS.toml]]
 //! [--verify VERIFY.csv (--truth TRUTH.json | a table CSV with ref_ax,ref_ay,ref_az)
-//! [--network NET.json]]
+//! [--network NET.json]] [--allan ALLAN.json]
 //! --output report.html [--figures DIR] [--format svg|png]`.
 
 use std::path::PathBuf;
@@ -30,6 +30,9 @@ pub struct ReportArgs {
     /// its per-axis MSE and correlation, the paper's Table 1.
     #[arg(long, requires = "verify", value_name = "NET.json")]
     pub network: Option<PathBuf>,
+    /// The noise figures of a static recording (`calflow allan`): the log-log Allan plot.
+    #[arg(long, value_name = "ALLAN.json")]
+    pub allan: Option<PathBuf>,
     /// The HTML file to write.
     #[arg(long)]
     pub output: PathBuf,
@@ -49,6 +52,7 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
             ("--references", args.references.as_deref()),
             ("--verify", args.verify.as_deref()),
             ("--truth", args.truth.as_deref()),
+            ("--allan", args.allan.as_deref()),
         ],
         &[("--output", Some(&args.output))],
     )
@@ -67,6 +71,14 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
         verify,
         network: args.network.clone(),
     })?;
+    let allan = match &args.allan {
+        Some(path) => {
+            let file = crate::io::allan_file::AllanFile::load(path)?;
+            let svg = report::noise::svg(&file)?;
+            Some((file, svg))
+        }
+        None => None,
+    };
     let figures = Figure::available(&report);
     if figures.is_empty() {
         tracing::info!("no --recording or --verify: the report has the estimate only");
@@ -87,7 +99,10 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
             }
         }
     }
-    let page = report::html::page(&report, &svgs);
+    let mut page = report::html::page(&report, &svgs);
+    if let Some((file, svg)) = &allan {
+        report::noise::insert(&mut page, &report::noise::section(file, svg));
+    }
     crate::io::atomic::write(&args.output, page.as_bytes())
         .map_err(|e| anyhow!("{}: cannot write: {e}", args.output.display()))?;
     let plural = if svgs.len() == 1 { "figure" } else { "figures" };

@@ -15,13 +15,13 @@ use nalgebra::Vector3;
 
 use super::data::Report;
 
-const AXIS_COLOURS: [RGBColor; 3] = [
+pub(super) const AXIS_COLOURS: [RGBColor; 3] = [
     RGBColor(200, 40, 40),
     RGBColor(30, 150, 30),
     RGBColor(30, 70, 210),
 ];
 const AXES: [&str; 3] = ["x", "y", "z"];
-const FONT: &str = "sans-serif";
+pub(super) const FONT: &str = "sans-serif";
 
 /// How `--figures DIR` writes them.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -208,7 +208,7 @@ impl Figure {
 }
 
 /// Makes the embedded font the one plotters lays text out with (once per process).
-fn register_font() -> anyhow::Result<()> {
+pub(super) fn register_font() -> anyhow::Result<()> {
     static REGISTERED: OnceLock<bool> = OnceLock::new();
     let loaded = REGISTERED.get_or_init(|| {
         plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok()

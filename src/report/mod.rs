@@ -7,10 +7,12 @@
 //!   error on verify data.
 //! - [`figures`] draws them with plotters, as SVG (inlined in the HTML) or PNG.
 //! - [`html`] writes the page.
+//! - [`noise`] adds the Allan deviation of a static recording (`--allan`), on its own.
 
 pub mod data;
 pub mod figures;
 pub mod html;
+pub mod noise;
 
 pub use data::{gather, Inputs, Report, VerifyData};
 pub use figures::{Figure, Format};
