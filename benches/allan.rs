@@ -14,7 +14,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
-use calflow::io::csv::write_samples;
+use calflow::io::csv::{write_samples, Layout};
+use calflow::runtime::records::Sample;
 use calflow::noise::Recording;
 use calflow::sim::{rest, RestConfig, SensorConfig};
 
@@ -80,7 +81,8 @@ fn main() {
         let readings = recording(seconds);
         let n = readings.len();
         let csv = dir.path().join(format!("rest-{seconds}.csv"));
-        write_samples(&csv, &readings).expect("write the recording");
+        let samples: Vec<Sample> = readings.iter().map(Sample::from).collect();
+        write_samples(&csv, &Layout::readings(), &samples).expect("write the recording");
 
         let mut rates = Vec::new();
         let mut last = None;

@@ -12,51 +12,31 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use common::demo::Demo;
 use common::*;
 
 /// The demo with a pass-through lowpass (alpha 1) between the source and the detector, so
 /// that the user's stage is on the calibration path, and the corrected stream recorded.
 fn pipeline_text() -> String {
-    format!(
-        r#"
-[stages.source]
-kind = "sim"
-scenario = "rail"
-seed = 3
-speed = 20
-references = "references.toml"
-
-[stages.smooth]
-kind = "command"
-executable = "{}"
-input = "source"
-alpha = 1.0
-
-[stages.segment]
-kind = "segment"
-input = "smooth"
-
-[stages.integrate]
-kind = "integrate"
-inputs = {{ samples = "segment/samples", segments = "segment/segments" }}
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "references.toml"
-output = "calibration.json"
-
-[stages.correct]
-kind = "correct"
-inputs = {{ samples = "source", calibration = "rls/calibration" }}
-
-[stages.sink]
-kind = "record"
-input = "correct"
-path = "corrected.csv"
-"#,
+    let smooth = format!(
+        "kind = \"command\"\nexecutable = \"{}\"\ninput = \"source\"\nalpha = 1.0",
         example("lowpass").display()
+    );
+    Demo::sim(
+        r#"scenario = "rail"
+        seed = 3
+        speed = 20
+        references = "references.toml""#,
     )
+    .stage("smooth", &smooth)
+    .segment_input("smooth")
+    .rls(
+        r#"references = "references.toml"
+        output = "calibration.json""#,
+    )
+    .corrected()
+    .record("sink", "correct", "corrected.csv")
+    .text()
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -156,7 +136,7 @@ fn inject(run: &Running, dir: &Path, stage: &str, fault: Fault, phase: Phase) {
         .join(format!("calflow-{}-{launcher}", run.name))
         .join(format!("{stage}.checkpoint.json"));
     let rows = || {
-        std::fs::read_to_string(dir.join("corrected.csv"))
+        std::fs::read_to_string(recording_so_far(&dir.join("corrected.csv")))
             .map(|t| t.lines().count().saturating_sub(1))
             .unwrap_or(0)
     };
@@ -267,12 +247,7 @@ fn faults_of_segment() {
     every_fault_of("segment");
 }
 
-/// Open defect: one run in three here, a SIGKILL of `integrate` mid-run ended 0 with a
-/// calibration 1.7e-6 off the fault-free one (same equations), above the 1e-6 this suite
-/// requires; the cause (a regressor not bit-exact after the resume) is not found yet. Run it
-/// with `cargo test --release --test faults -- --ignored`.
 #[test]
-#[ignore = "open defect: a kill of integrate mid-run can end 1.7e-6 off (docs/reliability.md)"]
 fn faults_of_integrate() {
     every_fault_of("integrate");
 }

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use calflow::io::calibration_file::CalibrationFile;
 use calflow::io::references::{self, Reference};
+use common::demo::Demo;
 use common::pty::Device;
 use common::*;
 
@@ -77,33 +78,18 @@ fn session(dir: &Path) -> Session {
 
 fn pipeline(dir: &Path, link: &Path, references: &str, output: &str) -> PathBuf {
     let path = dir.join(format!("{output}.toml"));
-    let text = format!(
-        r#"
-name = "bench"
-
-[stages.source]
-kind = "serial"
-port = "{}"
-rate = 200
-timestamp = "seconds"
-
-[stages.segment]
-kind = "segment"
-input = "source"
-
-[stages.integrate]
-kind = "integrate"
-inputs = {{ samples = "segment/samples", segments = "segment/segments" }}
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "{references}"
-output = "{output}.json"
-"#,
-        link.display()
-    );
-    std::fs::write(&path, text).unwrap();
+    Demo::source(
+        "serial",
+        &format!(
+            "port = \"{}\"\nrate = 200\ntimestamp = \"seconds\"",
+            link.display()
+        ),
+    )
+    .name("bench")
+    .rls(&format!(
+        "references = \"{references}\"\noutput = \"{output}.json\""
+    ))
+    .write(&path);
     path
 }
 
@@ -370,7 +356,7 @@ fn mark_records_have_the_documented_layout() {
     .map(|p| p - base);
     assert_eq!(offsets, [0, 8, 16, 24, 32, 40, 48, 52]);
     assert_eq!(std::mem::size_of::<MarkAck>(), 56);
-    assert_eq!(std::mem::size_of::<CalibrationRecord>(), 400);
+    assert_eq!(std::mem::size_of::<CalibrationRecord>(), 480);
     // The ctypes twins name the same fields in the same order.
     let py = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -418,7 +404,7 @@ fn mark_records_have_the_documented_layout() {
     );
     assert_eq!(
         fields("CalibrationRecord").last().map(String::as_str),
-        Some("motions")
+        Some("suspect_score")
     );
 }
 

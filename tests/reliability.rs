@@ -7,46 +7,35 @@ mod common;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use common::demo::Demo;
 use common::*;
 
 /// The demo (sim → segment → integrate → rls → correct), with its estimator's state kept and
 /// the corrected stream recorded. Paths are relative to the run's directory.
-const DEMO: &str = r#"
-[stages.source]
-kind = "sim"
-scenario = "rail"
-seed = 3
-speed = 20
-references = "references.toml"
+fn demo() -> Demo {
+    with_source(Demo::sim(
+        r#"scenario = "rail"
+        seed = 3
+        speed = 20
+        references = "references.toml""#,
+    ))
+}
 
-[stages.segment]
-kind = "segment"
-input = "source"
-
-[stages.integrate]
-kind = "integrate"
-inputs = { samples = "segment/samples", segments = "segment/segments" }
-
-[stages.rls]
-kind = "rls"
-input = "integrate/regressors"
-references = "references.toml"
-output = "calibration.json"
-state = "state.json"
-
-[stages.correct]
-kind = "correct"
-inputs = { samples = "source", calibration = "rls/calibration" }
-
-[stages.sink]
-kind = "record"
-input = "correct"
-path = "corrected.csv"
-"#;
+/// The demo's stages after `source`.
+fn with_source(source: Demo) -> Demo {
+    source
+        .rls(
+            r#"references = "references.toml"
+        output = "calibration.json"
+        state = "state.json""#,
+        )
+        .corrected()
+        .record("sink", "correct", "corrected.csv")
+}
 
 fn write_demo(dir: &Path) -> std::path::PathBuf {
     let pipeline = dir.join("demo.toml");
-    std::fs::write(&pipeline, DEMO).unwrap();
+    demo().write(&pipeline);
     pipeline
 }
 
@@ -100,7 +89,7 @@ fn assert_same_calibration(dir: &Path, clean_dir: &Path, expected: &[f64]) {
 
 /// The demo run once without faults, in its own directory.
 fn fault_free_calibration() -> (tempfile::TempDir, Vec<f64>) {
-    fault_free_run(DEMO.to_string(), |_| {})
+    fault_free_run(demo().text(), |_| {})
 }
 
 /// `text` run once without faults, in its own directory made ready by `prepare`.
@@ -187,7 +176,8 @@ fn killing_the_source_segment_and_integrate_loses_nothing() {
     let clean = std::thread::spawn(fault_free_calibration);
     let dir = tempfile::tempdir().unwrap();
     // At half the demo's speed, so that the session outlasts the kills.
-    let text = DEMO
+    let text = demo()
+        .text()
         .replace(r#"input = "correct""#, r#"input = "segment/samples""#)
         .replace("speed = 20", "speed = 10");
     let pipeline = dir.path().join("demo.toml");
@@ -233,12 +223,7 @@ fn killing_the_source_segment_and_integrate_loses_nothing() {
 
 /// The demo with a recorded session replayed as its source.
 fn replay_demo() -> String {
-    let source =
-        &DEMO[DEMO.find("[stages.source]").unwrap()..DEMO.find("[stages.segment]").unwrap()];
-    DEMO.replace(
-        source,
-        "[stages.source]\nkind = \"replay\"\npath = \"session.csv\"\nspeed = 10\n\n",
-    )
+    with_source(Demo::source("replay", "path = \"session.csv\"\nspeed = 10")).text()
 }
 
 /// The session the replay demo replays, and its references, from `calflow sim`.
@@ -597,4 +582,74 @@ fn a_pipeline_is_confined_to_its_user() {
         assert_eq!(mode(&dir.path().join(file)), 0o600, "{file}");
     }
     assert_clean(&name);
+}
+
+/// kill -9 of a process that is opening or closing its ports (`calflow list` here, a stage
+/// in a run) can leave a dead node whose details are lost, which iceoryx2's own clean-up
+/// fails on for ever: every later run warned `cannot remove stale resources: InternalError
+/// node=`. The clean-up every run starts with removes such a node.
+#[test]
+fn a_dead_node_whose_details_were_lost_is_removed() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = dir.path().join("demo.toml");
+    Demo::sim("seed = 2\nspeed = 1\nreferences = \"refs.toml\"")
+        .rls(r#"references = "refs.toml""#)
+        .write(&pipeline);
+    let name = unique_name("nodeless");
+    let run = Running::start(dir.path(), &pipeline, &name, &[]);
+    wait_listing(dir.path(), &name, "the demo running", |l| {
+        is_running(l, "source")
+    });
+    let mut killed = Vec::new();
+    let mut unremovable = 0;
+    // The race is met by about one kill in forty; the kills stop once it has been.
+    for i in 0..300u64 {
+        let mut list = std::process::Command::new(CALFLOW)
+            .args(["list", "--pipeline", &name])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(5 + (i * 37) % 400));
+        let _ = list.kill();
+        let _ = list.wait();
+        killed.push(list.id());
+        if i % 10 == 9 {
+            unremovable = try_removing_dead_nodes_of(&killed);
+            if unremovable > 0 {
+                break;
+            }
+        }
+    }
+    assert!(
+        unremovable > 0,
+        "none of {} kills left a dead node that iceoryx2 cannot remove",
+        killed.len()
+    );
+    let removed = eventually(Duration::from_secs(5), || {
+        calflow::runtime::launcher::clean_stale_resources();
+        try_removing_dead_nodes_of(&killed) == 0
+    });
+    assert!(removed, "dead nodes without details left");
+    drop(run);
+    assert_clean(&name);
+}
+
+/// Has iceoryx2 remove each dead node made by one of `pids`; how many it could not remove.
+fn try_removing_dead_nodes_of(pids: &[u32]) -> usize {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    let mut unremovable = 0;
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(dead) = state {
+            let pid = dead.id().pid::<ipc::Service>();
+            if pid.is_ok_and(|p| pids.contains(&(p.value() as u32)))
+                && dead.try_remove_stale_resources().is_err()
+            {
+                unremovable += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    unremovable
 }

@@ -49,9 +49,9 @@ pub fn run(args: &AllanArgs) -> anyhow::Result<()> {
         );
     }
     let mut recording = Recording::new(args.max_tau);
-    for_each_sample(&args.input, Units::MetresPerSecond2, |r| {
+    for_each_sample(&args.input, Units::MetresPerSecond2, |sample| {
         recording
-            .push(r.t, [r.a.x, r.a.y, r.a.z])
+            .push(sample.t, sample.a())
             .map_err(|e| e.to_string())
     })?;
     if recording.samples() < MIN_SAMPLES {

@@ -9,8 +9,9 @@ use anyhow::{anyhow, bail};
 use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineConfig};
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::calib::params::ModelKind;
+use crate::calib::references::{check_face_angle, Faces, DEFAULT_FACE_ANGLE};
 use crate::io::calibration_file::{CalibrationFile, SessionInfo};
-use crate::io::csv::{read_samples, Units};
+use crate::io::csv::{read_readings, Units};
 use crate::io::references;
 
 /// How the numbers in the input file become m/s^2.
@@ -57,6 +58,13 @@ pub struct CalibrateArgs {
     /// The sensor's id, written into the calibration file.
     #[arg(long)]
     pub sensor: Option<String>,
+    /// `auto`: a rest no reference declares is declared the face its mean points to, when
+    /// within `--face-angle` of a sensor axis (`marked`: only references declare faces).
+    #[arg(long, default_value_t = Faces::default())]
+    pub faces: Faces,
+    /// With `--faces auto`: how far a rest's mean may point from a sensor axis, degrees.
+    #[arg(long, default_value_t = DEFAULT_FACE_ANGLE)]
+    pub face_angle: f64,
 }
 
 fn three(values: &Option<Vec<f64>>, option: &str) -> anyhow::Result<[f64; 3]> {
@@ -95,6 +103,7 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
     if !(args.forgetting > 0.0 && args.forgetting <= 1.0) {
         bail!("--forgetting must be in (0, 1]");
     }
+    check_face_angle(args.face_angle).map_err(|m| anyhow!("--face-angle {m}"))?;
     crate::io::paths::check_distinct(
         &[
             ("--input", Some(&args.input)),
@@ -103,7 +112,7 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
         &[("--output", Some(&args.output))],
     )
     .map_err(|m| anyhow!("calflow calibrate: {m}"))?;
-    let readings = read_samples(&args.input, args.units()?)?;
+    let readings = read_readings(&args.input, args.units()?)?;
     let refs = match &args.references {
         Some(path) => references::load(path)?,
         None => Vec::new(),
@@ -114,6 +123,8 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
             gravity: args.gravity,
             forgetting: args.forgetting,
             references: args.references.is_some(),
+            faces: args.faces,
+            face_angle: args.face_angle,
             ..CalibratorConfig::default()
         },
         ..OfflineConfig::default()
@@ -152,7 +163,8 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use crate::calib::testkit::{error_rms, rail_slides, six_face_tumble, true_sensor, Recording};
-    use crate::io::csv::write_samples;
+    use crate::io::csv::{write_samples, Layout};
+    use crate::runtime::records::Sample;
 
     fn args(dir: &std::path::Path, references: bool) -> CalibrateArgs {
         CalibrateArgs {
@@ -166,6 +178,8 @@ mod tests {
             offset: None,
             forgetting: 1.0,
             sensor: Some("imu-7".into()),
+            faces: Faces::Marked,
+            face_angle: DEFAULT_FACE_ANGLE,
         }
     }
 
@@ -175,7 +189,8 @@ mod tests {
         let mut rec = Recording::new(true_sensor(), 200.0, 0.02, 21);
         rail_slides(&mut rec, 4);
         six_face_tumble(&mut rec, 6.0);
-        write_samples(&dir.path().join("run.csv"), &rec.readings).unwrap();
+        let samples: Vec<Sample> = rec.readings.iter().map(Sample::from).collect();
+        write_samples(&dir.path().join("run.csv"), &Layout::readings(), &samples).unwrap();
         std::fs::write(
             dir.path().join("refs.toml"),
             references::to_toml(&rec.references),

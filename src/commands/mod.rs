@@ -4,6 +4,7 @@ pub mod allan;
 pub mod apply;
 pub mod calibrate;
 pub mod discover;
+pub mod known;
 pub mod list;
 pub mod logs;
 pub mod mark;

@@ -8,6 +8,7 @@ use anyhow::{anyhow, bail};
 
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::{atomic, csv, references};
+use crate::runtime::records::Sample;
 use crate::sim::{self, Axis, RailConfig, RestConfig, SensorConfig, TableConfig, TableRun, Truth};
 
 /// The experiment to simulate.
@@ -60,6 +61,9 @@ pub struct SimArgs {
     /// Gravity, m/s^2.
     #[arg(long, default_value_t = STANDARD_GRAVITY)]
     pub gravity: f64,
+    /// table-train only: the pose set, 0 for the designed grid, others for jittered grids [default: 0].
+    #[arg(long)]
+    pub poses: Option<u64>,
     /// Rail only: leave out the six-face tumble.
     #[arg(long)]
     pub no_tumble: bool,
@@ -69,6 +73,10 @@ pub struct SimArgs {
     /// Rail only: slides on each rail, alternately forwards and back [default: 4].
     #[arg(long)]
     pub slides: Option<usize>,
+    /// Rail only: the rail tilted by this many degrees about the fixture's y axis, so that
+    /// its rests are not square to gravity [default: 0, level].
+    #[arg(long, allow_negative_numbers = true)]
+    pub tilt: Option<f64>,
 }
 
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
@@ -93,6 +101,11 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
         bail!("calflow sim: --duration applies to static only; the other runs last as their motions do");
     }
     let (truth, samples): (Truth, usize) = match args.scenario {
+        SimScenario::Rail | SimScenario::TableVerify | SimScenario::Static
+            if args.poses.is_some() =>
+        {
+            bail!("calflow sim: --poses applies to table-train only; the other runs have no poses")
+        }
         SimScenario::Static => {
             refuse_rail_options(args, "a static run has no motions")?;
             let defaults = RestConfig::default();
@@ -104,7 +117,8 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
                 sensor,
             };
             let scenario = sim::rest(&config).map_err(invalid)?;
-            csv::write_samples(&args.out, &scenario.readings)?;
+            let samples: Vec<Sample> = scenario.readings.iter().map(Sample::from).collect();
+            csv::write_samples(&args.out, &csv::Layout::readings(), &samples)?;
             (scenario.truth, scenario.readings.len())
         }
         SimScenario::Rail => {
@@ -117,10 +131,12 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
                 rails: args.rails.clone().unwrap_or(defaults.rails.clone()),
                 slides_per_rail: args.slides.unwrap_or(defaults.slides_per_rail),
                 tumble: !args.no_tumble,
+                tilt: args.tilt.unwrap_or(defaults.tilt),
                 ..defaults
             };
             let scenario = sim::rail(&config).map_err(invalid)?;
-            csv::write_samples(&args.out, &scenario.readings)?;
+            let samples: Vec<Sample> = scenario.readings.iter().map(Sample::from).collect();
+            csv::write_samples(&args.out, &csv::Layout::readings(), &samples)?;
             if let Some(path) = &args.refs {
                 let text = references::to_toml(&scenario.references);
                 atomic::write(path, text.as_bytes())
@@ -136,6 +152,7 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
             let defaults = TableConfig::default();
             let config = TableConfig {
                 seed: args.seed,
+                pose_set: args.poses.unwrap_or(defaults.pose_set),
                 rate: args.rate.unwrap_or(defaults.rate),
                 gravity: args.gravity,
                 sensor,
@@ -170,6 +187,7 @@ fn refuse_rail_options(args: &SimArgs, why: &str) -> anyhow::Result<()> {
         ("--no-tumble", args.no_tumble),
         ("--rails", args.rails.is_some()),
         ("--slides", args.slides.is_some()),
+        ("--tilt", args.tilt.is_some()),
     ];
     if let Some((flag, _)) = given.iter().find(|(_, given)| *given) {
         bail!("calflow sim: {flag} applies to the rail only; {why}");
@@ -202,7 +220,8 @@ mod tests {
             "rail --seed 4 --out {d}/r.csv --truth {d}/t.json --refs {d}/r.toml --no-tumble --rails x,z --slides 2"
         )))
         .unwrap();
-        let readings = csv::read_samples(&dir.path().join("r.csv"), csv::Units::default()).unwrap();
+        let readings =
+            csv::read_readings(&dir.path().join("r.csv"), csv::Units::default()).unwrap();
         let refs = references::load(&dir.path().join("r.toml")).unwrap();
         let truth = Truth::load(&dir.path().join("t.json")).unwrap();
         assert_eq!(refs.len(), 4, "two slides on each of two rails, no tumble");
@@ -243,7 +262,7 @@ mod tests {
              --noise 0 --noise-density 0.001 --bias-walk 0.0002"
         )))
         .unwrap();
-        let readings = csv::read_samples(&dir.path().join("s.csv"), csv::Units::default()).unwrap();
+        let readings = csv::read_readings(&dir.path().join("s.csv"), csv::Units::default()).unwrap();
         assert_eq!(readings.len(), 1000, "20 s at 50 Hz");
         let truth = Truth::load(&dir.path().join("s.json")).unwrap();
         assert_eq!((truth.noise_density, truth.bias_walk), (0.001, 0.0002));

@@ -4,12 +4,14 @@ pub mod allan_file;
 pub mod atomic;
 pub mod calibration_file;
 pub mod csv;
+pub mod fields;
 pub mod frame;
 pub mod kalibr;
 pub mod line;
 pub mod paths;
 pub mod references;
 pub mod serial;
+pub mod streamed;
 pub mod text;
 pub mod toml_error;
 

@@ -13,7 +13,7 @@ use crate::calib::model::{Model, Reading};
 use crate::calib::params::ModelKind;
 use crate::calib::rls::Rls;
 use crate::io::calibration_file::CalibrationFile;
-use crate::io::csv::{read_samples, read_table, Units};
+use crate::io::csv::{read_readings, read_table, Units};
 use crate::io::references;
 use crate::nn::metrics::Metrics;
 use crate::sim::Truth;
@@ -199,7 +199,7 @@ fn replay(
     kind: ModelKind,
     file: &CalibrationFile,
 ) -> anyhow::Result<Session> {
-    let readings = read_samples(recording, Units::default())?;
+    let readings = read_readings(recording, Units::default())?;
     let refs = match references {
         Some(path) => references::load(path)?,
         None => Vec::new(),
@@ -209,7 +209,7 @@ fn replay(
             model: kind,
             gravity: file.g,
             references: references.is_some(),
-            ..CalibratorConfig::default()
+            ..faces_of(file)
         },
         ..OfflineConfig::default()
     };
@@ -270,6 +270,22 @@ fn replay(
         samples: thin(&readings),
         disagreement,
     })
+}
+
+/// The defaults, with the faces the file was made with (`faces`; absent: marked).
+fn faces_of(file: &CalibrationFile) -> CalibratorConfig {
+    let defaults = CalibratorConfig::default();
+    let faces = &file.extra.get("faces");
+    CalibratorConfig {
+        faces: faces
+            .and_then(|f| f["mode"].as_str())
+            .and_then(|m| m.parse().ok())
+            .unwrap_or(defaults.faces),
+        face_angle: faces
+            .and_then(|f| f["max_angle"].as_f64())
+            .unwrap_or(defaults.face_angle),
+        ..defaults
+    }
 }
 
 /// The face pointing up at a rest: the axis along which the specific force mostly lies.
@@ -363,7 +379,7 @@ type Known = (Vec<f64>, Vec<Vector3<f64>>, Vec<[f64; 3]>);
 fn known_readings(data: &VerifyData) -> anyhow::Result<Known> {
     Ok(match data {
         VerifyData::Truth { samples, truth } => {
-            let readings = read_samples(samples, Units::default())?;
+            let readings = read_readings(samples, Units::default())?;
             let truth = Truth::load(truth)?;
             (
                 readings.iter().map(|r| r.t).collect(),
@@ -378,8 +394,8 @@ fn known_readings(data: &VerifyData) -> anyhow::Result<Known> {
             let rows = read_table(path)?;
             (
                 rows.iter().map(|r| r.t).collect(),
-                rows.iter().map(|r| Vector3::from(r.a)).collect(),
-                rows.iter().map(|r| r.reference).collect(),
+                rows.iter().map(|r| Vector3::from(r.a())).collect(),
+                rows.iter().map(|r| r.reference()).collect(),
             )
         }
     })

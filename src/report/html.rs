@@ -38,6 +38,7 @@ pub fn page(report: &Report, figures: &[(Figure, String)]) -> String {
     );
     header(report, &mut out);
     summary(report, &mut out);
+    suspects(report, &mut out);
     if let Some(verify) = &report.verify {
         let _ = writeln!(
             out,
@@ -198,6 +199,7 @@ fn summary(report: &Report, out: &mut String) {
     }
     out.push_str("</table>\n");
     equations(&file.equations, out);
+    rest_faces(file, out);
     if let Some(Value::Array(hints)) = file.extra.get("observability") {
         match hints.as_slice() {
             [] => out.push_str("<p id=\"observability\">every parameter is determined</p>\n"),
@@ -276,7 +278,8 @@ fn equations(equations: &Value, out: &mut String) {
             let _ = writeln!(
                 out,
                 "<li>motion {} ({:.2}–{:.2} s): {}</li>",
-                r["motion"],
+                // Numbered from 1, as the marks are.
+                r["motion"].as_u64().map_or(0, |m| m + 1),
                 r["t0"].as_f64().unwrap_or(f64::NAN),
                 r["t1"].as_f64().unwrap_or(f64::NAN),
                 escape(r["reason"].as_str().unwrap_or(""))
@@ -284,6 +287,47 @@ fn equations(equations: &Value, out: &mut String) {
         }
         out.push_str("</ul>\n");
     }
+}
+
+/// The slides whose residual is an outlier among the slides' (docs/method.md, suspect
+/// slides), each named as the operator gave it, with how to drop it if it was misread.
+fn suspects(report: &Report, out: &mut String) {
+    let suspects = report.calibration.equations["suspect"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    if suspects.is_empty() {
+        return;
+    }
+    let recording = report
+        .session
+        .as_ref()
+        .map_or("SESSION.csv".into(), |s| s.recording.display().to_string());
+    out.push_str(
+        "<section id=\"suspect\"><h2>Suspect slides</h2>\n<p>These slides' residuals are \
+         outliers among the slides' (modified z-score above 3.5): check their caliper readings. \
+         A misread one still weighs on the estimate; to drop it, make its entry in the references \
+         file <code>kind = \"ignore\"</code> and calibrate again.</p>\n<ul>\n",
+    );
+    for s in &suspects {
+        let number = s["reference"].as_u64().unwrap_or(0);
+        let _ = writeln!(
+            out,
+            "<li>reference {number} (slide {}, {} m; motion {number}, {:.2}–{:.2} s): residual \
+             {:.4} m, modified z {:.1}. Drop it: make <code>[[reference]]</code> number {number} \
+             <code>kind = \"ignore\"</code>, then <code>calflow calibrate --input {} \
+             --references REFS.toml --output {}</code></li>",
+            escape(s["axis"].as_str().unwrap_or("?")),
+            s["distance"].as_f64().unwrap_or(f64::NAN),
+            s["t0"].as_f64().unwrap_or(f64::NAN),
+            s["t1"].as_f64().unwrap_or(f64::NAN),
+            s["residual"].as_f64().unwrap_or(f64::NAN),
+            s["score"].as_f64().unwrap_or(f64::NAN),
+            escape(&recording),
+            escape(&report.calibration_path.display().to_string()),
+        );
+    }
+    out.push_str("</ul></section>\n");
 }
 
 /// Per-axis MSE and the correlation coefficient: raw, corrected, the network's and the paper's.
@@ -319,6 +363,46 @@ fn table1(verify: &super::data::Verify, out: &mut String) {
             m.mse[1],
             m.mse[2],
             m.correlation
+        );
+    }
+    out.push_str("</table>\n");
+}
+
+/// Every rest with its face, how it was declared and its angle off that face, from the
+/// file's `rests`; the undeclared ones counted by the magnitude of gravity only.
+fn rest_faces(file: &crate::io::calibration_file::CalibrationFile, out: &mut String) {
+    let Some(rests) = file.extra.get("rests").and_then(Value::as_array) else {
+        return;
+    };
+    let faces = file.extra.get("faces");
+    let mode = faces.and_then(|f| f["mode"].as_str()).unwrap_or("marked");
+    let _ = writeln!(
+        out,
+        "<h3>Rests and their faces</h3>\n<p>faces {}{}; an undeclared rest counts by the \
+         magnitude of gravity only, its face is the sensor axis nearest its mean</p>\n\
+         <table id=\"rests\"><tr><th>rest</th><th>t0 (s)</th><th>t1 (s)</th>\
+         <th class=\"name\">face</th><th class=\"name\">declared by</th>\
+         <th>angle off the face (°)</th></tr>",
+        escape(mode),
+        match faces.and_then(|f| f["max_angle"].as_f64()) {
+            Some(angle) if mode == "auto" => format!(" (within {angle}° of an axis)"),
+            _ => String::new(),
+        }
+    );
+    let number =
+        |v: &Value, digits: usize| v.as_f64().map_or("–".into(), |v| format!("{v:.digits$}"));
+    for (i, rest) in rests.iter().enumerate() {
+        let text = |key: &str| escape(rest[key].as_str().unwrap_or("–"));
+        let _ = writeln!(
+            out,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td class=\"name\">{}</td>\
+             <td class=\"name\">{}</td><td>{}</td></tr>",
+            i + 1,
+            number(&rest["t0"], 2),
+            number(&rest["t1"], 2),
+            text("face"),
+            text("by"),
+            number(&rest["angle"], 2)
         );
     }
     out.push_str("</table>\n");

@@ -76,7 +76,8 @@ enum Stream {
     RailNoise = 2,
     TableTrainNoise = 3,
     TableVerifyNoise = 4,
-    RestNoise = 5,
+    TablePoses = 5,
+    RestNoise = 6,
 }
 
 fn rng(seed: u64, stream: Stream) -> ChaCha8Rng {

@@ -6,17 +6,20 @@
 //! `Train` is 24 constant-acceleration experiments (gravity projected by the angles plus the
 //! centripetal `ω²r`, up to 1.5 g); `Verify` varies the angles and the spin periodically.
 //! The seed selects the sensor and the run selects the motion, so a network trained on one
-//! run of a seed can be checked on the other.
+//! run of a seed can be checked on the other. `pose_set` selects the 24 training poses: 0 is
+//! the designed grid, any other value the same grid with every pose moved at random within
+//! its cell, so that a network can be checked on sessions that did not share their poses.
 
 use std::f64::consts::PI;
 
 use nalgebra::{Rotation3, Vector3};
+use rand::RngExt;
 
 use super::sensor::{Sensor, SensorConfig};
 use super::truth::{MotionKind, MotionTime, Truth};
 use super::{duration, positive, sample_rate, ConfigError, Stream};
 use crate::calib::model::STANDARD_GRAVITY;
-use crate::io::csv::TableRow;
+use crate::runtime::records::Sample;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TableRun {
@@ -30,6 +33,8 @@ pub enum TableRun {
 pub struct TableConfig {
     /// Selects the sensor's truth and the noise.
     pub seed: u64,
+    /// Selects the training poses: 0 for the designed grid, others for jittered grids.
+    pub pose_set: u64,
     /// Sample rate, Hz.
     pub rate: f64,
     /// m/s^2.
@@ -47,6 +52,7 @@ impl Default for TableConfig {
     fn default() -> Self {
         Self {
             seed: 0,
+            pose_set: 0,
             rate: 100.0,
             gravity: STANDARD_GRAVITY,
             sensor: SensorConfig::default(),
@@ -71,7 +77,7 @@ impl TableConfig {
 /// A simulated table run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TableScenario {
-    pub rows: Vec<TableRow>,
+    pub rows: Vec<Sample>,
     pub truth: Truth,
 }
 
@@ -108,12 +114,20 @@ const ROLLS_DEG: [f64; 6] = [0.0, 60.0, 120.0, 180.0, 240.0, 300.0];
 const PITCHES_DEG: [f64; 4] = [-75.0, -25.0, 25.0, 75.0];
 
 /// The 24 training experiments: every roll with every pitch, the spin level cycling so that
-/// it is not tied to either angle.
+/// it is not tied to either angle. A pose set other than 0 moves each pose to a random place
+/// in its grid cell (roll within its 60°, pitch within the band halfway to its neighbours).
 fn training_states(config: &TableConfig) -> Vec<TableState> {
+    let mut jitter = super::rng(config.pose_set, Stream::TablePoses);
+    let mut offset = |half_width: f64| match config.pose_set {
+        0 => 0.0,
+        _ => half_width * jitter.random_range(-1.0..1.0),
+    };
     let mut states = Vec::with_capacity(ROLLS_DEG.len() * PITCHES_DEG.len());
     for (i, roll) in ROLLS_DEG.iter().enumerate() {
         for (j, pitch) in PITCHES_DEG.iter().enumerate() {
             let centripetal = SPIN_LEVELS[(i + j) % SPIN_LEVELS.len()] * config.gravity;
+            let roll = roll + offset(30.0);
+            let pitch = pitch + offset(25.0);
             states.push(TableState {
                 roll: roll.to_radians(),
                 pitch: pitch.to_radians(),
@@ -158,11 +172,7 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
     let mut row = |t: f64, state: TableState| {
         let reference = state.specific_force(config.radius, config.gravity);
         let a = sensor.read(&reference);
-        TableRow {
-            t,
-            a: [a.x, a.y, a.z],
-            reference: [reference.x, reference.y, reference.z],
-        }
+        Sample::with_reference(t, [a.x, a.y, a.z], [reference.x, reference.y, reference.z])
     };
 
     let (rows, motions) = match run {
@@ -170,7 +180,7 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
             let per_experiment =
                 ((config.experiment_duration * config.rate).round() as usize).max(1);
             let states = training_states(config);
-            let rows: Vec<TableRow> = (0..states.len() * per_experiment)
+            let rows: Vec<Sample> = (0..states.len() * per_experiment)
                 .map(|i| row(i as f64 / config.rate, states[i / per_experiment]))
                 .collect();
             let motions = (0..states.len())
@@ -183,7 +193,7 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
             (rows, motions)
         }
         TableRun::Verify => {
-            let rows: Vec<TableRow> = super::sample_times(config.rate, config.verify_duration)
+            let rows: Vec<Sample> = super::sample_times(config.rate, config.verify_duration)
                 .map(|t| row(t, verification_state(t, config)))
                 .collect();
             let motions = vec![MotionTime {
@@ -245,11 +255,11 @@ mod tests {
         assert_eq!(scenario.truth.motions.len(), 24);
         let mut per_level = [0; 4];
         for (k, state) in training_states(&TableConfig::default()).iter().enumerate() {
-            let expected = scenario.rows[k * 800].reference;
+            let expected = scenario.rows[k * 800].reference();
             let expected = Vector3::from(expected);
             for r in &scenario.rows[k * 800..(k + 1) * 800] {
                 assert_eq!(
-                    Vector3::from(r.reference),
+                    Vector3::from(r.reference()),
                     expected,
                     "constant within experiment"
                 );
@@ -272,7 +282,7 @@ mod tests {
         let largest = scenario
             .rows
             .iter()
-            .map(|r| Vector3::from(r.reference).norm())
+            .map(|r| Vector3::from(r.reference()).norm())
             .fold(0.0, f64::max);
         assert!((largest - 1.5 * g).abs() < 1e-9, "{largest}");
     }
@@ -282,8 +292,8 @@ mod tests {
         for run in [TableRun::Train, TableRun::Verify] {
             let scenario = noiseless(2, run);
             for r in &scenario.rows {
-                let back = scenario.truth.model.apply(&Vector3::from(r.a));
-                assert!((back - Vector3::from(r.reference)).norm() < 1e-9);
+                let back = scenario.truth.model.apply(&Vector3::from(r.a()));
+                assert!((back - Vector3::from(r.reference())).norm() < 1e-9);
             }
         }
     }
@@ -300,11 +310,11 @@ mod tests {
             let expected =
                 (g * g + (s.spin_rate.powi(2) * 0.2).powi(2) + (s.spin_acceleration * 0.2).powi(2))
                     .sqrt();
-            assert!((Vector3::from(r.reference).norm() - expected).abs() < 1e-9);
+            assert!((Vector3::from(r.reference()).norm() - expected).abs() < 1e-9);
         }
         // it really varies: each axis swings over more than 1 g
         for axis in 0..3 {
-            let values = scenario.rows.iter().map(|r| r.reference[axis]);
+            let values = scenario.rows.iter().map(|r| r.reference()[axis]);
             let (lo, hi) = values.fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(v), hi.max(v)));
             assert!(hi - lo > g, "axis {axis}: {lo}..{hi}");
         }
@@ -319,7 +329,14 @@ mod tests {
         let train = table(&config, TableRun::Train).unwrap();
         let verify = table(&config, TableRun::Verify).unwrap();
         assert_eq!(train.truth.model, verify.truth.model);
-        assert_eq!(train, table(&config, TableRun::Train).unwrap());
+        // Fields compared one by one: an unknown temperature is NaN, never equal to itself.
+        let values = |s: &TableScenario| -> Vec<_> {
+            let rows = s.rows.iter();
+            rows.map(|r| (r.t, r.a(), r.reference())).collect()
+        };
+        let again = table(&config, TableRun::Train).unwrap();
+        assert_eq!(values(&train), values(&again));
+        assert_eq!(train.truth, again.truth);
         let other = table(&TableConfig { seed: 10, ..config }, TableRun::Train).unwrap();
         assert_ne!(train.truth.model, other.truth.model);
         // and the rail of the same seed has the same sensor too

@@ -2,6 +2,7 @@
 //! and checking that nothing is left behind.
 #![allow(dead_code)]
 
+pub mod demo;
 pub mod pty;
 
 use std::path::{Path, PathBuf};
@@ -48,6 +49,17 @@ pub struct Running {
 
 impl Running {
     pub fn start(dir: &Path, pipeline: &Path, name: &str, extra: &[&str]) -> Self {
+        Self::start_with(dir, pipeline, name, extra, |_| {})
+    }
+
+    /// Like [`Running::start`], with `setup` applied to the command first (its environment).
+    pub fn start_with(
+        dir: &Path,
+        pipeline: &Path,
+        name: &str,
+        extra: &[&str],
+        setup: impl FnOnce(&mut Command),
+    ) -> Self {
         let mut args: Vec<String> = vec![
             "run".into(),
             pipeline.display().to_string(),
@@ -57,18 +69,28 @@ impl Running {
             "0".into(),
         ];
         args.extend(extra.iter().map(|s| s.to_string()));
-        Self::spawn(dir, &args, name)
+        Self::spawn_with(dir, &args, name, setup)
     }
 
     /// `calflow ARGS` in the background: a `run` of pipeline `name`, or a tool reading it.
     pub fn spawn(dir: &Path, args: &[impl AsRef<std::ffi::OsStr>], name: &str) -> Self {
-        let child = Command::new(CALFLOW)
+        Self::spawn_with(dir, args, name, |_| {})
+    }
+
+    fn spawn_with(
+        dir: &Path,
+        args: &[impl AsRef<std::ffi::OsStr>],
+        name: &str,
+        setup: impl FnOnce(&mut Command),
+    ) -> Self {
+        let mut command = Command::new(CALFLOW);
+        command
             .args(args)
             .current_dir(dir)
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start calflow");
+            .stderr(Stdio::piped());
+        setup(&mut command);
+        let child = command.spawn().expect("start calflow");
         Self {
             child,
             name: name.to_string(),
@@ -162,12 +184,32 @@ pub fn is_running(listing: &str, stage: &str) -> bool {
     stage_row(listing, stage).is_some_and(|row| row.get(3) == Some(&"running"))
 }
 
-/// Polls a recording until it has at least `n` rows, which it returns.
+/// Where a recording of `path` is while it is being made: the temporary beside it
+/// (`.NAME.XXXXXX.tmp`, renamed over `path` once the stream ends), else `path` itself.
+pub fn recording_so_far(path: &Path) -> PathBuf {
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    let prefix = format!(".{name}.");
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|entry| entry.path())
+        .find(|p| {
+            let file = p.file_name().unwrap_or_default().to_string_lossy();
+            file.starts_with(&prefix) && file.ends_with(".tmp")
+        })
+        .unwrap_or_else(|| path.to_path_buf())
+}
+
+/// Polls a recording being made until it has at least `n` rows, which it returns.
 pub fn wait_rows(path: &Path, n: usize) -> Vec<Vec<f64>> {
     let mut rows = Vec::new();
     let ok = eventually(Duration::from_secs(10), || {
-        if path.exists() {
-            rows = read_recording(path);
+        let so_far = recording_so_far(path);
+        // Renamed between the look and the read: it is at `path` the next time.
+        if let Ok(text) = std::fs::read_to_string(so_far) {
+            rows = recording_rows(&text);
         }
         rows.len() >= n
     });
@@ -244,10 +286,16 @@ pub fn stage_pid(launcher: i32, stage: &str) -> Option<i32> {
 
 /// SIGKILL to `stage`; returns once the supervisor has started its successor.
 pub fn kill_stage(run: &Running, stage: &str) {
+    kill_child(run, stage, |launcher| stage_pid(launcher, stage));
+}
+
+/// SIGKILL to the child of the launcher that `find` finds (`what` names it); returns once
+/// the supervisor has started its successor.
+pub fn kill_child(run: &Running, what: &str, find: impl Fn(i32) -> Option<i32>) {
     // It may be between a crash and its restart.
     let mut pid = None;
     eventually(Duration::from_secs(10), || {
-        pid = stage_pid(run.pid(), stage);
+        pid = find(run.pid());
         pid.is_some()
     });
     let pid = pid.unwrap_or_else(|| {
@@ -255,13 +303,13 @@ pub fn kill_stage(run: &Running, stage: &str) {
             .iter()
             .map(|p| std::fs::read_to_string(format!("/proc/{p}/cmdline")).unwrap_or_default())
             .collect();
-        panic!("{stage} does not run; the launcher's children: {children:?}")
+        panic!("{what} does not run; the launcher's children: {children:?}")
     });
     unsafe { libc::kill(pid, libc::SIGKILL) };
     assert!(
-        eventually(Duration::from_secs(10), || stage_pid(run.pid(), stage)
+        eventually(Duration::from_secs(10), || find(run.pid())
             .is_some_and(|p| p != pid)),
-        "{stage} was not restarted"
+        "{what} was not restarted"
     );
 }
 
@@ -300,11 +348,13 @@ pub fn write_csv(path: &Path, n: usize, rate: f64, f: impl Fn(f64) -> [f64; 3]) 
     std::fs::write(path, text).expect("write csv");
 }
 
-/// Reads a recording (`t,ax,ay,az,temp,seq,flags`) as rows of numbers.
+/// Reads a recording (`t,ax,ay,az,temp,seq,flags,segment,ref_ax,ref_ay,ref_az`) as rows of numbers.
 pub fn read_recording(path: &Path) -> Vec<Vec<f64>> {
-    std::fs::read_to_string(path)
-        .expect("read recording")
-        .lines()
+    recording_rows(&std::fs::read_to_string(path).expect("read recording"))
+}
+
+fn recording_rows(text: &str) -> Vec<Vec<f64>> {
+    text.lines()
         .skip(1)
         .map(|l| {
             l.split(',')
@@ -349,6 +399,24 @@ pub fn python() -> PathBuf {
         ),
         Err(e) => panic!("no Python at {} ({e}): {setup}", candidate.display()),
     }
+}
+
+/// The Python package of this work tree (`python/`): `command` gets it on `PYTHONPATH`, and
+/// [`python`]'s directory first on `PATH`, so that a stage's `#!/usr/bin/env python3` is the
+/// Python with iceoryx2 and numpy. The tests so run the package as it is in the tree, not a
+/// copy installed earlier.
+pub fn with_python_package(command: &mut Command) {
+    let python = python();
+    let bin = python.parent().expect("python's directory");
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    let mut dirs = vec![bin.to_path_buf()];
+    dirs.extend(std::env::split_paths(&path));
+    command
+        .env("PATH", std::env::join_paths(dirs).expect("PATH"))
+        .env(
+            "PYTHONPATH",
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("python"),
+        );
 }
 
 /// A child process that is stopped (SIGTERM, then SIGKILL of its whole process group) when the
@@ -478,4 +546,81 @@ pub fn equations(path: &Path) -> serde_json::Value {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     json["equations"].clone()
+}
+
+/// Where a test fills the disk: a 64 KiB tmpfs mounted in a directory of its own (as root),
+/// unmounted when dropped even if the test fails; else `/dev/full`, which fails every write.
+pub enum FullDisk {
+    Tmpfs(PathBuf),
+    DevFull,
+}
+
+impl FullDisk {
+    /// A tmpfs at `dir` (made here) if this process may mount one, else `/dev/full`. Says
+    /// on stderr which the test runs on.
+    pub fn at(dir: &Path) -> Self {
+        let mounted = unsafe { libc::geteuid() } == 0
+            && std::fs::create_dir(dir).is_ok()
+            && Command::new("mount")
+                .args(["-t", "tmpfs", "-o", "size=64k", "tmpfs"])
+                .arg(dir)
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+        let disk = match mounted {
+            true => FullDisk::Tmpfs(dir.to_path_buf()),
+            false => FullDisk::DevFull,
+        };
+        match &disk {
+            FullDisk::Tmpfs(dir) => eprintln!("full disk: a 64 KiB tmpfs at {}", dir.display()),
+            FullDisk::DevFull => eprintln!("full disk: /dev/full (no tmpfs could be mounted)"),
+        }
+        disk
+    }
+
+    /// The path to write `name` to on this disk.
+    pub fn file(&self, name: &str) -> PathBuf {
+        match self {
+            FullDisk::Tmpfs(dir) => dir.join(name),
+            FullDisk::DevFull => PathBuf::from("/dev/full"),
+        }
+    }
+}
+
+impl Drop for FullDisk {
+    fn drop(&mut self) {
+        if let FullDisk::Tmpfs(dir) = self {
+            // Lazily: a process of the test may still hold a file open on it.
+            let _ = Command::new("umount").arg("-l").arg(&*dir).status();
+        }
+    }
+}
+
+/// What a run that met a full disk must leave: the previous file at `path` as it was, its
+/// rows so far in `partial` (whole lines, the header first), no temporary. On `/dev/full`,
+/// the device still a device.
+pub fn assert_full_disk_kept_the_previous(disk: &FullDisk, path: &Path, previous: &str) {
+    use std::os::unix::fs::FileTypeExt;
+    match disk {
+        FullDisk::Tmpfs(dir) => {
+            assert_eq!(std::fs::read_to_string(path).unwrap(), previous);
+            let partial = std::fs::read_to_string(path.with_file_name(format!(
+                "{}.partial.csv",
+                path.file_stem().unwrap().to_string_lossy()
+            )))
+            .expect("the rows recorded kept");
+            assert!(partial.starts_with("t,ax,ay,az,"), "{partial:.100}");
+            assert!(partial.ends_with('\n') && partial.lines().count() > 1);
+            let names: Vec<_> = std::fs::read_dir(dir)
+                .unwrap()
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect();
+            assert_eq!(names.len(), 2, "no temporary left: {names:?}");
+        }
+        FullDisk::DevFull => {
+            let kind = std::fs::metadata("/dev/full").unwrap().file_type();
+            assert!(kind.is_char_device(), "/dev/full is still a device");
+        }
+    }
 }
