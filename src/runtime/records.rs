@@ -432,7 +432,7 @@ impl CalibrationRecord {
                 poorly.push(kind.b_index(row));
             }
         }
-        crate::calib::observability::hints(kind, &poorly)
+        crate::calib::observability::hints(kind, &poorly, None)
     }
 
     pub fn model(&self) -> crate::calib::model::Model {
