@@ -54,9 +54,10 @@ fn verify_mse(model: &Model, seed: u64) -> [f64; 3] {
     .expect("table run");
     let mut sum = [0.0; 3];
     for row in &run.rows {
-        let a = model.apply(&Vector3::from(row.a));
+        let a = model.apply(&Vector3::from(row.a()));
+        let reference = row.reference();
         for k in 0..3 {
-            sum[k] += (a[k] - row.reference[k]).powi(2);
+            sum[k] += (a[k] - reference[k]).powi(2);
         }
     }
     sum.map(|s| s / run.rows.len() as f64)

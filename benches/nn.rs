@@ -125,7 +125,7 @@ fn main() {
         table(seed, pose_set, TableRun::Verify),
     );
     let report = nn::train(&train, &config, None).expect("training succeeds");
-    let input: Vec<[f64; 3]> = (0..1 << 20).map(|i| train[i % train.len()].a).collect();
+    let input: Vec<[f64; 3]> = (0..1 << 20).map(|i| train[i % train.len()].a()).collect();
     let mut output = vec![[0.0; 3]; input.len()];
     report.network.infer_batch(&input, &mut output); // warm up
     let mut rates: Vec<f64> = (0..5)

@@ -190,6 +190,9 @@ fn decode_sample(bytes: &[u8]) -> Sample {
         temp: f64_at(40),
         flags: u32_at(48),
         segment: u32_at(52),
+        ref_ax: f64_at(56),
+        ref_ay: f64_at(64),
+        ref_az: f64_at(72),
     }
 }
 

@@ -14,7 +14,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use calflow::io::calibration_file::CalibrationFile;
-use calflow::io::csv::{read_samples, Units};
+use calflow::io::csv::{read_readings, Units};
 use calflow::runtime::port::Output;
 use calflow::runtime::records::{
     CalibrationRecord, MarkAck, Record, ReferenceRecord, RegressorRecord, RestFields, Sample,
@@ -442,7 +442,7 @@ fn apply_equals_calflow_apply() {
     let model = CalibrationFile::load(&d.join("truth.json"))
         .unwrap()
         .model();
-    let raw = read_samples(&d.join("raw.csv"), Units::MetresPerSecond2).unwrap();
+    let raw = read_readings(&d.join("raw.csv"), Units::MetresPerSecond2).unwrap();
     let printed = read_recording(&d.join("rust.csv"));
     assert!(raw.len() > 1000, "only {} samples", raw.len());
     assert_eq!(python.len(), raw.len());
