@@ -15,8 +15,8 @@ use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use calflow::io::csv::{write_samples, Layout};
-use calflow::runtime::records::Sample;
 use calflow::noise::Recording;
+use calflow::runtime::records::Sample;
 use calflow::sim::{rest, RestConfig, SensorConfig};
 
 const RATE: f64 = 1000.0;

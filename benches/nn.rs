@@ -16,8 +16,8 @@ use std::process::Command;
 use std::time::Instant;
 
 use calflow::io::csv::write_table;
-use calflow::runtime::records::Sample;
 use calflow::nn::{self, TrainConfig, TrainMode};
+use calflow::runtime::records::Sample;
 use calflow::sim::{self, SensorConfig, TableConfig, TableRun};
 
 // Shared with tests/nn.rs; the benchmark needs only its least-squares calibration fit.

@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 
 use super::discover;
 use super::tap::{follow, Joint};
-use crate::io::streamed::Streamed;
 use crate::io::csv::Layout;
+use crate::io::streamed::Streamed;
 use crate::runtime::records::{Record, Sample};
 use crate::stages::record::push_rows;
 

@@ -351,7 +351,12 @@ impl StatusView {
             .as_deref()
             .filter(|p| written_by_this_run(p))
             .and_then(|p| CalibrationFile::load(p).ok());
-        lines.extend(this_runs_file.as_ref().map(rest_face_lines).unwrap_or_default());
+        lines.extend(
+            this_runs_file
+                .as_ref()
+                .map(rest_face_lines)
+                .unwrap_or_default(),
+        );
         let worst = worst_error(record);
         let hints = record.hints();
         let converged = record.unobservable == 0 && worst < self.target_std;

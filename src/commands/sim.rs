@@ -262,7 +262,8 @@ mod tests {
              --noise 0 --noise-density 0.001 --bias-walk 0.0002"
         )))
         .unwrap();
-        let readings = csv::read_readings(&dir.path().join("s.csv"), csv::Units::default()).unwrap();
+        let readings =
+            csv::read_readings(&dir.path().join("s.csv"), csv::Units::default()).unwrap();
         assert_eq!(readings.len(), 1000, "20 s at 50 Hz");
         let truth = Truth::load(&dir.path().join("s.json")).unwrap();
         assert_eq!((truth.noise_density, truth.bias_walk), (0.001, 0.0002));

@@ -325,7 +325,11 @@ mod tests {
         };
         let (curve, factors) = exact_curve(&truth, 360_000);
         let figures = AxisFigures::fit(&curve, 1, &factors);
-        assert!((figures.fit.floor / truth.floor - 1.0).abs() < 1e-6, "{:?}", figures.fit);
+        assert!(
+            (figures.fit.floor / truth.floor - 1.0).abs() < 1e-6,
+            "{:?}",
+            figures.fit
+        );
         let n = figures.noise_density.unwrap();
         let k = figures.random_walk.unwrap();
         assert!((n.value - 1e-3).abs() < 1e-9, "{n:?}");

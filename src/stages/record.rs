@@ -14,8 +14,8 @@ use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
-use crate::io::streamed::{Progress, Streamed};
 use crate::io::csv::Layout;
+use crate::io::streamed::{Progress, Streamed};
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, OutputPort};
