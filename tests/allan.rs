@@ -71,6 +71,7 @@ fn one_hour_gives_n_and_k_within_their_bounds_and_intervals() {
             assert!((5.0..60.0).contains(&b.tau), "seed {seed} {axis}: {b:?}");
         }
     }
+    eprintln!("inside 2σ: N in {n_inside} of {checks}, K in {k_inside} of {checks}");
     assert!(
         n_inside * 5 >= checks * 4,
         "N inside 2σ in {n_inside} of {checks}"

@@ -80,8 +80,8 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
         None => None,
     };
     let figures = Figure::available(&report);
-    if figures.is_empty() {
-        tracing::info!("no --recording or --verify: the report has the estimate only");
+    if figures.is_empty() && allan.is_none() {
+        tracing::info!("no --recording, --verify or --allan: the report has the estimate only");
     }
     let svgs = figures
         .iter()
@@ -105,7 +105,8 @@ pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
     }
     crate::io::atomic::write(&args.output, page.as_bytes())
         .map_err(|e| anyhow!("{}: cannot write: {e}", args.output.display()))?;
-    let plural = if svgs.len() == 1 { "figure" } else { "figures" };
-    println!("wrote {} ({} {plural})", args.output.display(), svgs.len());
+    let drawn = svgs.len() + usize::from(allan.is_some());
+    let plural = if drawn == 1 { "figure" } else { "figures" };
+    println!("wrote {} ({drawn} {plural})", args.output.display());
     Ok(())
 }

@@ -89,10 +89,11 @@ impl AllanFile {
             Some(needed) if needed <= self.duration => {
                 format!("K within {percent:.0} % on every axis")
             }
-            Some(needed) => format!(
-                "record {:.0} more minutes for K within {percent:.0} %",
-                ((needed - self.duration) / 60.0).ceil()
-            ),
+            Some(needed) => {
+                let minutes = ((needed - self.duration) / 60.0).ceil();
+                let unit = if minutes == 1.0 { "minute" } else { "minutes" };
+                format!("record {minutes:.0} more {unit} for K within {percent:.0} %")
+            }
             None => "no random walk seen yet on every axis: record longer".into(),
         }
     }

@@ -53,6 +53,7 @@ fn draw<DB: DrawingBackend>(
         .configure_mesh()
         .x_desc("averaging time τ, s")
         .y_desc("Allan deviation, m/s²")
+        .y_labels(12)
         .x_label_formatter(&|v| format!("{v:.0e}"))
         .y_label_formatter(&|v| format!("{v:.0e}"))
         .label_style((FONT, 13))
@@ -96,6 +97,14 @@ fn draw<DB: DrawingBackend>(
             ))?;
         }
     }
+    // one legend entry for the dashed lines of every axis
+    chart
+        .draw_series(std::iter::empty::<PathElement<(f64, f64)>>())?
+        .label("dashed: fitted N/√τ and K·√(τ/3)")
+        .legend(|(x, y)| {
+            let dash = |from: i32| PathElement::new([(from, 0), (from + 6, 0)], BLACK.mix(0.6));
+            EmptyElement::at((x, y)) + dash(0) + dash(12)
+        });
     chart
         .configure_series_labels()
         .position(SeriesLabelPosition::UpperRight)
