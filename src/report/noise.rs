@@ -123,7 +123,7 @@ pub fn section(allan: &AllanFile, svg: &str) -> String {
          <p>The overlapping Allan deviation of the static recording ({:.0} s at {:.2} Hz) per \
          axis, with ±1σ bars; dashed: the fitted white-noise line N/√τ (slope −1/2, read at \
          τ = 1 s) and random-walk line K·√(τ/3) (slope +1/2, read at τ = 3 s). The bias \
-         instability is the curve's minimum over 0.664. {}.</p>\n\
+         instability is the curve's minimum over 0.664. For the random walk: {}.</p>\n\
          <table id=\"noise\"><tr><th class=\"name\">axis</th><th>N, m/s²/√Hz</th>\
          <th>B, m/s²</th><th>at τ, s</th><th>K, m/s³/√Hz</th></tr>\n",
         allan.duration,
