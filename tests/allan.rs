@@ -246,3 +246,56 @@ fn what_would_give_figures_the_data_does_not_is_refused_and_nothing_written() {
         .collect();
     assert_eq!(leftovers.len(), 3, "no temporary left: {leftovers:?}");
 }
+
+/// Ctrl-C is how a live static recording ends: the allan stage then writes the deviation of
+/// everything it received, though no periodic rewrite was due (`every` is an hour).
+#[test]
+fn a_live_recording_stopped_by_ctrl_c_writes_its_deviation() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = common::calflow(
+        d,
+        &[
+            "sim",
+            "static",
+            "--seed",
+            "4",
+            "--out",
+            "rest.csv",
+            "--duration",
+            "600",
+            "--rate",
+            "100",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let pipeline = d.join("rest.toml");
+    std::fs::write(
+        &pipeline,
+        "name = \"rest\"\n\n[stages.source]\nkind = \"replay\"\npath = \"rest.csv\"\n\n\
+         [stages.allan]\nkind = \"allan\"\ninput = \"source\"\noutput = \"allan.json\"\n\
+         every = 3600.0\n",
+    )
+    .unwrap();
+    let name = common::unique_name("allan_live");
+    let mut run = common::Running::start(d, &pipeline, &name, &[]);
+    common::wait_listing(d, &name, "the source and allan running", |l| {
+        common::is_running(l, "source") && common::is_running(l, "allan")
+    });
+    // let some samples through (the replay is in real time), then stop the run
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    assert!(!d.join("allan.json").exists(), "no rewrite was due");
+    run.signal(libc::SIGINT);
+    let status = run
+        .wait_timeout(std::time::Duration::from_secs(20))
+        .expect("the run ends");
+    assert!(status.success(), "{}", run.stderr());
+    let allan = AllanFile::load(&d.join("allan.json")).expect("written at the stop");
+    assert!(
+        allan.curve.samples > 0 && allan.curve.samples < 60_000,
+        "stopped mid-stream: {} samples",
+        allan.curve.samples
+    );
+    assert!((allan.rate - 100.0).abs() < 1e-6, "{}", allan.rate);
+    common::assert_clean(&name);
+}

@@ -1,7 +1,7 @@
 //! `kind = "allan"`: the Allan deviation of a live static recording (docs/noise.md). Folds
 //! every sample into the streaming estimator, rewrites the ALLAN.json atomically every
-//! `every` seconds of recording and at the end, and logs the figures with how much longer to
-//! record for the random walk.
+//! `every` seconds of recording and at the end (its input's, or Ctrl-C), and logs the figures
+//! with how much longer to record for the random walk.
 //!
 //! Its state is the estimator's ring of running sums (tens of megabytes at 1 kHz), too big to
 //! checkpoint twice a second, so a restarted stage starts the deviation over, as it does after
@@ -158,6 +158,15 @@ impl Stage for Allan {
             self.write()?;
         }
         Ok(())
+    }
+
+    /// Ctrl-C is how a live recording ends (a sensor's stream never does): the deviation of
+    /// everything received is the result, unless the run failed.
+    fn interrupted(&mut self, ctx: &StageContext) -> anyhow::Result<()> {
+        if crate::runtime::checkpoint::run_failed() {
+            return Ok(());
+        }
+        self.finish(ctx)
     }
 
     fn state(&mut self) -> anyhow::Result<&()> {
