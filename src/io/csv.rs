@@ -295,15 +295,17 @@ fn set(sample: &mut Sample, name: &str, text: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Reads a sample file with the columns of its header (or, without one, those of
-/// `headerless`), converting the readings with `units` and checking that time never goes
-/// backwards; `check` may refuse a sample.
-fn read_with(
+/// Hands every row of a sample file to `row` as it is read, without holding the file in
+/// memory: its sample, by the columns of the header (or, without one, those of
+/// `headerless`), the reading converted with `units` and time checked never to go backwards,
+/// and the text of its other columns. An error `row` returns is reported at its line.
+/// Returns the file's layout.
+fn for_each_row(
     path: &Path,
     units: Units,
     headerless: &Layout,
-    mut check: impl FnMut(&Layout, &Sample) -> Result<(), String>,
-) -> Result<SampleFile, CsvError> {
+    mut row: impl FnMut(&Layout, Sample, Vec<String>) -> Result<(), String>,
+) -> Result<Layout, CsvError> {
     let file = File::open(path).map_err(|source| CsvError::Open {
         path: path.into(),
         source,
@@ -314,8 +316,7 @@ fn read_with(
         message,
     };
     let mut columns: Option<Columns> = None;
-    let mut samples = Vec::new();
-    let mut extras = Vec::new();
+    let mut any = false;
     let mut last_t = f64::NEG_INFINITY;
     for (index, line) in BufReader::new(file).lines().enumerate() {
         let number = index + 1;
@@ -357,24 +358,51 @@ fn read_with(
             ));
         }
         sample.set_a(a);
-        check(&cols.layout, &sample).map_err(|m| line_error(number, m))?;
-        samples.push(sample);
-        if !extra.is_empty() {
-            extras.push(extra);
-        }
+        row(&cols.layout, sample, extra).map_err(|m| line_error(number, m))?;
+        any = true;
     }
-    if samples.is_empty() {
+    if !any {
         return Err(CsvError::File {
             path: path.into(),
             message: "no samples".into(),
         });
     }
-    let layout = columns.map_or_else(Layout::readings, |c| c.layout);
+    Ok(columns.map_or_else(Layout::readings, |c| c.layout))
+}
+
+/// Reads a sample file into memory as [`for_each_row`] reads it; `check` may refuse a sample.
+fn read_with(
+    path: &Path,
+    units: Units,
+    headerless: &Layout,
+    mut check: impl FnMut(&Layout, &Sample) -> Result<(), String>,
+) -> Result<SampleFile, CsvError> {
+    let mut samples = Vec::new();
+    let mut extras = Vec::new();
+    let layout = for_each_row(path, units, headerless, |layout, sample, extra| {
+        check(layout, &sample)?;
+        samples.push(sample);
+        if !extra.is_empty() {
+            extras.push(extra);
+        }
+        Ok(())
+    })?;
     Ok(SampleFile {
         layout,
         samples,
         extra: extras,
     })
+}
+
+/// Hands each sample of a sample file to `sample` as it is read, converted with `units`,
+/// without holding the file in memory (a day of samples is gigabytes); an error `sample`
+/// returns is reported at its line.
+pub fn for_each_sample(
+    path: &Path,
+    units: Units,
+    mut sample: impl FnMut(Sample) -> Result<(), String>,
+) -> Result<(), CsvError> {
+    for_each_row(path, units, &Layout::readings(), |_, s, _| sample(s)).map(|_| ())
 }
 
 /// Reads a sample file, converting each reading with `units`.
