@@ -11,7 +11,7 @@ use rand::RngExt;
 
 use super::profile::{minimum_jerk, Excursion};
 use super::sensor::{Sensor, SensorConfig};
-use super::truth::{MotionKind, MotionTime, Truth};
+use super::truth::{MotionKind, MotionTime, RunSettings, Truth};
 use super::{duration, non_negative, positive, sample_rate, ConfigError, Stream};
 use crate::calib::model::{Reading, STANDARD_GRAVITY};
 use crate::io::references::Reference;
@@ -161,17 +161,16 @@ pub fn rail(config: &RailConfig) -> Result<Scenario, ConfigError> {
     Ok(Scenario {
         readings,
         references: plan.references,
-        truth: Truth {
-            model: *sensor.truth(),
-            gravity: config.gravity,
-            noise_std: config.sensor.noise_std,
-            noise_density: config.sensor.noise_density,
-            bias_walk: config.sensor.bias_walk,
-            quantisation: config.sensor.quantisation,
-            rate: config.rate,
-            seed: config.seed,
+        truth: Truth::of(
+            &sensor,
+            &config.sensor,
+            RunSettings {
+                gravity: config.gravity,
+                rate: config.rate,
+                seed: config.seed,
+            },
             motions,
-        },
+        ),
     })
 }
 

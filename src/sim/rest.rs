@@ -4,7 +4,7 @@
 use nalgebra::Vector3;
 
 use super::sensor::{Sensor, SensorConfig};
-use super::truth::Truth;
+use super::truth::{RunSettings, Truth};
 use super::{duration, positive, sample_rate, ConfigError, Stream};
 use crate::calib::model::{Reading, STANDARD_GRAVITY};
 
@@ -60,17 +60,16 @@ pub fn rest(config: &RestConfig) -> Result<RestScenario, ConfigError> {
         .collect();
     Ok(RestScenario {
         readings,
-        truth: Truth {
-            model: *sensor.truth(),
-            gravity: config.gravity,
-            noise_std: config.sensor.noise_std,
-            noise_density: config.sensor.noise_density,
-            bias_walk: config.sensor.bias_walk,
-            quantisation: config.sensor.quantisation,
-            rate: config.rate,
-            seed: config.seed,
-            motions: Vec::new(),
-        },
+        truth: Truth::of(
+            &sensor,
+            &config.sensor,
+            RunSettings {
+                gravity: config.gravity,
+                rate: config.rate,
+                seed: config.seed,
+            },
+            Vec::new(),
+        ),
     })
 }
 

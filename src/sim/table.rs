@@ -16,7 +16,7 @@ use nalgebra::{Rotation3, Vector3};
 use rand::RngExt;
 
 use super::sensor::{Sensor, SensorConfig};
-use super::truth::{MotionKind, MotionTime, Truth};
+use super::truth::{MotionKind, MotionTime, RunSettings, Truth};
 use super::{duration, positive, sample_rate, ConfigError, Stream};
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::runtime::records::Sample;
@@ -206,17 +206,16 @@ pub fn table(config: &TableConfig, run: TableRun) -> Result<TableScenario, Confi
     };
     Ok(TableScenario {
         rows,
-        truth: Truth {
-            model: *sensor.truth(),
-            gravity: config.gravity,
-            noise_std: config.sensor.noise_std,
-            noise_density: config.sensor.noise_density,
-            bias_walk: config.sensor.bias_walk,
-            quantisation: config.sensor.quantisation,
-            rate: config.rate,
-            seed: config.seed,
+        truth: Truth::of(
+            &sensor,
+            &config.sensor,
+            RunSettings {
+                gravity: config.gravity,
+                rate: config.rate,
+                seed: config.seed,
+            },
             motions,
-        },
+        ),
     })
 }
 

@@ -49,6 +49,14 @@ pub struct Truth {
     pub motions: Vec<MotionTime>,
 }
 
+/// What every simulated run is made with besides its sensor's settings.
+#[derive(Debug, Clone, Copy)]
+pub struct RunSettings {
+    pub gravity: f64,
+    pub rate: f64,
+    pub seed: u64,
+}
+
 /// The fields a truth file adds to the calibration-file layout.
 #[derive(Debug, Serialize, Deserialize)]
 struct Extra {
@@ -73,6 +81,27 @@ pub enum TruthError {
 }
 
 impl Truth {
+    /// The truth of a run of `sensor` drawn with `settings` (its seed), at `gravity` and
+    /// `rate`, with the times of its `motions`.
+    pub fn of(
+        sensor: &super::sensor::Sensor,
+        settings: &super::sensor::SensorConfig,
+        run: RunSettings,
+        motions: Vec<MotionTime>,
+    ) -> Self {
+        Self {
+            model: *sensor.truth(),
+            gravity: run.gravity,
+            noise_std: settings.noise_std,
+            noise_density: settings.noise_density,
+            bias_walk: settings.bias_walk,
+            quantisation: settings.quantisation,
+            rate: run.rate,
+            seed: run.seed,
+            motions,
+        }
+    }
+
     /// The truth in the calibration-file layout, with the run's settings as extra keys.
     pub fn to_file(&self) -> CalibrationFile {
         let mut file = CalibrationFile::from_model(&self.model, self.gravity);
