@@ -214,6 +214,47 @@ fn tap_list_and_a_clean_ctrl_c() {
     assert_clean(&name);
 }
 
+/// `calflow list` counts the taps of a stream, not the launcher's own status view of it (which
+/// follows the shown stream, here `correct`).
+#[test]
+fn list_counts_taps_not_the_launchers_view() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = slow_pipeline(dir.path());
+    let name = unique_name("taps");
+    let args = [
+        "run",
+        &pipeline.display().to_string(),
+        "--name",
+        &name,
+        "--status-every",
+        "0.2",
+    ]
+    .map(str::to_string);
+    let mut run = Running::spawn(dir.path(), &args, &name);
+    let taps_of_correct = |listing: &str| {
+        listing
+            .lines()
+            .find(|l| l.contains("/correct/samples "))
+            .and_then(|l| l.rsplit(' ').next()?.parse::<usize>().ok())
+    };
+    wait_listing(dir.path(), &name, "correct listed with no tap", |l| {
+        is_running(l, "correct") && taps_of_correct(l) == Some(0)
+    });
+    let tap = Running::spawn(
+        dir.path(),
+        &["tap", "correct", "--pipeline", &name, "--count", "100000"],
+        &name,
+    );
+    wait_listing(dir.path(), &name, "correct listed with one tap", |l| {
+        taps_of_correct(l) == Some(1)
+    });
+    drop(tap);
+    run.signal(libc::SIGINT);
+    let status = run.wait_timeout(Duration::from_secs(10)).expect("stops");
+    assert!(status.success(), "{}", run.stderr());
+    assert_clean(&name);
+}
+
 /// A stage killed with SIGKILL is restarted by the supervisor and the stream carries on.
 #[test]
 fn a_crashed_stage_is_restarted() {

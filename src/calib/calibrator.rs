@@ -127,6 +127,7 @@ impl SuspectSlide {
 /// A slide that contradicted its reference.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Rejection {
+    /// The motion's number, from 1 as the marks are.
     pub motion: usize,
     pub t0: f64,
     pub t1: f64,
@@ -307,10 +308,10 @@ impl Calibrator {
         let c = self.config;
         if let Err(reason) = check_slide(&self.model(), motion, &direction, distance, &c.rejection)
         {
-            // Numbered from 1, as the marks are.
-            tracing::warn!(motion = matched.index + 1, "slide rejected: {reason}");
+            let number = matched.index + 1;
+            tracing::warn!(motion = number, "slide rejected: {reason}");
             self.rejections.push(Rejection {
-                motion: matched.index,
+                motion: number,
                 t0: motion.t0,
                 t1: motion.t1,
                 reason,
@@ -639,10 +640,7 @@ impl Calibrator {
             let _ = writeln!(
                 out,
                 "rejected motion {} ({:.2}-{:.2} s): {}",
-                r.motion + 1,
-                r.t0,
-                r.t1,
-                r.reason
+                r.motion, r.t0, r.t1, r.reason
             );
         }
         for suspect in self.suspect_slides() {
@@ -872,14 +870,14 @@ mod tests {
         }
         let calibrator = calibrate(&rec, ModelKind::Quadratic);
         let rejected: Vec<usize> = calibrator.rejections().iter().map(|r| r.motion).collect();
-        assert_eq!(rejected, vec![3]);
+        assert_eq!(rejected, vec![4]);
         assert!(calibrator.rejections()[0]
             .reason
             .contains("from the reference"));
         // Motions are counted from 1 in words, as marks are.
         assert!(calibrator.summary().contains("rejected motion 4"));
         let file = calibrator.calibration_file();
-        assert_eq!(file.equations["rejected"][0]["motion"], 3);
+        assert_eq!(file.equations["rejected"][0]["motion"], 4);
         // Without the bad slide the calibration is still good.
         assert!(error_rms(&rec.sensor, &calibrator.model(), 3).max() <= 1e-3);
     }

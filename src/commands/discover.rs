@@ -1,5 +1,6 @@
 //! Finding running pipelines and their streams in iceoryx2's service list.
 
+use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::prelude::*;
 
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
@@ -17,10 +18,23 @@ pub struct Stream {
 }
 
 impl Stream {
-    /// Writers and readers now connected, or `None` if the stream is gone or of a type
-    /// calflow does not know.
-    pub fn connections(&self, node: &Node<ipc::Service>) -> Option<(usize, usize)> {
+    /// Writers now connected and the nodes of the readers, or `None` if the stream is gone
+    /// or of a type calflow does not know.
+    pub fn connections(&self, node: &Node<ipc::Service>) -> Option<(usize, Vec<UniqueNodeId>)> {
         (super::known::known(&self.type_name)?.connections)(node, &self.service)
+    }
+
+    /// Readers outside the process `launcher_pid` (whose status view reads the shown stream
+    /// and the estimate): the taps.
+    pub fn taps(&self, node: &Node<ipc::Service>, launcher_pid: u32) -> usize {
+        let of_launcher = |reader: &UniqueNodeId| {
+            reader
+                .pid::<ipc::Service>()
+                .is_ok_and(|pid| pid.value() as u32 == launcher_pid)
+        };
+        self.connections(node).map_or(0, |(_, readers)| {
+            readers.iter().filter(|r| !of_launcher(r)).count()
+        })
     }
 }
 

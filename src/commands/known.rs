@@ -3,6 +3,7 @@
 
 use std::io::Write;
 
+use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::prelude::*;
 
 use super::tap::{tap, TapArgs};
@@ -11,9 +12,9 @@ use crate::runtime::records::{
 };
 use crate::runtime::status::{LauncherStatus, StageStats};
 
-/// Writers and readers now connected to a stream (a node, the service name), or `None` if it
-/// is gone.
-type Connections = fn(&Node<ipc::Service>, &str) -> Option<(usize, usize)>;
+/// Writers now connected to a stream (a node, the service name) and the nodes of its readers,
+/// or `None` if it is gone.
+type Connections = fn(&Node<ipc::Service>, &str) -> Option<(usize, Vec<UniqueNodeId>)>;
 
 pub struct KnownRecord {
     pub type_name: &'static str,
@@ -46,7 +47,10 @@ pub fn known(type_name: &str) -> Option<&'static KnownRecord> {
     KNOWN.iter().find(|k| k.type_name == type_name)
 }
 
-fn connections<T: Record>(node: &Node<ipc::Service>, service: &str) -> Option<(usize, usize)> {
+fn connections<T: Record>(
+    node: &Node<ipc::Service>,
+    service: &str,
+) -> Option<(usize, Vec<UniqueNodeId>)> {
     let name = ServiceName::new(service).ok()?;
     let s = node
         .service_builder(&name)
@@ -54,7 +58,12 @@ fn connections<T: Record>(node: &Node<ipc::Service>, service: &str) -> Option<(u
         .open()
         .ok()?;
     let d = s.dynamic_config();
-    Some((d.number_of_publishers(), d.number_of_subscribers()))
+    let mut readers = Vec::new();
+    d.list_subscribers(|r| {
+        readers.push(r.node_id);
+        CallbackProgression::Continue
+    });
+    Some((d.number_of_publishers(), readers))
 }
 
 #[cfg(test)]

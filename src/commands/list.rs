@@ -2,10 +2,14 @@
 
 use std::fmt::Write as _;
 
+use std::time::Instant;
+
 use super::discover::{self, Stream};
 use crate::runtime::driver::STATS_PERIOD;
-use crate::runtime::port::public_name;
-use crate::runtime::status::{latest_of_each, text_of, StageState, StageStats, STATS_PORT};
+use crate::runtime::port::{Flavour, Input};
+use crate::runtime::status::{
+    rate_text, text_of, wait_for_latest, StageState, StageStats, STATS_PORT,
+};
 
 #[derive(clap::Args, Debug)]
 pub struct ListArgs {
@@ -33,6 +37,18 @@ pub fn render(only: Option<&str>) -> anyhow::Result<String> {
         return Ok(out);
     }
     for pipeline in pipelines {
+        // Each stage publishes its counters once per period, and a new reader gets the last
+        // one with the next: subscribed before the launcher's status is awaited, the two waits
+        // overlap.
+        let counters: Vec<(String, Input<StageStats>)> = streams
+            .iter()
+            .filter(|s| s.pipeline == pipeline && s.port == STATS_PORT)
+            .filter_map(|s| {
+                let input = Input::open_existing(&node, &s.service, Flavour::Public).ok()?;
+                Some((s.stage.clone(), input))
+            })
+            .collect();
+        let counters_due = Instant::now() + STATS_PERIOD + STATS_PERIOD / 4;
         let Some(status) = discover::launcher_status(&node, &pipeline)? else {
             continue;
         };
@@ -46,29 +62,32 @@ pub fn render(only: Option<&str>) -> anyhow::Result<String> {
             "  {:<12} {:<10} {:>7} {:<10} {:>8} {:>10} {:>10} {:>6} {:>6} {:>6}",
             "stage", "kind", "pid", "state", "restarts", "in/s", "out/s", "gaps", "lost", "bad"
         );
-        let names: Vec<String> = status.stages().iter().map(|s| text_of(&s.name)).collect();
-        let services: Vec<String> = names
-            .iter()
-            .map(|n| public_name(&pipeline, n, STATS_PORT))
-            .collect();
-        // Each stage publishes its counters once per period; wait up to one for all of them.
-        let stats = latest_of_each::<StageStats>(&node, &services, STATS_PERIOD + STATS_PERIOD / 4);
-        for (stage, stats) in status.stages().iter().zip(stats) {
+        let inputs: Vec<_> = counters.iter().map(|(_, input)| Some(input)).collect();
+        let latest = wait_for_latest(
+            &inputs,
+            counters_due.saturating_duration_since(Instant::now()),
+        );
+        for stage in status.stages() {
             let name = text_of(&stage.name);
+            let stats = counters
+                .iter()
+                .zip(&latest)
+                .find(|((of, _), _)| *of == name)
+                .and_then(|(_, stats)| *stats);
             let state = StageState::from_u32(stage.state)
                 .map(|s| s.label())
                 .unwrap_or("?");
             let stats = stats.unwrap_or_default();
             let _ = writeln!(
                 out,
-                "  {:<12} {:<10} {:>7} {:<10} {:>8} {:>10.0} {:>10.0} {:>6} {:>6} {:>6}",
+                "  {:<12} {:<10} {:>7} {:<10} {:>8} {:>10} {:>10} {:>6} {:>6} {:>6}",
                 name,
                 text_of(&stage.kind),
                 stage.pid,
                 state,
                 stage.restarts,
-                stats.rate_in,
-                stats.rate_out,
+                rate_text(stats.rate_in),
+                rate_text(stats.rate_out),
                 stats.gaps,
                 stats.lost,
                 stats.bad_input
@@ -80,11 +99,12 @@ pub fn render(only: Option<&str>) -> anyhow::Result<String> {
             .iter()
             .filter(|s: &&Stream| s.pipeline == pipeline && !discover::is_bookkeeping(s))
         {
-            let readers = s.connections(&node).map(|(_, r)| r).unwrap_or(0);
             let _ = writeln!(
                 out,
-                "    {:<44} {:<22} taps {readers}",
-                s.service, s.type_name
+                "    {:<44} {:<22} taps {}",
+                s.service,
+                s.type_name,
+                s.taps(&node, status.launcher_pid)
             );
         }
     }

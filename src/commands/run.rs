@@ -16,7 +16,8 @@ use crate::runtime::logs;
 use crate::runtime::port::{public_name, Flavour, Input};
 use crate::runtime::records::{CalibrationRecord, Record, Sample};
 use crate::runtime::status::{
-    text_of, wait_for_latest, LauncherStatus, StageState, StageStats, LAUNCHER, STATS_PORT,
+    rate_text, text_of, wait_for_latest, LauncherStatus, StageState, StageStats, LAUNCHER,
+    STATS_PORT,
 };
 
 /// Default of `--target-std`, m/s^2: the accuracy the rail method reaches (docs/method.md §7).
@@ -297,8 +298,8 @@ impl StatusView {
                 "{:<12} {:<10} {:>9} {:>9} {:>6} {:>5} {:>8}",
                 text_of(&stage.name),
                 state,
-                rate(stats.rate_in),
-                rate(stats.rate_out),
+                rate_text(stats.rate_in),
+                rate_text(stats.rate_out),
                 stats.lost,
                 stats.bad_input,
                 stage.restarts
@@ -573,14 +574,4 @@ fn terminal_size() -> Option<(usize, usize)> {
     let rc = unsafe { libc::ioctl(2, libc::TIOCGWINSZ, &mut size) };
     (rc == 0 && size.ws_col > 0 && size.ws_row > 0)
         .then(|| (size.ws_col as usize, size.ws_row as usize))
-}
-
-/// A rate for the view: whole numbers, but a low-rate stage (the estimator: an equation every
-/// few seconds) with its decimal, so that it does not read as idle.
-fn rate(per_second: f64) -> String {
-    if per_second > 0.0 && per_second < 10.0 {
-        format!("{per_second:.1}")
-    } else {
-        format!("{per_second:.0}")
-    }
 }

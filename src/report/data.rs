@@ -310,7 +310,7 @@ fn slide_labels(
     let labels: Vec<String> = refs
         .iter()
         .enumerate()
-        .filter(|(i, _)| !rejected.contains(&(*i as u64)))
+        .filter(|(i, _)| !rejected.contains(&(*i as u64 + 1)))
         .filter_map(|(_, r)| match r {
             Reference::Slide {
                 direction,

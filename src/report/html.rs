@@ -278,8 +278,7 @@ fn equations(equations: &Value, out: &mut String) {
             let _ = writeln!(
                 out,
                 "<li>motion {} ({:.2}–{:.2} s): {}</li>",
-                // Numbered from 1, as the marks are.
-                r["motion"].as_u64().map_or(0, |m| m + 1),
+                r["motion"].as_u64().unwrap_or(0),
                 r["t0"].as_f64().unwrap_or(f64::NAN),
                 r["t1"].as_f64().unwrap_or(f64::NAN),
                 escape(r["reason"].as_str().unwrap_or(""))

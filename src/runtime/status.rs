@@ -166,6 +166,16 @@ pub fn fixed_text<const N: usize>(text: &str) -> [u8; N] {
     out
 }
 
+/// A rate for the view: whole numbers, but a low-rate stage (the estimator: an equation every
+/// few seconds) with its decimal, so that it does not read as idle.
+pub fn rate_text(per_second: f64) -> String {
+    if per_second > 0.0 && per_second < 10.0 {
+        format!("{per_second:.1}")
+    } else {
+        format!("{per_second:.0}")
+    }
+}
+
 /// Reads a NUL-padded fixed field.
 pub fn text_of(field: &[u8]) -> String {
     let end = field.iter().position(|b| *b == 0).unwrap_or(field.len());
