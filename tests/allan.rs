@@ -299,3 +299,86 @@ fn a_live_recording_stopped_by_ctrl_c_writes_its_deviation() {
     assert!((allan.rate - 100.0).abs() < 1e-6, "{}", allan.rate);
     common::assert_clean(&name);
 }
+
+/// The allan stage publishes the figures on its `noise` stream each time it rewrites its
+/// file: a tap reads them as they grow, the last one the final file's.
+#[test]
+fn the_stage_publishes_the_figures_as_they_grow() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = common::calflow(
+        d,
+        &[
+            "sim",
+            "static",
+            "--seed",
+            "5",
+            "--out",
+            "rest.csv",
+            "--duration",
+            "300",
+            "--rate",
+            "100",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let pipeline = d.join("rest.toml");
+    std::fs::write(
+        &pipeline,
+        "name = \"rest\"\n\n[stages.source]\nkind = \"replay\"\npath = \"rest.csv\"\nspeed = 30\n\n\
+         [stages.allan]\nkind = \"allan\"\ninput = \"source\"\noutput = \"allan.json\"\n\
+         every = 60.0\n",
+    )
+    .unwrap();
+    let name = common::unique_name("allan_noise");
+    let mut run = common::Running::start(d, &pipeline, &name, &[]);
+    common::wait_listing(d, &name, "allan running", |l| {
+        common::is_running(l, "allan")
+    });
+    // The stream keeps its history: a tap that joins after the first figures still gets them.
+    let out = common::calflow(
+        d,
+        &[
+            "tap",
+            "allan/noise",
+            "--pipeline",
+            &name,
+            "--format",
+            "json",
+            "--count",
+            "5",
+            "--timeout",
+            "30",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let status = run
+        .wait_timeout(std::time::Duration::from_secs(30))
+        .expect("the replay ends");
+    assert!(status.success(), "{}", run.stderr());
+    let figures: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let times: Vec<f64> = figures.iter().map(|f| f["t"].as_f64().unwrap()).collect();
+    assert_eq!(figures.len(), 5, "{times:?}");
+    for (k, t) in times[..4].iter().enumerate() {
+        let due = 60.0 * (k + 1) as f64;
+        assert!(
+            (due..due + 1.0).contains(t),
+            "figures {k} at {t} s: {times:?}"
+        );
+    }
+    let file = AllanFile::load(&d.join("allan.json")).unwrap();
+    let last = &figures[4];
+    assert_eq!(last["samples"].as_u64(), Some(file.curve.samples));
+    for (name, axis) in file.axes.iter() {
+        let n = axis
+            .noise_density
+            .expect("white noise shows in 5 minutes")
+            .value;
+        let tapped = last[format!("n_{name}")].as_f64().unwrap();
+        assert!((tapped - n).abs() <= 1e-4 * n, "n_{name}: {tapped} vs {n}");
+    }
+    common::assert_clean(&name);
+}

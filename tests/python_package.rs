@@ -17,8 +17,8 @@ use calflow::io::calibration_file::CalibrationFile;
 use calflow::io::csv::{read_readings, Units};
 use calflow::runtime::port::Output;
 use calflow::runtime::records::{
-    CalibrationRecord, MarkAck, Record, ReferenceRecord, RegressorRecord, RestFields, Sample,
-    SegmentRecord,
+    CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, RestFields,
+    Sample, SegmentRecord,
 };
 use calflow::runtime::status::{LauncherStatus, StageStats, StageStatus};
 use common::*;
@@ -78,6 +78,8 @@ fn records_have_the_rust_layouts() {
             direction, distance, id),
         layout!(MarkAck::TYPE_NAME, MarkAck; seq, id, reference, motions, t0, t1, repeated,
             reserved),
+        layout!(NoiseRecord::TYPE_NAME, NoiseRecord; seq, t, samples, rate, n, std_n, b, tau_b,
+            k, std_k, walk_needed),
         layout!(StageStats::TYPE_NAME, StageStats; seq, t, records_in, records_out, gaps,
             lost, bad_input, rate_in, rate_out),
         layout!("calflow::StageStatus", StageStatus; name, kind, pid, state, restarts,

@@ -17,6 +17,7 @@ from .records import (
     CalibrationRecord,
     LauncherStatus,
     MarkAck,
+    NoiseRecord,
     ReferenceRecord,
     RegressorRecord,
     Sample,
@@ -28,7 +29,7 @@ from .tap import Tap, tap
 
 __all__ = [
     "BY_TYPE_NAME", "FLAG_CORRECTED", "FLAG_GAP", "FLAG_MOTION", "RECORDS", "Calibration",
-    "CalibrationError", "CalibrationRecord", "LauncherStatus", "MarkAck", "PortError",
-    "ReferenceRecord", "RegressorRecord", "Sample", "SegmentRecord", "Stage", "StageError",
+    "CalibrationError", "CalibrationRecord", "LauncherStatus", "MarkAck", "NoiseRecord",
+    "PortError", "ReferenceRecord", "RegressorRecord", "Sample", "SegmentRecord", "Stage", "StageError",
     "StageStats", "Tap", "apply", "load_calibration", "tap",
 ]

@@ -62,6 +62,11 @@ DESCRIPTIONS = {
         ("seq", U64), ("id", U64), ("reference", U64), ("motions", U64), ("t0", F64),
         ("t1", F64), ("repeated", U32), ("reserved", U32),
     ]),
+    "NoiseRecord": ("calflow::Noise", [
+        ("seq", U64), ("t", F64), ("samples", U64), ("rate", F64), ("n", (F64, 3)),
+        ("std_n", (F64, 3)), ("b", (F64, 3)), ("tau_b", (F64, 3)), ("k", (F64, 3)),
+        ("std_k", (F64, 3)), ("walk_needed", F64),
+    ]),
     "StageStats": ("calflow::StageStats", [
         ("seq", U64), ("t", F64), ("records_in", U64), ("records_out", U64),
         ("gaps", U64), ("lost", U64), ("bad_input", U64), ("rate_in", F64),
@@ -150,6 +155,7 @@ SegmentRecord = RECORDS["SegmentRecord"]
 RegressorRecord = RECORDS["RegressorRecord"]
 ReferenceRecord = RECORDS["ReferenceRecord"]
 MarkAck = RECORDS["MarkAck"]
+NoiseRecord = RECORDS["NoiseRecord"]
 StageStats = RECORDS["StageStats"]
 LauncherStatus = RECORDS["LauncherStatus"]
 

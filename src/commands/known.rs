@@ -8,7 +8,8 @@ use iceoryx2::prelude::*;
 
 use super::tap::{tap, TapArgs};
 use crate::runtime::records::{
-    CalibrationRecord, MarkAck, Record, ReferenceRecord, RegressorRecord, Sample, SegmentRecord,
+    CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, Sample,
+    SegmentRecord,
 };
 use crate::runtime::status::{LauncherStatus, StageStats};
 
@@ -31,13 +32,14 @@ const fn entry<T: Record>() -> KnownRecord {
     }
 }
 
-static KNOWN: [KnownRecord; 8] = [
+static KNOWN: [KnownRecord; 9] = [
     entry::<Sample>(),
     entry::<SegmentRecord>(),
     entry::<RegressorRecord>(),
     entry::<CalibrationRecord>(),
     entry::<ReferenceRecord>(),
     entry::<MarkAck>(),
+    entry::<NoiseRecord>(),
     entry::<StageStats>(),
     entry::<LauncherStatus>(),
 ];

@@ -907,3 +907,94 @@ impl Record for MarkAck {
         ]
     }
 }
+
+/// The noise figures of an `allan` stage's static recording so far, sent each time its file
+/// is rewritten (docs/noise.md). NaN where a figure is not seen yet. 184 bytes.
+///
+/// | field       | type     | ctypes       | meaning                                        |
+/// |-------------|----------|--------------|------------------------------------------------|
+/// | seq         | u64      | c_uint64     | sequence number on this port                   |
+/// | t           | f64      | c_double     | recording time the figures cover, s            |
+/// | samples     | u64      | c_uint64     | samples in them                                |
+/// | rate        | f64      | c_double     | sample rate, Hz                                |
+/// | n, std_n    | [f64; 3] | c_double * 3 | white-noise density per axis and its σ, m/s²/√Hz |
+/// | b           | [f64; 3] | c_double * 3 | bias instability per axis, m/s²                |
+/// | tau_b       | [f64; 3] | c_double * 3 | the averaging time where it is read, s         |
+/// | k, std_k    | [f64; 3] | c_double * 3 | random walk per axis and its σ, m/s³/√Hz       |
+/// | walk_needed | f64      | c_double     | recording time K needs to be within 10 % on every axis, s; determined once `t` reaches it |
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("calflow::Noise")]
+pub struct NoiseRecord {
+    pub seq: u64,
+    pub t: f64,
+    pub samples: u64,
+    pub rate: f64,
+    pub n: [f64; 3],
+    pub std_n: [f64; 3],
+    pub b: [f64; 3],
+    pub tau_b: [f64; 3],
+    pub k: [f64; 3],
+    pub std_k: [f64; 3],
+    pub walk_needed: f64,
+}
+
+impl Default for NoiseRecord {
+    fn default() -> Self {
+        Self {
+            seq: 0,
+            t: 0.0,
+            samples: 0,
+            rate: f64::NAN,
+            n: [f64::NAN; 3],
+            std_n: [f64::NAN; 3],
+            b: [f64::NAN; 3],
+            tau_b: [f64::NAN; 3],
+            k: [f64::NAN; 3],
+            std_k: [f64::NAN; 3],
+            walk_needed: f64::NAN,
+        }
+    }
+}
+
+impl NoiseRecord {
+    /// Whether the random walk is within 10 % on every axis.
+    pub fn walk_determined(&self) -> bool {
+        self.walk_needed <= self.t
+    }
+}
+
+impl Record for NoiseRecord {
+    const TYPE_NAME: &'static str = "calflow::Noise";
+    // One record a minute of recording: a tap that joins later gets the latest at once.
+    const DELIVERY: Delivery = Delivery::HISTORY;
+    seq_accessors!();
+    fn time(&self) -> f64 {
+        self.t
+    }
+    fn fields(&self) -> Vec<Field> {
+        use Value::{Fixed, Integer, Scientific};
+        let axes = |out: &mut Vec<Field>, names: [&'static str; 3], values: &[f64; 3]| {
+            out.extend(
+                names
+                    .iter()
+                    .zip(values)
+                    .map(|(n, v)| field(n, Scientific(*v, 4))),
+            );
+        };
+        let mut out = vec![
+            field("seq", Integer(self.seq)),
+            field("t", Fixed(self.t, 3)),
+            field("samples", Integer(self.samples)),
+            field("rate", Fixed(self.rate, 3)),
+        ];
+        axes(&mut out, ["n_x", "n_y", "n_z"], &self.n);
+        axes(&mut out, ["std_n_x", "std_n_y", "std_n_z"], &self.std_n);
+        axes(&mut out, ["b_x", "b_y", "b_z"], &self.b);
+        axes(&mut out, ["tau_b_x", "tau_b_y", "tau_b_z"], &self.tau_b);
+        axes(&mut out, ["k_x", "k_y", "k_z"], &self.k);
+        axes(&mut out, ["std_k_x", "std_k_y", "std_k_z"], &self.std_k);
+        out.push(field("walk_needed", Fixed(self.walk_needed, 1)));
+        out
+    }
+}

@@ -1,7 +1,7 @@
 //! `kind = "allan"`: the Allan deviation of a live static recording (docs/noise.md). Folds
-//! every sample into the streaming estimator, rewrites the ALLAN.json atomically every
-//! `every` seconds of recording and at the end (its input's, or Ctrl-C), and logs the figures
-//! with how much longer to record for the random walk.
+//! every sample into the streaming estimator; every `every` seconds of recording and at the
+//! end (its input's, or Ctrl-C) it rewrites the ALLAN.json atomically, publishes the figures
+//! on its `noise` stream and logs them with how much longer to record for the random walk.
 //!
 //! Its state is the estimator's ring of running sums (tens of megabytes at 1 kHz), too big to
 //! checkpoint twice a second, so a restarted stage starts the deviation over, as it does after
@@ -19,8 +19,8 @@ use crate::io::allan_file::AllanFile;
 use crate::noise::Recording;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
-use crate::runtime::port::{Input, OutputPort};
-use crate::runtime::records::{Record, Sample};
+use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::records::{NoiseRecord, Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
 
@@ -33,7 +33,12 @@ pub const SPEC: KindSpec = KindSpec {
         required: true,
         help: "the sensor at rest",
     }],
-    outputs: &[],
+    outputs: &[PortSpec {
+        name: "noise",
+        record: NoiseRecord::TYPE_NAME,
+        required: false,
+        help: "the noise figures so far, after every rewrite of `output`",
+    }],
     keys: &[
         KeySpec {
             name: "output",
@@ -78,6 +83,7 @@ impl Keys for Config {
 struct Allan {
     config: Config,
     input: Input<Sample>,
+    noise: Output<NoiseRecord>,
     recording: Recording,
     /// Recording time at which `output` is next rewritten, s.
     next_write: f64,
@@ -92,7 +98,10 @@ impl Allan {
         let config: Config = ctx.config()?;
         let input = ctx.input::<Sample>("samples")?;
         input.resume(ctx.node(), None)?;
+        // A restart starts the deviation over (see above), and so numbers its figures anew.
+        let noise = ctx.output::<NoiseRecord>("noise")?;
         Ok(Self {
+            noise,
             recording: Recording::new(config.max_tau),
             next_write: config.every,
             config,
@@ -106,11 +115,12 @@ impl Allan {
         self.next_write = self.config.every;
     }
 
-    fn write(&self) -> anyhow::Result<()> {
+    fn write(&mut self) -> anyhow::Result<()> {
         let allan = AllanFile::of(&self.recording);
         let path = PathBuf::from(&self.config.output);
         // a disk that refuses the file will refuse it again after a restart
         allan.save(&path).map_err(|e| Fatal(e.into()))?;
+        self.noise.send(&mut [record(&allan)])?;
         for line in allan.summary() {
             tracing::info!("{line}");
         }
@@ -174,12 +184,35 @@ impl Stage for Allan {
     }
 
     fn outputs(&self) -> Vec<&dyn OutputPort> {
-        Vec::new()
+        vec![&self.noise]
     }
 
     fn stats(&self) -> StageStats {
         stats(&[self.input.counters()], &[], 0)
     }
+}
+
+/// The figures of `allan` as a record.
+fn record(allan: &AllanFile) -> NoiseRecord {
+    let mut r = NoiseRecord {
+        t: allan.duration,
+        samples: allan.curve.samples,
+        rate: allan.rate,
+        walk_needed: allan.duration_for_walk.unwrap_or(f64::NAN),
+        ..NoiseRecord::default()
+    };
+    for (i, (_, axis)) in allan.axes.iter().enumerate() {
+        if let Some(n) = axis.noise_density {
+            (r.n[i], r.std_n[i]) = (n.value, n.std);
+        }
+        if let Some(b) = axis.bias_instability {
+            (r.b[i], r.tau_b[i]) = (b.value, b.tau);
+        }
+        if let Some(k) = axis.random_walk {
+            (r.k[i], r.std_k[i]) = (k.value, k.std);
+        }
+    }
+    r
 }
 
 #[cfg(test)]
@@ -215,7 +248,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("allan.json");
         let keys = format!("output = {:?}\nevery = 30.0", path.display().to_string());
-        let mut stage = Harness::new("allan", &keys).start().unwrap();
+        let mut stage = Harness::new("allan", &keys)
+            .output::<NoiseRecord>("noise")
+            .start()
+            .unwrap();
         let all = samples(100.0);
         stage.send("samples", &all[..4000]).unwrap();
         let written = |path: &std::path::Path| {
@@ -240,6 +276,23 @@ mod tests {
             offline.push(s.t, s.a()).unwrap();
         }
         assert_eq!(last, AllanFile::of(&offline));
+        // The stream carries what the file holds, each time it is written.
+        let sent = stage.received::<NoiseRecord>("noise");
+        assert!(sent.len() >= 2, "{sent:?}");
+        assert!((30.0..40.0).contains(&sent[0].t), "{:?}", sent[0]);
+        let final_figures = sent.last().unwrap();
+        // (by their text: a figure not seen yet is NaN on both sides)
+        let expected = NoiseRecord {
+            seq: final_figures.seq,
+            ..record(&last)
+        };
+        assert_eq!(format!("{final_figures:?}"), format!("{expected:?}"));
+        assert_eq!(final_figures.samples, all.len() as u64);
+        let z = last.axes.z.noise_density.unwrap();
+        assert_eq!(
+            (final_figures.n[2], final_figures.std_n[2]),
+            (z.value, z.std)
+        );
     }
 
     /// A gap (a sample missing from the stream) starts the deviation over: the file then
