@@ -82,3 +82,38 @@ fn a_stream_received_whole_ends_without_a_loss() {
     input.drain(|_, _| panic!("nothing more")).unwrap();
     assert_eq!(input.counters().lost, 0);
 }
+
+/// A reader restarted after its writer ended asks for a replay; the writer's reminder that the
+/// stream ended, which comes before the replay, is not the end: the replay and then the end
+/// follow, and the reader has the stream whole.
+#[test]
+fn an_end_seen_while_a_replay_is_awaited_is_not_the_end() {
+    let (node, pipeline, first) = edge("ports_replay_end");
+    first.resume(&node, None).unwrap();
+    let mut writer = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
+    writer.send(&mut samples(10)).unwrap();
+    // The first reader received all ten, but had checkpointed only five when it crashed.
+    let mut taken = 0;
+    assert!(eventually(Duration::from_secs(5), || {
+        taken += first.drain(|_, _| {}).unwrap();
+        taken == 10
+    }));
+    drop(first);
+    writer.end();
+
+    let service = lossless_name(&pipeline, "writer", "samples");
+    let successor = Input::<Sample>::open(&node, &service, Flavour::Lossless).unwrap();
+    successor.resume(&node, Some(5)).unwrap();
+    // The lingering writer reminds its readers that the stream ended, before it looks at
+    // replay requests.
+    writer.remind_end();
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(successor.drain(|_, _| {}).unwrap(), 0);
+    assert!(!successor.ended(), "ended before its replay came");
+    assert!(successor.replaying());
+
+    writer.serve_replays().unwrap();
+    assert_eq!(drain_to_end(&successor), 5, "records 5 to 9, sent again");
+    let counters = successor.counters();
+    assert_eq!((counters.gaps, counters.lost), (0, 0));
+}
