@@ -69,7 +69,7 @@ fn records_have_the_rust_layouts() {
             t_matrix, s_matrix, b, std_t, std_s, std_b, g, unobservable, model, references,
             motions, suspects, suspect_reference, suspect_t0, suspect_t1, suspect_direction,
             suspect_distance, suspect_residual, suspect_score),
-        layout!("calflow::Rest", RestFields; t0, t1, n, mean, std),
+        layout!("calflow::Rest", RestFields; t0, t1, n, mean, std, temp),
         layout!(SegmentRecord::TYPE_NAME, SegmentRecord; seq, after_seq, kind, index, t0, t1,
             rest),
         layout!(RegressorRecord::TYPE_NAME, RegressorRecord; seq, kind, index, t0, t1,

@@ -43,6 +43,7 @@ DESCRIPTIONS = {
     ]),
     "RestFields": ("calflow::Rest", [
         ("t0", F64), ("t1", F64), ("n", U64), ("mean", (F64, 3)), ("std", (F64, 3)),
+        ("temp", F64),
     ]),
     "SegmentRecord": ("calflow::Segment", [
         ("seq", U64), ("after_seq", U64), ("kind", U32), ("index", U32), ("t0", F64),

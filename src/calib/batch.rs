@@ -5,14 +5,14 @@
 use nalgebra::{DMatrix, DVector};
 
 use crate::calib::equations::Row;
-use crate::calib::params::{ModelKind, Prior};
+use crate::calib::params::{Layout, Prior};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BatchError {
     #[error("equation {index} has {found} coefficients, the {kind} model has {expected}")]
     Length {
         index: usize,
-        kind: ModelKind,
+        kind: Layout,
         expected: usize,
         found: usize,
     },
@@ -21,7 +21,12 @@ pub enum BatchError {
 }
 
 /// θ minimising `Σ ((h·θ − y)/σ)²` plus the prior's `Σ ((θ_k − θ0_k)/σ0_k)²`.
-pub fn solve(kind: ModelKind, prior: &Prior, rows: &[Row]) -> Result<Vec<f64>, BatchError> {
+pub fn solve(
+    layout: impl Into<Layout>,
+    prior: &Prior,
+    rows: &[Row],
+) -> Result<Vec<f64>, BatchError> {
+    let kind = layout.into();
     let n = kind.len();
     let mean = prior.mean(kind);
     let std = prior.std(kind);

@@ -15,7 +15,7 @@ use crate::calib::integrate::{Integrator, IntegratorConfig, MotionRegressors};
 use crate::calib::model::{Model, Reading, STANDARD_GRAVITY};
 use crate::calib::observability;
 use crate::calib::outliers;
-use crate::calib::params::{ModelKind, Prior};
+use crate::calib::params::{Layout, ModelKind, Prior, Thermal};
 use crate::calib::references::{
     check_slide, rest_face, FaceSource, Faces, Matched, ReferenceQueue, RejectionBound, RestFace,
     DEFAULT_FACE_ANGLE,
@@ -45,6 +45,12 @@ pub struct CalibratorConfig {
     /// How far, degrees, a rest's mean may point from a sensor axis for `Faces::Auto`.
     #[serde(default = "default_face_angle")]
     pub face_angle: f64,
+    /// Which temperature terms to fit (docs/thermal.md).
+    #[serde(default)]
+    pub thermal: Thermal,
+    /// The temperature the thermal terms are about, °C; `None`: the first rest's.
+    #[serde(default)]
+    pub t_ref: Option<f64>,
 }
 
 fn default_face_angle() -> f64 {
@@ -64,9 +70,22 @@ impl Default for CalibratorConfig {
             noise: ExtraNoise::default(),
             faces: Faces::default(),
             face_angle: DEFAULT_FACE_ANGLE,
+            thermal: Thermal::None,
+            t_ref: None,
         }
     }
 }
+
+impl CalibratorConfig {
+    /// The parameter vector this configuration fits.
+    pub fn layout(&self) -> Layout {
+        Layout::new(self.model, self.thermal)
+    }
+}
+
+/// The temperature the thermal terms are about while no rest has given one, °C (the
+/// terms are then at their prior, zero, so it changes nothing).
+pub const DEFAULT_T_REF: f64 = 25.0;
 
 /// An equation as used, with the rest a gravity row is linearised from.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -163,12 +182,15 @@ pub struct Calibrator {
     slides: Vec<UsedSlide>,
     /// No more motions or references will come.
     finished: bool,
+    /// The temperature the thermal terms are about, once decided (thermal models only).
+    #[serde(default)]
+    t_ref: Option<f64>,
 }
 
 impl Calibrator {
     pub fn new(config: CalibratorConfig) -> Self {
         Self {
-            rls: Rls::new(config.model, &config.prior, config.forgetting),
+            rls: Rls::new(config.layout(), &config.prior, config.forgetting),
             config,
             rests: Vec::new(),
             rests_done: 0,
@@ -178,7 +200,31 @@ impl Calibrator {
             rejections: Vec::new(),
             slides: Vec::new(),
             finished: false,
+            t_ref: None,
         }
+    }
+
+    /// The temperature the thermal terms are about, °C: the configured one, else the first
+    /// rest's that had one ([`DEFAULT_T_REF`] before it).
+    pub fn t_ref(&self) -> f64 {
+        self.t_ref.unwrap_or(DEFAULT_T_REF)
+    }
+
+    /// `temp − T_ref` for the equations (zero without thermal terms, which ignore it).
+    fn dt(&self, temp: f64) -> f64 {
+        match self.config.thermal {
+            Thermal::None => 0.0,
+            _ => temp - self.t_ref(),
+        }
+    }
+
+    /// The lowest and highest mean temperature of the rests, °C, if any had one.
+    pub fn temperature_range(&self) -> Option<(f64, f64)> {
+        let temps = self.rests.iter().map(|r| r.temp).filter(|t| t.is_finite());
+        temps.fold(None, |range, t| match range {
+            None => Some((t, t)),
+            Some((low, high)) => Some((f64::min(low, t), f64::max(high, t))),
+        })
     }
 
     pub fn config(&self) -> &CalibratorConfig {
@@ -186,7 +232,7 @@ impl Calibrator {
     }
 
     pub fn model(&self) -> Model {
-        self.rls.model()
+        self.rls.model(self.t_ref())
     }
 
     pub fn rests(&self) -> &[RestSummary] {
@@ -208,6 +254,12 @@ impl Calibrator {
     }
 
     pub fn push_rest(&mut self, rest: RestSummary) -> Result<(), UpdateError> {
+        if !self.config.thermal.is_none() && self.t_ref.is_none() {
+            self.t_ref = self
+                .config
+                .t_ref
+                .or(rest.temp.is_finite().then_some(rest.temp));
+        }
         self.rests.push(rest);
         self.process_rests()
     }
@@ -239,9 +291,9 @@ impl Calibrator {
     pub fn relinearise(&mut self, max_passes: usize) -> Result<usize, UpdateError> {
         for pass in 1..=max_passes {
             let before = self.rls.theta();
-            let at = self.rls.model();
+            let at = self.model();
             let mut rls = Rls::new(
-                self.config.model,
+                self.config.layout(),
                 &self.config.prior,
                 self.config.forgetting,
             );
@@ -277,7 +329,15 @@ impl Calibrator {
 
     fn gravity_row(&self, rest: usize, at: &Model) -> Option<Row> {
         let c = &self.config;
-        gravity_row(c.model, &self.rests[rest], c.gravity, at, &c.noise)
+        let rest = &self.rests[rest];
+        gravity_row(
+            c.layout(),
+            rest,
+            c.gravity,
+            at,
+            &c.noise,
+            self.dt(rest.temp),
+        )
     }
 
     fn update(&mut self, row: Row, gravity_of_rest: Option<usize>) -> Result<(), UpdateError> {
@@ -325,7 +385,8 @@ impl Calibrator {
             direction,
             distance,
         });
-        for row in slide_rows(c.model, motion, &direction, distance, &c.noise) {
+        let dt = self.dt(crate::calib::equations::slide_temperature(motion));
+        for row in slide_rows(c.layout(), motion, &direction, distance, &c.noise, dt) {
             let position = row.kind == RowKind::Slide;
             self.update(row, None)?;
             if position {
@@ -389,7 +450,9 @@ impl Calibrator {
             self.faces.push(face);
             match face.declared() {
                 Some(up) => {
-                    for row in pose_rows(c.model, &self.rests[index], &up, c.gravity, &c.noise) {
+                    let rest = &self.rests[index];
+                    let dt = self.dt(rest.temp);
+                    for row in pose_rows(c.layout(), rest, &up, c.gravity, &c.noise, dt) {
                         self.update(row, None)?;
                     }
                 }
@@ -436,14 +499,18 @@ impl Calibrator {
     pub fn status(&self) -> Status {
         let std = self.rls.std();
         let poorly = observability::poorly_determined(&std, self.rls.prior_std());
-        let names = self.config.model.names();
+        let layout = self.config.layout();
+        let names = layout.names();
         let declared: Option<Vec<Vector3<f64>>> = (self.config.references
             || self.config.faces == Faces::Auto)
             .then(|| self.faces.iter().filter_map(RestFace::declared).collect());
+        let mut hints = observability::hints(self.config.model, &poorly, declared.as_deref());
+        let temps: Vec<f64> = self.rests.iter().map(|r| r.temp).collect();
+        hints.extend(observability::thermal_hints(layout, &poorly, &temps));
         Status {
             model: self.model(),
             unobservable: poorly.iter().map(|&i| names[i].clone()).collect(),
-            hints: observability::hints(self.config.model, &poorly, declared.as_deref()),
+            hints,
             std,
             updates: self.rls.updates(),
         }
@@ -457,7 +524,7 @@ impl Calibrator {
         let sum: f64 = self
             .rests
             .iter()
-            .map(|r| (model.apply(&r.mean).norm() - self.config.gravity).powi(2))
+            .map(|r| (model.apply_at(&r.mean, r.temp).norm() - self.config.gravity).powi(2))
             .sum();
         (sum / self.rests.len() as f64).sqrt()
     }
@@ -469,6 +536,7 @@ impl Calibrator {
     pub fn calibration_file(&self) -> CalibrationFile {
         let status = self.status();
         let kind = self.config.model;
+        let layout = self.config.layout();
         let std_of = |index: Option<usize>| index.map_or(Value::Null, |i| json!(status.std[i]));
         let matrix = |index: &dyn Fn(usize, usize) -> Option<usize>| {
             Value::Array(
@@ -482,7 +550,7 @@ impl Calibrator {
             std::time::SystemTime::now(),
         ));
         file.covariance = Some(crate::io::calibration_file::Covariance {
-            parameters: kind.names(),
+            parameters: layout.names(),
             matrix: self.rls.covariance(),
         });
         file.std = json!({
@@ -490,6 +558,21 @@ impl Calibrator {
             "S": matrix(&|r, c| kind.s_index(r, c)),
             "b": (0..3).map(|r| std_of(Some(kind.b_index(r)))).collect::<Vec<_>>(),
         });
+        if let (Some(thermal), Value::Object(std)) = (&mut file.thermal, &mut file.std) {
+            let of = |index: &dyn Fn(usize) -> Option<usize>| {
+                (0..3).map(|r| std_of(index(r))).collect::<Vec<_>>()
+            };
+            std.insert(
+                "thermal".into(),
+                json!({
+                    "scale": of(&|r| layout.scale_slope_index(r)),
+                    "bias": of(&|r| layout.bias_slope_index(r)),
+                    "bias2": of(&|r| layout.bias_curvature_index(r)),
+                }),
+            );
+            thermal.model = self.config.thermal;
+            thermal.range = self.temperature_range().map(|(low, high)| [low, high]);
+        }
         file.equations = json!({
             "slide": self.count(RowKind::Slide),
             "velocity": self.count(RowKind::Velocity),
@@ -576,6 +659,19 @@ impl Calibrator {
         line
     }
 
+    /// The temperatures the rests covered and the reference of the thermal terms.
+    fn thermal_line(&self) -> String {
+        let range = match self.temperature_range() {
+            Some((low, high)) => format!("rests from {low:.1} to {high:.1} °C"),
+            None => "no rest with a temperature".to_string(),
+        };
+        format!(
+            "thermal ({}): about T_ref = {:.2} °C; {range}",
+            self.config.thermal,
+            self.t_ref()
+        )
+    }
+
     /// More references than motions: the last ones matched nothing (a file of another
     /// session, or motions the detector did not see).
     pub fn unused_references(&self) -> Option<String> {
@@ -591,14 +687,15 @@ impl Calibrator {
     /// A human-readable account of the estimate and what it rests on.
     pub fn summary(&self) -> String {
         let status = self.status();
-        let names = self.config.model.names();
-        let theta = self.config.model.theta(&status.model);
+        let layout = self.config.layout();
+        let names = layout.names();
+        let theta = layout.theta(&status.model);
         let mut out = String::new();
         let _ = writeln!(
             out,
             "model {}: {} rests, {} motions, {} references; equations: {} slide, {} velocity, \
              {} pose, {} gravity",
-            self.config.model,
+            layout,
             self.rests.len(),
             self.queue.motions(),
             self.queue.references(),
@@ -621,6 +718,9 @@ impl Calibrator {
             self.gravity_residual_rms(&status.model),
         );
         let _ = writeln!(out, "{}", self.faces_line());
+        if !self.config.thermal.is_none() {
+            let _ = writeln!(out, "{}", self.thermal_line());
+        }
         if let Some(warning) = self.unused_references() {
             let _ = writeln!(out, "{warning}");
         }
@@ -817,6 +917,153 @@ mod tests {
         assert!(error.max() <= 1e-3, "{error}\n{}", calibrator.summary());
         let uncalibrated = error_rms(&rec.sensor, &Model::identity(), 1);
         assert!(uncalibrated.min() > 0.05, "{uncalibrated}");
+    }
+
+    /// `true_sensor` with a bias drift of up to 0.6 mg/°C, a scale drift of up to 0.02 %/°C
+    /// and, for `quadratic`, a bias curvature, about 25 °C.
+    fn thermal_sensor(quadratic: bool) -> Model {
+        let mut sensor = true_sensor();
+        sensor.thermal = Some(crate::calib::model::Drift {
+            t_ref: 25.0,
+            scale: Vector3::new(2e-4, -1.5e-4, 1e-4),
+            bias: Vector3::new(5.9e-3, -4e-3, 3e-3),
+            bias2: match quadratic {
+                true => Vector3::new(5e-5, 0.0, -4e-5),
+                false => Vector3::zeros(),
+            },
+        });
+        sensor
+    }
+
+    /// The issue's session in small: slides and the tumble at 25 °C, then a tumble at each
+    /// step of a chamber going from 10 to 50 °C.
+    fn thermal_session(sensor: Model, seed: u64) -> Recording {
+        let mut rec = Recording::new(sensor, 200.0, 0.02, seed);
+        rec.temp = 25.0;
+        rail_slides(&mut rec, 4);
+        six_face_tumble(&mut rec, 6.0);
+        for temp in [10.0, 20.0, 30.0, 40.0, 50.0] {
+            rec.temp = temp;
+            six_face_tumble(&mut rec, 4.0);
+        }
+        rec
+    }
+
+    fn calibrate_thermal(rec: &Recording, thermal: Thermal) -> Calibrator {
+        let config = OfflineConfig {
+            calibrator: CalibratorConfig {
+                thermal,
+                ..CalibratorConfig::default()
+            },
+            ..OfflineConfig::default()
+        };
+        calibrate_recording(&rec.readings, &rec.references, &config).expect("calibrates")
+    }
+
+    /// Per-axis corrected error RMS at `temp` of a thermal truth and estimate.
+    fn error_at(truth: &Model, estimate: &Model, temp: f64) -> Vector3<f64> {
+        error_rms(&truth.at(temp), &estimate.at(temp), 7)
+    }
+
+    #[test]
+    fn thermal_terms_follow_the_drift_from_10_to_50_degrees() {
+        for (quadratic, thermal) in [(false, Thermal::Linear), (true, Thermal::Quadratic)] {
+            let truth = thermal_sensor(quadratic);
+            let rec = thermal_session(truth, 41);
+            let calibrator = calibrate_thermal(&rec, thermal);
+            let model = calibrator.model();
+            assert_eq!(model.thermal.unwrap().t_ref, 25.0);
+            assert_eq!(calibrator.temperature_range(), Some((10.0, 50.0)));
+            let plain = calibrate(&rec, ModelKind::Quadratic).model();
+            for temp in [10.0, 30.0, 50.0] {
+                let error = error_at(&truth, &model, temp);
+                assert!(
+                    error.max() <= 2e-3,
+                    "{thermal} at {temp} °C: {error}\n{}",
+                    calibrator.summary()
+                );
+                // Without the thermal terms the same data cannot follow the drift.
+                let without = error_rms(&truth.at(temp), &plain, 7);
+                assert!(
+                    without.max() > 5.0 * error.max(),
+                    "{temp}: {without} vs {error}"
+                );
+            }
+            let status = calibrator.status();
+            assert!(
+                status.unobservable.iter().all(|n| !n.starts_with('d')),
+                "{:?}",
+                status.unobservable
+            );
+        }
+    }
+
+    #[test]
+    fn thermal_recursive_and_batch_agree() {
+        let rec = thermal_session(thermal_sensor(true), 42);
+        for thermal in [Thermal::Linear, Thermal::Quadratic] {
+            let calibrator = calibrate_thermal(&rec, thermal);
+            let layout = calibrator.config().layout();
+            let rows: Vec<Row> = calibrator.rows().cloned().collect();
+            assert!(rows.iter().all(|r| r.h.len() == layout.len()));
+            let batch = batch::solve(layout, &calibrator.config().prior, &rows).expect("solves");
+            let recursive = layout.theta(&calibrator.model());
+            for (i, (r, b)) in recursive.iter().zip(&batch).enumerate() {
+                // The thermal terms are small numbers: relative to their own prior's scale.
+                let scale = b.abs().max(1e-3 * calibrator.config().prior.std(layout)[i]);
+                let relative = (r - b).abs() / scale.max(1e-9);
+                assert!(relative < 1e-9, "{layout} θ[{i}]: {r} vs {b}");
+            }
+        }
+    }
+
+    /// At one temperature the thermal terms cannot be determined: they stay at their prior,
+    /// the rest of the estimate is the plain one's, and the hint says to let it warm.
+    #[test]
+    fn one_temperature_leaves_the_thermal_terms_open_and_says_so() {
+        let mut rec = Recording::new(true_sensor(), 200.0, 0.02, 43);
+        rec.temp = 25.0;
+        rail_slides(&mut rec, 4);
+        six_face_tumble(&mut rec, 6.0);
+        let calibrator = calibrate_thermal(&rec, Thermal::Linear);
+        let status = calibrator.status();
+        let thermal: Vec<&String> = status
+            .unobservable
+            .iter()
+            .filter(|n| n.starts_with('d'))
+            .collect();
+        assert_eq!(thermal.len(), 6, "{:?}", status.unobservable);
+        let hint = status
+            .hints
+            .iter()
+            .find(|h| h.starts_with("bias against temperature"))
+            .expect("a thermal hint");
+        assert!(hint.contains("rests at one temperature only"), "{hint}");
+        assert!(hint.contains("let it warm further"), "{hint}");
+        let plain = calibrate(&rec, ModelKind::Quadratic).model();
+        let error = error_rms(&rec.sensor, &calibrator.model().at(25.0), 3);
+        assert!(error.max() <= 1e-3, "{error}");
+        assert!(largest_difference(&plain, &calibrator.model().at(25.0)) < 1e-6);
+        let summary = calibrator.summary();
+        assert!(
+            summary
+                .contains("thermal (linear): about T_ref = 25.00 °C; rests from 25.0 to 25.0 °C"),
+            "{summary}"
+        );
+    }
+
+    /// `thermal = none` is the estimator of before, whatever the samples' temperatures.
+    #[test]
+    fn thermal_none_ignores_the_temperatures() {
+        let mut rec = rail_and_tumble(12);
+        let before = calibrate(&rec, ModelKind::Quadratic);
+        for (k, r) in rec.readings.iter_mut().enumerate() {
+            r.temp = 20.0 + (k % 100) as f64 * 0.3;
+        }
+        let after = calibrate(&rec, ModelKind::Quadratic);
+        assert_eq!(before.model(), after.model());
+        assert_eq!(before.rls.theta(), after.rls.theta());
+        assert_eq!(before.rls.std(), after.rls.std());
     }
 
     #[test]

@@ -78,14 +78,29 @@ impl DetectorConfig {
     }
 }
 
-/// Mean, standard deviation and extent of one rest.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// Mean, standard deviation and extent of one rest (two of unknown temperature are equal if
+/// the rest is).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 pub struct RestSummary {
     pub t0: f64,
     pub t1: f64,
     pub n: usize,
     pub mean: Vector3<f64>,
     pub std: Vector3<f64>,
+    /// Mean temperature of the samples that have one, °C; NaN when none has.
+    #[serde(
+        default = "crate::calib::model::unknown_temperature",
+        with = "crate::calib::model::nan_as_null"
+    )]
+    pub temp: f64,
+}
+
+impl PartialEq for RestSummary {
+    fn eq(&self, other: &Self) -> bool {
+        (self.t0, self.t1, self.n, self.mean, self.std)
+            == (other.t0, other.t1, other.n, other.mean, other.std)
+            && crate::calib::model::same_temperature(self.temp, other.temp)
+    }
 }
 
 /// One detected segment, published as soon as it has ended.
@@ -129,6 +144,11 @@ struct Accumulator {
     t1: f64,
     mean: Vector3<f64>,
     m2: Vector3<f64>,
+    /// Sum and count of the temperatures known.
+    #[serde(default)]
+    temp_sum: f64,
+    #[serde(default)]
+    temp_n: usize,
 }
 
 impl Accumulator {
@@ -141,6 +161,10 @@ impl Accumulator {
         let delta = r.a - self.mean;
         self.mean += delta / self.n as f64;
         self.m2 += delta.component_mul(&(r.a - self.mean));
+        if r.temp.is_finite() {
+            self.temp_sum += r.temp;
+            self.temp_n += 1;
+        }
     }
 
     fn variance(&self) -> Vector3<f64> {
@@ -158,6 +182,10 @@ impl Accumulator {
             n: self.n,
             mean: self.mean,
             std: self.variance().map(f64::sqrt),
+            temp: match self.temp_n {
+                0 => f64::NAN,
+                n => self.temp_sum / n as f64,
+            },
         }
     }
 }

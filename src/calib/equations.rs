@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::calib::detector::RestSummary;
 use crate::calib::integrate::MotionRegressors;
 use crate::calib::model::Model;
-use crate::calib::params::ModelKind;
+use crate::calib::params::Layout;
 
 /// What an equation says, for the counts a calibration reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -47,23 +47,35 @@ impl Default for ExtraNoise {
     }
 }
 
-/// Position rows `T·P + S·P2 = d·u` and velocity rows `T·V + S·V2 = 0` of a slide.
+/// The temperature of a slide, °C: the mean of its two rests' (weighted by their samples),
+/// NaN when either has none. A slide lasts a second or two, so its temperature is taken as
+/// constant: the bias, whatever its drift, then cancels between the rest reading `E_r` and
+/// the motion, and only the scale's drift is left, `ΔT·P` (docs/thermal.md).
+pub fn slide_temperature(motion: &MotionRegressors) -> f64 {
+    let (before, after) = (&motion.rest_before, &motion.rest_after);
+    let n = (before.n + after.n).max(1) as f64;
+    (before.temp * before.n as f64 + after.temp * after.n as f64) / n
+}
+
+/// Position rows `T(ΔT)·P + S·P2 = d·u` and velocity rows `T(ΔT)·V + S·V2 = 0` of a slide,
+/// `dt` its temperature less `T_ref` (ignored without thermal terms).
 pub fn slide_rows(
-    kind: ModelKind,
+    kind: Layout,
     motion: &MotionRegressors,
     direction: &Vector3<f64>,
     distance: f64,
     extra: &ExtraNoise,
+    dt: f64,
 ) -> Vec<Row> {
     let position = (0..3).map(|i| Row {
         kind: RowKind::Slide,
-        h: kind.coefficients(i, &motion.p, &motion.p2, false),
+        h: kind.coefficients(i, &motion.p, &motion.p2, false, dt),
         y: distance * direction[i],
         sigma: motion.sigma_p[i].hypot(extra.caliper * direction[i]),
     });
     let velocity = (0..3).map(|i| Row {
         kind: RowKind::Velocity,
-        h: kind.coefficients(i, &motion.v, &motion.v2, false),
+        h: kind.coefficients(i, &motion.v, &motion.v2, false, dt),
         y: 0.0,
         sigma: motion.sigma_v[i],
     });
@@ -76,20 +88,22 @@ fn mean_sigma(rest: &RestSummary, extra: &ExtraNoise) -> Vector3<f64> {
     rest.std.map(|s| (s / n.sqrt()).max(extra.rest))
 }
 
-/// Rows `T·Ē + S·(Ē∘Ē) + b = g·up` of a rest whose face `up` is declared.
+/// Rows `T(ΔT)·Ē + S·(Ē∘Ē) + b(ΔT) = g·up` of a rest whose face `up` is declared, `dt` its
+/// mean temperature less `T_ref`.
 pub fn pose_rows(
-    kind: ModelKind,
+    kind: Layout,
     rest: &RestSummary,
     up: &Vector3<f64>,
     gravity: f64,
     extra: &ExtraNoise,
+    dt: f64,
 ) -> Vec<Row> {
     let q = rest.mean.component_mul(&rest.mean);
     let sigma = mean_sigma(rest, extra);
     (0..3)
         .map(|i| Row {
             kind: RowKind::Pose,
-            h: kind.coefficients(i, &rest.mean, &q, true),
+            h: kind.coefficients(i, &rest.mean, &q, true, dt),
             y: gravity * up[i],
             sigma: sigma[i],
         })
@@ -99,15 +113,17 @@ pub fn pose_rows(
 /// `|T·Ē + S·(Ē∘Ē) + b| = g` linearised at `at`. The model is linear in θ, so with
 /// `u = a(θ₀)/|a(θ₀)|` the first-order expansion is exactly `u·a(θ) = g`. `None` when the
 /// current estimate predicts no acceleration at all (no direction to linearise along).
+/// A thermal model is taken at the rest's temperature, `dt` that less `T_ref`.
 pub fn gravity_row(
-    kind: ModelKind,
+    kind: Layout,
     rest: &RestSummary,
     gravity: f64,
     at: &Model,
     extra: &ExtraNoise,
+    dt: f64,
 ) -> Option<Row> {
     let q = rest.mean.component_mul(&rest.mean);
-    let predicted = at.apply(&rest.mean);
+    let predicted = at.apply_at(&rest.mean, rest.temp);
     let norm = predicted.norm();
     if norm.is_nan() || norm <= 1e-9 * gravity.max(1.0) {
         return None;
@@ -115,7 +131,10 @@ pub fn gravity_row(
     let u = predicted / norm;
     let mut h = vec![0.0; kind.len()];
     for i in 0..3 {
-        for (acc, c) in h.iter_mut().zip(kind.coefficients(i, &rest.mean, &q, true)) {
+        for (acc, c) in h
+            .iter_mut()
+            .zip(kind.coefficients(i, &rest.mean, &q, true, dt))
+        {
             *acc += u[i] * c;
         }
     }
@@ -128,7 +147,9 @@ pub fn gravity_row(
     })
 }
 
-/// The displacement a motion's integrals give under `model`: `T·P + S·P2`.
+/// The displacement a motion's integrals give under `model`: `T·P + S·P2`, with `T` at the
+/// slide's temperature for a thermal model.
 pub fn displacement(model: &Model, motion: &MotionRegressors) -> Vector3<f64> {
+    let model = model.at(slide_temperature(motion));
     model.t * motion.p + model.s * motion.p2
 }

@@ -216,6 +216,7 @@ mod tests {
             n,
             mean,
             std: Vector3::repeat(std),
+            temp: f64::NAN,
         }
     }
 
@@ -232,6 +233,7 @@ mod tests {
             samples.push(Reading {
                 t,
                 a: at_rest + step,
+                temp: f64::NAN,
             });
             t += 0.005 * (0.5 + rng.uniform());
         }
@@ -317,7 +319,11 @@ mod tests {
                 } else {
                     at_rest
                 };
-                integrator.push_sample(&Reading { t, a });
+                integrator.push_sample(&Reading {
+                    t,
+                    a,
+                    temp: f64::NAN,
+                });
             }
         };
         let before = rest(0.0, 1.5, 150, at_rest, 0.01);

@@ -2,7 +2,7 @@
 
 use nalgebra::Vector3;
 
-use crate::calib::params::ModelKind;
+use crate::calib::params::{Layout, ModelKind, Thermal};
 use crate::calib::references::nearest_axis;
 
 /// A parameter is poorly determined while the data have not at least halved its prior
@@ -93,9 +93,94 @@ pub fn hints(kind: ModelKind, poorly: &[usize], declared: Option<&[Vector3<f64>]
     hints
 }
 
+/// Rest temperatures closer than this, °C, count as one temperature for the thermal hints.
+pub const TEMPERATURE_STEP: f64 = 2.0;
+
+/// The temperatures `temps` (NaN: unknown) cover, in words: `rests at 2 temperatures only,
+/// 24.9–25.1 °C`.
+fn temperatures_seen(temps: &[f64]) -> String {
+    let mut known: Vec<f64> = temps.iter().copied().filter(|t| t.is_finite()).collect();
+    known.sort_by(f64::total_cmp);
+    let Some((&low, &high)) = known.first().zip(known.last()) else {
+        return "no rest has a temperature (the samples carry no `temp`)".to_string();
+    };
+    let levels = 1 + known
+        .windows(2)
+        .filter(|pair| pair[1] - pair[0] >= TEMPERATURE_STEP)
+        .count();
+    match levels {
+        1 => format!("rests at one temperature only ({low:.1}–{high:.1} °C)"),
+        n => format!("rests at {n} temperatures only, {low:.1}–{high:.1} °C"),
+    }
+}
+
+/// One hint per group of poorly determined thermal terms, saying which temperatures the
+/// rests covered: the cure is always more temperatures, with rests on several faces.
+pub fn thermal_hints(layout: Layout, poorly: &[usize], temps: &[f64]) -> Vec<String> {
+    if layout.thermal == Thermal::None {
+        return Vec::new();
+    }
+    let names = layout.names();
+    let poor = |index: &dyn Fn(usize) -> Option<usize>| -> Vec<String> {
+        (0..3)
+            .filter_map(index)
+            .filter(|i| poorly.contains(i))
+            .map(|i| names[i].clone())
+            .collect()
+    };
+    let mut bias = poor(&|r| layout.bias_slope_index(r));
+    bias.extend(poor(&|r| layout.bias_curvature_index(r)));
+    let scale = poor(&|r| layout.scale_slope_index(r));
+    let seen = temperatures_seen(temps);
+    let mut hints = Vec::new();
+    if !bias.is_empty() {
+        hints.push(format!(
+            "bias against temperature ({}): {seen}; let it warm further (or cool), resting on \
+             several faces as it does",
+            bias.join(", ")
+        ));
+    }
+    if !scale.is_empty() {
+        hints.push(format!(
+            "scale against temperature ({}): {seen}; rest with each axis up and down at \
+             other temperatures",
+            scale.join(", ")
+        ));
+    }
+    hints
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn thermal_hints_say_which_temperatures_were_seen() {
+        let layout = Layout::new(ModelKind::Quadratic, Thermal::Linear);
+        let poorly: Vec<usize> = (0..layout.len())
+            .filter(|&i| layout.is_thermal(i))
+            .collect();
+        let hints = thermal_hints(layout, &poorly, &[25.0, 25.2, f64::NAN, 31.0]);
+        assert_eq!(hints.len(), 2, "{hints:?}");
+        assert!(
+            hints[0].starts_with(
+                "bias against temperature (db_x, db_y, db_z): rests at 2 temperatures only, \
+                 25.0–31.0 °C; let it warm further"
+            ),
+            "{hints:?}"
+        );
+        assert!(hints[1].starts_with("scale against temperature (dT_xx, dT_yy, dT_zz)"));
+        let one = thermal_hints(layout, &poorly[3..4], &[25.0]);
+        assert_eq!(one.len(), 1, "{one:?}");
+        assert!(
+            one[0].contains("(db_x): rests at one temperature only"),
+            "{one:?}"
+        );
+        let none = thermal_hints(layout, &poorly, &[f64::NAN]);
+        assert!(none[0].contains("no rest has a temperature"), "{none:?}");
+        assert!(thermal_hints(layout, &[], &[25.0]).is_empty());
+        assert!(thermal_hints(ModelKind::Quadratic.into(), &[0], &[25.0]).is_empty());
+    }
 
     #[test]
     fn hints_name_the_missing_motion() {

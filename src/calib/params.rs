@@ -1,4 +1,6 @@
-//! The parameter vector θ = [T (row-major), S (as the model kind allows), b] and its prior.
+//! The parameter vector θ = [T (row-major), S (as the model kind allows), b, then the thermal
+//! terms the layout fits: the scale slopes, the bias slopes, the bias curvatures] and its
+//! prior.
 
 use std::fmt;
 use std::str::FromStr;
@@ -6,7 +8,7 @@ use std::str::FromStr;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::calib::model::Model;
+use crate::calib::model::{Drift, Model};
 
 const AXES: [&str; 3] = ["x", "y", "z"];
 
@@ -85,6 +87,7 @@ impl ModelKind {
             t: Matrix3::from_fn(|r, c| theta[self.t_index(r, c)]),
             s,
             b: Vector3::from_fn(|r, _| theta[self.b_index(r)]),
+            thermal: None,
         }
     }
 
@@ -147,6 +150,205 @@ impl FromStr for ModelKind {
     }
 }
 
+/// Which temperature terms the estimator fits (docs/thermal.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Thermal {
+    /// None: the calibration holds at one temperature.
+    #[default]
+    None,
+    /// Scale factors (the diagonal of `T`) and bias linear in `ΔT`: 6 more parameters.
+    Linear,
+    /// Scale factors linear, bias quadratic in `ΔT`: 9 more parameters.
+    Quadratic,
+}
+
+impl Thermal {
+    pub fn name(self) -> &'static str {
+        match self {
+            Thermal::None => "none",
+            Thermal::Linear => "linear",
+            Thermal::Quadratic => "quadratic",
+        }
+    }
+
+    /// The number of thermal parameters.
+    #[allow(clippy::len_without_is_empty)] // `None` is the empty one, and says so
+    pub fn len(self) -> usize {
+        match self {
+            Thermal::None => 0,
+            Thermal::Linear => 6,
+            Thermal::Quadratic => 9,
+        }
+    }
+
+    pub fn is_none(self) -> bool {
+        self == Thermal::None
+    }
+}
+
+impl fmt::Display for Thermal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Thermal {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "none" => Ok(Thermal::None),
+            "linear" => Ok(Thermal::Linear),
+            "quadratic" => Ok(Thermal::Quadratic),
+            other => Err(format!(
+                "`{other}` is not a thermal model: expected none, linear or quadratic"
+            )),
+        }
+    }
+}
+
+/// The whole parameter vector: a model kind's θ, then the thermal terms. With
+/// `Thermal::None` it is the kind's θ exactly, index for index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Layout {
+    pub kind: ModelKind,
+    #[serde(default)]
+    pub thermal: Thermal,
+}
+
+impl From<ModelKind> for Layout {
+    fn from(kind: ModelKind) -> Self {
+        Self {
+            kind,
+            thermal: Thermal::None,
+        }
+    }
+}
+
+impl fmt::Display for Layout {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.thermal {
+            Thermal::None => write!(f, "{}", self.kind),
+            thermal => write!(f, "{} (thermal {thermal})", self.kind),
+        }
+    }
+}
+
+impl Layout {
+    pub fn new(kind: ModelKind, thermal: Thermal) -> Self {
+        Self { kind, thermal }
+    }
+
+    #[allow(clippy::len_without_is_empty)] // never empty: T and b are always fitted
+    pub fn len(self) -> usize {
+        self.kind.len() + self.thermal.len()
+    }
+
+    /// Where the slope of `T[axis][axis]` with temperature lives in θ, if fitted.
+    pub fn scale_slope_index(self, axis: usize) -> Option<usize> {
+        (!self.thermal.is_none()).then(|| self.kind.len() + axis)
+    }
+
+    /// Where the slope of `b[axis]` with temperature lives in θ, if fitted.
+    pub fn bias_slope_index(self, axis: usize) -> Option<usize> {
+        (!self.thermal.is_none()).then(|| self.kind.len() + 3 + axis)
+    }
+
+    /// Where the curvature of `b[axis]` in temperature lives in θ, if fitted.
+    pub fn bias_curvature_index(self, axis: usize) -> Option<usize> {
+        (self.thermal == Thermal::Quadratic).then(|| self.kind.len() + 6 + axis)
+    }
+
+    /// Whether θ index `i` is a thermal term.
+    pub fn is_thermal(self, i: usize) -> bool {
+        i >= self.kind.len() && i < self.len()
+    }
+
+    /// θ of a model (terms this layout does not fit are left out).
+    pub fn theta(self, model: &Model) -> Vec<f64> {
+        let mut theta = self.kind.theta(model);
+        theta.resize(self.len(), 0.0);
+        let drift = model.thermal.unwrap_or_default();
+        for axis in 0..3 {
+            let slots = [
+                (self.scale_slope_index(axis), drift.scale[axis]),
+                (self.bias_slope_index(axis), drift.bias[axis]),
+                (self.bias_curvature_index(axis), drift.bias2[axis]),
+            ];
+            for (index, value) in slots {
+                if let Some(i) = index {
+                    theta[i] = value;
+                }
+            }
+        }
+        theta
+    }
+
+    /// The model of θ, its thermal terms about `t_ref` (°C) when the layout fits them.
+    pub fn model(self, theta: &[f64], t_ref: f64) -> Model {
+        let mut model = self.kind.model(theta);
+        if !self.thermal.is_none() {
+            let value = |index: Option<usize>| index.map_or(0.0, |i| theta[i]);
+            model.thermal = Some(Drift {
+                t_ref,
+                scale: Vector3::from_fn(|r, _| value(self.scale_slope_index(r))),
+                bias: Vector3::from_fn(|r, _| value(self.bias_slope_index(r))),
+                bias2: Vector3::from_fn(|r, _| value(self.bias_curvature_index(r))),
+            });
+        }
+        model
+    }
+
+    /// Parameter names in θ order: the kind's, then `dT_xx` (scale slope), `db_x` (bias
+    /// slope), `d2b_x` (bias curvature).
+    pub fn names(self) -> Vec<String> {
+        let mut names = self.kind.names();
+        names.resize(self.len(), String::new());
+        for (r, axis) in AXES.iter().enumerate() {
+            if let Some(i) = self.scale_slope_index(r) {
+                names[i] = format!("dT_{axis}{axis}");
+            }
+            if let Some(i) = self.bias_slope_index(r) {
+                names[i] = format!("db_{axis}");
+            }
+            if let Some(i) = self.bias_curvature_index(r) {
+                names[i] = format!("d2b_{axis}");
+            }
+        }
+        names
+    }
+
+    /// The coefficients of component `row` of `T(ΔT)·e + S·q (+ b(ΔT) if with_bias)` in θ,
+    /// at `dt = temp − T_ref` (ignored without thermal terms).
+    pub fn coefficients(
+        self,
+        row: usize,
+        e: &Vector3<f64>,
+        q: &Vector3<f64>,
+        with_bias: bool,
+        dt: f64,
+    ) -> Vec<f64> {
+        let mut h = self.kind.coefficients(row, e, q, with_bias);
+        if self.thermal.is_none() {
+            return h;
+        }
+        h.resize(self.len(), 0.0);
+        if let Some(i) = self.scale_slope_index(row) {
+            h[i] = e[row] * dt;
+        }
+        if with_bias {
+            if let Some(i) = self.bias_slope_index(row) {
+                h[i] = dt;
+            }
+            if let Some(i) = self.bias_curvature_index(row) {
+                h[i] = dt * dt;
+            }
+        }
+        h
+    }
+}
+
 /// The prior: centred on the identity calibration, with one standard deviation per group.
 /// The second-order prior is tight on purpose: where the data cannot separate `S` from `T`
 /// and `b` (rail slides alone), `S` stays near zero instead of soaking up noise.
@@ -160,6 +362,27 @@ pub struct Prior {
     pub s_std: f64,
     /// m/s^2.
     pub b_std: f64,
+    /// 1/°C: a scale drift of 0.1 %/°C, several times what MEMS datasheets give (0.01–0.03).
+    #[serde(default = "default_scale_slope_std")]
+    pub scale_slope_std: f64,
+    /// m/s^2/°C: 2 mg/°C, several times a MEMS datasheet's bias drift (0.1–0.6 mg/°C).
+    #[serde(default = "default_bias_slope_std")]
+    pub bias_slope_std: f64,
+    /// m/s^2/°C²: 0.1 mg/°C², a curvature of 0.04 m/s^2 over ±20 °C.
+    #[serde(default = "default_bias_curvature_std")]
+    pub bias_curvature_std: f64,
+}
+
+fn default_scale_slope_std() -> f64 {
+    1e-3
+}
+
+fn default_bias_slope_std() -> f64 {
+    0.02
+}
+
+fn default_bias_curvature_std() -> f64 {
+    1e-3
 }
 
 impl Default for Prior {
@@ -168,19 +391,24 @@ impl Default for Prior {
             t_std: 0.1,
             s_std: 3e-4,
             b_std: 1.0,
+            scale_slope_std: default_scale_slope_std(),
+            bias_slope_std: default_bias_slope_std(),
+            bias_curvature_std: default_bias_curvature_std(),
         }
     }
 }
 
 impl Prior {
-    /// The prior mean: the identity calibration.
-    pub fn mean(&self, kind: ModelKind) -> Vec<f64> {
-        kind.theta(&Model::identity())
+    /// The prior mean: the identity calibration, without drift.
+    pub fn mean(&self, layout: impl Into<Layout>) -> Vec<f64> {
+        layout.into().theta(&Model::identity())
     }
 
     /// The prior standard deviation of every parameter, in θ order.
-    pub fn std(&self, kind: ModelKind) -> Vec<f64> {
-        let mut std = vec![self.t_std; kind.len()];
+    pub fn std(&self, layout: impl Into<Layout>) -> Vec<f64> {
+        let layout = layout.into();
+        let kind = layout.kind;
+        let mut std = vec![self.t_std; layout.len()];
         for r in 0..3 {
             for c in 0..3 {
                 if let Some(i) = kind.s_index(r, c) {
@@ -188,6 +416,16 @@ impl Prior {
                 }
             }
             std[kind.b_index(r)] = self.b_std;
+            let thermal = [
+                (layout.scale_slope_index(r), self.scale_slope_std),
+                (layout.bias_slope_index(r), self.bias_slope_std),
+                (layout.bias_curvature_index(r), self.bias_curvature_std),
+            ];
+            for (index, value) in thermal {
+                if let Some(i) = index {
+                    std[i] = value;
+                }
+            }
         }
         std
     }
@@ -218,6 +456,52 @@ mod tests {
             names.dedup();
             assert_eq!(names.len(), kind.len());
         }
+    }
+
+    #[test]
+    fn thermal_coefficients_reproduce_the_model_at_its_temperature() {
+        let mut model = Model::identity();
+        model.t[(1, 0)] = 0.03;
+        model.b = Vector3::new(0.5, 0.0, -0.1);
+        model.thermal = Some(Drift {
+            t_ref: 20.0,
+            scale: Vector3::new(1e-4, -2e-4, 3e-4),
+            bias: Vector3::new(4e-3, -5e-3, 6e-3),
+            bias2: Vector3::new(1e-5, 0.0, -2e-5),
+        });
+        let e = Vector3::new(1.0, -2.0, 9.0);
+        for thermal in [Thermal::Linear, Thermal::Quadratic] {
+            let layout = Layout::new(ModelKind::Quadratic, thermal);
+            let theta = layout.theta(&model);
+            assert_eq!(theta.len(), 15 + thermal.len());
+            let back = layout.model(&theta, 20.0);
+            let mut expected = model;
+            if thermal == Thermal::Linear {
+                expected.thermal.as_mut().unwrap().bias2 = Vector3::zeros();
+            }
+            assert_eq!(back, expected);
+            let a = back.apply_at(&e, 33.0);
+            for row in 0..3 {
+                let h = layout.coefficients(row, &e, &e.component_mul(&e), true, 13.0);
+                let value: f64 = h.iter().zip(&theta).map(|(h, t)| h * t).sum();
+                assert!(
+                    (value - a[row]).abs() < 1e-12,
+                    "{thermal}: {value} vs {}",
+                    a[row]
+                );
+            }
+            let mut names = layout.names();
+            names.sort();
+            names.dedup();
+            assert_eq!(names.len(), layout.len());
+        }
+        // Without thermal terms the layout is the kind's, index for index.
+        let plain = Layout::from(ModelKind::Full);
+        assert_eq!(plain.names(), ModelKind::Full.names());
+        assert_eq!(
+            Prior::default().std(plain),
+            Prior::default().std(ModelKind::Full)
+        );
     }
 
     #[test]

@@ -14,13 +14,13 @@ use serde::{Deserialize, Serialize};
 use crate::calib::equations::Row;
 use crate::calib::model::Model;
 use crate::calib::observability;
-use crate::calib::params::{ModelKind, Prior};
+use crate::calib::params::{Layout, ModelKind, Prior, Thermal};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum UpdateError {
     #[error("equation has {found} coefficients, the {kind} model has {expected}")]
     Length {
-        kind: ModelKind,
+        kind: Layout,
         expected: usize,
         found: usize,
     },
@@ -31,6 +31,9 @@ pub enum UpdateError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Rls {
     kind: ModelKind,
+    // absent from states saved before the thermal terms: none
+    #[serde(default)]
+    thermal: Thermal,
     prior_mean: Vec<f64>,
     prior_std: Vec<f64>,
     forgetting: f64,
@@ -44,10 +47,11 @@ pub struct Rls {
 
 impl Rls {
     /// An estimator at the prior. `forgetting` in (0, 1]; 1 keeps all history.
-    pub fn new(kind: ModelKind, prior: &Prior, forgetting: f64) -> Self {
-        let n = kind.len();
-        let prior_mean = prior.mean(kind);
-        let prior_std = prior.std(kind);
+    pub fn new(layout: impl Into<Layout>, prior: &Prior, forgetting: f64) -> Self {
+        let layout = layout.into();
+        let n = layout.len();
+        let prior_mean = prior.mean(layout);
+        let prior_std = prior.std(layout);
         let mut r = vec![0.0; n * n];
         let mut z = vec![0.0; n];
         for i in 0..n {
@@ -55,7 +59,8 @@ impl Rls {
             z[i] = prior_mean[i] / prior_std[i];
         }
         Self {
-            kind,
+            kind: layout.kind,
+            thermal: layout.thermal,
             prior_mean,
             prior_std,
             forgetting: forgetting.clamp(f64::MIN_POSITIVE, 1.0),
@@ -68,6 +73,10 @@ impl Rls {
 
     pub fn kind(&self) -> ModelKind {
         self.kind
+    }
+
+    pub fn layout(&self) -> Layout {
+        Layout::new(self.kind, self.thermal)
     }
 
     pub fn updates(&self) -> u64 {
@@ -84,10 +93,10 @@ impl Rls {
 
     /// Absorbs one equation.
     pub fn update(&mut self, row: &Row) -> Result<(), UpdateError> {
-        let n = self.kind.len();
+        let n = self.layout().len();
         if row.h.len() != n {
             return Err(UpdateError::Length {
-                kind: self.kind,
+                kind: self.layout(),
                 expected: n,
                 found: row.h.len(),
             });
@@ -108,7 +117,7 @@ impl Rls {
 
     /// Decays the information by λ and restores (1 − λ) of the prior.
     fn forget(&mut self) {
-        let n = self.kind.len();
+        let n = self.layout().len();
         let keep = self.forgetting.sqrt();
         self.r.iter_mut().for_each(|v| *v *= keep);
         self.z.iter_mut().for_each(|v| *v *= keep);
@@ -123,7 +132,7 @@ impl Rls {
     /// Givens-rotates the whitened row `[h | y]` into `[R | z]`; returns what is left of `y`,
     /// the whitened residual of the row against the estimate before it.
     fn rotate_in(&mut self, h: &mut [f64], mut y: f64) -> f64 {
-        let n = self.kind.len();
+        let n = self.layout().len();
         for i in 0..n {
             if h[i] == 0.0 {
                 continue;
@@ -144,7 +153,7 @@ impl Rls {
 
     /// The estimate θ (back substitution of `R·θ = z`).
     pub fn theta(&self) -> Vec<f64> {
-        let n = self.kind.len();
+        let n = self.layout().len();
         let mut theta = vec![0.0; n];
         for i in (0..n).rev() {
             let tail: f64 = (i + 1..n).map(|j| self.r[i * n + j] * theta[j]).sum();
@@ -153,13 +162,14 @@ impl Rls {
         theta
     }
 
-    pub fn model(&self) -> Model {
-        self.kind.model(&self.theta())
+    /// The model of the estimate, its thermal terms (if any) about `t_ref`, °C.
+    pub fn model(&self, t_ref: f64) -> Model {
+        self.layout().model(&self.theta(), t_ref)
     }
 
     /// `R⁻¹`, row-major n×n (upper triangular).
     fn r_inverse(&self) -> Vec<f64> {
-        let n = self.kind.len();
+        let n = self.layout().len();
         // Column by column, R·x = e_k by back substitution; x is the k-th column of R⁻¹.
         let mut inverse = vec![0.0; n * n];
         for k in 0..n {
@@ -176,7 +186,7 @@ impl Rls {
 
     /// Per-parameter standard deviations: the row norms of `R⁻¹`.
     pub fn std(&self) -> Vec<f64> {
-        let n = self.kind.len();
+        let n = self.layout().len();
         let inverse = self.r_inverse();
         (0..n)
             .map(|i| {
@@ -191,7 +201,7 @@ impl Rls {
 
     /// The covariance of θ, `R⁻¹·R⁻ᵀ`, as n rows of n.
     pub fn covariance(&self) -> Vec<Vec<f64>> {
-        let n = self.kind.len();
+        let n = self.layout().len();
         let inverse = self.r_inverse();
         let row = |i: usize| &inverse[i * n..(i + 1) * n];
         (0..n)

@@ -46,6 +46,7 @@ pub fn true_sensor() -> Model {
         ),
         s: Matrix3::from_diagonal(&Vector3::new(2e-4, -1.5e-4, 1e-4)),
         b: Vector3::new(0.05, -0.08, 0.12),
+        thermal: None,
     }
 }
 
@@ -68,6 +69,9 @@ pub struct Recording {
     pub gravity: f64,
     pub readings: Vec<Reading>,
     pub references: Vec<Reference>,
+    /// The temperature of the samples from now on, °C (NaN: none); a thermal sensor's
+    /// readings follow it.
+    pub temp: f64,
     /// The true extent of every motion.
     pub motions: Vec<(f64, f64)>,
     /// The face up now.
@@ -85,6 +89,7 @@ impl Recording {
             gravity: STANDARD_GRAVITY,
             readings: Vec::new(),
             references: Vec::new(),
+            temp: f64::NAN,
             motions: Vec::new(),
             up: Vector3::z(),
             t: 0.0,
@@ -93,11 +98,12 @@ impl Recording {
     }
 
     fn sample(&mut self, specific_force: Vector3<f64>) {
-        let e = reading_for(&self.sensor, &specific_force);
+        let e = reading_for(&self.sensor.at(self.temp), &specific_force);
         let noise = Vector3::from_fn(|_, _| self.noise * self.rng.normal());
         self.readings.push(Reading {
             t: self.t,
             a: e + noise,
+            temp: self.temp,
         });
         self.t += 1.0 / self.rate;
     }

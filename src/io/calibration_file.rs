@@ -3,17 +3,24 @@
 //! "calflow_version": "..", "session": {"file": .., "sha256": ..}, "std": {...},
 //! "covariance": {...}, "equations": {...}, ...}` meaning `a = T·E + S·(E∘E) + b`, row-major.
 //! A file without `schema` is version 1 (T, S, b, g, std, equations and the extras only).
-//! Written atomically, so a reader never sees half a file.
+//! A thermal calibration (`"thermal": {..}`, docs/thermal.md) is version 3, so that a calflow
+//! that cannot apply its terms refuses it instead of ignoring them; one without is still
+//! version 2. Written atomically, so a reader never sees half a file.
 
 use std::path::Path;
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::calib::model::{Model, STANDARD_GRAVITY};
+use crate::calib::model::{Drift, Model, STANDARD_GRAVITY};
+use crate::calib::params::Thermal;
 
-/// The layout this calflow writes; it reads this one and every earlier one.
+/// The layout this calflow writes for a calibration without thermal terms.
 pub const SCHEMA: u32 = 2;
+
+/// The layout of a calibration with thermal terms: the newest this calflow reads (it reads
+/// every earlier one too).
+pub const THERMAL_SCHEMA: u32 = 3;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationFile {
@@ -51,6 +58,9 @@ pub struct CalibrationFile {
     /// What the estimate rests on: counts of equations by kind, rejected ones, ...
     #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
     pub equations: serde_json::Value,
+    /// How `T` and `b` move with temperature (schema 3); absent: they do not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thermal: Option<ThermalInfo>,
     /// Anything else the writer adds (observability, model kind, ...), kept on rewrite.
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
@@ -96,6 +106,58 @@ impl Default for UnitsInfo {
             g: unit_mps2(),
             input_conversion: serde_json::Value::Null,
         }
+    }
+}
+
+/// The thermal terms: `T_ii(ΔT) = T_ii + scale_i·ΔT`, `b_i(ΔT) = b_i + bias_i·ΔT +
+/// bias2_i·ΔT²`, `ΔT = temp − t_ref`, and the temperatures the data covered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ThermalInfo {
+    /// `linear` or `quadratic` (the bias's degree in ΔT).
+    pub model: Thermal,
+    /// °C.
+    pub t_ref: f64,
+    /// 1/°C.
+    pub scale: [f64; 3],
+    /// m/s^2/°C.
+    pub bias: [f64; 3],
+    /// m/s^2/°C² (zero for `linear`).
+    pub bias2: [f64; 3],
+    /// The lowest and highest rest temperature the estimate saw, °C; samples outside it are
+    /// flagged when corrected.
+    #[serde(default)]
+    pub range: Option<[f64; 2]>,
+}
+
+impl ThermalInfo {
+    fn of(drift: &Drift) -> Self {
+        let array = |v: &Vector3<f64>| [v.x, v.y, v.z];
+        Self {
+            model: match drift.bias2 == Vector3::zeros() {
+                true => Thermal::Linear,
+                false => Thermal::Quadratic,
+            },
+            t_ref: drift.t_ref,
+            scale: array(&drift.scale),
+            bias: array(&drift.bias),
+            bias2: array(&drift.bias2),
+            range: None,
+        }
+    }
+
+    fn drift(&self) -> Drift {
+        Drift {
+            t_ref: self.t_ref,
+            scale: Vector3::from(self.scale),
+            bias: Vector3::from(self.bias),
+            bias2: Vector3::from(self.bias2),
+        }
+    }
+
+    /// Whether `temp` lies outside the range the estimate saw (never, without a range).
+    pub fn outside(&self, temp: f64) -> bool {
+        self.range
+            .is_some_and(|[low, high]| !(low..=high).contains(&temp))
     }
 }
 
@@ -186,10 +248,14 @@ pub enum CalibrationFileError {
         column: usize,
         message: String,
     },
-    #[error("{path}: calibration schema {found} is newer than this calflow reads (1 to {SCHEMA})")]
+    #[error("{path}: calibration schema {found} is newer than this calflow reads (1 to {THERMAL_SCHEMA})")]
     Schema { path: String, found: u32 },
     #[error("{path}: `{key}` is not finite")]
     NotFinite { path: String, key: &'static str },
+    #[error("{path}: `thermal` needs schema {THERMAL_SCHEMA}, the file says {found}")]
+    ThermalSchema { path: String, found: u32 },
+    #[error("{path}: `thermal.model` must be linear or quadratic, not none")]
+    ThermalNone { path: String },
     #[error("{path}: `g` must be a positive number of m/s^2, not {g}")]
     Gravity { path: String, g: f64 },
     #[error("{path}: cannot write: {source}")]
@@ -210,7 +276,10 @@ fn matrix(rows: &[[f64; 3]; 3]) -> Matrix3<f64> {
 impl CalibrationFile {
     pub fn from_model(model: &Model, g: f64) -> Self {
         Self {
-            schema: SCHEMA,
+            schema: match model.thermal {
+                Some(_) => THERMAL_SCHEMA,
+                None => SCHEMA,
+            },
             t: rows(&model.t),
             s: rows(&model.s),
             b: [model.b.x, model.b.y, model.b.z],
@@ -223,6 +292,7 @@ impl CalibrationFile {
             std: serde_json::Value::Null,
             covariance: None,
             equations: serde_json::Value::Null,
+            thermal: model.thermal.as_ref().map(ThermalInfo::of),
             extra: Default::default(),
         }
     }
@@ -232,6 +302,7 @@ impl CalibrationFile {
             t: matrix(&self.t),
             s: matrix(&self.s),
             b: Vector3::from(self.b),
+            thermal: self.thermal.as_ref().map(ThermalInfo::drift),
         }
     }
 
@@ -244,7 +315,7 @@ impl CalibrationFile {
             column: e.column(),
             message: e.to_string(),
         })?;
-        if file.schema > SCHEMA {
+        if file.schema > THERMAL_SCHEMA {
             return Err(CalibrationFileError::Schema {
                 path,
                 found: file.schema,
@@ -265,6 +336,30 @@ impl CalibrationFile {
         }
         if file.g <= 0.0 {
             return Err(CalibrationFileError::Gravity { path, g: file.g });
+        }
+        if let Some(thermal) = &file.thermal {
+            if file.schema < THERMAL_SCHEMA {
+                let found = file.schema;
+                return Err(CalibrationFileError::ThermalSchema { path, found });
+            }
+            if thermal.model.is_none() {
+                return Err(CalibrationFileError::ThermalNone { path });
+            }
+            let checks: [(&'static str, &[f64]); 5] = [
+                ("thermal.t_ref", &[thermal.t_ref]),
+                ("thermal.scale", &thermal.scale),
+                ("thermal.bias", &thermal.bias),
+                ("thermal.bias2", &thermal.bias2),
+                (
+                    "thermal.range",
+                    thermal.range.as_ref().map_or(&[], |r| &r[..]),
+                ),
+            ];
+            for (key, values) in checks {
+                if !finite(values) {
+                    return Err(CalibrationFileError::NotFinite { path, key });
+                }
+            }
         }
         Ok(file)
     }
@@ -324,13 +419,13 @@ mod tests {
         assert_eq!(file.g, STANDARD_GRAVITY);
         assert_eq!(file.units, None);
         assert_eq!(file.extra["model"], "linear");
-        let v3 = v1.replacen('{', "{\"schema\": 3, ", 1);
-        let err = CalibrationFile::parse(Path::new("new.json"), &v3)
+        let v4 = v1.replacen('{', "{\"schema\": 4, ", 1);
+        let err = CalibrationFile::parse(Path::new("new.json"), &v4)
             .unwrap_err()
             .to_string();
         assert_eq!(
             err,
-            "new.json: calibration schema 3 is newer than this calflow reads (1 to 2)"
+            "new.json: calibration schema 4 is newer than this calflow reads (1 to 3)"
         );
         // A version-2 file keeps every field through a round trip.
         let mut file = CalibrationFile::from_model(&Model::identity(), 9.8);
@@ -343,6 +438,43 @@ mod tests {
         let text = serde_json::to_string(&file).unwrap();
         assert!(text.contains("\"schema\":2"), "{text}");
         assert_eq!(CalibrationFile::parse(Path::new("x"), &text).unwrap(), file);
+    }
+
+    #[test]
+    fn thermal_terms_round_trip_as_schema_3() {
+        let mut model = Model::identity();
+        model.b = Vector3::new(0.1, -0.2, 0.3);
+        model.thermal = Some(Drift {
+            t_ref: 24.5,
+            scale: Vector3::new(1e-4, -2e-4, 5e-5),
+            bias: Vector3::new(3e-3, 0.0, -4e-3),
+            bias2: Vector3::zeros(),
+        });
+        let mut file = CalibrationFile::from_model(&model, 9.81);
+        assert_eq!(file.schema, THERMAL_SCHEMA);
+        file.thermal.as_mut().unwrap().range = Some([10.0, 50.0]);
+        let text = serde_json::to_string(&file).unwrap();
+        let back = CalibrationFile::parse(Path::new("x"), &text).unwrap();
+        assert_eq!(back, file);
+        assert_eq!(back.model(), model);
+        let thermal = back.thermal.as_ref().unwrap();
+        assert_eq!(thermal.model, Thermal::Linear);
+        assert!(thermal.outside(9.9) && thermal.outside(50.1) && !thermal.outside(30.0));
+        // Without thermal terms a file stays version 2.
+        assert_eq!(
+            CalibrationFile::from_model(&Model::identity(), 9.8).schema,
+            SCHEMA
+        );
+        // Thermal terms in an older layout, or of model none, are refused in one line.
+        let old = text.replacen("\"schema\":3", "\"schema\":2", 1);
+        let err = CalibrationFile::parse(Path::new("t.json"), &old).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "t.json: `thermal` needs schema 3, the file says 2"
+        );
+        let none = text.replacen("\"model\":\"linear\"", "\"model\":\"none\"", 1);
+        let err = CalibrationFile::parse(Path::new("t.json"), &none).unwrap_err();
+        assert!(err.to_string().contains("not none"), "{err}");
     }
 
     #[test]

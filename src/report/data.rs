@@ -228,7 +228,7 @@ fn replay(
             .with_context(|| format!("{}: replaying the equations", recording.display()))?;
         history.push(step(&rls));
     }
-    let model = rls.model();
+    let model = rls.model(crate::calib::calibrator::DEFAULT_T_REF);
     let theta = kind.theta(&model);
     let disagreement = theta
         .iter()

@@ -234,7 +234,7 @@ impl Sample {
 
     /// The reading the calibration maths takes.
     pub fn reading(&self) -> crate::calib::model::Reading {
-        crate::calib::model::Reading::new(self.t, self.a())
+        crate::calib::model::Reading::with_temp(self.t, self.a(), self.temp)
     }
 
     /// Whether samples were lost just before this one.
@@ -253,7 +253,10 @@ impl Sample {
 
 impl From<&crate::calib::model::Reading> for Sample {
     fn from(r: &crate::calib::model::Reading) -> Self {
-        Self::new(r.t, r.a.into())
+        Self {
+            temp: r.temp,
+            ..Self::new(r.t, r.a.into())
+        }
     }
 }
 
@@ -440,6 +443,7 @@ impl CalibrationRecord {
             t: nalgebra::Matrix3::from_row_slice(&self.t_matrix),
             s: nalgebra::Matrix3::from_row_slice(&self.s_matrix),
             b: nalgebra::Vector3::from(self.b),
+            thermal: None,
         }
     }
 }
@@ -484,7 +488,7 @@ impl Record for CalibrationRecord {
     }
 }
 
-/// A rest as the detector summarised it. 80 bytes; part of [`SegmentRecord`] and
+/// A rest as the detector summarised it. 88 bytes; part of [`SegmentRecord`] and
 /// [`RegressorRecord`].
 ///
 /// | field | type     | ctypes       | meaning                          |
@@ -494,6 +498,7 @@ impl Record for CalibrationRecord {
 /// | n     | u64      | c_uint64     | samples in it                    |
 /// | mean  | [f64; 3] | c_double * 3 | mean reading, m/s^2              |
 /// | std   | [f64; 3] | c_double * 3 | standard deviation per axis      |
+/// | temp  | f64      | c_double     | mean temperature, °C; NaN if unknown |
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("calflow::Rest")]
@@ -503,6 +508,7 @@ pub struct RestFields {
     pub n: u64,
     pub mean: [f64; 3],
     pub std: [f64; 3],
+    pub temp: f64,
 }
 
 impl From<&crate::calib::detector::RestSummary> for RestFields {
@@ -513,6 +519,7 @@ impl From<&crate::calib::detector::RestSummary> for RestFields {
             n: r.n as u64,
             mean: r.mean.into(),
             std: r.std.into(),
+            temp: r.temp,
         }
     }
 }
@@ -525,6 +532,7 @@ impl From<&RestFields> for crate::calib::detector::RestSummary {
             n: r.n as usize,
             mean: r.mean.into(),
             std: r.std.into(),
+            temp: r.temp,
         }
     }
 }
@@ -546,7 +554,7 @@ pub mod segment_kind {
     }
 }
 
-/// A rest or a motion, published by the detector as soon as it has ended. 112 bytes.
+/// A rest or a motion, published by the detector as soon as it has ended. 120 bytes.
 ///
 /// | field     | type       | ctypes    | meaning                                              |
 /// |-----------|------------|-----------|------------------------------------------------------|
@@ -639,7 +647,7 @@ impl Record for SegmentRecord {
 }
 
 /// What the integrator hands the estimator: a rest (for its static equations) or a motion's
-/// regressors (docs/method.md §2). 472 bytes.
+/// regressors (docs/method.md §2). 488 bytes.
 ///
 /// | field        | type       | ctypes       | meaning                                        |
 /// |--------------|------------|--------------|------------------------------------------------|

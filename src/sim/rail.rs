@@ -138,6 +138,7 @@ pub fn rail(config: &RailConfig) -> Result<Scenario, ConfigError> {
             Reading {
                 t,
                 a: sensor.read(&a),
+                temp: f64::NAN,
             }
         })
         .collect();

@@ -56,6 +56,7 @@ pub fn rest(config: &RestConfig) -> Result<RestScenario, ConfigError> {
         .map(|t| Reading {
             t,
             a: sensor.read(&up),
+            temp: f64::NAN,
         })
         .collect();
     Ok(RestScenario {

@@ -106,7 +106,12 @@ impl SensorConfig {
                 -magnitude
             }
         }));
-        Model { t, s, b }
+        Model {
+            t,
+            s,
+            b,
+            thermal: None,
+        }
     }
 }
 
@@ -187,7 +192,7 @@ impl Sensor {
     /// `T·E + S·(E∘E) + b − a = 0`, started from the linear solution. `S` is small, so it
     /// converges to rounding in two or three steps.
     pub fn noiseless(&self, a: &Vector3<f64>) -> Vector3<f64> {
-        let Model { t, s, b } = &self.truth;
+        let Model { t, s, b, .. } = &self.truth;
         let mut e = self.t_inverse * (a - b);
         for _ in 0..8 {
             let residual = self.truth.apply(&e) - a;

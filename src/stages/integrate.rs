@@ -14,7 +14,6 @@ use serde::{Deserialize, Serialize};
 use super::{KindSpec, PortSpec};
 use crate::calib::detector::{DetectorConfig, Segment};
 use crate::calib::integrate::{Integrator, IntegratorConfig};
-use crate::calib::model::Reading;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
 use crate::runtime::records::{Record, RegressorRecord, Sample, SegmentRecord};
@@ -191,10 +190,7 @@ impl Stage for Integrate {
                 state.regressors.integrator.lose_samples();
             }
             for s in &batch {
-                state
-                    .regressors
-                    .integrator
-                    .push_sample(&Reading::new(s.t, s.a()));
+                state.regressors.integrator.push_sample(&s.reading());
                 while pending.front().is_some_and(|seg| seg.after_seq <= s.seq) {
                     let segment = pending.pop_front().expect("front exists");
                     state.regressors.segment(&segment, out);

@@ -12,7 +12,6 @@ use iceoryx2::prelude::*;
 
 use super::{in_range, positive, KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec};
 use crate::calib::detector::{Activity, Detector, DetectorConfig, Segment};
-use crate::calib::model::Reading;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
 use crate::runtime::records::{flags, Record, Sample, SegmentRecord};
@@ -235,7 +234,7 @@ impl Stage for Segmenter {
             samples.clear();
             segments.clear();
             for s in batch {
-                let reading = Reading::new(s.t, s.a());
+                let reading = s.reading();
                 if let Some(segment) = detector.push(&reading) {
                     segments.push(counts.record(&segment, s.seq));
                 }
