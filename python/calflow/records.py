@@ -16,6 +16,7 @@ import numpy as np
 FLAG_GAP = 1 << 0  # samples were lost just before this one
 FLAG_MOTION = 1 << 1  # the motion-segment detector saw this sample in motion
 FLAG_CORRECTED = 1 << 2  # values corrected by a calibration or a network
+FLAG_OUTSIDE_TEMPERATURE_RANGE = 1 << 3  # a thermal calibration extrapolated beyond its range
 
 # Event ids on a stream's paired event service (`calflow::runtime::port::event`).
 EVENT_DATA = 0

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use crate::io::calibration_file::CalibrationFile;
 use crate::io::csv::{read, write, Units};
 use crate::runtime::records::flags;
+use crate::stages::correct::Correction;
 
 #[derive(clap::Args, Debug)]
 #[command(group(clap::ArgGroup::new("correction").required(true).args(["calibration", "network"])))]
@@ -36,9 +37,20 @@ pub fn run(args: &ApplyArgs) -> anyhow::Result<()> {
     let mut file = read(&args.input, Units::MetresPerSecond2)?;
     let corrected: Vec<[f64; 3]> = match (&args.calibration, &args.network) {
         (Some(path), _) => {
-            let model = CalibrationFile::load(path)?.model();
-            let correct = |a: [f64; 3]| model.apply(&a.into()).into();
-            file.samples.iter().map(|s| correct(s.a())).collect()
+            let correction = Correction::of_file(&CalibrationFile::load(path)?);
+            let mut corrected = Vec::with_capacity(file.samples.len());
+            for (index, sample) in file.samples.iter_mut().enumerate() {
+                let out = correction.apply(sample, index as u64 + 1).map_err(|e| {
+                    anyhow::anyhow!(
+                        "{}: {e} ({} has `thermal`; the input needs a `temp` column)",
+                        args.input.display(),
+                        path.display()
+                    )
+                })?;
+                sample.flags |= out.flags & flags::OUTSIDE_TEMPERATURE_RANGE;
+                corrected.push(out.a());
+            }
+            corrected
         }
         (None, Some(path)) => crate::nn::file::load(path)?.correct_batch(&file.samples),
         (None, None) => unreachable!("clap requires one of them"),

@@ -1,5 +1,5 @@
 //! `calflow calibrate --input FILE.csv [--references REFS.toml] [--gravity G] --output CAL.json
-//! [--model linear|quadratic|full]`: the calibration chain of the live pipeline, run over a
+//! [--model linear|quadratic|full] [--thermal none|linear|quadratic]`: the calibration chain of the live pipeline, run over a
 //! file without processes. Without references every rest is of unknown orientation.
 
 use std::path::PathBuf;
@@ -8,7 +8,7 @@ use anyhow::{anyhow, bail};
 
 use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineConfig};
 use crate::calib::model::STANDARD_GRAVITY;
-use crate::calib::params::ModelKind;
+use crate::calib::params::{ModelKind, Thermal};
 use crate::calib::references::{check_face_angle, Faces, DEFAULT_FACE_ANGLE};
 use crate::io::calibration_file::{CalibrationFile, SessionInfo};
 use crate::io::csv::{read_readings, Units};
@@ -65,6 +65,13 @@ pub struct CalibrateArgs {
     /// With `--faces auto`: how far a rest's mean may point from a sensor axis, degrees.
     #[arg(long, default_value_t = DEFAULT_FACE_ANGLE)]
     pub face_angle: f64,
+    /// Temperature terms to fit: the scale factors linear in temperature and the bias
+    /// linear or quadratic (docs/thermal.md); needs a `temp` column.
+    #[arg(long, default_value_t = Thermal::None)]
+    pub thermal: Thermal,
+    /// With `--thermal`: the temperature the terms are about, °C [default: the first rest's].
+    #[arg(long, allow_negative_numbers = true)]
+    pub t_ref: Option<f64>,
 }
 
 fn three(values: &Option<Vec<f64>>, option: &str) -> anyhow::Result<[f64; 3]> {
@@ -112,7 +119,25 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
         &[("--output", Some(&args.output))],
     )
     .map_err(|m| anyhow!("calflow calibrate: {m}"))?;
+    if args.t_ref.is_some() && args.thermal.is_none() {
+        bail!("--t-ref applies to --thermal linear or quadratic only");
+    }
+    if let Some(t_ref) = args.t_ref.filter(|t| !t.is_finite()) {
+        bail!("--t-ref must be a finite temperature in °C, not {t_ref}");
+    }
     let readings = read_readings(&args.input, args.units()?)?;
+    if !args.thermal.is_none() {
+        if let Some(index) = readings.iter().position(|r| !r.temp.is_finite()) {
+            bail!(
+                "{}: --thermal {} needs every sample's temperature, and sample {} (t = {} s) has \
+                 none (a `temp` column)",
+                args.input.display(),
+                args.thermal,
+                index + 1,
+                readings[index].t
+            );
+        }
+    }
     let refs = match &args.references {
         Some(path) => references::load(path)?,
         None => Vec::new(),
@@ -125,6 +150,8 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
             references: args.references.is_some(),
             faces: args.faces,
             face_angle: args.face_angle,
+            thermal: args.thermal,
+            t_ref: args.t_ref,
             ..CalibratorConfig::default()
         },
         ..OfflineConfig::default()
@@ -180,6 +207,8 @@ mod tests {
             sensor: Some("imu-7".into()),
             faces: Faces::Marked,
             face_angle: DEFAULT_FACE_ANGLE,
+            thermal: Thermal::None,
+            t_ref: None,
         }
     }
 
@@ -228,6 +257,33 @@ mod tests {
             .unwrap();
         let std_b_x = file.std["b"][0].as_f64().unwrap();
         assert!((covariance.matrix[b_x][b_x].sqrt() - std_b_x).abs() <= 1e-12);
+    }
+
+    #[test]
+    fn a_thermal_calibration_needs_every_temperature() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = Recording::new(true_sensor(), 200.0, 0.02, 22);
+        rec.temp = 25.0;
+        rail_slides(&mut rec, 1);
+        rec.readings[40].temp = f64::NAN;
+        let samples: Vec<Sample> = rec.readings.iter().map(Sample::from).collect();
+        let layout = Layout::readings_with_temperature();
+        write_samples(&dir.path().join("run.csv"), &layout, &samples).unwrap();
+        let mut thermal = args(dir.path(), false);
+        thermal.thermal = Thermal::Linear;
+        let err = run(&thermal).unwrap_err().to_string();
+        assert_eq!(
+            err,
+            format!(
+                "{}: --thermal linear needs every sample's temperature, and sample 41 (t = 0.2 s) \
+                 has none (a `temp` column)",
+                dir.path().join("run.csv").display()
+            )
+        );
+        let mut stray = args(dir.path(), false);
+        stray.t_ref = Some(20.0);
+        let err = run(&stray).unwrap_err().to_string();
+        assert_eq!(err, "--t-ref applies to --thermal linear or quadratic only");
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! `calflow sim rail|table-train|table-verify|static --seed N --out FILE.csv [--truth
+//! `calflow sim rail|thermal|table-train|table-verify|static --seed N --out FILE.csv [--truth
 //! FILE.json] [--refs FILE.toml]`: writes a simulated run, the truth it was made from and, for
 //! the rail, the references a perfect operator would write.
 
@@ -9,13 +9,19 @@ use anyhow::{anyhow, bail};
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::{atomic, csv, references};
 use crate::runtime::records::Sample;
-use crate::sim::{self, Axis, RailConfig, RestConfig, SensorConfig, TableConfig, TableRun, Truth};
+use crate::sim::{
+    self, Axis, DriftConfig, Profile, RailConfig, RestConfig, SensorConfig, TableConfig, TableRun,
+    Truth,
+};
 
 /// The experiment to simulate.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SimScenario {
     /// Slides along the fixture's rails, then a six-face tumble.
     Rail,
+    /// The rail run at 25 °C by a sensor that drifts with temperature, then six-face rounds
+    /// while a chamber ramps it from 10 to 50 °C (or while it warms up); samples carry `temp`.
+    Thermal,
     /// 24 constant-acceleration experiments on the two-axis table.
     TableTrain,
     /// A periodically varying acceleration on the two-axis table.
@@ -77,7 +83,33 @@ pub struct SimArgs {
     /// its rests are not square to gravity [default: 0, level].
     #[arg(long, allow_negative_numbers = true)]
     pub tilt: Option<f64>,
+    /// Thermal only: how the temperature moves after the rail's tumble [default: chamber].
+    #[arg(long, value_enum)]
+    pub profile: Option<ProfileName>,
+    /// Thermal only: the chamber's ramp, °C per minute (10 to 50 °C) [default: 4].
+    #[arg(long)]
+    pub chamber_rate: Option<f64>,
+    /// Thermal only: largest bias drift, m/s^2/°C [default: 0.6 mg/°C = 0.00588].
+    #[arg(long)]
+    pub bias_drift: Option<f64>,
+    /// Thermal only: largest scale drift, 1/°C [default: 0.02 %/°C = 0.0002].
+    #[arg(long)]
+    pub scale_drift: Option<f64>,
 }
+
+/// The temperature profile of a thermal run.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProfileName {
+    /// 25 °C on the rail, then soaked at 10 °C and ramped to 50 °C.
+    Chamber,
+    /// Powered on at 10 °C, warming towards 50 °C (time constant 400 s) from the start.
+    WarmUp,
+}
+
+/// The chamber's default ramp, °C per minute.
+const CHAMBER_RATE: f64 = 4.0;
+/// The warm-up's time constant, s.
+const WARM_UP_TAU: f64 = 400.0;
 
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     crate::io::paths::check_distinct(
@@ -100,8 +132,24 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     if args.duration.is_some() && args.scenario != SimScenario::Static {
         bail!("calflow sim: --duration applies to static only; the other runs last as their motions do");
     }
+    if args.scenario != SimScenario::Thermal {
+        let given = [
+            ("--profile", args.profile.is_some()),
+            ("--chamber-rate", args.chamber_rate.is_some()),
+            ("--bias-drift", args.bias_drift.is_some()),
+            ("--scale-drift", args.scale_drift.is_some()),
+        ];
+        if let Some((flag, _)) = given.iter().find(|(_, given)| *given) {
+            bail!(
+                "calflow sim: {flag} applies to thermal only; the other runs keep one temperature"
+            );
+        }
+    }
     let (truth, samples): (Truth, usize) = match args.scenario {
-        SimScenario::Rail | SimScenario::TableVerify | SimScenario::Static
+        SimScenario::Rail
+        | SimScenario::Thermal
+        | SimScenario::TableVerify
+        | SimScenario::Static
             if args.poses.is_some() =>
         {
             bail!("calflow sim: --poses applies to table-train only; the other runs have no poses")
@@ -121,8 +169,35 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
             csv::write_samples(&args.out, &csv::Layout::readings(), &samples)?;
             (scenario.truth, scenario.readings.len())
         }
-        SimScenario::Rail => {
+        SimScenario::Rail | SimScenario::Thermal => {
             let defaults = RailConfig::default();
+            let thermal = args.scenario == SimScenario::Thermal;
+            let issue = DriftConfig::issue();
+            let sensor = SensorConfig {
+                drift: match thermal {
+                    true => DriftConfig {
+                        bias: args.bias_drift.unwrap_or(issue.bias),
+                        scale: args.scale_drift.unwrap_or(issue.scale),
+                        ..issue
+                    },
+                    false => DriftConfig::default(),
+                },
+                ..sensor
+            };
+            let temperature = match (thermal, args.profile) {
+                (false, _) => Profile::None,
+                (true, None | Some(ProfileName::Chamber)) => {
+                    Profile::issue_chamber(args.chamber_rate.unwrap_or(CHAMBER_RATE))
+                }
+                (true, Some(ProfileName::WarmUp)) if args.chamber_rate.is_some() => {
+                    bail!("calflow sim: --chamber-rate applies to --profile chamber only")
+                }
+                (true, Some(ProfileName::WarmUp)) => Profile::WarmUp {
+                    from: 10.0,
+                    to: 50.0,
+                    tau: WARM_UP_TAU,
+                },
+            };
             let config = RailConfig {
                 seed: args.seed,
                 rate: args.rate.unwrap_or(defaults.rate),
@@ -132,11 +207,17 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
                 slides_per_rail: args.slides.unwrap_or(defaults.slides_per_rail),
                 tumble: !args.no_tumble,
                 tilt: args.tilt.unwrap_or(defaults.tilt),
+                temperature,
+                thermal_rounds: thermal,
                 ..defaults
             };
             let scenario = sim::rail(&config).map_err(invalid)?;
             let samples: Vec<Sample> = scenario.readings.iter().map(Sample::from).collect();
-            csv::write_samples(&args.out, &csv::Layout::readings(), &samples)?;
+            let layout = match thermal {
+                true => csv::Layout::readings_with_temperature(),
+                false => csv::Layout::readings(),
+            };
+            csv::write_samples(&args.out, &layout, &samples)?;
             if let Some(path) = &args.refs {
                 let text = references::to_toml(&scenario.references);
                 atomic::write(path, text.as_bytes())

@@ -95,6 +95,11 @@ impl Layout {
         Self::of(&["t", "ax", "ay", "az"])
     }
 
+    /// `t,ax,ay,az,temp`: readings and the temperature of each (`calflow sim thermal`).
+    pub fn readings_with_temperature() -> Self {
+        Self::of(&["t", "ax", "ay", "az", "temp"])
+    }
+
     /// `t,ax,ay,az,ref_ax,ref_ay,ref_az`: a table run with its reference.
     pub fn table() -> Self {
         Self::of(&["t", "ax", "ay", "az", "ref_ax", "ref_ay", "ref_az"])

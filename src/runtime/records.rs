@@ -142,6 +142,9 @@ pub mod flags {
     pub const MOTION: u32 = 1 << 1;
     /// The values have been corrected by a calibration or a network.
     pub const CORRECTED: u32 = 1 << 2;
+    /// Corrected by a thermal calibration at a temperature outside the range its data
+    /// covered: the correction is extrapolated.
+    pub const OUTSIDE_TEMPERATURE_RANGE: u32 = 1 << 3;
 }
 
 /// One accelerometer sample. 80 bytes.

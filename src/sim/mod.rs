@@ -7,12 +7,14 @@ pub mod rail;
 pub mod rest;
 pub mod sensor;
 pub mod table;
+pub mod thermal;
 pub mod truth;
 
 pub use rail::{rail, Axis, RailConfig, Scenario};
 pub use rest::{rest, RestConfig, RestScenario};
 pub use sensor::{Sensor, SensorConfig};
 pub use table::{table, TableConfig, TableRun, TableScenario};
+pub use thermal::{DriftConfig, Profile};
 pub use truth::{MotionKind, MotionTime, Truth, TruthError};
 
 use rand::rngs::ChaCha8Rng;

@@ -11,6 +11,7 @@ use rand::RngExt;
 
 use super::profile::{minimum_jerk, Excursion};
 use super::sensor::{Sensor, SensorConfig};
+use super::thermal::Profile;
 use super::truth::{MotionKind, MotionTime, RunSettings, Truth};
 use super::{duration, non_negative, positive, sample_rate, ConfigError, Stream};
 use crate::calib::model::{Reading, STANDARD_GRAVITY};
@@ -58,6 +59,11 @@ pub struct RailConfig {
     /// How far the rail is tilted about the fixture's y axis, degrees: its rests have
     /// `up = (sin, 0, cos)` of the tilt instead of `+z`. The tumble's faces stay square.
     pub tilt: f64,
+    /// The sensor's temperature over the run (none by default: the samples carry none).
+    pub temperature: Profile,
+    /// After the tumble, six-face rounds until the temperature has settled, and one more
+    /// (the chamber's, or a warm-up's, rests on every face at every temperature).
+    pub thermal_rounds: bool,
 }
 
 impl Default for RailConfig {
@@ -74,9 +80,18 @@ impl Default for RailConfig {
             lateral_play: 5e-4,
             knock: 0.5,
             tilt: 0.0,
+            temperature: Profile::None,
+            thermal_rounds: false,
         }
     }
 }
+
+/// The rests of a thermal round, s: long enough for a rest's mean, short enough that the
+/// chamber moves little during one.
+const ROUND_REST: f64 = 3.0;
+
+/// The most rounds a run may have (a slow ramp would otherwise ask for hours of samples).
+const MAX_ROUNDS: usize = 200;
 
 impl RailConfig {
     fn validate(&self) -> Result<(), ConfigError> {
@@ -92,6 +107,22 @@ impl RailConfig {
         non_negative("knock acceleration", self.knock)?;
         let tilt = self.tilt;
         super::require("tilt", tilt, "within ±45 degrees", tilt.abs() <= 45.0)?;
+        self.temperature.validate()?;
+        if !self.sensor.drift.is_none() && self.temperature == Profile::None {
+            let drift = self.sensor.drift.bias.max(self.sensor.drift.scale);
+            return Err(ConfigError {
+                name: "a drifting sensor's temperature profile",
+                requirement: "given (constant, warm-up or chamber) when the sensor drifts",
+                value: drift,
+            });
+        }
+        if self.thermal_rounds && !self.tumble {
+            return Err(ConfigError {
+                name: "thermal rounds",
+                requirement: "after a tumble (the rounds repeat it)",
+                value: 1.0,
+            });
+        }
         Ok(())
     }
 }
@@ -135,10 +166,11 @@ pub fn rail(config: &RailConfig) -> Result<Scenario, ConfigError> {
                 segment += 1;
             }
             let a = plan.segments[segment].specific_force(t, config.gravity);
+            let temp = config.temperature.at(t, plan.chamber_start);
             Reading {
                 t,
-                a: sensor.read(&a),
-                temp: f64::NAN,
+                a: sensor.read_at(&a, temp),
+                temp,
             }
         })
         .collect();
@@ -243,6 +275,8 @@ struct Plan {
     references: Vec<Reference>,
     end: f64,
     up: Vector3<f64>,
+    /// When the chamber (if any) starts: the end of the first tumble.
+    chamber_start: f64,
 }
 
 impl Plan {
@@ -252,6 +286,7 @@ impl Plan {
             references: Vec::new(),
             end: 0.0,
             up: tilted_rail(config.tilt),
+            chamber_start: 0.0,
         };
         plan.push(config.initial_rest, Motion::Rest);
         for round in 0..config.slides_per_rail {
@@ -265,6 +300,23 @@ impl Plan {
             for face in TUMBLE {
                 plan.turn(Vector3::from(face), rng.random_range(1.8..=2.4));
                 plan.push(TUMBLE_REST, Motion::Rest);
+            }
+        }
+        plan.chamber_start = plan.end;
+        if config.thermal_rounds {
+            let settled = config.temperature.settled(plan.chamber_start);
+            let mut rounds = 0;
+            while rounds < MAX_ROUNDS && (plan.end < settled || rounds == 0) {
+                for face in TUMBLE {
+                    plan.turn(Vector3::from(face), rng.random_range(1.8..=2.4));
+                    plan.push(ROUND_REST, Motion::Rest);
+                }
+                rounds += 1;
+            }
+            // one more round at the final temperature
+            for face in TUMBLE {
+                plan.turn(Vector3::from(face), rng.random_range(1.8..=2.4));
+                plan.push(ROUND_REST, Motion::Rest);
             }
         }
         plan
@@ -413,6 +465,61 @@ mod tests {
         }
         assert_eq!(slides, 12, "4 slides on each of x, y, z");
         assert_eq!(scenario.references.len(), scenario.truth.motions.len());
+    }
+
+    /// The issue's session: the rail at 25 °C, then rounds on every face while the chamber
+    /// goes from 10 to 50 °C; each reading is the drifted truth's at its own temperature, and
+    /// a sensor without drift is the one its seed always gave.
+    #[test]
+    fn a_chamber_session_drifts_with_its_temperature() {
+        let config = RailConfig {
+            seed: 5,
+            sensor: SensorConfig {
+                drift: crate::sim::DriftConfig::issue(),
+                ..SensorConfig::noiseless()
+            },
+            temperature: Profile::issue_chamber(8.0),
+            thermal_rounds: true,
+            ..RailConfig::default()
+        };
+        let scenario = rail(&config).unwrap();
+        let truth = scenario.truth.model;
+        let drift = truth.thermal.expect("a drifting truth");
+        assert_eq!(drift.t_ref, 25.0);
+        assert!(drift.bias.abs().max() <= crate::sim::thermal::ISSUE_BIAS_DRIFT);
+        assert!(drift.scale.abs().max() <= 2e-4 && drift.scale.abs().max() > 0.0);
+        let temps: Vec<f64> = scenario.readings.iter().map(|r| r.temp).collect();
+        assert_eq!(temps[0], 25.0);
+        assert_eq!(temps.iter().copied().fold(f64::INFINITY, f64::min), 10.0);
+        assert_eq!(*temps.last().unwrap(), 50.0);
+        // Rest readings give gravity under the truth at their own temperature.
+        let g = scenario.truth.gravity;
+        let last = scenario.readings.last().unwrap();
+        let at = truth.apply_at(&last.a, last.temp);
+        assert!((at.norm() - g).abs() < 1e-9, "{at}");
+        assert!((truth.apply(&last.a).norm() - g).abs() > 1e-3);
+        // Turns of the rounds reference their faces like the tumble's.
+        let turns = scenario
+            .truth
+            .motions
+            .iter()
+            .filter(|m| m.kind == MotionKind::Turn);
+        assert!(turns.count() >= 6 * 6, "rounds after the tumble");
+        let plain = rail(&RailConfig {
+            seed: 5,
+            sensor: SensorConfig::noiseless(),
+            ..RailConfig::default()
+        })
+        .unwrap();
+        assert_eq!(plain.truth.model.thermal, None);
+        assert_eq!(plain.truth.model.t, truth.t);
+        assert_eq!(plain.truth.model.b, truth.b);
+        let drifting_without_profile = RailConfig {
+            temperature: Profile::None,
+            ..config
+        };
+        let err = rail(&drifting_without_profile).unwrap_err().to_string();
+        assert!(err.contains("temperature profile"), "{err}");
     }
 
     #[test]

@@ -8,8 +8,9 @@ use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
 use rand_distr::StandardNormal;
 
+use super::thermal::DriftConfig;
 use super::{non_negative, ConfigError};
-use crate::calib::model::Model;
+use crate::calib::model::{Drift, Model};
 
 /// How the sensor's truth is drawn and how its readings are degraded.
 #[derive(Debug, Clone, PartialEq)]
@@ -32,6 +33,8 @@ pub struct SensorConfig {
     pub second_order: [f64; 2],
     /// Largest bias: `b_i` in `± bias`, m/s^2.
     pub bias: f64,
+    /// How far `T`'s diagonal and `b` drift with temperature (none by default).
+    pub drift: DriftConfig,
 }
 
 impl Default for SensorConfig {
@@ -45,6 +48,7 @@ impl Default for SensorConfig {
             misalignment: 0.01,
             second_order: [1e-4, 5e-4],
             bias: 0.2,
+            drift: DriftConfig::default(),
         }
     }
 }
@@ -83,7 +87,7 @@ impl SensorConfig {
                 value: dominance,
             });
         }
-        Ok(())
+        self.drift.validate()
     }
 
     /// Draws a true calibration within the configured ranges.
@@ -106,12 +110,22 @@ impl SensorConfig {
                 -magnitude
             }
         }));
-        Model {
-            t,
-            s,
-            b,
-            thermal: None,
-        }
+        // drawn after everything else, and only when asked for, so that a sensor without
+        // drift is the one its seed always gave
+        let drift = &self.drift;
+        let thermal = (!drift.is_none()).then(|| {
+            let mut within = |half_width: f64| match half_width > 0.0 {
+                true => rng.random_range(-half_width..=half_width),
+                false => 0.0,
+            };
+            Drift {
+                t_ref: drift.t_ref,
+                scale: Vector3::from_fn(|_, _| within(drift.scale)),
+                bias: Vector3::from_fn(|_, _| within(drift.bias)),
+                bias2: Vector3::from_fn(|_, _| within(drift.curvature)),
+            }
+        });
+        Model { t, s, b, thermal }
     }
 }
 
@@ -192,10 +206,22 @@ impl Sensor {
     /// `T·E + S·(E∘E) + b − a = 0`, started from the linear solution. `S` is small, so it
     /// converges to rounding in two or three steps.
     pub fn noiseless(&self, a: &Vector3<f64>) -> Vector3<f64> {
-        let Model { t, s, b, .. } = &self.truth;
+        self.noiseless_with(&self.truth, a)
+    }
+
+    /// The noiseless reading of `a` at temperature `temp`, °C (the truth's drift applied).
+    pub fn noiseless_at(&self, a: &Vector3<f64>, temp: f64) -> Vector3<f64> {
+        match self.truth.thermal {
+            None => self.noiseless(a),
+            Some(_) => self.noiseless_with(&self.truth.at(temp), a),
+        }
+    }
+
+    fn noiseless_with(&self, truth: &Model, a: &Vector3<f64>) -> Vector3<f64> {
+        let Model { t, s, b, .. } = truth;
         let mut e = self.t_inverse * (a - b);
         for _ in 0..8 {
-            let residual = self.truth.apply(&e) - a;
+            let residual = truth.apply(&e) - a;
             let jacobian = t + s * Matrix3::from_diagonal(&(2.0 * e));
             // closed-form 3×3 inverse: several times faster than an LU here
             let Some(inverse) = jacobian.try_inverse() else {
@@ -214,7 +240,12 @@ impl Sensor {
     /// bias, quantised. Noise sources that are off draw nothing, so the readings of a sensor
     /// without them stay those it always gave.
     pub fn read(&mut self, a: &Vector3<f64>) -> Vector3<f64> {
-        let mut e = self.noiseless(a);
+        self.read_at(a, f64::NAN)
+    }
+
+    /// One reading of `a` at temperature `temp`, °C (ignored by a sensor without drift).
+    pub fn read_at(&mut self, a: &Vector3<f64>, temp: f64) -> Vector3<f64> {
+        let mut e = self.noiseless_at(a, temp);
         for std in [self.noise_std, self.density_std] {
             if std > 0.0 {
                 for v in e.iter_mut() {

@@ -68,16 +68,66 @@ impl Keys for Config {
 }
 
 /// `sample` corrected by `model`, flagged CORRECTED unless `model` is the identity (which
-/// changes nothing).
+/// changes nothing). A thermal model is taken at the sample's own temperature.
 pub fn corrected(model: &Model, sample: &Sample) -> Sample {
     if *model == Model::identity() {
         return *sample;
     }
-    let a = model.apply(&nalgebra::Vector3::from(sample.a()));
+    let a = model.apply_at(&nalgebra::Vector3::from(sample.a()), sample.temp);
     let mut out = *sample;
     out.set_a([a.x, a.y, a.z]);
     out.flags |= flags::CORRECTED;
     out
+}
+
+/// A calibration to apply to samples: its model and, for a thermal one, the temperatures its
+/// data covered.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correction {
+    pub model: Model,
+    pub range: Option<[f64; 2]>,
+}
+
+/// A thermal calibration met a sample without a temperature.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("sample {index} (t = {t} s) has no temperature, and the calibration is thermal")]
+pub struct NoTemperature {
+    /// From 1, in the order the samples came.
+    pub index: u64,
+    pub t: f64,
+}
+
+impl Correction {
+    pub fn of_file(file: &CalibrationFile) -> Self {
+        Self {
+            model: file.model(),
+            range: file.thermal.as_ref().and_then(|t| t.range),
+        }
+    }
+
+    /// A calibration that holds at every temperature (an estimator's record).
+    pub fn plain(model: Model) -> Self {
+        Self { model, range: None }
+    }
+
+    /// `sample` (the `index`-th, from 1) corrected, see [`corrected`]; flagged
+    /// OUTSIDE_TEMPERATURE_RANGE when its temperature lies outside the calibration's range.
+    pub fn apply(&self, sample: &Sample, index: u64) -> Result<Sample, NoTemperature> {
+        if self.model.thermal.is_none() {
+            return Ok(corrected(&self.model, sample));
+        }
+        if !sample.temp.is_finite() {
+            return Err(NoTemperature { index, t: sample.t });
+        }
+        let mut out = corrected(&self.model, sample);
+        if self
+            .range
+            .is_some_and(|[low, high]| !(low..=high).contains(&sample.temp))
+        {
+            out.flags |= flags::OUTSIDE_TEMPERATURE_RANGE;
+        }
+        Ok(out)
+    }
 }
 
 /// The calibration an estimator's record gives, if any: before its first equation it
@@ -90,7 +140,9 @@ struct Correct {
     samples: Input<Sample>,
     calibrations: Option<Input<CalibrationRecord>>,
     output: Output<Sample>,
-    model: Option<Model>,
+    model: Option<Correction>,
+    /// Samples corrected so far, for naming one in an error.
+    corrected: u64,
     resume: Resume,
 }
 
@@ -102,7 +154,9 @@ impl Correct {
     fn open(ctx: &StageContext, resumed: Option<Resume>) -> anyhow::Result<Self> {
         let config: Config = ctx.config()?;
         let model = match &config.calibration {
-            Some(path) => Some(CalibrationFile::load(std::path::Path::new(path))?.model()),
+            Some(path) => Some(Correction::of_file(&CalibrationFile::load(
+                std::path::Path::new(path),
+            )?)),
             None => None,
         };
         let calibrations = match ctx.has_input("calibration") {
@@ -116,6 +170,7 @@ impl Correct {
             calibrations,
             output: ctx.output::<Sample>("samples")?,
             model,
+            corrected: 0,
             resume: Resume::default(),
         })
     }
@@ -136,29 +191,45 @@ impl Stage for Correct {
             calibrations,
             output,
             model,
+            corrected,
             ..
         } = self;
         if let Some(calibrations) = calibrations {
             calibrations.drain(|batch, _| {
                 if let Some(latest) = batch.iter().rev().find_map(calibration_of) {
-                    *model = Some(latest);
+                    *model = Some(Correction::plain(latest));
                 }
             })?;
         }
         let mut failure = None;
+        let mut missing = None;
         samples.drain(|batch, lost| {
+            if let Some(correction) = model.as_ref().filter(|c| c.model.thermal.is_some()) {
+                // Checked before anything is sent: a thermal calibration cannot correct a
+                // sample without a temperature, and must not pass it on as if it had.
+                if let Some(k) = batch.iter().position(|s| !s.temp.is_finite()) {
+                    missing = correction.apply(&batch[k], *corrected + k as u64 + 1).err();
+                    return;
+                }
+            }
             let sent = output.send_map(batch, |i, s| {
                 let mut out = match &model {
-                    Some(model) => corrected(model, s),
+                    Some(correction) => correction.apply(s, 0).expect("temperatures checked above"),
                     None => *s,
                 };
                 Sample::flag_gap(std::slice::from_mut(&mut out), i == 0 && lost > 0);
                 out
             });
+            *corrected += batch.len() as u64;
             if let Err(e) = sent {
                 failure = Some(e);
             }
         })?;
+        if let Some(e) = missing {
+            anyhow::bail!(
+                "calibration: {e} (a `temp` in every sample, or a calibration without `thermal`)"
+            );
+        }
         match failure {
             Some(e) => Err(e.into()),
             None => Ok(Step::done_if(samples.ended())),
