@@ -1,0 +1,294 @@
+//! Issue 14's acceptance, through the real binary: a session of rail slides and the six-face
+//! tumble at 25 °C, then six-face rounds while a chamber ramps from 10 to 50 °C (`calflow sim
+//! thermal`), calibrated with `--thermal linear`, corrects specific forces in every direction
+//! and up to 1.5 g to 0.002 m/s² per axis at 10, 30 and 50 °C (`calflow apply`, each sample at
+//! its own temperature), where a calibration made at 25 °C only is off by several times more.
+//! A thermal calibration refuses samples without a temperature and flags the ones outside the
+//! range it was estimated over.
+
+mod common;
+
+use std::path::Path;
+
+use calflow::io::csv::{self, Layout, Units};
+use calflow::runtime::records::{flags, Sample};
+use calflow::sim::{Sensor, Truth};
+use common::calflow;
+use nalgebra::Vector3;
+
+const SEED: &str = "1414";
+const G: f64 = 9.80665;
+
+fn ok(dir: &Path, args: &[&str]) -> String {
+    let out = calflow(dir, args);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "calflow {args:?} failed: {stderr}");
+    String::from_utf8_lossy(&out.stdout).into_owned() + &stderr
+}
+
+/// SplitMix64: directions and magnitudes of the check, seeded.
+struct Rng(u64);
+
+impl Rng {
+    fn uniform(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    fn direction(&mut self) -> Vector3<f64> {
+        loop {
+            let v = Vector3::new(self.uniform(), self.uniform(), self.uniform()) * 2.0
+                - Vector3::repeat(1.0);
+            if v.norm() > 0.1 && v.norm() <= 1.0 {
+                return v.normalize();
+            }
+        }
+    }
+}
+
+/// Specific forces in random directions with magnitudes up to 1.5 g, read by the true sensor
+/// at `temp` without noise, written as `name` (every sample column, `temp` and `flags`
+/// among them); returns the true forces.
+fn check_samples(dir: &Path, truth: &Truth, temp: f64, name: &str) -> Vec<Vector3<f64>> {
+    let sensor = Sensor::with_truth(truth.model, 0.0, 0.0, 0).unwrap();
+    let mut rng = Rng(7);
+    let forces: Vec<Vector3<f64>> = (0..2000)
+        .map(|_| rng.direction() * (1.5 * G * rng.uniform()))
+        .collect();
+    let samples: Vec<Sample> = forces
+        .iter()
+        .enumerate()
+        .map(|(k, a)| {
+            let e = sensor.noiseless_at(a, temp);
+            let mut sample = Sample::new(k as f64 * 0.01, [e.x, e.y, e.z]);
+            sample.temp = temp;
+            sample
+        })
+        .collect();
+    csv::write_samples(&dir.join(name), &Layout::stream(), &samples).unwrap();
+    forces
+}
+
+/// `calflow apply` of `calibration` to `input`: the corrected samples.
+fn apply(dir: &Path, calibration: &str, input: &str) -> Vec<Sample> {
+    let output = format!("{calibration}-{input}");
+    ok(
+        dir,
+        &[
+            "apply",
+            "--calibration",
+            calibration,
+            "--input",
+            input,
+            "--output",
+            &output,
+        ],
+    );
+    csv::read(&dir.join(output), Units::MetresPerSecond2)
+        .unwrap()
+        .samples
+}
+
+/// Per-axis RMS of corrected minus true.
+fn error_rms(corrected: &[Sample], forces: &[Vector3<f64>]) -> Vector3<f64> {
+    assert_eq!(corrected.len(), forces.len());
+    let sum: Vector3<f64> = corrected
+        .iter()
+        .zip(forces)
+        .map(|(s, a)| (Vector3::from(s.a()) - a).map(|e| e * e))
+        .sum();
+    (sum / forces.len() as f64).map(f64::sqrt)
+}
+
+#[test]
+fn a_thermal_calibration_holds_from_10_to_50_degrees() {
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    ok(
+        dir,
+        &[
+            "sim",
+            "thermal",
+            "--seed",
+            SEED,
+            "--out",
+            "session.csv",
+            "--truth",
+            "truth.json",
+            "--refs",
+            "refs.toml",
+        ],
+    );
+    let summary = ok(
+        dir,
+        &[
+            "calibrate",
+            "--input",
+            "session.csv",
+            "--references",
+            "refs.toml",
+            "--thermal",
+            "linear",
+            "--output",
+            "thermal.json",
+        ],
+    );
+    assert!(
+        summary.contains("thermal (linear): about T_ref = 25.00 °C"),
+        "{summary}"
+    );
+    // The same sensor on the rail at 25 °C only (the truth's T_ref): no drift to see.
+    ok(
+        dir,
+        &[
+            "sim",
+            "rail",
+            "--seed",
+            SEED,
+            "--out",
+            "rail.csv",
+            "--refs",
+            "rail.toml",
+        ],
+    );
+    ok(
+        dir,
+        &[
+            "calibrate",
+            "--input",
+            "rail.csv",
+            "--references",
+            "rail.toml",
+            "--output",
+            "at25.json",
+        ],
+    );
+    let truth = Truth::load(&dir.join("truth.json")).unwrap();
+    let drift = truth
+        .model
+        .thermal
+        .expect("the truth file carries the drift");
+    assert_eq!(drift.t_ref, 25.0);
+
+    let file =
+        calflow::io::calibration_file::CalibrationFile::load(&dir.join("thermal.json")).unwrap();
+    assert_eq!(file.schema, calflow::io::calibration_file::THERMAL_SCHEMA);
+    let range = file.thermal.as_ref().unwrap().range.unwrap();
+    assert!(
+        range[0] <= 10.0 + 1e-9 && range[1] >= 50.0 - 1e-9,
+        "{range:?}"
+    );
+
+    for temp in [10.0, 30.0, 50.0] {
+        let name = format!("check{temp}.csv");
+        let forces = check_samples(dir, &truth, temp, &name);
+        let thermal = error_rms(&apply(dir, "thermal.json", &name), &forces);
+        let at25 = error_rms(&apply(dir, "at25.json", &name), &forces);
+        eprintln!("{temp} °C: thermal {thermal:?}, 25 °C only {at25:?}");
+        assert!(thermal.max() <= 0.002, "{temp} °C: {thermal}");
+        if temp != 30.0 {
+            // At the ends the 25 °C calibration is 15 °C or more from where it was made.
+            assert!(at25.max() >= 0.02, "{temp} °C: {at25}");
+            assert!(
+                at25.max() >= 10.0 * thermal.max(),
+                "{temp} °C: {at25} vs {thermal}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_thermal_calibration_refuses_samples_without_temperature_and_flags_the_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    ok(
+        dir,
+        &[
+            "sim",
+            "thermal",
+            "--seed",
+            "1415",
+            "--chamber-rate",
+            "8",
+            "--out",
+            "session.csv",
+            "--truth",
+            "truth.json",
+            "--refs",
+            "refs.toml",
+        ],
+    );
+    ok(
+        dir,
+        &[
+            "calibrate",
+            "--input",
+            "session.csv",
+            "--references",
+            "refs.toml",
+            "--thermal",
+            "quadratic",
+            "--output",
+            "cal.json",
+        ],
+    );
+    let truth = Truth::load(&dir.join("truth.json")).unwrap();
+    check_samples(dir, &truth, 55.0, "hot.csv");
+    check_samples(dir, &truth, 30.0, "mild.csv");
+    let flagged = |samples: &[Sample]| {
+        samples
+            .iter()
+            .filter(|s| s.flags & flags::OUTSIDE_TEMPERATURE_RANGE != 0)
+            .count()
+    };
+    let hot = apply(dir, "cal.json", "hot.csv");
+    assert_eq!(flagged(&hot), hot.len());
+    assert!(hot.iter().all(|s| s.flags & flags::CORRECTED != 0));
+    assert_eq!(flagged(&apply(dir, "cal.json", "mild.csv")), 0);
+
+    // The same samples without their temperature: one line naming the sample.
+    std::fs::write(dir.join("bare.csv"), "t,ax,ay,az\n0.0,0.1,0.2,9.8\n").unwrap();
+    let out = calflow(
+        dir,
+        &[
+            "apply",
+            "--calibration",
+            "cal.json",
+            "--input",
+            "bare.csv",
+            "--output",
+            "o.csv",
+        ],
+    );
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = stderr.lines().collect();
+    assert_eq!(lines.len(), 1, "{stderr}");
+    assert!(
+        lines[0].contains("bare.csv: sample 1 (t = 0 s) has no temperature, and the calibration is thermal (cal.json has `thermal`"),
+        "{stderr}"
+    );
+    assert!(!dir.join("o.csv").exists());
+    // And calibrating such a file with --thermal is refused the same way.
+    let out = calflow(
+        dir,
+        &[
+            "calibrate",
+            "--input",
+            "bare.csv",
+            "--thermal",
+            "linear",
+            "--output",
+            "c.json",
+        ],
+    );
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--thermal linear needs every sample's temperature"),
+        "{stderr}"
+    );
+}
