@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::calib::calibrator::{Calibrator, CalibratorConfig};
-use crate::calib::params::ModelKind;
+use crate::calib::params::{ModelKind, Thermal};
 use crate::calib::references::{check_face_angle, Faces};
 use crate::io::references::{self, Reference};
 use crate::io::streamed::previous_name;
@@ -63,12 +63,17 @@ pub const SPEC: KindSpec = KindSpec {
         KeySpec {
             name: "resume",
             default: KeyDefault::Bool(false),
-            help: "start from the estimate saved in `state` (made under the same model, gravity, forgetting, rail_up, faces and face_angle) instead of afresh",
+            help: "start from the estimate saved in `state` (made under the same model, thermal, gravity, forgetting, rail_up, faces and face_angle) instead of afresh",
         },
         KeySpec {
             name: "model",
             default: KeyDefault::Str("quadratic"),
             help: "linear (T, b), quadratic (T, diagonal S, b) or full (T, S, b)",
+        },
+        KeySpec {
+            name: "thermal",
+            default: KeyDefault::Str("none"),
+            help: "temperature terms: none, linear (scale and bias linear in temperature) or quadratic (bias quadratic); needs samples with `temp` (docs/thermal.md)",
         },
         KeySpec {
             name: "gravity",
@@ -121,6 +126,7 @@ struct Config {
     state: Option<String>,
     resume: bool,
     model: String,
+    thermal: String,
     gravity: f64,
     forgetting: f64,
     rail_up: String,
@@ -212,6 +218,10 @@ pub use super::live_marks::marks_service;
 fn calibrator_config(config: &Config, source: &Source) -> Result<CalibratorConfig, KeyError> {
     let bad = KeyError::new;
     let model: ModelKind = config.model.parse().map_err(|e: String| bad("model", e))?;
+    let thermal: Thermal = config
+        .thermal
+        .parse()
+        .map_err(|e: String| bad("thermal", e))?;
     if !(config.gravity.is_finite() && config.gravity > 0.0) {
         return Err(bad(
             "gravity",
@@ -238,6 +248,7 @@ fn calibrator_config(config: &Config, source: &Source) -> Result<CalibratorConfi
         rail_up,
         faces,
         face_angle: config.face_angle,
+        thermal,
         ..CalibratorConfig::default()
     })
 }
@@ -547,6 +558,9 @@ impl Stage for Rls {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct SessionKeys {
     model: String,
+    /// Saved before the thermal terms: `none`.
+    #[serde(default = "no_thermal")]
+    thermal: String,
     gravity: f64,
     forgetting: f64,
     rail_up: String,
@@ -555,6 +569,10 @@ struct SessionKeys {
     faces: String,
     #[serde(default = "default_face_angle")]
     face_angle: f64,
+}
+
+fn no_thermal() -> String {
+    Thermal::None.name().into()
 }
 
 fn marked() -> String {
@@ -569,6 +587,7 @@ impl SessionKeys {
     fn of(config: &Config) -> Self {
         Self {
             model: config.model.clone(),
+            thermal: config.thermal.clone(),
             gravity: config.gravity,
             forgetting: config.forgetting,
             rail_up: config.rail_up.clone(),
@@ -650,6 +669,9 @@ mod saved {
         };
         if saved.keys.model != keys.model {
             return Err(differ("model", saved.keys.model, keys.model.clone()));
+        }
+        if saved.keys.thermal != keys.thermal {
+            return Err(differ("thermal", saved.keys.thermal, keys.thermal.clone()));
         }
         if saved.keys.gravity != keys.gravity {
             return Err(differ(
@@ -741,7 +763,7 @@ mod tests {
     #[test]
     fn resuming_needs_a_state_file() {
         let table: toml::Table = toml::from_str(
-            "references = \"live\"\nmodel = \"quadratic\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nfaces = \"marked\"\nface_angle = 10.0\nresume = true",
+            "references = \"live\"\nmodel = \"quadratic\"\nthermal = \"none\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nfaces = \"marked\"\nface_angle = 10.0\nresume = true",
         )
         .unwrap();
         assert_eq!(Config::parse(&table).unwrap_err().key, "resume");
@@ -751,7 +773,7 @@ mod tests {
     fn faces_and_their_angle_are_checked_by_key() {
         let keys = |faces: &str, angle: f64| {
             let text = format!(
-                "references = \"none\"\nmodel = \"quadratic\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nresume = false\nfaces = \"{faces}\"\nface_angle = {angle:?}"
+                "references = \"none\"\nmodel = \"quadratic\"\nthermal = \"none\"\ngravity = 9.8\nforgetting = 1.0\nrail_up = \"+z\"\nresume = false\nfaces = \"{faces}\"\nface_angle = {angle:?}"
             );
             Config::parse(&toml::from_str(&text).unwrap())
         };
