@@ -226,7 +226,8 @@ mod tests {
     use crate::calib::equations::RowKind;
     use crate::calib::testkit::Rng;
 
-    fn random_rows(kind: ModelKind, count: usize, seed: u64) -> Vec<Row> {
+    fn random_rows(kind: impl Into<Layout>, count: usize, seed: u64) -> Vec<Row> {
+        let kind = kind.into();
         let mut rng = Rng::new(seed);
         let truth: Vec<f64> = (0..kind.len()).map(|_| rng.normal()).collect();
         (0..count)
@@ -370,7 +371,14 @@ mod tests {
     #[test]
     #[ignore = "timing; run in release"]
     fn update_rate() {
-        for kind in [ModelKind::Linear, ModelKind::Quadratic, ModelKind::Full] {
+        let layouts = [
+            Layout::from(ModelKind::Linear),
+            Layout::from(ModelKind::Quadratic),
+            Layout::from(ModelKind::Full),
+            Layout::new(ModelKind::Quadratic, Thermal::Linear),
+            Layout::new(ModelKind::Quadratic, Thermal::Quadratic),
+        ];
+        for kind in layouts {
             let rows = random_rows(kind, 200_000, 4);
             let mut rls = Rls::new(kind, &Prior::default(), 1.0);
             let start = std::time::Instant::now();
