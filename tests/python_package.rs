@@ -481,7 +481,7 @@ fn apply_equals_calflow_apply() {
     );
 
     let truth = std::fs::read_to_string(d.join("truth.json")).unwrap();
-    let newer = truth.replacen("\"schema\": 2", "\"schema\": 3", 1);
+    let newer = truth.replacen("\"schema\": 2", "\"schema\": 4", 1);
     assert_ne!(newer, truth, "the truth file has `\"schema\": 2`");
     std::fs::write(d.join("new.json"), newer).unwrap();
     let rust = calflow(

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-SCHEMA = 2  # the newest layout this package reads
+SCHEMA = 3  # the newest layout calflow reads (3: a thermal calibration, docs/thermal.md)
 STANDARD_GRAVITY = 9.80665
 
 
@@ -65,6 +65,10 @@ def load_calibration(path):
     if schema > SCHEMA:
         raise CalibrationError(f"{path}: calibration schema {schema} is newer than this "
                                f"calflow reads (1 to {SCHEMA})")
+    if "thermal" in doc:
+        raise CalibrationError(f"{path}: a thermal calibration (`thermal`, schema 3): this "
+                               "package does not apply its temperature terms; use calflow apply "
+                               "or the correct stage")
     T = _matrix(path, doc, "T", (3, 3))
     S = _matrix(path, doc, "S", (3, 3))
     b = _matrix(path, doc, "b", (3,))
