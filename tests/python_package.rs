@@ -69,7 +69,7 @@ fn records_have_the_rust_layouts() {
             t_matrix, s_matrix, b, std_t, std_s, std_b, g, unobservable, model, references,
             motions, suspects, suspect_reference, suspect_t0, suspect_t1, suspect_direction,
             suspect_distance, suspect_residual, suspect_score),
-        layout!("calflow::Rest", RestFields; t0, t1, n, mean, std),
+        layout!("calflow::Rest", RestFields; t0, t1, n, mean, std, temp),
         layout!(SegmentRecord::TYPE_NAME, SegmentRecord; seq, after_seq, kind, index, t0, t1,
             rest),
         layout!(RegressorRecord::TYPE_NAME, RegressorRecord; seq, kind, index, t0, t1,
@@ -483,7 +483,7 @@ fn apply_equals_calflow_apply() {
     );
 
     let truth = std::fs::read_to_string(d.join("truth.json")).unwrap();
-    let newer = truth.replacen("\"schema\": 2", "\"schema\": 3", 1);
+    let newer = truth.replacen("\"schema\": 2", "\"schema\": 4", 1);
     assert_ne!(newer, truth, "the truth file has `\"schema\": 2`");
     std::fs::write(d.join("new.json"), newer).unwrap();
     let rust = calflow(
