@@ -642,10 +642,38 @@ fn a_dead_node_whose_details_were_lost_is_removed() {
     assert_clean(&name);
 }
 
+/// A process killed between creating a shared-memory segment and sizing it leaves it empty,
+/// and iceoryx2 0.10's clean-up of that process's node then waits for ever: a run's start
+/// (and this suite) hung on it. The clean-up every run starts with removes such a segment
+/// once it has been empty for a second, and leaves one that a live process is sizing.
+#[test]
+fn an_empty_segment_a_killed_process_left_is_removed() {
+    let dir = std::path::Path::new("/dev/shm");
+    let tag = unique_name("unsized");
+    let old = dir.join(format!("iox2_{tag}_old.connection"));
+    let new = dir.join(format!("iox2_{tag}_new.connection"));
+    let file = std::fs::File::create(&old).unwrap();
+    file.set_modified(std::time::SystemTime::now() - Duration::from_secs(5))
+        .unwrap();
+    std::fs::File::create(&new).unwrap();
+    calflow::runtime::launcher::clean_stale_resources();
+    let (old_left, new_left) = (old.exists(), new.exists());
+    let _ = std::fs::remove_file(&new);
+    let _ = std::fs::remove_file(&old);
+    assert!(!old_left, "an empty segment 5 s old was kept");
+    assert!(new_left, "a segment being made was removed");
+}
+
 /// Has iceoryx2 remove each dead node made by one of `pids`; how many it could not remove.
 fn try_removing_dead_nodes_of(pids: &[u32]) -> usize {
     use iceoryx2::node::NodeView;
     use iceoryx2::prelude::*;
+    // A kill between creating a segment and sizing it leaves an empty one, on which iceoryx2's
+    // clean-up below would wait for ever (calflow's own clean-up removes such segments first).
+    calflow::runtime::launcher::remove_unsized_shared_memory(
+        Config::global_config(),
+        Duration::from_millis(100),
+    );
     let mut unremovable = 0;
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(dead) = state {
