@@ -380,5 +380,18 @@ fn the_stage_publishes_the_figures_as_they_grow() {
         let tapped = last[format!("n_{name}")].as_f64().unwrap();
         assert!((tapped - n).abs() <= 1e-4 * n, "n_{name}: {tapped} vs {n}");
     }
+    // And the deviation itself, point by point (printed with five significant digits).
+    let taus = last["tau"].as_array().unwrap();
+    assert_eq!(taus.len(), file.curve.points.len());
+    for (k, point) in file.curve.points.iter().enumerate() {
+        let tau = taus[k].as_f64().unwrap();
+        let adev = last["adev_z"][k].as_f64().unwrap();
+        assert!((tau - point.tau).abs() <= 1e-4 * point.tau, "tau {k}: {tau}");
+        assert!(
+            (adev - point.adev[2]).abs() <= 1e-4 * point.adev[2],
+            "adev_z at {tau} s: {adev} vs {}",
+            point.adev[2]
+        );
+    }
     common::assert_clean(&name);
 }

@@ -79,7 +79,7 @@ fn records_have_the_rust_layouts() {
         layout!(MarkAck::TYPE_NAME, MarkAck; seq, id, reference, motions, t0, t1, repeated,
             reserved),
         layout!(NoiseRecord::TYPE_NAME, NoiseRecord; seq, t, samples, rate, n, std_n, b, tau_b,
-            k, std_k, walk_needed),
+            k, std_k, walk_needed, points, reserved, tau, adev, error),
         layout!(StageStats::TYPE_NAME, StageStats; seq, t, records_in, records_out, gaps,
             lost, bad_input, rate_in, rate_out),
         layout!("calflow::StageStatus", StageStatus; name, kind, pid, state, restarts,

@@ -67,7 +67,8 @@ DESCRIPTIONS = {
     "NoiseRecord": ("calflow::Noise", [
         ("seq", U64), ("t", F64), ("samples", U64), ("rate", F64), ("n", (F64, 3)),
         ("std_n", (F64, 3)), ("b", (F64, 3)), ("tau_b", (F64, 3)), ("k", (F64, 3)),
-        ("std_k", (F64, 3)), ("walk_needed", F64),
+        ("std_k", (F64, 3)), ("walk_needed", F64), ("points", U32), ("reserved", U32),
+        ("tau", (F64, 96)), ("adev", (F64, 288)), ("error", (F64, 96)),
     ]),
     "StageStats": ("calflow::StageStats", [
         ("seq", U64), ("t", F64), ("records_in", U64), ("records_out", U64),

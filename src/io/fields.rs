@@ -31,6 +31,10 @@ pub fn push_csv(line: &mut String, value: &Value) {
         Value::Scientific(v, decimals) => write!(line, "{v:.decimals$e}"),
         Value::Word(w) => write!(line, "{w}"),
         Value::Names(names) => write!(line, "{}", names.join(" ")),
+        Value::Numbers(values, decimals) => {
+            let mut numbers = values.iter().map(|v| format!("{v:.decimals$e}"));
+            write!(line, "{}", numbers.collect::<Vec<_>>().join(" "))
+        }
     };
 }
 
@@ -50,6 +54,16 @@ pub fn json_object(fields: &[Field]) -> String {
             Value::Names(names) => {
                 let names: Vec<String> = names.iter().map(|n| json_string(n)).collect();
                 let _ = write!(object, "[{}]", names.join(","));
+            }
+            Value::Numbers(values, decimals) => {
+                let values: Vec<String> = values
+                    .iter()
+                    .map(|v| match v.is_finite() {
+                        true => format!("{v:.decimals$e}"),
+                        false => "null".into(),
+                    })
+                    .collect();
+                let _ = write!(object, "[{}]", values.join(","));
             }
             number => push_csv(&mut object, number),
         }

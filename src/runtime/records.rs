@@ -100,6 +100,9 @@ pub enum Value {
     Word(&'static str),
     /// A list of words (the unobservable parameters); CSV joins them with spaces.
     Names(Vec<String>),
+    /// A list of floats in scientific notation with this many decimals (a curve); CSV joins
+    /// them with spaces, JSON makes an array.
+    Numbers(Vec<f64>, usize),
 }
 
 /// `name = value` pairs, for the records' `fields`.
@@ -919,8 +922,13 @@ impl Record for MarkAck {
     }
 }
 
-/// The noise figures of an `allan` stage's static recording so far, sent each time its file
-/// is rewritten (docs/noise.md). NaN where a figure is not seen yet. 184 bytes.
+/// Points of the Allan deviation a [`NoiseRecord`] carries: 8 per decade of τ reach past
+/// 86400 s (the stage's longest `max_tau`) at 100 kHz.
+pub const CURVE_POINTS: usize = 96;
+
+/// The Allan deviation of an `allan` stage's static recording so far and its noise figures,
+/// sent each time its file is rewritten (docs/noise.md). NaN where a figure is not seen yet.
+/// 4032 bytes.
 ///
 /// | field       | type     | ctypes       | meaning                                        |
 /// |-------------|----------|--------------|------------------------------------------------|
@@ -933,6 +941,11 @@ impl Record for MarkAck {
 /// | tau_b       | [f64; 3] | c_double * 3 | the averaging time where it is read, s         |
 /// | k, std_k    | [f64; 3] | c_double * 3 | random walk per axis and its σ, m/s³/√Hz       |
 /// | walk_needed | f64      | c_double     | recording time K needs to be within 10 % on every axis, s; determined once `t` reaches it |
+/// | points      | u32      | c_uint32     | points of the deviation below (the first [`CURVE_POINTS`]) |
+/// | reserved    | u32      | c_uint32     | zero                                           |
+/// | tau         | [f64; 96] | c_double * 96 | averaging time of each point, s              |
+/// | adev        | [[f64; 3]; 96] | c_double * 288 | the Allan deviation at each point per axis (x, y, z), m/s² |
+/// | error       | [f64; 96] | c_double * 96 | relative standard deviation of each point's `adev` |
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("calflow::Noise")]
@@ -948,6 +961,11 @@ pub struct NoiseRecord {
     pub k: [f64; 3],
     pub std_k: [f64; 3],
     pub walk_needed: f64,
+    pub points: u32,
+    pub reserved: u32,
+    pub tau: [f64; CURVE_POINTS],
+    pub adev: [[f64; 3]; CURVE_POINTS],
+    pub error: [f64; CURVE_POINTS],
 }
 
 impl Default for NoiseRecord {
@@ -964,6 +982,11 @@ impl Default for NoiseRecord {
             k: [f64::NAN; 3],
             std_k: [f64::NAN; 3],
             walk_needed: f64::NAN,
+            points: 0,
+            reserved: 0,
+            tau: [f64::NAN; CURVE_POINTS],
+            adev: [[f64::NAN; 3]; CURVE_POINTS],
+            error: [f64::NAN; CURVE_POINTS],
         }
     }
 }
@@ -984,7 +1007,7 @@ impl Record for NoiseRecord {
         self.t
     }
     fn fields(&self) -> Vec<Field> {
-        use Value::{Fixed, Integer, Scientific};
+        use Value::{Fixed, Integer, Numbers, Scientific};
         let axes = |out: &mut Vec<Field>, names: [&'static str; 3], values: &[f64; 3]| {
             out.extend(
                 names
@@ -1006,6 +1029,13 @@ impl Record for NoiseRecord {
         axes(&mut out, ["k_x", "k_y", "k_z"], &self.k);
         axes(&mut out, ["std_k_x", "std_k_y", "std_k_z"], &self.std_k);
         out.push(field("walk_needed", Fixed(self.walk_needed, 1)));
+        let points = (self.points as usize).min(CURVE_POINTS);
+        out.push(field("tau", Numbers(self.tau[..points].to_vec(), 4)));
+        for (axis, name) in ["adev_x", "adev_y", "adev_z"].into_iter().enumerate() {
+            let adev = self.adev[..points].iter().map(|a| a[axis]).collect();
+            out.push(field(name, Numbers(adev, 4)));
+        }
+        out.push(field("error", Numbers(self.error[..points].to_vec(), 3)));
         out
     }
 }

@@ -1,7 +1,8 @@
 //! `kind = "allan"`: the Allan deviation of a live static recording (docs/noise.md). Folds
 //! every sample into the streaming estimator; every `every` seconds of recording and at the
-//! end (its input's, or Ctrl-C) it rewrites the ALLAN.json atomically, publishes the figures
-//! on its `noise` stream and logs them with how much longer to record for the random walk.
+//! end (its input's, or Ctrl-C) it rewrites the ALLAN.json atomically, publishes the deviation
+//! and the figures on its `noise` stream and logs them with how much longer to record for the
+//! random walk.
 //!
 //! Its state is the estimator's ring of running sums (tens of megabytes at 1 kHz), too big to
 //! checkpoint twice a second, so a restarted stage starts the deviation over, as it does after
@@ -20,7 +21,7 @@ use crate::noise::Recording;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort};
-use crate::runtime::records::{NoiseRecord, Record, Sample};
+use crate::runtime::records::{NoiseRecord, Record, Sample, CURVE_POINTS};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
 
@@ -37,7 +38,7 @@ pub const SPEC: KindSpec = KindSpec {
         name: "noise",
         record: NoiseRecord::TYPE_NAME,
         required: false,
-        help: "the noise figures so far, after every rewrite of `output`",
+        help: "the Allan deviation and the noise figures so far, after every rewrite of `output`",
     }],
     keys: &[
         KeySpec {
@@ -201,6 +202,11 @@ fn record(allan: &AllanFile) -> NoiseRecord {
         walk_needed: allan.duration_for_walk.unwrap_or(f64::NAN),
         ..NoiseRecord::default()
     };
+    let points = &allan.curve.points[..allan.curve.points.len().min(CURVE_POINTS)];
+    r.points = points.len() as u32;
+    for (i, point) in points.iter().enumerate() {
+        (r.tau[i], r.adev[i], r.error[i]) = (point.tau, point.adev, point.error);
+    }
     for (i, (_, axis)) in allan.axes.iter().enumerate() {
         if let Some(n) = axis.noise_density {
             (r.n[i], r.std_n[i]) = (n.value, n.std);
@@ -293,6 +299,11 @@ mod tests {
             (final_figures.n[2], final_figures.std_n[2]),
             (z.value, z.std)
         );
+        let points = &last.curve.points;
+        assert_eq!(final_figures.points as usize, points.len());
+        let point = points.len() - 1;
+        assert_eq!(final_figures.tau[point], points[point].tau);
+        assert_eq!(final_figures.adev[point], points[point].adev);
     }
 
     /// A gap (a sample missing from the stream) starts the deviation over: the file then
