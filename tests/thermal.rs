@@ -13,7 +13,7 @@ use std::path::Path;
 use calflow::io::csv::{self, Layout, Units};
 use calflow::runtime::records::{flags, Sample};
 use calflow::sim::{Sensor, Truth};
-use common::calflow;
+use common::{assert_clean, calflow, unique_name};
 use nalgebra::Vector3;
 
 const SEED: &str = "1414";
@@ -291,4 +291,36 @@ fn a_thermal_calibration_refuses_samples_without_temperature_and_flags_the_range
         stderr.contains("--thermal linear needs every sample's temperature"),
         "{stderr}"
     );
+
+    // A live `correct` stage given the file ends the run at once on such a sample, naming
+    // it, rather than pass it on uncorrected or restart into it again.
+    let rows: String = (0..400)
+        .map(|k| format!("{:.3},0.1,0.2,9.8\n", k as f64 * 0.005))
+        .collect();
+    std::fs::write(dir.join("bare.csv"), format!("t,ax,ay,az\n{rows}")).unwrap();
+    std::fs::write(
+        dir.join("live.toml"),
+        "[stages.source]\nkind = \"replay\"\npath = \"bare.csv\"\n\n\
+         [stages.correct]\nkind = \"correct\"\ninput = \"source\"\ncalibration = \"cal.json\"\n",
+    )
+    .unwrap();
+    let name = unique_name("thermal_live");
+    let started = std::time::Instant::now();
+    let out = calflow(
+        dir,
+        &["run", "live.toml", "--name", &name, "--status-every", "0"],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(
+        started.elapsed() < std::time::Duration::from_secs(10),
+        "{stderr}"
+    );
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(
+        last.contains("`correct`") && last.contains("sample 1 (t = 0 s) has no temperature"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("restart"), "{stderr}");
+    assert_clean(&name);
 }

@@ -11,7 +11,7 @@ use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, Val
 use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Access, PathKey};
-use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
+use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
 use crate::runtime::port::{Input, Output, OutputPort, PortCounters};
 use crate::runtime::records::{flags, CalibrationRecord, Record, Sample};
 use crate::runtime::stage::StageContext;
@@ -226,9 +226,11 @@ impl Stage for Correct {
             }
         })?;
         if let Some(e) = missing {
-            anyhow::bail!(
+            // The same sample would meet the same calibration after a restart.
+            return Err(Fatal(anyhow::anyhow!(
                 "calibration: {e} (a `temp` in every sample, or a calibration without `thermal`)"
-            );
+            ))
+            .into());
         }
         match failure {
             Some(e) => Err(e.into()),
