@@ -386,7 +386,10 @@ fn the_stage_publishes_the_figures_as_they_grow() {
     for (k, point) in file.curve.points.iter().enumerate() {
         let tau = taus[k].as_f64().unwrap();
         let adev = last["adev_z"][k].as_f64().unwrap();
-        assert!((tau - point.tau).abs() <= 1e-4 * point.tau, "tau {k}: {tau}");
+        assert!(
+            (tau - point.tau).abs() <= 1e-4 * point.tau,
+            "tau {k}: {tau}"
+        );
         assert!(
             (adev - point.adev[2]).abs() <= 1e-4 * point.adev[2],
             "adev_z at {tau} s: {adev} vs {}",

@@ -32,7 +32,7 @@ pub fn push_csv(line: &mut String, value: &Value) {
         Value::Word(w) => write!(line, "{w}"),
         Value::Names(names) => write!(line, "{}", names.join(" ")),
         Value::Numbers(values, decimals) => {
-            let mut numbers = values.iter().map(|v| format!("{v:.decimals$e}"));
+            let numbers = values.iter().map(|v| format!("{v:.decimals$e}"));
             write!(line, "{}", numbers.collect::<Vec<_>>().join(" "))
         }
     };

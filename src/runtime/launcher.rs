@@ -201,9 +201,13 @@ pub fn remove_unsized_shared_memory(config: &iceoryx2::config::Config, older: Du
         return;
     };
     for entry in entries.flatten() {
-        let unsized_for = entry.metadata().ok().filter(|m| m.is_file() && m.len() == 0);
+        let unsized_for = entry
+            .metadata()
+            .ok()
+            .filter(|m| m.is_file() && m.len() == 0);
         let age = unsized_for.and_then(|m| m.modified().ok()?.elapsed().ok());
-        if entry.file_name().to_string_lossy().starts_with(&prefix) && age.is_some_and(|a| a >= older)
+        if entry.file_name().to_string_lossy().starts_with(&prefix)
+            && age.is_some_and(|a| a >= older)
         {
             match std::fs::remove_file(entry.path()) {
                 Ok(()) => tracing::info!(
