@@ -49,8 +49,9 @@ pub(super) struct ReplayRing<T: Record> {
     /// When to look next for requests and for readers that can resume: looking costs more
     /// than sending a batch, so it is done at most every [`REPLAY_LOOK`].
     next_look: Cell<Instant>,
-    /// `None` until the first send.
-    records: Option<VecDeque<T>>,
+    /// Allocated and touched when the writer opens, so that neither its first send (for a
+    /// segment stream, seconds into a run) nor the ring filling up shows as growth later.
+    records: VecDeque<T>,
 }
 
 impl<T: Record> ReplayRing<T> {
@@ -71,7 +72,7 @@ impl<T: Record> ReplayRing<T> {
             requests,
             capacity,
             next_look: Cell::new(Instant::now()),
-            records: None,
+            records: touched(capacity),
         }))
     }
 
@@ -88,13 +89,7 @@ impl<T: Record> ReplayRing<T> {
     pub(super) fn keep(&mut self, sent: &[T]) {
         // From the first record on, whether or not a reader that can resume is subscribed
         // now: one may be between its crash and its restart, and ask for all of it.
-        let records = self.records.get_or_insert_with(|| {
-            // Touched now, so that the ring filling up does not show as growth later.
-            let mut records = VecDeque::with_capacity(self.capacity);
-            records.resize(self.capacity, T::default());
-            records.clear();
-            records
-        });
+        let records = &mut self.records;
         let sent = &sent[sent.len().saturating_sub(self.capacity)..];
         let overflow = (records.len() + sent.len()).saturating_sub(self.capacity);
         records.drain(..overflow);
@@ -103,7 +98,7 @@ impl<T: Record> ReplayRing<T> {
 
     /// Whether anything has been sent (and kept) yet.
     pub(super) fn has_kept(&self) -> bool {
-        self.records.is_some()
+        !self.records.is_empty()
     }
 
     /// The oldest sequence number asked for since the last look, if any. Asked before the
@@ -121,10 +116,16 @@ impl<T: Record> ReplayRing<T> {
 
     /// The records kept from `from` on.
     pub(super) fn since(&self, from: u64) -> Vec<T> {
-        let Some(records) = &self.records else {
-            return Vec::new();
-        };
+        let records = &self.records;
         let start = records.partition_point(|r| r.seq() < from);
         records.range(start..).copied().collect()
     }
+}
+
+/// An empty ring of `capacity` records whose memory has been written once.
+fn touched<T: Record>(capacity: usize) -> VecDeque<T> {
+    let mut records = VecDeque::with_capacity(capacity);
+    records.resize(capacity, T::default());
+    records.clear();
+    records
 }
