@@ -642,7 +642,8 @@ fn a_dead_node_whose_details_were_lost_is_removed() {
     assert_clean(&name);
 }
 
-/// A process killed between creating a shared-memory segment and sizing it leaves it empty,
+/// A process killed between creating a shared-memory segment and sizing it leaves it empty (or
+/// unreadable, before it is initialised),
 /// and iceoryx2 0.10's clean-up of that process's node then waits for ever: a run's start
 /// (and this suite) hung on it. The clean-up every run starts with removes such a segment
 /// once it has been empty for a second, and leaves one that a live process is sizing.
@@ -656,10 +657,27 @@ fn an_empty_segment_a_killed_process_left_is_removed() {
     file.set_modified(std::time::SystemTime::now() - Duration::from_secs(5))
         .unwrap();
     std::fs::File::create(&new).unwrap();
+    // Sized but never made readable: its creator died before initialising it.
+    use std::os::unix::fs::PermissionsExt;
+    let uninitialised = dir.join(format!("iox2_{tag}_uninitialised.event_mgmt"));
+    std::fs::write(&uninitialised, [0u8; 87]).unwrap();
+    std::fs::set_permissions(&uninitialised, std::fs::Permissions::from_mode(0o200)).unwrap();
+    std::fs::File::options()
+        .write(true)
+        .open(&uninitialised)
+        .unwrap()
+        .set_modified(std::time::SystemTime::now() - Duration::from_secs(5))
+        .unwrap();
     calflow::runtime::launcher::clean_stale_resources();
-    let (old_left, new_left) = (old.exists(), new.exists());
-    let _ = std::fs::remove_file(&new);
-    let _ = std::fs::remove_file(&old);
+    let left = [&old, &new, &uninitialised].map(|p| p.exists());
+    for path in [&new, &old, &uninitialised] {
+        let _ = std::fs::remove_file(path);
+    }
+    let [old_left, new_left, uninitialised_left] = left;
+    assert!(
+        !uninitialised_left,
+        "an unreadable segment 5 s old was kept"
+    );
     assert!(!old_left, "an empty segment 5 s old was kept");
     assert!(new_left, "a segment being made was removed");
 }
@@ -670,7 +688,7 @@ fn try_removing_dead_nodes_of(pids: &[u32]) -> usize {
     use iceoryx2::prelude::*;
     // A kill between creating a segment and sizing it leaves an empty one, on which iceoryx2's
     // clean-up below would wait for ever (calflow's own clean-up removes such segments first).
-    calflow::runtime::launcher::remove_unsized_shared_memory(
+    calflow::runtime::launcher::remove_unfinished_shared_memory(
         Config::global_config(),
         Duration::from_millis(100),
     );

@@ -165,7 +165,7 @@ fn fatal_reason(run_dir: &RunDir, stage: &str, text: &str) -> String {
 /// Removes what crashed calflow processes (or any iceoryx2 process) left in shared memory.
 pub fn clean_stale_resources() {
     let config = iceoryx2::config::Config::global_config();
-    remove_unsized_shared_memory(config, Duration::from_secs(1));
+    remove_unfinished_shared_memory(config, Duration::from_secs(1));
     let _ = Node::<ipc::Service>::list(config, |state| {
         if let NodeState::Dead(dead) = state {
             let id = dead.id().value();
@@ -191,32 +191,34 @@ pub fn clean_stale_resources() {
 /// Where POSIX shared memory lives on Linux, which iceoryx2's segments use.
 const SHARED_MEMORY_DIR: &str = "/dev/shm";
 
-/// Removes iceoryx2 shared-memory segments that are still empty `older` after they were made:
-/// a process killed between creating a segment and sizing it (a port's connection, say)
-/// leaves one, and iceoryx2 0.10, cleaning up that process's node, waits for ever for it to
-/// be sized. A live creator sizes its segment within microseconds.
-pub fn remove_unsized_shared_memory(config: &iceoryx2::config::Config, older: Duration) {
+/// Removes iceoryx2 shared-memory segments still unfinished `older` after they were made:
+/// empty, or not yet readable by their owner (iceoryx2 grants read access once a segment is
+/// initialised). A process killed while creating one leaves it, and iceoryx2 0.10, cleaning
+/// up that process's node, waits for ever for an empty one to be sized. A live creator
+/// finishes its segment within microseconds.
+pub fn remove_unfinished_shared_memory(config: &iceoryx2::config::Config, older: Duration) {
     let prefix = config.global.prefix.to_string();
     let Ok(entries) = std::fs::read_dir(SHARED_MEMORY_DIR) else {
         return;
     };
     for entry in entries.flatten() {
-        let unsized_for = entry
+        use std::os::unix::fs::PermissionsExt;
+        let unfinished = entry
             .metadata()
             .ok()
-            .filter(|m| m.is_file() && m.len() == 0);
-        let age = unsized_for.and_then(|m| m.modified().ok()?.elapsed().ok());
+            .filter(|m| m.is_file() && (m.len() == 0 || m.permissions().mode() & 0o400 == 0));
+        let age = unfinished.and_then(|m| m.modified().ok()?.elapsed().ok());
         if entry.file_name().to_string_lossy().starts_with(&prefix)
             && age.is_some_and(|a| a >= older)
         {
             match std::fs::remove_file(entry.path()) {
                 Ok(()) => tracing::info!(
                     segment = %entry.path().display(),
-                    "removed an empty shared-memory segment a killed process left"
+                    "removed an unfinished shared-memory segment a killed process left"
                 ),
                 Err(e) => tracing::warn!(
                     segment = %entry.path().display(),
-                    "cannot remove an empty shared-memory segment: {e}"
+                    "cannot remove an unfinished shared-memory segment: {e}"
                 ),
             }
         }
