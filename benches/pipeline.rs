@@ -10,9 +10,11 @@
 // real `calflow run`, reads the last stage's public or lossless stream itself, starts the raw
 // chain, and prints a Markdown table of the medians over the repeats.
 
+mod common;
+
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
@@ -20,13 +22,11 @@ use anyhow::{bail, Context as _};
 use calflow::calib::model::Model;
 use calflow::io::calibration_file::CalibrationFile;
 use calflow::runtime::driver::pause;
-use calflow::runtime::port::{event, lossless_name, public_name, Flavour, Input, Qos};
+use calflow::runtime::port::{event, lossless_name, public_name, Flavour, Input};
 use calflow::runtime::records::{flags, Sample};
 use calflow::runtime::stage::StageContext;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use common::raw::{iox, raw_node, RawReader, RawWriter};
+use common::{arg_value, children_of, cpu_ticks, median, mono, Guard};
 use iceoryx2::prelude::*;
 
 /// The real launcher, built by `cargo bench` beside this benchmark (release profile).
@@ -46,23 +46,6 @@ const REPEATS: usize = 3;
 const CORRECT_STAGES: usize = 4;
 
 const CALIBRATION: &str = r#"{"T": [[1.01,0.002,-0.001],[0.0,0.99,0.003],[0.0,0.0,1.005]], "S": [[0,0,0],[0,0,0],[0,0,0]], "b": [0.01, -0.02, 0.03], "g": 9.80665}"#;
-
-/// CLOCK_MONOTONIC in seconds: system-wide, so comparable between processes.
-fn mono() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: a valid timespec to write into.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
-}
-
-fn arg_value(args: &[String], key: &str) -> Option<String> {
-    args.iter()
-        .position(|a| a == key)
-        .and_then(|i| args.get(i + 1).cloned())
-}
 
 /// How long each kind of run lasts, seconds.
 #[derive(Debug, Clone, Copy)]
@@ -234,187 +217,6 @@ fn role_source() -> anyhow::Result<()> {
     output.end();
     tracing::info!(sent, "bench source ended");
     Ok(())
-}
-
-/// The raw relay's services, with the settings of calflow's lossless edge.
-struct RelayServices {
-    data:
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [Sample], ()>,
-    events: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
-}
-
-fn relay_services(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<RelayServices> {
-    let service_name = ServiceName::new(name).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let data = node
-        .service_builder(&service_name)
-        .publish_subscribe::<[Sample]>()
-        .max_publishers(Qos::MAX_PUBLISHERS)
-        .max_nodes(Qos::MAX_NODES)
-        .enable_safe_overflow(false)
-        .history_size(0)
-        .subscriber_max_buffer_size(Qos::LOSSLESS_BUFFER)
-        .max_subscribers(Qos::MAX_PIPELINE_SUBSCRIBERS)
-        .open_or_create()
-        .map_err(|e| anyhow::anyhow!("relay data service: {e:?}"))?;
-    let events = node
-        .service_builder(&service_name)
-        .event()
-        .max_notifiers(Qos::MAX_PUBLISHERS)
-        .max_listeners(Qos::MAX_TAPS)
-        .max_nodes(Qos::MAX_NODES)
-        .event_id_max_value(event::MAX)
-        .open_or_create()
-        .map_err(|e| anyhow::anyhow!("relay event service: {e:?}"))?;
-    Ok(RelayServices { data, events })
-}
-
-fn iox(e: impl core::fmt::Debug) -> anyhow::Error {
-    anyhow::anyhow!("{e:?}")
-}
-
-fn raw_node() -> anyhow::Result<Node<ipc::Service>> {
-    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    NodeBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-        .create::<ipc::Service>()
-        .map_err(iox)
-}
-
-/// The writing end of a raw edge: what a calflow `Writer` is on its lossless edge.
-struct RawWriter {
-    services: RelayServices,
-    publisher: Publisher<ipc::Service, [Sample], ()>,
-    notifier: Notifier<ipc::Service>,
-}
-
-impl RawWriter {
-    fn open(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<Self> {
-        let services = relay_services(node, name)?;
-        let publisher = services
-            .data
-            .publisher_builder()
-            .initial_max_slice_len(Qos::MAX_BATCH)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .create()
-            .map_err(iox)?;
-        let notifier = services.events.notifier_builder().create().map_err(iox)?;
-        Ok(Self {
-            services,
-            publisher,
-            notifier,
-        })
-    }
-
-    fn readers(&self) -> usize {
-        self.services.data.dynamic_config().number_of_subscribers()
-    }
-
-    /// Waits for the reader, which subscribes before we start (lossless, no history).
-    fn wait_for_reader(&self, node: &Node<ipc::Service>) -> anyhow::Result<()> {
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while self.readers() == 0 {
-            if Instant::now() > deadline || node.wait(Duration::from_millis(1)).is_err() {
-                bail!("no subscriber on {}", self.services.data.name());
-            }
-        }
-        Ok(())
-    }
-
-    /// One loan, the records written straight into it, send, notify: one batch. Sent again
-    /// while it reached fewer readers than there are, as calflow's `Writer::send_with` does:
-    /// iceoryx2 skips a reader that has not yet attached to the connection when its buffer is
-    /// full, and without this the chain loses batches at the start of a burst (seen here).
-    /// Readers drop the copies by sequence number ([`RawReader::drain`]).
-    fn send_with(&self, len: usize, mut make: impl FnMut(usize) -> Sample) -> anyhow::Result<()> {
-        let deadline = Instant::now() + Duration::from_secs(5);
-        loop {
-            let delivered = self
-                .publisher
-                .loan_slice_uninit(len)
-                .map_err(iox)?
-                .write_from_fn(&mut make)
-                .send()
-                .map_err(iox)?;
-            self.notifier
-                .notify_with_custom_event_id(EventId::new(event::DATA))
-                .map_err(iox)?;
-            if delivered >= self.readers() {
-                return Ok(());
-            }
-            if Instant::now() >= deadline {
-                bail!(
-                    "a reader of {} took nothing for 5 s",
-                    self.services.data.name()
-                );
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    }
-
-    /// End of stream, then stay until the reader has taken everything and left (a reader
-    /// maps our memory only when it receives, as `Output::linger` says).
-    fn finish(&self, node: &Node<ipc::Service>) {
-        let _ = self
-            .notifier
-            .notify_with_custom_event_id(EventId::new(event::END_OF_STREAM));
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while self.readers() > 0 && Instant::now() < deadline {
-            if node.wait(Duration::from_millis(1)).is_err() {
-                break;
-            }
-        }
-    }
-}
-
-/// The reading end of a raw edge: subscriber (buffer of the lossless edge) and listener.
-struct RawReader {
-    // Dropped before the services they belong to.
-    subscriber: Subscriber<ipc::Service, [Sample], ()>,
-    listener: Listener<ipc::Service>,
-    _services: RelayServices,
-    /// The sequence number owed next: records below it are copies of a batch sent again.
-    next_seq: std::cell::Cell<u64>,
-}
-
-impl RawReader {
-    fn open(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<Self> {
-        let services = relay_services(node, name)?;
-        let listener = services.events.listener_builder().create().map_err(iox)?;
-        let subscriber = services
-            .data
-            .subscriber_builder()
-            .buffer_size(Qos::LOSSLESS_BUFFER)
-            .create()
-            .map_err(iox)?;
-        Ok(Self {
-            subscriber,
-            listener,
-            _services: services,
-            next_seq: std::cell::Cell::new(0),
-        })
-    }
-
-    /// Takes the pending notifications, then hands every waiting batch to `batch`, without
-    /// the records it had already. Returns whether the end of stream was among the
-    /// notifications.
-    fn drain(
-        &self,
-        mut batch: impl FnMut(&[Sample]) -> anyhow::Result<()>,
-    ) -> anyhow::Result<bool> {
-        let mut ended = false;
-        self.listener
-            .try_wait(|a| ended |= a.id.as_value() == event::END_OF_STREAM)
-            .map_err(iox)?;
-        while let Some(sample) = self.subscriber.receive().map_err(iox)? {
-            let records = sample.payload();
-            let records = &records[records.partition_point(|r| r.seq < self.next_seq.get())..];
-            if let Some(last) = records.last() {
-                self.next_seq.set(last.seq + 1);
-                batch(records)?;
-            }
-        }
-        Ok(ended)
-    }
 }
 
 /// `--role relay-pub --service NAME --mode burst|paced --seconds S`: the raw chain's source
@@ -666,60 +468,6 @@ impl CpuMeter {
         match end.saturating_sub(seq) {
             0 => f64::NAN,
             n => cpu * 1e6 / n as f64,
-        }
-    }
-}
-
-fn median(values: &mut [f64]) -> f64 {
-    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
-}
-
-/// A process we started: SIGTERM, then SIGKILL, when dropped while still running.
-struct Guard(Child);
-
-impl Guard {
-    fn pid(&self) -> i32 {
-        self.0.id() as i32
-    }
-
-    fn wait_timeout(&mut self, timeout: Duration) -> Option<ExitStatus> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Ok(Some(status)) = self.0.try_wait() {
-                return Some(status);
-            }
-            if Instant::now() >= deadline {
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-
-    fn terminate(&mut self) -> Option<ExitStatus> {
-        if let Ok(Some(status)) = self.0.try_wait() {
-            return Some(status);
-        }
-        // SAFETY: a child of ours that has not been reaped.
-        unsafe { libc::kill(self.pid(), libc::SIGTERM) };
-        self.wait_timeout(Duration::from_secs(8))
-    }
-}
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if self.terminate().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
         }
     }
 }
@@ -984,48 +732,6 @@ go = "{go}"
             other => bail!("idle pipeline stop: {other:?}\n{}", self.log_of(&name)),
         }
     }
-}
-
-/// utime + stime of a process, clock ticks.
-fn cpu_ticks(pid: i32) -> u64 {
-    let Ok(stat) = fs::read_to_string(format!("/proc/{pid}/stat")) else {
-        return 0;
-    };
-    let fields: Vec<&str> = stat
-        .rsplit(')')
-        .next()
-        .unwrap_or("")
-        .split_whitespace()
-        .collect();
-    // After "pid (comm)": state ppid ... utime is the 12th, stime the 13th.
-    let field = |i: usize| {
-        fields
-            .get(i)
-            .and_then(|v| v.parse::<u64>().ok())
-            .unwrap_or(0)
-    };
-    field(11) + field(12)
-}
-
-/// Pids whose parent is `pid`.
-fn children_of(pid: i32) -> Vec<i32> {
-    let mut out = Vec::new();
-    for entry in fs::read_dir("/proc").into_iter().flatten().flatten() {
-        let Ok(child) = entry.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        if let Ok(stat) = fs::read_to_string(format!("/proc/{child}/stat")) {
-            let ppid = stat
-                .rsplit(')')
-                .next()
-                .and_then(|rest| rest.split_whitespace().nth(1))
-                .and_then(|p| p.parse::<i32>().ok());
-            if ppid == Some(pid) {
-                out.push(child);
-            }
-        }
-    }
-    out
 }
 
 // ---------------------------------------------------------------------------------------------
