@@ -217,3 +217,20 @@ fn a_live_correction_from_a_thermal_estimate_is_refused() {
         ],
     );
 }
+
+#[test]
+fn a_latency_budget_out_of_range_or_not_a_number_is_refused() {
+    for bad in [
+        "latency_ms = 50",
+        "latency_ms = -1",
+        "latency_ms = \"soon\"",
+    ] {
+        let text = base().replace("seed = 3", &format!("seed = 3\n{bad}"));
+        refused(&text, &[], &[&at(&text, bad), "`latency_ms`"]);
+    }
+    refused(
+        &base(),
+        &["--set", "segment.latency_ms=nan"],
+        &["--set segment.latency_ms=nan", "`latency_ms`"],
+    );
+}

@@ -47,6 +47,7 @@ fn reference() -> String {
         let first = summary.next().map(|c| c.to_uppercase().collect::<String>());
         let summary = format!("{}{}", first.unwrap_or_default(), summary.as_str());
         let _ = writeln!(out, "\n### `{}`\n\n{summary}.\n", kind.kind);
+        let _ = writeln!(out, "`latency_ms` defaults to `{}`.\n", kind.latency_ms);
         ports(&mut out, "Inputs", kind.inputs);
         ports(&mut out, "Outputs", kind.outputs);
         if !kind.keys.is_empty() {

@@ -431,6 +431,7 @@ fn validate_stage(
     // `input = "..."` wires the kind's first input port (`samples` for a command stage).
     let first_port = kind.inputs.first().map_or("samples", |p| p.name);
     let inputs = take_inputs(loc, name, first_port, &mut keys)?;
+    let latency_ms = take_latency(loc, name, &mut keys)?.unwrap_or(kind.latency_ms);
     let is_command = kind.run.is_none();
     let (command, outputs) = if is_command {
         command_parts(loc, name, &mut keys, &table_origin)?
@@ -537,11 +538,46 @@ fn validate_stage(
             config,
             upstream: BTreeMap::new(),
             readers: Vec::new(),
+            latency_ms,
         },
         command,
         outputs,
         locations,
     })
+}
+
+/// Largest `latency_ms`. A pipeline reader's buffer holds [`Qos::LOSSLESS_BUFFER`] batches,
+/// and a source sends at most one batch per millisecond of its default budget: 64 ms of the
+/// stream, of which a reader that waits this long uses a third.
+pub const MAX_LATENCY_MS: f64 = 20.0;
+
+/// `latency_ms = N`, a key every stage has (its default is the kind's).
+fn take_latency(loc: &Locator, stage: &str, keys: &mut Keys) -> Result<Option<f64>, PipelineError> {
+    let Some((value, origin)) = keys.remove("latency_ms") else {
+        return Ok(None);
+    };
+    let ms = match value {
+        toml::Value::Float(f) => f,
+        toml::Value::Integer(i) => i as f64,
+        other => {
+            return Err(loc.at(
+                &origin,
+                format!(
+                    "stage `{stage}`: `latency_ms` must be a number, not {}",
+                    ValueType::of(&other).label()
+                ),
+            ))
+        }
+    };
+    if !(0.0..=MAX_LATENCY_MS).contains(&ms) {
+        return Err(loc.at(
+            &origin,
+            format!(
+                "stage `{stage}`: `latency_ms` must be between 0 and {MAX_LATENCY_MS}, not {ms}"
+            ),
+        ));
+    }
+    Ok(Some(ms))
 }
 
 /// The first float in `value` (or in its arrays and tables) that is NaN or infinite: no

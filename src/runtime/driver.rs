@@ -5,6 +5,8 @@
 //! - readiness: the launcher is told the ports exist only once [`Stage::open`] succeeded;
 //! - waiting: on the inputs' listeners, or a source's own deadline, and a periodic tick;
 //!   a wait interrupted by a signal (SIGSTOP then SIGCONT, a debugger attaching) is no ending;
+//!   records wait up to the stage's latency budget for company, so that one wake takes many,
+//!   and an input the wait saw nothing on is not looked at;
 //! - statistics for `calflow list`, every [`STATS_PERIOD`];
 //! - checkpoints of [`Stage::State`] in the run directory, and handing them back to a
 //!   restarted process;
@@ -19,12 +21,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-use super::port::{OutputPort, PortCounters, SendError};
+use super::port::{InputEvents, OutputPort, PortCounters, SendError};
 use super::stage::{StageContext, StageError};
 use super::status::StageStats;
 
@@ -95,7 +96,7 @@ pub trait Stage: Sized {
     const TICK: Duration = STATS_PERIOD;
 
     /// The listeners of the inputs to wait on; none for a source.
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>>;
+    fn listeners(&self) -> Vec<Rc<InputEvents>>;
 
     /// Does what is due: drains the inputs (or produces what is due), sends.
     fn step(&mut self, ctx: &StageContext) -> anyhow::Result<Step>;
@@ -221,32 +222,57 @@ pub fn drive<S: Stage>(
     checkpoint.save(stage.state()?)?;
     let listeners = stage.listeners();
     let waitset = waitset(ctx, &listeners)?;
-    let _attached = match &waitset {
+    let attached = match &waitset {
         Some(waitset) => listeners
             .iter()
-            .map(|l| waitset.attach_notification(l.as_ref()))
+            .map(|l| waitset.attach_notification(l.listener()))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| wait_error(ctx.name(), e))?,
         None => Vec::new(),
     };
     ctx.ready();
 
+    let latency = ctx.spec().latency();
     let mut next_tick = Instant::now() + S::TICK;
     let mut next_stats = Instant::now();
     let mut processed = 0;
     let mut step = Step::Wait;
+    let mut last_step = Instant::now();
     loop {
         let now = Instant::now();
         let mut until = next_tick;
         if let Step::Within(d) = step {
             until = until.min(now + d);
         }
+        // Which inputs to drain: those the wait saw news on, unless it cannot tell.
+        let mut news = None;
         if !matches!(step, Step::Within(Duration::ZERO)) {
-            wait(ctx, &waitset, until.saturating_duration_since(now))?;
+            news = wait(
+                ctx,
+                &waitset,
+                &attached,
+                until.saturating_duration_since(now),
+            )?;
+        }
+        // A record that woke the stage waits until the budget since the last step is spent,
+        // and what comes meanwhile is taken in the same step; the wait then saw only the
+        // first arrivals.
+        if news.is_some() && !latency.is_zero() {
+            let _ = pause((last_step + latency).saturating_duration_since(Instant::now()));
+            news = None;
+        }
+        // At each tick every input is drained: a writer's history reaches a new reader
+        // without a notification.
+        if Instant::now() >= next_tick {
+            news = None;
+        }
+        for (i, input) in listeners.iter().enumerate() {
+            input.set_quiet(news.is_some_and(|news| news & (1 << i) == 0));
         }
         if terminated() {
             return terminate(ctx, &mut stage, &mut checkpoint, true);
         }
+        last_step = Instant::now();
         step = match stage.step(ctx) {
             Ok(step) => step,
             Err(e) if is_termination(&e) => {
@@ -432,7 +458,7 @@ impl LauncherView {
 /// The WaitSet on a stage's inputs; `None` for a source, which sleeps instead.
 fn waitset(
     ctx: &StageContext,
-    listeners: &[Rc<Listener<ipc::Service>>],
+    listeners: &[Rc<InputEvents>],
 ) -> Result<Option<WaitSet<ipc::Service>>, StageError> {
     if listeners.is_empty() {
         return Ok(None);
@@ -445,20 +471,33 @@ fn waitset(
 }
 
 /// Blocks until an input has news or `timeout` passes. Returns early on a signal; the caller
-/// looks whether it was a stop request.
+/// looks whether it was a stop request. Which inputs had news, as bits by their index among
+/// `attached`; `None` when none had (a timeout, a signal, a source).
 fn wait(
     ctx: &StageContext,
     waitset: &Option<WaitSet<ipc::Service>>,
+    attached: &[WaitSetGuard<'_, '_, ipc::Service>],
     timeout: Duration,
-) -> Result<(), StageError> {
+) -> Result<Option<u64>, StageError> {
     let Some(waitset) = waitset else {
         let _ = pause(timeout);
-        return Ok(());
+        return Ok(None);
     };
+    let mut news = 0u64;
     waitset
-        .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+        .wait_and_process_once_with_timeout(
+            |id| {
+                for (i, guard) in attached.iter().enumerate() {
+                    if id.has_event_from(guard) {
+                        news |= 1 << i;
+                    }
+                }
+                CallbackProgression::Continue
+            },
+            timeout,
+        )
         .map_err(|e| wait_error(ctx.name(), e))?;
-    Ok(())
+    Ok((news != 0).then_some(news))
 }
 
 fn wait_error(stage: &str, e: impl core::fmt::Debug) -> StageError {

@@ -3,12 +3,10 @@
 
 use std::rc::Rc;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::driver::{stats, Stage, Step};
-use super::port::{Input, Output, OutputPort, Qos};
+use super::port::{Input, InputEvents, Output, OutputPort, Qos};
 use super::records::Sample;
 use super::stage::StageContext;
 use super::status::StageStats;
@@ -98,7 +96,7 @@ pub fn run_filter<F: Filter>(
 impl<F: Filter> Stage for FilterStage<F> {
     type State = FilterState;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         vec![self.input.listener_handle()]
     }
 

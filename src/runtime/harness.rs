@@ -122,6 +122,7 @@ impl Harness {
                 config,
                 upstream: BTreeMap::new(),
                 readers: Vec::new(),
+                latency_ms: spec.latency_ms,
             },
             readers: Vec::new(),
         }

@@ -42,6 +42,17 @@ pub struct StageSpec {
     /// finished too, so that one restarted meanwhile still finds what it missed.
     #[serde(default)]
     pub readers: Vec<String>,
+    /// How long a record may wait for company before this stage takes it (a stage with
+    /// inputs), or before it is sent (a source), ms: one wake for many records. 0 is at once.
+    #[serde(default)]
+    pub latency_ms: f64,
+}
+
+impl StageSpec {
+    /// [`StageSpec::latency_ms`] as a duration.
+    pub fn latency(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(self.latency_ms.max(0.0) / 1e3)
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -11,8 +11,6 @@
 use std::path::PathBuf;
 use std::rc::Rc;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 use serde::Deserialize;
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
@@ -20,7 +18,7 @@ use crate::io::allan_file::AllanFile;
 use crate::noise::Recording;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
-use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::port::{Input, InputEvents, Output, OutputPort};
 use crate::runtime::records::{NoiseRecord, Record, Sample, CURVE_POINTS};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -28,6 +26,7 @@ use crate::runtime::status::StageStats;
 pub const SPEC: KindSpec = KindSpec {
     kind: "allan",
     summary: "Allan deviation and noise figures of a static recording, written as it grows",
+    latency_ms: 10.0,
     inputs: &[PortSpec {
         name: "samples",
         record: Sample::TYPE_NAME,
@@ -137,7 +136,7 @@ impl Allan {
 impl Stage for Allan {
     type State = ();
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         vec![self.input.listener_handle()]
     }
 

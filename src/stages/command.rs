@@ -8,6 +8,7 @@ use super::{KeyDefault, KeySpec, KindSpec, ValueType};
 pub const SPEC: KindSpec = KindSpec {
     kind: "command",
     summary: "runs a user's executable as a stage (ports of Sample records)",
+    latency_ms: 0.0,
     inputs: &[],
     outputs: &[],
     keys: &[

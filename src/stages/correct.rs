@@ -3,8 +3,6 @@
 
 use std::rc::Rc;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 use serde::Deserialize;
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, ValueType};
@@ -12,7 +10,7 @@ use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Fatal, Stage, Step};
-use crate::runtime::port::{Input, Output, OutputPort, PortCounters};
+use crate::runtime::port::{Input, InputEvents, Output, OutputPort, PortCounters};
 use crate::runtime::records::{flags, CalibrationRecord, Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -20,6 +18,7 @@ use crate::runtime::status::StageStats;
 pub const SPEC: KindSpec = KindSpec {
     kind: "correct",
     summary: "applies the latest calibration to a stream of samples",
+    latency_ms: 0.0,
     inputs: &[
         PortSpec {
             name: "samples",
@@ -179,7 +178,7 @@ impl Correct {
 impl Stage for Correct {
     type State = Resume;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         let mut listeners = vec![self.samples.listener_handle()];
         listeners.extend(self.calibrations.as_ref().map(|c| c.listener_handle()));
         listeners

@@ -5,15 +5,13 @@ use std::path::PathBuf;
 use std::rc::Rc;
 use std::time::SystemTime;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 use serde::Deserialize;
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, ValueType};
 use crate::nn::network::Network;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::port::{Input, InputEvents, Output, OutputPort};
 use crate::runtime::records::{flags, Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -21,6 +19,7 @@ use crate::runtime::status::StageStats;
 pub const SPEC: KindSpec = KindSpec {
     kind: "infer",
     summary: "corrects samples with a trained network, reloading it when the file is replaced",
+    latency_ms: 0.0,
     inputs: &[PortSpec {
         name: "samples",
         record: Sample::TYPE_NAME,
@@ -128,7 +127,7 @@ impl Infer {
 impl Stage for Infer {
     type State = Resume;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         vec![self.input.listener_handle()]
     }
 

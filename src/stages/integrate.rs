@@ -7,15 +7,13 @@ use std::collections::VecDeque;
 use std::rc::Rc;
 use std::time::Duration;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KindSpec, PortSpec};
 use crate::calib::detector::{DetectorConfig, Segment};
 use crate::calib::integrate::{Integrator, IntegratorConfig};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::port::{Input, InputEvents, Output, OutputPort};
 use crate::runtime::records::{Record, RegressorRecord, Sample, SegmentRecord};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -23,6 +21,7 @@ use crate::runtime::status::StageStats;
 pub const SPEC: KindSpec = KindSpec {
     kind: "integrate",
     summary: "integrates each motion twice into the regressors of the slide equations",
+    latency_ms: 10.0,
     inputs: &[
         PortSpec {
             name: "samples",
@@ -144,7 +143,7 @@ impl Integrate {
 impl Stage for Integrate {
     type State = Checkpointed;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         vec![
             self.segments_in.listener_handle(),
             self.samples_in.listener_handle(),

@@ -79,9 +79,7 @@ impl LiveMarks {
         })
     }
 
-    pub fn listener_handle(
-        &self,
-    ) -> std::rc::Rc<iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>> {
+    pub fn listener_handle(&self) -> std::rc::Rc<crate::runtime::port::InputEvents> {
         self.input.listener_handle()
     }
 

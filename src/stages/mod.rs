@@ -115,6 +115,10 @@ pub struct KeySpec {
 pub struct KindSpec {
     pub kind: &'static str,
     pub summary: &'static str,
+    /// The default of the stage's `latency_ms` (see [`crate::pipeline::MAX_LATENCY_MS`]):
+    /// stages on the calibration path take their records in batches, those on the
+    /// correction path at once.
+    pub latency_ms: f64,
     pub inputs: &'static [PortSpec],
     pub outputs: &'static [PortSpec],
     pub keys: &'static [KeySpec],

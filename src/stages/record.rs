@@ -9,8 +9,6 @@
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
@@ -18,7 +16,7 @@ use crate::io::csv::Layout;
 use crate::io::streamed::{Progress, Streamed};
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, writers, Ending, Fatal, Stage, Step};
-use crate::runtime::port::{Input, OutputPort};
+use crate::runtime::port::{Input, InputEvents, OutputPort};
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -26,6 +24,7 @@ use crate::runtime::status::StageStats;
 pub const SPEC: KindSpec = KindSpec {
     kind: "record",
     summary: "writes a stream of samples to a CSV file, losing nothing",
+    latency_ms: 10.0,
     inputs: &[PortSpec {
         name: "samples",
         record: Sample::TYPE_NAME,
@@ -199,7 +198,7 @@ fn write_error(path: &Path, e: std::io::Error) -> anyhow::Error {
 impl Stage for Recorder {
     type State = Checkpointed;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         vec![self.input.listener_handle()]
     }
 

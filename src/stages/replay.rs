@@ -13,6 +13,7 @@ use crate::runtime::stage::StageContext;
 pub const SPEC: KindSpec = KindSpec {
     kind: "replay",
     summary: "replays a sample CSV file (t,ax,ay,az first) at its recorded rate",
+    latency_ms: 1.0,
     inputs: &[],
     outputs: &[PortSpec {
         name: "samples",
@@ -92,5 +93,6 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
     // One mean sample period between the end of one pass and the start of the next.
     let period = (samples[samples.len() - 1].t - samples[0].t) / (samples.len().max(2) - 1) as f64;
     let stream = super::source::passes(samples, period, config.repeat);
-    super::source::play(ctx, stream, config.speed, config.batch as usize)
+    let pacer = super::source::Pacer::new(config.speed);
+    super::source::play(ctx, stream, pacer, config.batch as usize)
 }

@@ -16,12 +16,9 @@ use crate::io::references::{self, Reference};
 use crate::io::streamed::previous_name;
 use std::rc::Rc;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
-
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::port::{Input, InputEvents, Output, OutputPort};
 use crate::runtime::records::{segment_kind, CalibrationRecord, Record, RegressorRecord};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -32,6 +29,7 @@ const CONNECT_PERIOD: std::time::Duration = std::time::Duration::from_millis(100
 pub const SPEC: KindSpec = KindSpec {
     kind: "rls",
     summary: "estimates T, S and b by recursive least squares, one update per equation",
+    latency_ms: 10.0,
     inputs: &[PortSpec {
         name: "regressors",
         record: RegressorRecord::TYPE_NAME,
@@ -443,7 +441,7 @@ impl Stage for Rls {
     // within a tick.
     const TICK: std::time::Duration = CONNECT_PERIOD;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         let mut listeners = vec![self.regressors.listener_handle()];
         listeners.extend(self.marks.as_ref().map(|m| m.listener_handle()));
         listeners

@@ -7,13 +7,10 @@ use serde::{Deserialize, Serialize};
 
 use std::rc::Rc;
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
-
 use super::{in_range, positive, KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec};
 use crate::calib::detector::{Activity, Detector, DetectorConfig, Segment};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Input, Output, OutputPort};
+use crate::runtime::port::{Input, InputEvents, Output, OutputPort};
 use crate::runtime::records::{flags, Record, Sample, SegmentRecord};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -21,6 +18,7 @@ use crate::runtime::status::StageStats;
 pub const SPEC: KindSpec = KindSpec {
     kind: "segment",
     summary: "detects rests and motions (windowed variance and mean shift, with hysteresis)",
+    latency_ms: 10.0,
     inputs: &[PortSpec {
         name: "samples",
         record: Sample::TYPE_NAME,
@@ -210,7 +208,7 @@ impl Segmenter {
 impl Stage for Segmenter {
     type State = Checkpointed;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         vec![self.input.listener_handle()]
     }
 
@@ -226,13 +224,35 @@ impl Stage for Segmenter {
         let Checkpointed {
             detector, counts, ..
         } = state;
+        // What one step received goes on in one batch per output (a wake takes many under
+        // the latency budget); a gap starts a new one, so that a batch's numbering never
+        // has a hole its reader would not see.
+        // Segments before the samples that ended them: a reader of both that drains the
+        // segments first has every segment when it reaches the sample that ended it.
+        // The samples keep the source's numbering (see `Output::send_numbered`), so that
+        // after a restart the stream goes on where the source's replay starts.
+        let mut flush = |samples: &mut Vec<Sample>, segments: &mut Vec<SegmentRecord>| {
+            let sent = segments_out
+                .send(segments)
+                .and_then(|_| samples_out.send_numbered(samples));
+            samples.clear();
+            segments.clear();
+            sent
+        };
+        samples.clear();
+        segments.clear();
         let mut failure: Option<anyhow::Error> = None;
         input.drain(|batch, lost| {
             if failure.is_some() {
                 return;
             }
-            samples.clear();
-            segments.clear();
+            if lost > 0 && !samples.is_empty() {
+                if let Err(e) = flush(samples, segments) {
+                    failure = Some(e.into());
+                    return;
+                }
+            }
+            let first = samples.len();
             for s in batch {
                 let reading = s.reading();
                 if let Some(segment) = detector.push(&reading) {
@@ -245,21 +265,12 @@ impl Stage for Segmenter {
                 out.segment = counts.rests + counts.motions;
                 samples.push(out);
             }
-            Sample::flag_gap(samples, lost > 0);
-            // Segments before the samples that ended them: a reader of both that drains the
-            // segments first has every segment when it reaches the sample that ended it.
-            // The samples keep the source's numbering (see `Output::send_numbered`), so that
-            // after a restart the stream goes on where the source's replay starts.
-            let sent = segments_out
-                .send(segments)
-                .and_then(|_| samples_out.send_numbered(samples));
-            if let Err(e) = sent {
-                failure = Some(e.into());
-            }
+            Sample::flag_gap(&mut samples[first..], lost > 0);
         })?;
         if let Some(e) = failure {
             return Err(e);
         }
+        flush(samples, segments)?;
         Ok(Step::done_if(input.ended()))
     }
 

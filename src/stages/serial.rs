@@ -3,19 +3,17 @@
 //! are those of [`crate::io::serial::SerialConfig`] (see `docs/serial.md`) plus `batch`.
 
 use std::rc::Rc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crossbeam_channel::RecvTimeoutError;
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 
 use super::source::SourceCheckpoint;
 use super::{KeyDefault, KeySpec, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::serial::{DeviceWait, SerialConfig, SerialSource};
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::checkpoint::MAX_UNSAVED;
-use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Output, OutputPort};
+use crate::runtime::driver::{drive, pause, stats, Ending, Stage, Step};
+use crate::runtime::port::{InputEvents, Output, OutputPort};
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -31,6 +29,7 @@ const fn optional(name: &'static str, value: ValueType, help: &'static str) -> K
 pub const SPEC: KindSpec = KindSpec {
     kind: "serial",
     summary: "reads a sensor on a serial port: text lines or binary frames",
+    latency_ms: 1.0,
     inputs: &[],
     outputs: &[PortSpec {
         name: "samples",
@@ -153,6 +152,9 @@ struct Serial {
     /// What the device sent while this stage was down is gone: the first batch after a
     /// restart is flagged.
     restarted: bool,
+    /// The stage's latency budget, and when the last batch's first sample arrived.
+    latency: Duration,
+    last_batch: Option<Instant>,
     state: SourceCheckpoint,
 }
 
@@ -179,6 +181,8 @@ impl Serial {
             batch: config.batch,
             pending: Vec::with_capacity(config.batch),
             restarted: resumed.is_some(),
+            latency: ctx.spec().latency(),
+            last_batch: None,
             state: SourceCheckpoint { next_seq: 0 },
         })
     }
@@ -187,7 +191,7 @@ impl Serial {
 impl Stage for Serial {
     type State = SourceCheckpoint;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         Vec::new()
     }
 
@@ -205,6 +209,15 @@ impl Stage for Serial {
         match samples.recv_timeout(POLL) {
             Ok(first) => {
                 self.pending.push(first);
+                // The latency budget, counted from when the last batch began: what arrives
+                // until it is spent goes in the same batch (a fast sensor's samples in one
+                // send, a slow one's each as it comes). Slept, not waited on the channel,
+                // which would wake the stage for every sample.
+                let now = Instant::now();
+                if let Some(last) = self.last_batch {
+                    let _ = pause((last + self.latency).saturating_duration_since(now));
+                }
+                self.last_batch = Some(now);
                 // Whatever else has arrived goes in the same batch.
                 while self.pending.len() < self.batch {
                     match samples.try_recv() {

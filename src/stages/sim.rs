@@ -3,6 +3,7 @@
 
 use serde::Deserialize;
 
+use super::source::Pacer;
 use super::{
     in_range, one_of, positive, KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType,
 };
@@ -17,6 +18,7 @@ use crate::sim::{self, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
 pub const SPEC: KindSpec = KindSpec {
     kind: "sim",
     summary: "simulates a sensor on the rail or the two-axis table, with a known truth",
+    latency_ms: 1.0,
     inputs: &[],
     outputs: &[PortSpec {
         name: "samples",
@@ -39,6 +41,11 @@ pub const SPEC: KindSpec = KindSpec {
             name: "speed",
             default: KeyDefault::Float(1.0),
             help: "1 real time, 20 twenty times faster, 0 as fast as possible",
+        },
+        KeySpec {
+            name: "clock",
+            default: KeyDefault::Str("session"),
+            help: "session: `t` counts seconds from the session's start; monotonic: `t` is the host's CLOCK_MONOTONIC when the sample is due, as a sensor read live by this host (real time only, speed = 1), so a tap can measure each sample's latency",
         },
         KeySpec {
             name: "rate",
@@ -90,6 +97,7 @@ struct Config {
     scenario: String,
     seed: i64,
     speed: f64,
+    clock: String,
     rate: f64,
     noise: f64,
     tumble: bool,
@@ -112,6 +120,16 @@ impl Keys for Config {
             return Err(KeyError::new(
                 "seed",
                 format!("must not be negative, not {}", self.seed),
+            ));
+        }
+        one_of("clock", &self.clock, &["session", "monotonic"])?;
+        if self.clock == "monotonic" && self.speed != 1.0 {
+            return Err(KeyError::new(
+                "clock",
+                format!(
+                    "`monotonic` runs in real time: set `speed = 1`, not {}",
+                    self.speed
+                ),
             ));
         }
         positive("rate", self.rate, 100_000.0)?;
@@ -194,7 +212,17 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
         truth.save(std::path::Path::new(path))?;
     }
     let stream = super::source::passes(samples, 1.0 / config.rate, config.repeat);
-    super::source::play(ctx, stream, config.speed, config.batch as usize)
+    if config.clock == "monotonic" {
+        // The session starts when its first sample is taken.
+        let mut shift = None;
+        let stream = stream.map(move |mut s| {
+            s.t += *shift.get_or_insert_with(|| super::source::monotonic_seconds() - s.t);
+            s
+        });
+        return super::source::play(ctx, stream, Pacer::monotonic(), config.batch as usize);
+    }
+    let pacer = Pacer::new(config.speed);
+    super::source::play(ctx, stream, pacer, config.batch as usize)
 }
 
 #[cfg(test)]

@@ -6,13 +6,11 @@
 use std::rc::Rc;
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::KeyError;
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
-use crate::runtime::port::{Output, OutputPort, Qos};
+use crate::runtime::port::{InputEvents, Output, OutputPort, Qos};
 use crate::runtime::records::Sample;
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
@@ -30,7 +28,19 @@ pub struct Pacer {
     origin: Option<(Instant, f64)>,
 }
 
+/// The host's monotonic clock (`CLOCK_MONOTONIC`), seconds: one clock for every process.
+pub fn monotonic_seconds() -> f64 {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid timespec to write into.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut now) };
+    now.tv_sec as f64 + now.tv_nsec as f64 * 1e-9
+}
+
 impl Pacer {
+    /// Paced from the first sample on.
     pub fn new(speed: f64) -> Self {
         Self {
             speed,
@@ -38,14 +48,29 @@ impl Pacer {
         }
     }
 
-    /// How long to wait before a sample at time `t` is due (zero when it already is).
-    pub fn wait_for(&mut self, t: f64) -> Duration {
+    /// Real time on the host's monotonic clock: a sample at `t` is due when
+    /// [`monotonic_seconds`] reads `t`.
+    pub fn monotonic() -> Self {
+        Self {
+            speed: 1.0,
+            origin: Some((Instant::now(), monotonic_seconds())),
+        }
+    }
+
+    /// When a sample at time `t` is due; `None` as fast as possible.
+    pub fn due(&mut self, t: f64) -> Option<Instant> {
         if self.speed <= 0.0 {
-            return Duration::ZERO;
+            return None;
         }
         let (start, t0) = *self.origin.get_or_insert((Instant::now(), t));
-        let due = start + Duration::from_secs_f64(((t - t0) / self.speed).max(0.0));
-        due.saturating_duration_since(Instant::now())
+        Some(start + Duration::from_secs_f64(((t - t0) / self.speed).max(0.0)))
+    }
+
+    /// How long to wait before a sample at time `t` is due (zero when it already is).
+    pub fn wait_for(&mut self, t: f64) -> Duration {
+        self.due(t).map_or(Duration::ZERO, |due| {
+            due.saturating_duration_since(Instant::now())
+        })
     }
 }
 
@@ -90,6 +115,12 @@ pub struct Playback<I: Iterator<Item = Sample>> {
     output: Output<Sample>,
     pacer: Pacer,
     batch: usize,
+    /// The stage's latency budget: a batch is sent at most this long after the due time of
+    /// the last one sent, so a sensor faster than the budget is sent in batches, one slower
+    /// sample by sample as each is due.
+    latency: Duration,
+    /// When the last batch sent was due.
+    last_due: Option<Instant>,
     pending: Vec<Sample>,
     state: SourceCheckpoint,
 }
@@ -98,7 +129,7 @@ impl<I: Iterator<Item = Sample>> Playback<I> {
     pub fn open(
         ctx: &StageContext,
         samples: I,
-        speed: f64,
+        pacer: Pacer,
         batch: usize,
         resumed: Option<SourceCheckpoint>,
     ) -> anyhow::Result<Self> {
@@ -113,8 +144,10 @@ impl<I: Iterator<Item = Sample>> Playback<I> {
         Ok(Self {
             samples,
             output,
-            pacer: Pacer::new(speed),
+            pacer,
             batch,
+            latency: ctx.spec().latency(),
+            last_due: None,
             pending: Vec::with_capacity(batch),
             state: SourceCheckpoint {
                 next_seq: resumed.map_or(0, |s| s.next_seq),
@@ -123,22 +156,41 @@ impl<I: Iterator<Item = Sample>> Playback<I> {
     }
 }
 
+impl<I: Iterator<Item = Sample>> Playback<I> {
+    /// How long the latency budget still holds back what is due.
+    fn held(&self) -> Duration {
+        self.last_due.map_or(Duration::ZERO, |due| {
+            (due + self.latency).saturating_duration_since(Instant::now())
+        })
+    }
+
+    /// Sends the samples that are due.
+    fn send(&mut self) -> anyhow::Result<()> {
+        if let Some(last) = self.pending.last() {
+            self.last_due = self.pacer.due(last.t);
+        }
+        self.output.send(&mut self.pending)?;
+        self.pending.clear();
+        Ok(())
+    }
+}
+
 /// Runs a playback source until its samples are exhausted or the process is stopped.
 pub fn play(
     ctx: &mut StageContext,
     samples: impl Iterator<Item = Sample>,
-    speed: f64,
+    pacer: Pacer,
     batch: usize,
 ) -> anyhow::Result<Ending> {
     drive(ctx, |ctx, resumed| {
-        Playback::open(ctx, samples, speed, batch, resumed)
+        Playback::open(ctx, samples, pacer, batch, resumed)
     })
 }
 
 impl<I: Iterator<Item = Sample>> Stage for Playback<I> {
     type State = SourceCheckpoint;
 
-    fn listeners(&self) -> Vec<Rc<Listener<ipc::Service>>> {
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
         Vec::new()
     }
 
@@ -146,15 +198,21 @@ impl<I: Iterator<Item = Sample>> Stage for Playback<I> {
         while let Some(next) = self.samples.peek() {
             let wait = self.pacer.wait_for(next.t);
             if !wait.is_zero() {
-                // Send what is due before sleeping, so latency stays at one sample period.
-                self.output.send(&mut self.pending)?;
-                self.pending.clear();
-                return Ok(Step::Within(wait));
+                // Send what is due before sleeping, unless the budget holds it for company;
+                // either way nothing can be sent before the budget is spent.
+                if !self.pending.is_empty() && self.held().is_zero() {
+                    self.send()?;
+                }
+                let next = if self.pending.is_empty() {
+                    wait
+                } else {
+                    Duration::ZERO
+                };
+                return Ok(Step::Within(next.max(self.held())));
             }
             self.pending.push(self.samples.next().expect("peeked"));
             if self.pending.len() >= self.batch {
-                self.output.send(&mut self.pending)?;
-                self.pending.clear();
+                self.send()?;
                 // Back to the driver between batches: statistics, checkpoints, SIGTERM.
                 return Ok(Step::Within(Duration::ZERO));
             }
@@ -163,8 +221,7 @@ impl<I: Iterator<Item = Sample>> Stage for Playback<I> {
     }
 
     fn finish(&mut self, _: &StageContext) -> anyhow::Result<()> {
-        self.output.send(&mut self.pending)?;
-        self.pending.clear();
+        self.send()?;
         tracing::info!(records = self.output.counters().records, "source ended");
         Ok(())
     }

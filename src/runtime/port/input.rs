@@ -25,6 +25,27 @@ pub struct ReceiveError {
     pub detail: String,
 }
 
+/// An input's listener, shared by the input and the stage driver that waits on it. The driver
+/// marks the inputs its wait saw nothing on, and their next drain takes nothing (a look at an
+/// idle input costs two system calls).
+pub struct InputEvents {
+    listener: Listener<ipc::Service>,
+    quiet: Cell<bool>,
+}
+
+impl InputEvents {
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// Tells the input whether the wait that woke its stage saw nothing on it. Only a wait
+    /// that looked at every input may say so: a record can also arrive with no notification
+    /// (a writer's history, handed over when it connects a new reader).
+    pub fn set_quiet(&self, quiet: bool) {
+        self.quiet.set(quiet);
+    }
+}
+
 /// An input port: a subscriber with its listener, checking sequence numbers for gaps.
 ///
 /// Methods take `&self` so that a WaitSet can hold the listener while the stage receives.
@@ -32,7 +53,7 @@ pub struct Input<T: Record> {
     name: String,
     subscriber: Subscriber<ipc::Service, [T], ()>,
     /// Shared with the stage driver, which waits on it while the stage owns the port.
-    listener: Rc<Listener<ipc::Service>>,
+    events: Rc<InputEvents>,
     /// What is owed next, what was lost, and whether a replay is awaited.
     sequence: RefCell<Sequence>,
     /// Set by [`Input::writer_finished`].
@@ -90,7 +111,10 @@ impl<T: Record> Input<T> {
         Ok(Self {
             name: service.to_string(),
             subscriber,
-            listener: Rc::new(listener),
+            events: Rc::new(InputEvents {
+                listener,
+                quiet: Cell::new(false),
+            }),
             // A pipeline reader starts before its writer, so the first record it is owed is
             // seq 0; a reader restarted mid-stream thus counts what it missed as lost. A tap
             // joins whenever it likes and counts gaps from its first record on.
@@ -106,12 +130,12 @@ impl<T: Record> Input<T> {
     }
 
     pub fn listener(&self) -> &Listener<ipc::Service> {
-        &self.listener
+        &self.events.listener
     }
 
     /// The listener, for the driver to wait on while the stage keeps the port.
-    pub fn listener_handle(&self) -> Rc<Listener<ipc::Service>> {
-        Rc::clone(&self.listener)
+    pub fn listener_handle(&self) -> Rc<InputEvents> {
+        Rc::clone(&self.events)
     }
 
     pub fn name(&self) -> &str {
@@ -223,7 +247,11 @@ impl<T: Record> Input<T> {
     /// the markers were among the notifications.
     fn receive(&self, mut each: impl FnMut(&[T])) -> Result<Markers, ReceiveError> {
         let mut markers = Markers::default();
-        self.listener
+        if self.events.quiet.get() {
+            return Ok(markers);
+        }
+        self.events
+            .listener
             .try_wait(|activation| match activation.id.as_value() {
                 event::END_OF_STREAM => markers.end = true,
                 event::REPLAY_DONE => markers.replay_done = true,

@@ -32,7 +32,7 @@ mod qos;
 mod replay;
 mod sequence;
 
-pub use input::{Input, ReceiveError};
+pub use input::{Input, InputEvents, ReceiveError};
 pub use names::{lossless_name, public_name};
 pub use open::Flavour;
 pub use output::{Output, OutputPort, SendError};

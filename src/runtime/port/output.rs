@@ -216,22 +216,38 @@ impl<T: Record> Output<T> {
         self.serve_replays()?;
         let port = &self.name;
         let failed = |e| send_error(port, e);
+        // See `PublicCopy` for which streams skip the public copy while nobody taps.
+        let public = T::DELIVERY.public == PublicCopy::Always || self.public.has_readers();
+        // A stream without history that no pipeline stage reads (yet, or any more: a reader
+        // restarting asks for a replay, which the ring serves) is only kept.
+        let lossless = T::DELIVERY.history > 0 || self.lossless.has_readers();
         for (n, chunk) in input.chunks(Qos::MAX_BATCH).enumerate() {
             let item = |i: usize| make(n * Qos::MAX_BATCH + i, &chunk[i]);
-            let replay = &mut self.replay;
-            self.lossless
-                .send_with(chunk.len(), &item, |sent| {
-                    if let Some(ring) = replay.as_mut() {
-                        ring.keep(sent);
-                    }
-                })
-                .map_err(failed)?;
-            // See `PublicCopy` for which streams skip it while nobody taps.
-            if T::DELIVERY.public == PublicCopy::Always || self.public.has_readers() {
-                self.public
-                    .send_with(chunk.len(), &item, |_| {})
+            let Self {
+                lossless: edge,
+                public: tap,
+                replay,
+                ..
+            } = self;
+            let kept = replay.is_some();
+            // What was made for one half is copied to the other, not made again.
+            let mut public_sent = Ok(());
+            let mut pass_on = |sent: &[T]| {
+                if let Some(ring) = replay.as_mut() {
+                    ring.keep(sent);
+                }
+                if public {
+                    public_sent = tap.send_with(sent.len(), &|i| sent[i], |_| {});
+                }
+            };
+            if lossless {
+                edge.send_with(chunk.len(), &item, pass_on)
                     .map_err(failed)?;
+            } else if public || kept {
+                let made: Vec<T> = (0..chunk.len()).map(item).collect();
+                pass_on(&made);
             }
+            public_sent.map_err(failed)?;
             self.counters.records += chunk.len() as u64;
             self.counters.batches += 1;
         }
