@@ -117,3 +117,39 @@ fn an_end_seen_while_a_replay_is_awaited_is_not_the_end() {
     let counters = successor.counters();
     assert_eq!((counters.gaps, counters.lost), (0, 0));
 }
+
+/// A history handed to a reader that joins late comes with a notification, as every record
+/// does: a stage driver that marks inputs without notifications quiet would otherwise leave
+/// it unread until its next tick (a restarted `correct` passing samples on uncorrected).
+#[test]
+fn a_history_handed_to_a_new_reader_is_announced() {
+    use calflow::runtime::records::CalibrationRecord;
+    let pipeline = unique_name("ports_history");
+    let node = node(&format!("calflow/{pipeline}/test"));
+    let mut writer =
+        Output::<CalibrationRecord>::open(&node, &pipeline, "rls", "calibration").unwrap();
+    writer.send(&mut [CalibrationRecord::default()]).unwrap();
+    let service = lossless_name(&pipeline, "rls", "calibration");
+    let input = Input::<CalibrationRecord>::open(&node, &service, Flavour::Lossless).unwrap();
+    writer.update_connections();
+    let mut notifications = 0;
+    input.listener().try_wait(|_| notifications += 1).unwrap();
+    assert!(notifications > 0, "the history came unannounced");
+    let mut received = 0;
+    input.drain(|batch, _| received += batch.len()).unwrap();
+    assert_eq!(received, 1, "the history holds the record sent before");
+}
+
+/// An input its driver marked quiet still takes what a writer that has finished left in its
+/// buffer: no notification will come for it any more.
+#[test]
+fn a_quiet_input_whose_writer_finished_takes_what_it_left() {
+    let (node, pipeline, input) = edge("ports_quiet");
+    let mut writer = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
+    writer.send(&mut samples(5)).unwrap();
+    input.listener_handle().set_quiet(true);
+    input.writer_finished();
+    let received = input.drain(|_, _| {}).unwrap();
+    assert_eq!(received, 5, "records left behind");
+    assert!(input.ended());
+}

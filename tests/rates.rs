@@ -127,3 +127,68 @@ fn the_calibration_does_not_depend_on_the_budgets() {
     assert!(!with.is_empty());
     assert_eq!(with, without, "the budgets changed the calibration");
 }
+
+/// With `clock = "monotonic"` a sample carries the host's monotonic clock when it is due, and
+/// a source restarted mid-run goes on at once in real time (its clock not shifted by how long
+/// the run had lasted).
+#[test]
+fn a_monotonic_source_restarted_goes_on_in_real_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let pipeline = dir.path().join("pipeline.toml");
+    std::fs::write(
+        &pipeline,
+        "[stages.source]\nkind = \"sim\"\nspeed = 1\nrate = 200\nclock = \"monotonic\"\n\
+         [stages.segment]\nkind = \"segment\"\ninput = \"source\"\n",
+    )
+    .unwrap();
+    let name = unique_name("monotonic");
+    let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
+    let node = NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let service = public_name(&name, "source", "samples");
+    // Late by more than this, a sample is not on the monotonic clock of its due time.
+    let late = 0.5;
+    let on_time = |seconds: f64| {
+        let mut tap = None;
+        assert!(eventually(Duration::from_secs(20), || {
+            tap = Input::<Sample>::open_existing(&node, &service, Flavour::Public).ok();
+            tap.is_some()
+        }));
+        let tap = tap.unwrap();
+        let (mut received, mut off) = (0, 0);
+        let start = Instant::now();
+        while start.elapsed().as_secs_f64() < seconds {
+            let _ = tap.listener().timed_wait(|_| {}, Duration::from_millis(20));
+            let now = calflow::stages::source::monotonic_seconds();
+            tap.drain(|batch, _| {
+                received += batch.len();
+                off += batch.iter().filter(|s| (now - s.t).abs() > late).count();
+            })
+            .unwrap();
+        }
+        (received, off)
+    };
+    let (before, off) = on_time(3.0);
+    assert!(
+        before > 300 && off == 0,
+        "{before} samples, {off} off the clock"
+    );
+    let launcher = run.pid();
+    let source = stage_pid(launcher, "source").expect("the source runs");
+    unsafe { libc::kill(source, libc::SIGTERM) };
+    assert!(eventually(Duration::from_secs(10), || stage_pid(
+        launcher, "source"
+    )
+    .is_some_and(|pid| pid != source)));
+    let (after, off) = on_time(2.0);
+    assert!(
+        after > 200 && off == 0,
+        "after the restart: {after} samples, {off} off the clock"
+    );
+    drop(node);
+    run.signal(libc::SIGINT);
+    assert!(run.wait_timeout(Duration::from_secs(15)).is_some());
+    assert_clean(&name);
+}

@@ -212,16 +212,10 @@ fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
         truth.save(std::path::Path::new(path))?;
     }
     let stream = super::source::passes(samples, 1.0 / config.rate, config.repeat);
-    if config.clock == "monotonic" {
-        // The session starts when its first sample is taken.
-        let mut shift = None;
-        let stream = stream.map(move |mut s| {
-            s.t += *shift.get_or_insert_with(|| super::source::monotonic_seconds() - s.t);
-            s
-        });
-        return super::source::play(ctx, stream, Pacer::monotonic(), config.batch as usize);
-    }
-    let pacer = Pacer::new(config.speed);
+    let pacer = match config.clock.as_str() {
+        "monotonic" => Pacer::monotonic(),
+        _ => Pacer::new(config.speed),
+    };
     super::source::play(ctx, stream, pacer, config.batch as usize)
 }
 

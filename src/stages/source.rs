@@ -22,10 +22,21 @@ pub struct SourceCheckpoint {
 }
 
 /// Maps sample time to wall-clock time: `speed` 1 is real time, 20 twenty times faster,
-/// 0 as fast as possible.
+/// 0 as fast as possible. Paced from the first sample it is asked about (after a restart,
+/// the first one not yet sent).
 pub struct Pacer {
     speed: f64,
-    origin: Option<(Instant, f64)>,
+    origin: Option<Origin>,
+    /// Whether samples carry the host's monotonic clock ([`Pacer::monotonic`]).
+    monotonic: bool,
+}
+
+/// When the pacing started: the instant, the sample time and the monotonic clock then.
+#[derive(Clone, Copy)]
+struct Origin {
+    at: Instant,
+    t: f64,
+    clock: f64,
 }
 
 /// The host's monotonic clock (`CLOCK_MONOTONIC`), seconds: one clock for every process.
@@ -40,20 +51,21 @@ pub fn monotonic_seconds() -> f64 {
 }
 
 impl Pacer {
-    /// Paced from the first sample on.
     pub fn new(speed: f64) -> Self {
         Self {
             speed,
             origin: None,
+            monotonic: false,
         }
     }
 
-    /// Real time on the host's monotonic clock: a sample at `t` is due when
-    /// [`monotonic_seconds`] reads `t`.
+    /// Real time, each sample stamped with the host's monotonic clock when it is due (see
+    /// [`Pacer::stamp`]).
     pub fn monotonic() -> Self {
         Self {
             speed: 1.0,
-            origin: Some((Instant::now(), monotonic_seconds())),
+            origin: None,
+            monotonic: true,
         }
     }
 
@@ -62,8 +74,21 @@ impl Pacer {
         if self.speed <= 0.0 {
             return None;
         }
-        let (start, t0) = *self.origin.get_or_insert((Instant::now(), t));
-        Some(start + Duration::from_secs_f64(((t - t0) / self.speed).max(0.0)))
+        let origin = *self.origin.get_or_insert_with(|| Origin {
+            at: Instant::now(),
+            t,
+            clock: monotonic_seconds(),
+        });
+        Some(origin.at + Duration::from_secs_f64(((t - origin.t) / self.speed).max(0.0)))
+    }
+
+    /// The time a sample at `t` carries: `t`, or for [`Pacer::monotonic`] the monotonic
+    /// clock's reading when it is due.
+    pub fn stamp(&self, t: f64) -> f64 {
+        match self.origin {
+            Some(origin) if self.monotonic => origin.clock + (t - origin.t),
+            _ => t,
+        }
     }
 
     /// How long to wait before a sample at time `t` is due (zero when it already is).
@@ -119,8 +144,9 @@ pub struct Playback<I: Iterator<Item = Sample>> {
     /// the last one sent, so a sensor faster than the budget is sent in batches, one slower
     /// sample by sample as each is due.
     latency: Duration,
-    /// When the last batch sent was due.
+    /// When the last batch sent was due, and when the newest sample pending is.
     last_due: Option<Instant>,
+    newest_due: Option<Instant>,
     pending: Vec<Sample>,
     state: SourceCheckpoint,
 }
@@ -148,6 +174,7 @@ impl<I: Iterator<Item = Sample>> Playback<I> {
             batch,
             latency: ctx.spec().latency(),
             last_due: None,
+            newest_due: None,
             pending: Vec::with_capacity(batch),
             state: SourceCheckpoint {
                 next_seq: resumed.map_or(0, |s| s.next_seq),
@@ -166,8 +193,8 @@ impl<I: Iterator<Item = Sample>> Playback<I> {
 
     /// Sends the samples that are due.
     fn send(&mut self) -> anyhow::Result<()> {
-        if let Some(last) = self.pending.last() {
-            self.last_due = self.pacer.due(last.t);
+        if !self.pending.is_empty() {
+            self.last_due = self.newest_due;
         }
         self.output.send(&mut self.pending)?;
         self.pending.clear();
@@ -210,7 +237,10 @@ impl<I: Iterator<Item = Sample>> Stage for Playback<I> {
                 };
                 return Ok(Step::Within(next.max(self.held())));
             }
-            self.pending.push(self.samples.next().expect("peeked"));
+            let mut sample = self.samples.next().expect("peeked");
+            self.newest_due = self.pacer.due(sample.t);
+            sample.t = self.pacer.stamp(sample.t);
+            self.pending.push(sample);
             if self.pending.len() >= self.batch {
                 self.send()?;
                 // Back to the driver between batches: statistics, checkpoints, SIGTERM.

@@ -38,9 +38,9 @@ impl InputEvents {
         &self.listener
     }
 
-    /// Tells the input whether the wait that woke its stage saw nothing on it. Only a wait
-    /// that looked at every input may say so: a record can also arrive with no notification
-    /// (a writer's history, handed over when it connects a new reader).
+    /// Tells the input whether the wait that woke its stage saw nothing on it. Every record
+    /// comes with a notification: a writer announces the history it hands a new reader too
+    /// (see `Output::update_connections`).
     pub fn set_quiet(&self, quiet: bool) {
         self.quiet.set(quiet);
     }
@@ -99,13 +99,15 @@ impl<T: Record> Input<T> {
             Flavour::Lossless => Qos::LOSSLESS_BUFFER,
             Flavour::Public => Qos::TAP_BUFFER,
         };
+        // The listener first: a record sent once the subscriber exists is then always
+        // announced to it (a driver that marks inputs quiet relies on that).
+        let listener = event_service(node, service, presence)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(&e))?;
         let subscriber = data
             .subscriber_builder()
             .buffer_size(buffer)
-            .create()
-            .map_err(|e| err(&e))?;
-        let listener = event_service(node, service, presence)?
-            .listener_builder()
             .create()
             .map_err(|e| err(&e))?;
         Ok(Self {
@@ -247,7 +249,8 @@ impl<T: Record> Input<T> {
     /// the markers were among the notifications.
     fn receive(&self, mut each: impl FnMut(&[T])) -> Result<Markers, ReceiveError> {
         let mut markers = Markers::default();
-        if self.events.quiet.get() {
+        // A writer that has gone sends no more notifications: what it left is taken now.
+        if self.events.quiet.get() && !self.writer_gone.get() {
             return Ok(markers);
         }
         self.events

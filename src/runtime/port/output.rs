@@ -117,6 +117,13 @@ impl<T: Record> Writer<T> {
         use iceoryx2::port::update_connections::UpdateConnections;
         // Best effort: a failure here only delays a new reader to the next send.
         let _ = self.publisher.update_connections();
+        // A new pipeline reader may have been handed the stream's history, which iceoryx2
+        // does not announce: tell the readers, so that it takes the history at once rather
+        // than at its own next tick. (Counting readers would miss one that replaced a dead one
+        // meanwhile; taps are not told, or a tap's `--timeout` would never expire.)
+        if self.flavour == Flavour::Lossless && self.has_readers() {
+            self.signal(event::DATA);
+        }
     }
 
     fn end(&self) {
