@@ -81,7 +81,7 @@ fn records_have_the_rust_layouts() {
         layout!(NoiseRecord::TYPE_NAME, NoiseRecord; seq, t, samples, rate, n, std_n, b, tau_b,
             k, std_k, walk_needed, points, reserved, tau, adev, error),
         layout!(StageStats::TYPE_NAME, StageStats; seq, t, records_in, records_out, gaps,
-            lost, bad_input, rate_in, rate_out),
+            lost, bad_input, rate_in, rate_out, extrapolated),
         layout!("calflow::StageStatus", StageStatus; name, kind, pid, state, restarts,
             last_exit),
         layout!(LauncherStatus::TYPE_NAME, LauncherStatus; seq, t, launcher_pid, stage_count,

@@ -249,6 +249,36 @@ fn a_thermal_calibration_refuses_samples_without_temperature_and_flags_the_range
     assert!(hot.iter().all(|s| s.flags & flags::CORRECTED != 0));
     assert_eq!(flagged(&apply(dir, "cal.json", "mild.csv")), 0);
 
+    // Live, the status view counts the samples corrected outside the range: every hot one,
+    // no mild one.
+    let live = |input: &str| {
+        std::fs::write(
+            dir.join("view.toml"),
+            format!(
+                "[stages.source]\nkind = \"replay\"\npath = \"{input}\"\nspeed = 0\n\n\
+                 [stages.correct]\nkind = \"correct\"\ninput = \"source\"\ncalibration = \"cal.json\"\n"
+            ),
+        )
+        .unwrap();
+        let name = unique_name("thermal_view");
+        let out = calflow(
+            dir,
+            &["run", "view.toml", "--name", &name, "--status-every", "0.2"],
+        );
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "{stderr}");
+        assert_clean(&name);
+        stderr
+    };
+    let view = live("hot.csv");
+    let counted = format!(
+        "temperature: {} samples corrected outside the calibration's range",
+        hot.len()
+    );
+    assert!(view.contains(&counted), "no `{counted}` in:\n{view}");
+    let view = live("mild.csv");
+    assert!(!view.contains("outside the calibration's range"), "{view}");
+
     // The same samples without their temperature: one line naming the sample.
     std::fs::write(dir.join("bare.csv"), "t,ax,ay,az\n0.0,0.1,0.2,9.8\n").unwrap();
     let out = calflow(

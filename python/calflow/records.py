@@ -73,7 +73,7 @@ DESCRIPTIONS = {
     "StageStats": ("calflow::StageStats", [
         ("seq", U64), ("t", F64), ("records_in", U64), ("records_out", U64),
         ("gaps", U64), ("lost", U64), ("bad_input", U64), ("rate_in", F64),
-        ("rate_out", F64),
+        ("rate_out", F64), ("extrapolated", U64),
     ]),
     "StageStatus": ("calflow::StageStatus", [
         ("name", (U8, 32)), ("kind", (U8, 32)), ("pid", U32), ("state", U32),

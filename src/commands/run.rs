@@ -245,6 +245,7 @@ impl StatusView {
         };
         self.last_status = Some(status);
         let mut lines = self.stage_lines(&status);
+        lines.extend(self.extrapolated_line());
         lines.extend(self.stream_line());
         let (estimate, converged) = self.estimate_lines();
         lines.extend(estimate);
@@ -306,6 +307,21 @@ impl StatusView {
             ));
         }
         lines
+    }
+
+    /// How many samples a thermal calibration corrected outside the temperature range its
+    /// data covered (flagged OUTSIDE_TEMPERATURE_RANGE), from the stages' counters.
+    fn extrapolated_line(&self) -> Option<String> {
+        let extrapolated: u64 = self
+            .stages
+            .iter()
+            .filter_map(|follow| follow.latest.map(|stats| stats.extrapolated))
+            .sum();
+        (extrapolated > 0).then(|| {
+            format!(
+                "temperature: {extrapolated} samples corrected outside the calibration's range (extrapolated; flagged)"
+            )
+        })
     }
 
     fn stream_line(&mut self) -> Option<String> {

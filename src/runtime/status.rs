@@ -37,6 +37,9 @@ pub struct StageStats {
     pub bad_input: u64,
     pub rate_in: f64,
     pub rate_out: f64,
+    /// Samples corrected by extrapolation, outside the temperature range of the thermal
+    /// calibration in use (`correct`), since the stage last started.
+    pub extrapolated: u64,
 }
 
 impl StageStats {

@@ -119,13 +119,19 @@ impl Correction {
             return Err(NoTemperature { index, t: sample.t });
         }
         let mut out = corrected(&self.model, sample);
-        if self
-            .range
-            .is_some_and(|[low, high]| !(low..=high).contains(&sample.temp))
-        {
+        if self.outside(sample) {
             out.flags |= flags::OUTSIDE_TEMPERATURE_RANGE;
         }
         Ok(out)
+    }
+
+    /// Whether a thermal calibration corrects `sample` by extrapolation: its temperature lies
+    /// outside the range the calibration's data covered.
+    pub fn outside(&self, sample: &Sample) -> bool {
+        self.model.thermal.is_some()
+            && self
+                .range
+                .is_some_and(|[low, high]| !(low..=high).contains(&sample.temp))
     }
 }
 
@@ -142,6 +148,8 @@ struct Correct {
     model: Option<Correction>,
     /// Samples corrected so far, for naming one in an error.
     corrected: u64,
+    /// Of those, corrected outside the calibration's temperature range.
+    extrapolated: u64,
     resume: Resume,
 }
 
@@ -170,6 +178,7 @@ impl Correct {
             output: ctx.output::<Sample>("samples")?,
             model,
             corrected: 0,
+            extrapolated: 0,
             resume: Resume::default(),
         })
     }
@@ -191,6 +200,7 @@ impl Stage for Correct {
             output,
             model,
             corrected,
+            extrapolated,
             ..
         } = self;
         if let Some(calibrations) = calibrations {
@@ -220,6 +230,9 @@ impl Stage for Correct {
                 out
             });
             *corrected += batch.len() as u64;
+            if let Some(correction) = model.as_ref() {
+                *extrapolated += batch.iter().filter(|s| correction.outside(s)).count() as u64;
+            }
             if let Err(e) = sent {
                 failure = Some(e);
             }
@@ -254,7 +267,10 @@ impl Stage for Correct {
             lost: 0,
             ..c.counters()
         }));
-        stats(&inputs, &[self.output.counters()], 0)
+        StageStats {
+            extrapolated: self.extrapolated,
+            ..stats(&inputs, &[self.output.counters()], 0)
+        }
     }
 }
 
