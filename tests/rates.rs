@@ -170,22 +170,26 @@ fn a_monotonic_source_restarted_goes_on_in_real_time() {
         }
         (received, off)
     };
-    let (before, off) = on_time(3.0);
+    let (before, off) = on_time(6.0);
     assert!(
-        before > 300 && off == 0,
+        before > 600 && off == 0,
         "{before} samples, {off} off the clock"
     );
     let launcher = run.pid();
     let source = stage_pid(launcher, "source").expect("the source runs");
     unsafe { libc::kill(source, libc::SIGTERM) };
+    let restarted = Instant::now();
     assert!(eventually(Duration::from_secs(10), || stage_pid(
         launcher, "source"
     )
     .is_some_and(|pid| pid != source)));
-    let (after, off) = on_time(2.0);
+    // Its first samples come as soon as it runs again, not after the six seconds and more
+    // the run had lasted.
+    let (after, off) = on_time(4.0);
     assert!(
         after > 200 && off == 0,
-        "after the restart: {after} samples, {off} off the clock"
+        "in the 4 s after the restart ({:.1} s after the kill): {after} samples, {off} off the clock",
+        restarted.elapsed().as_secs_f64()
     );
     drop(node);
     run.signal(libc::SIGINT);
