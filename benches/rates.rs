@@ -5,10 +5,11 @@
 // the settings before the budgets existed), in the same run. The floor beside them: the
 // correction path's shape in raw iceoryx2, a publisher paced like the source (the batches the
 // source sends), a relay woken for each that passes it on, and a reader: what the source and
-// `correct` cannot do with less on this machine. See `benches/README.md`.
+// `correct` cannot do with less on this machine; and a process that only sleeps and wakes at
+// the source's pace, what waking alone costs. See `benches/README.md`.
 //
-// The binary re-executes itself as the floor's processes (`--role floor-pub`, `floor-relay`,
-// `floor-sub`); without a role it orchestrates and prints a Markdown table.
+// The binary re-executes itself as the floors' processes (`--role floor-pub`, `floor-relay`,
+// `floor-sub`, `floor-sleep`); without a role it orchestrates and prints a Markdown table.
 
 mod common;
 
@@ -87,6 +88,7 @@ fn main() -> anyhow::Result<()> {
     match arg_value(&args, "--role").as_deref() {
         Some("floor-pub") => role_floor_pub(&args),
         Some("floor-relay") => role_floor_relay(&args),
+        Some("floor-sleep") => role_floor_sleep(&args),
         Some("floor-sub") => role_floor_sub(&args),
         Some(other) => anyhow::bail!("unknown role {other}"),
         None => orchestrate(),
@@ -251,13 +253,13 @@ fn largest_difference(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
     largest
 }
 
-/// The floor at `rate`: a raw publisher sending the source's batches at the source's pace,
-/// a relay woken for each that sends it on, and a reader; % of one core of the publisher and
-/// the relay (the reader stands for the tap), over `seconds`.
-fn floor(rate: f64, seconds: f64) -> anyhow::Result<f64> {
+/// The floors at `rate`, % of one core over `seconds`: the correction path in raw iceoryx2
+/// (a publisher sending the source's batches at the source's pace, a relay woken for each that
+/// sends it on, and a reader; the publisher's and the relay's CPU, the reader standing for
+/// the tap), and a process that only sleeps and wakes at that pace.
+fn floors(rate: f64, seconds: f64) -> anyhow::Result<(f64, f64)> {
     let first = format!("calflow_bench/{}", unique_name("floor"));
     let second = format!("{first}/relayed");
-    let per_send = (rate * SOURCE_BUDGET).ceil().max(1.0) as usize;
     let exe = std::env::current_exe()?;
     let spawn = |args: &[&str]| -> anyhow::Result<Guard> {
         Ok(Guard(
@@ -268,6 +270,18 @@ fn floor(rate: f64, seconds: f64) -> anyhow::Result<f64> {
                 .context("cannot start a floor process")?,
         ))
     };
+    let pacing = [
+        "--rate".to_string(),
+        rate.to_string(),
+        "--seconds".to_string(),
+        (seconds + WARMUP).to_string(),
+    ];
+    let paced = |role: &str, service: &[&str]| {
+        let mut args = vec!["--role", role];
+        args.extend(service);
+        args.extend(pacing.iter().map(String::as_str));
+        spawn(&args)
+    };
     let mut sub = spawn(&["--role", "floor-sub", "--service", &second])?;
     let mut relay = spawn(&[
         "--role",
@@ -277,55 +291,41 @@ fn floor(rate: f64, seconds: f64) -> anyhow::Result<f64> {
         "--output",
         &second,
     ])?;
-    let length = (seconds + WARMUP).to_string();
-    let rate_text = rate.to_string();
-    let per_send_text = per_send.to_string();
-    let mut publisher = spawn(&[
-        "--role",
-        "floor-pub",
-        "--service",
-        &first,
-        "--rate",
-        &rate_text,
-        "--per-send",
-        &per_send_text,
-        "--seconds",
-        &length,
-    ])?;
+    let mut publisher = paced("floor-pub", &["--service", &first])?;
+    let mut sleeper = paced("floor-sleep", &[])?;
     std::thread::sleep(Duration::from_secs_f64(WARMUP));
-    let pids = [publisher.pid(), relay.pid()];
-    let start: u64 = pids.iter().map(|&p| cpu_ticks(p)).sum();
+    let chain = [publisher.pid(), relay.pid()];
+    let ticks = |pids: &[i32]| -> u64 { pids.iter().map(|&p| cpu_ticks(p)).sum() };
+    let start = (ticks(&chain), ticks(&[sleeper.pid()]));
     let t0 = mono();
     std::thread::sleep(Duration::from_secs_f64(seconds * 0.9));
-    let end: u64 = pids.iter().map(|&p| cpu_ticks(p)).sum();
+    let end = (ticks(&chain), ticks(&[sleeper.pid()]));
     let elapsed = mono() - t0;
-    publisher.wait_timeout(Duration::from_secs_f64(seconds + 10.0));
+    for process in [&mut publisher, &mut sleeper] {
+        process.wait_timeout(Duration::from_secs_f64(seconds + 10.0));
+    }
     relay.wait_timeout(Duration::from_secs(10));
     sub.wait_timeout(Duration::from_secs(10));
     // SAFETY: sysconf has no preconditions.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
-    Ok(100.0 * end.saturating_sub(start) as f64 / hz / elapsed)
+    let percent = |from: u64, to: u64| 100.0 * to.saturating_sub(from) as f64 / hz / elapsed;
+    Ok((percent(start.0, end.0), percent(start.1, end.1)))
 }
 
-/// `--role floor-pub`: `--per-send` samples every `per-send / rate` seconds, to absolute
-/// deadlines, as the source sends them.
-fn role_floor_pub(args: &[String]) -> anyhow::Result<()> {
-    let service = arg_value(args, "--service").context("--service")?;
+/// Sleeps to the deadlines of the source's sends at `--rate` for `--seconds`, to absolute
+/// deadlines on the monotonic clock, and calls `send(first seq, samples, due)` at each.
+fn paced_sends(
+    args: &[String],
+    mut send: impl FnMut(u64, usize, f64) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let rate: f64 = arg_value(args, "--rate").context("--rate")?.parse()?;
-    let per_send: usize = arg_value(args, "--per-send")
-        .context("--per-send")?
-        .parse()?;
     let seconds: f64 = arg_value(args, "--seconds").context("--seconds")?.parse()?;
-    let node = raw_node()?;
-    let writer = RawWriter::open(&node, &service)?;
-    writer.wait_for_reader(&node)?;
+    let per_send = (rate * SOURCE_BUDGET).ceil().max(1.0) as usize;
     let period = per_send as f64 / rate;
     let start = mono();
-    let mut seq = 0u64;
     let mut k = 0u64;
     while mono() - start < seconds {
-        k += 1;
-        let due = start + k as f64 * period;
+        let due = start + (k + 1) as f64 * period;
         let request = libc::timespec {
             tv_sec: due.trunc() as libc::time_t,
             tv_nsec: (due.fract() * 1e9) as libc::c_long,
@@ -339,15 +339,32 @@ fn role_floor_pub(args: &[String]) -> anyhow::Result<()> {
                 std::ptr::null_mut(),
             )
         };
-        writer.send_with(per_send, |i| Sample {
+        send(k * per_send as u64, per_send, due)?;
+        k += 1;
+    }
+    Ok(())
+}
+
+/// `--role floor-pub --service S`: the source's batches at its pace (see [`paced_sends`]).
+fn role_floor_pub(args: &[String]) -> anyhow::Result<()> {
+    let service = arg_value(args, "--service").context("--service")?;
+    let node = raw_node()?;
+    let writer = RawWriter::open(&node, &service)?;
+    writer.wait_for_reader(&node)?;
+    paced_sends(args, |seq, len, due| {
+        writer.send_with(len, |i| Sample {
             seq: seq + i as u64,
             t: due,
             ..Sample::default()
-        })?;
-        seq += per_send as u64;
-    }
+        })
+    })?;
     writer.finish(&node);
     Ok(())
+}
+
+/// `--role floor-sleep`: the same pace, and nothing else.
+fn role_floor_sleep(args: &[String]) -> anyhow::Result<()> {
+    paced_sends(args, |_, _, _| Ok(()))
 }
 
 /// Waits on `reader` and hands each batch to `each` until the end of stream.
@@ -402,10 +419,16 @@ fn orchestrate() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let mut rows = Vec::new();
     for rate in RATES {
-        let floor = floor(rate, seconds)?;
+        let (floor, sleep) = floors(rate, seconds)?;
         let with = paced(dir.path(), rate, Budgets::Default, seconds)?;
         let without = paced(dir.path(), rate, Budgets::Immediate, seconds)?;
-        rows.push((rate, floor, with, without));
+        rows.push(Row {
+            rate,
+            floor,
+            sleep,
+            with,
+            without,
+        });
     }
     let mut differences = Vec::new();
     for rate in [200.0, 1000.0] {
@@ -417,12 +440,17 @@ fn orchestrate() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn report(
-    rows: &[(f64, f64, Paced, Paced)],
-    differences: &[(f64, f64)],
-    seconds: f64,
-    elapsed: Duration,
-) {
+/// What one rate measured.
+struct Row {
+    rate: f64,
+    /// The correction path in raw iceoryx2, and a process that only sleeps at its pace (%).
+    floor: f64,
+    sleep: f64,
+    with: Paced,
+    without: Paced,
+}
+
+fn report(rows: &[Row], differences: &[(f64, f64)], seconds: f64, elapsed: Duration) {
     println!(
         "\nThe demo paced in real time, {seconds} s per run after a {WARMUP} s warm-up ({:.0} s in all). CPU in % of one core.\n",
         elapsed.as_secs_f64()
@@ -431,51 +459,40 @@ fn report(
     for stage in STAGES {
         print!(" {stage} |");
     }
-    println!(" pipeline | floor | pipeline ÷ floor | latency p50, µs | p99, µs | goal |");
+    println!(
+        " pipeline | floor | sleep only | pipeline ÷ floor | latency p50, µs | p99, µs | goal |"
+    );
     print!("|---|---|");
     for _ in STAGES {
         print!("---|");
     }
-    println!("---|---|---|---|---|---|");
-    for (rate, floor, with, without) in rows {
-        for paced in [with, without] {
-            let budgets = if std::ptr::eq(paced, with) {
-                Budgets::Default
-            } else {
-                Budgets::Immediate
-            };
-            print!("| {rate} Hz | {} |", budgets.label());
+    println!("---|---|---|---|---|---|---|");
+    for row in rows {
+        let (with, without) = (&row.with, &row.without);
+        for (budgets, paced) in [(Budgets::Default, with), (Budgets::Immediate, without)] {
+            print!("| {} Hz | {} |", row.rate, budgets.label());
             for stage in STAGES {
                 print!(
                     " {:.2} |",
                     paced.cpu.get(stage).copied().unwrap_or(f64::NAN)
                 );
             }
-            let goal = match (budgets, *rate as u32) {
-                (Budgets::Default, 1000) => {
-                    let p50 = with.latency_quantile(0.5);
-                    let met_cpu = with.total() <= 3.0;
-                    let met_latency = p50 <= without.latency_quantile(0.5);
-                    format!(
-                        "≤ 3 %: {}; p50 no worse than at once: {}",
-                        if met_cpu { "met" } else { "**not met**" },
-                        if met_latency { "met" } else { "**not met**" }
-                    )
-                }
-                (Budgets::Default, 10000) => format!(
-                    "≤ 10 %: {}",
-                    if with.total() <= 10.0 {
-                        "met"
-                    } else {
-                        "**not met**"
-                    }
+            let met = |ok: bool| if ok { "met" } else { "**not met**" };
+            let goal = match (budgets, row.rate as u32) {
+                (Budgets::Default, 1000) => format!(
+                    "≤ 3 %: {}; p50 no worse than at once: {}",
+                    met(with.total() <= 3.0),
+                    met(with.latency_quantile(0.5) <= without.latency_quantile(0.5))
                 ),
+                (Budgets::Default, 10000) => format!("≤ 10 %: {}", met(with.total() <= 10.0)),
                 _ => String::new(),
             };
             println!(
-                " {:.2} | {floor:.2} | {:.2} | {:.0} | {:.0} | {goal} |",
+                " {:.2} | {:.2} | {:.2} | {:.2} | {:.0} | {:.0} | {goal} |",
                 paced.total(),
-                paced.total() / floor,
+                row.floor,
+                row.sleep,
+                paced.total() / row.floor,
                 paced.latency_quantile(0.5),
                 paced.latency_quantile(0.99),
             );
@@ -488,7 +505,10 @@ fn report(
             if *difference <= 1e-9 { "met" } else { "**not met**" }
         );
     }
-    let mut totals: Vec<f64> = rows.iter().map(|r| r.2.total() / r.3.total()).collect();
+    let mut totals: Vec<f64> = rows
+        .iter()
+        .map(|r| r.with.total() / r.without.total())
+        .collect();
     println!(
         "Median over the rates of pipeline CPU with budgets ÷ at once: {:.2}.",
         median(&mut totals)
