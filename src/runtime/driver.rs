@@ -261,8 +261,8 @@ pub fn drive<S: Stage>(
             let _ = pause((last_step + latency).saturating_duration_since(Instant::now()));
             news = None;
         }
-        // At each tick every input is drained: a writer's history reaches a new reader
-        // without a notification.
+        // At each tick every input is drained whatever the wait saw: a record that ever came
+        // without its notification waits a tick, never for ever.
         if Instant::now() >= next_tick {
             news = None;
         }

@@ -49,9 +49,10 @@ pub struct StageSpec {
 }
 
 impl StageSpec {
-    /// [`StageSpec::latency_ms`] as a duration.
+    /// [`StageSpec::latency_ms`] as a duration (none for a value the pipeline loader would
+    /// have refused).
     pub fn latency(&self) -> std::time::Duration {
-        std::time::Duration::from_secs_f64(self.latency_ms.max(0.0) / 1e3)
+        std::time::Duration::try_from_secs_f64(self.latency_ms / 1e3).unwrap_or_default()
     }
 }
 
