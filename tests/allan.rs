@@ -86,18 +86,37 @@ fn text(output: &std::process::Output) -> String {
     String::from_utf8_lossy(&output.stderr).into_owned()
 }
 
+/// `calflow sim static` of the sensor of `seed` into `DIR/rest.csv`, with `more` arguments.
+fn static_recording(dir: &std::path::Path, seed: &str, more: &[&str]) {
+    let mut args = vec!["sim", "static", "--seed", seed, "--out", "rest.csv"];
+    args.extend(more);
+    let out = common::calflow(dir, &args);
+    assert!(out.status.success(), "{}", text(&out));
+}
+
+/// `DIR/rest.toml`: `rest.csv` replayed (with `source` keys) into an allan stage writing
+/// `allan.json` every `every` seconds of recording.
+fn live_pipeline(dir: &std::path::Path, source: &str, every: f64) -> std::path::PathBuf {
+    let pipeline = dir.join("rest.toml");
+    std::fs::write(
+        &pipeline,
+        format!(
+            "name = \"rest\"\n\n[stages.source]\nkind = \"replay\"\npath = \"rest.csv\"\n{source}\n\
+             [stages.allan]\nkind = \"allan\"\ninput = \"source\"\noutput = \"allan.json\"\n\
+             every = {every:?}\n"
+        ),
+    )
+    .unwrap();
+    pipeline
+}
+
 #[test]
 fn the_command_writes_allan_json_and_the_kalibr_yaml() {
     let dir = tempfile::tempdir().unwrap();
-    let out = common::calflow(
+    static_recording(
         dir.path(),
+        "3",
         &[
-            "sim",
-            "static",
-            "--seed",
-            "3",
-            "--out",
-            "rest.csv",
             "--duration",
             "600",
             "--rate",
@@ -110,7 +129,6 @@ fn the_command_writes_allan_json_and_the_kalibr_yaml() {
             "0.002",
         ],
     );
-    assert!(out.status.success(), "{}", text(&out));
     let out = common::calflow(
         dir.path(),
         &[
@@ -191,22 +209,7 @@ fn what_would_give_figures_the_data_does_not_is_refused_and_nothing_written() {
     ];
 
     // white noise alone: no random walk to give Kalibr
-    let out = common::calflow(
-        d,
-        &[
-            "sim",
-            "static",
-            "--seed",
-            "1",
-            "--out",
-            "rest.csv",
-            "--duration",
-            "60",
-            "--noise",
-            "0.01",
-        ],
-    );
-    assert!(out.status.success(), "{}", text(&out));
+    static_recording(d, "1", &["--duration", "60", "--noise", "0.01"]);
     let err = refused(&allan);
     assert!(err.contains("random walk"), "{err}");
     assert!(err.contains("imu.yaml not written"), "{err}");
@@ -253,30 +256,8 @@ fn what_would_give_figures_the_data_does_not_is_refused_and_nothing_written() {
 fn a_live_recording_stopped_by_ctrl_c_writes_its_deviation() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let out = common::calflow(
-        d,
-        &[
-            "sim",
-            "static",
-            "--seed",
-            "4",
-            "--out",
-            "rest.csv",
-            "--duration",
-            "600",
-            "--rate",
-            "100",
-        ],
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    let pipeline = d.join("rest.toml");
-    std::fs::write(
-        &pipeline,
-        "name = \"rest\"\n\n[stages.source]\nkind = \"replay\"\npath = \"rest.csv\"\n\n\
-         [stages.allan]\nkind = \"allan\"\ninput = \"source\"\noutput = \"allan.json\"\n\
-         every = 3600.0\n",
-    )
-    .unwrap();
+    static_recording(d, "4", &["--duration", "600", "--rate", "100"]);
+    let pipeline = live_pipeline(d, "", 3600.0);
     let name = common::unique_name("allan_live");
     let mut run = common::Running::start(d, &pipeline, &name, &[]);
     common::wait_listing(d, &name, "the source and allan running", |l| {
@@ -306,30 +287,8 @@ fn a_live_recording_stopped_by_ctrl_c_writes_its_deviation() {
 fn the_stage_publishes_the_figures_as_they_grow() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let out = common::calflow(
-        d,
-        &[
-            "sim",
-            "static",
-            "--seed",
-            "5",
-            "--out",
-            "rest.csv",
-            "--duration",
-            "300",
-            "--rate",
-            "100",
-        ],
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    let pipeline = d.join("rest.toml");
-    std::fs::write(
-        &pipeline,
-        "name = \"rest\"\n\n[stages.source]\nkind = \"replay\"\npath = \"rest.csv\"\nspeed = 30\n\n\
-         [stages.allan]\nkind = \"allan\"\ninput = \"source\"\noutput = \"allan.json\"\n\
-         every = 60.0\n",
-    )
-    .unwrap();
+    static_recording(d, "5", &["--duration", "300", "--rate", "100"]);
+    let pipeline = live_pipeline(d, "speed = 30", 60.0);
     let name = common::unique_name("allan_noise");
     let mut run = common::Running::start(d, &pipeline, &name, &[]);
     common::wait_listing(d, &name, "allan running", |l| {

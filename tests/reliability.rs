@@ -164,6 +164,24 @@ fn killing_rls_and_correct_loses_no_equation() {
         holes, 0,
         "correct resumed from its writer's replay: no hole"
     );
+    // Without a hole the check above never runs: the restarted corrector passes on what its
+    // writer replays uncorrected until the estimate reaches it, then corrects again, to the
+    // end. So once corrected, the stream has one uncorrected stretch at most, and ends
+    // corrected.
+    let corrected: Vec<bool> = rows.iter().map(|r| r[flags] as u32 & 4 != 0).collect();
+    let first = corrected.iter().position(|&c| c).expect("corrected at all");
+    let lapses = corrected[first..]
+        .windows(2)
+        .filter(|pair| pair[0] && !pair[1])
+        .count();
+    assert!(
+        lapses <= 1,
+        "{lapses} uncorrected stretches after the first correction"
+    );
+    assert!(
+        corrected.last() == Some(&true),
+        "the stream ends uncorrected"
+    );
 }
 
 /// kill -9 of the simulator, then of the detector, of the integrator and of the detector
