@@ -188,36 +188,6 @@ fn a_stage_that_exits_before_it_is_ready_ends_the_run() {
     assert_clean(&name);
 }
 
-/// A live `correct` stage fed by a thermal estimator would correct at T_ref without a word:
-/// the live calibration record does not carry the thermal terms (docs/thermal.md).
-#[test]
-fn a_live_correction_from_a_thermal_estimate_is_refused() {
-    let text = Demo::sim(
-        r#"scenario = "rail"
-        seed = 3
-        speed = 0"#,
-    )
-    .rls(
-        r#"references = "none"
-        thermal = "linear"
-        output = "calibration.json""#,
-    )
-    .corrected()
-    .text();
-    let line = at(&text, "calibration = \"rls/calibration\"");
-    refused(
-        &text,
-        &[],
-        &[
-            &line,
-            "stage `correct`",
-            "rls/calibration",
-            "thermal",
-            "T_ref",
-        ],
-    );
-}
-
 #[test]
 fn a_latency_budget_out_of_range_or_not_a_number_is_refused() {
     for bad in [

@@ -356,7 +356,7 @@ fn mark_records_have_the_documented_layout() {
     .map(|p| p - base);
     assert_eq!(offsets, [0, 8, 16, 24, 32, 40, 48, 52]);
     assert_eq!(std::mem::size_of::<MarkAck>(), 56);
-    assert_eq!(std::mem::size_of::<CalibrationRecord>(), 480);
+    assert_eq!(std::mem::size_of::<CalibrationRecord>(), 664);
     // The ctypes twins name the same fields in the same order.
     let py = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -404,7 +404,7 @@ fn mark_records_have_the_documented_layout() {
     );
     assert_eq!(
         fields("CalibrationRecord").last().map(String::as_str),
-        Some("suspect_score")
+        Some("std_thermal_bias2")
     );
 }
 

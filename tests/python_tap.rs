@@ -290,7 +290,9 @@ fn ctypes_twins_have_the_rust_sizes() {
         lines[3],
         "seq t equations rejected t_matrix s_matrix b std_t std_s std_b g unobservable model references motions \
          suspects suspect_reference suspect_t0 suspect_t1 suspect_direction suspect_distance \
-         suspect_residual suspect_score"
+         suspect_residual suspect_score thermal thermal_unobservable temp_levels reserved t_ref \
+         temp_range thermal_scale thermal_bias thermal_bias2 std_thermal_scale std_thermal_bias \
+         std_thermal_bias2"
     );
     // Field offsets agree too (the order, not just the total, matters).
     let offsets = "import sys; sys.path.insert(0, sys.argv[1]); import records as r; \
@@ -346,6 +348,18 @@ fn ctypes_twins_have_the_rust_sizes() {
         &c.suspect_distance as *const f64 as usize,
         &c.suspect_residual as *const f64 as usize,
         &c.suspect_score as *const f64 as usize,
+        &c.thermal as *const u32 as usize,
+        &c.thermal_unobservable as *const u32 as usize,
+        &c.temp_levels as *const u32 as usize,
+        &c.reserved as *const u32 as usize,
+        &c.t_ref as *const f64 as usize,
+        c.temp_range.as_ptr() as usize,
+        c.thermal_scale.as_ptr() as usize,
+        c.thermal_bias.as_ptr() as usize,
+        c.thermal_bias2.as_ptr() as usize,
+        c.std_thermal_scale.as_ptr() as usize,
+        c.std_thermal_bias.as_ptr() as usize,
+        c.std_thermal_bias2.as_ptr() as usize,
     ]
     .map(|p| (p - base).to_string());
     assert_eq!(lines[1], cal_offsets.join(" "));

@@ -51,9 +51,10 @@ class Sample(ctypes.Structure):
 
 
 class CalibrationRecord(ctypes.Structure):
-    """The estimator's current calibration: Rust `CalibrationRecord`, 480 bytes.
+    """The estimator's current calibration: Rust `CalibrationRecord`, 664 bytes.
 
-    `a = T·E + S·(E∘E) + b` with `T` and `S` row-major.
+    `a = T·E + S·(E∘E) + b` with `T` and `S` row-major; with thermal terms
+    (`thermal` 1 or 2), `T_ii` and `b_i` move with `ΔT = temp − t_ref` (docs/thermal.md).
     """
 
     _fields_ = [
@@ -80,6 +81,18 @@ class CalibrationRecord(ctypes.Structure):
         ("suspect_distance", ctypes.c_double),  # its reference's distance, m
         ("suspect_residual", ctypes.c_double),  # its position residual, m
         ("suspect_score", ctypes.c_double),  # its modified z-score among the slides
+        ("thermal", ctypes.c_uint32),  # 0 none, 1 linear, 2 quadratic
+        ("thermal_unobservable", ctypes.c_uint32),  # bit i: thermal term i poorly determined
+        ("temp_levels", ctypes.c_uint32),  # distinct rest temperatures (0: none known)
+        ("reserved", ctypes.c_uint32),  # zero
+        ("t_ref", ctypes.c_double),  # the temperature T, S and b hold at, °C
+        ("temp_range", ctypes.c_double * 2),  # lowest and highest rest temperature, °C (NaN: none)
+        ("thermal_scale", ctypes.c_double * 3),  # slope of T_xx, T_yy, T_zz, 1/°C
+        ("thermal_bias", ctypes.c_double * 3),  # slope of the bias, m/s^2/°C
+        ("thermal_bias2", ctypes.c_double * 3),  # curvature of the bias, m/s^2/°C²
+        ("std_thermal_scale", ctypes.c_double * 3),  # their standard deviations
+        ("std_thermal_bias", ctypes.c_double * 3),
+        ("std_thermal_bias2", ctypes.c_double * 3),
     ]
 
     @staticmethod
@@ -131,7 +144,7 @@ class MarkAck(ctypes.Structure):
 # The Rust sizes (`core::mem::size_of`), checked by tests/python_tap.rs on the Rust side too.
 assert ctypes.sizeof(Sample) == 80, ctypes.sizeof(Sample)
 assert ctypes.alignment(Sample) == 8
-assert ctypes.sizeof(CalibrationRecord) == 480, ctypes.sizeof(CalibrationRecord)
+assert ctypes.sizeof(CalibrationRecord) == 664, ctypes.sizeof(CalibrationRecord)
 assert ctypes.alignment(CalibrationRecord) == 8
 assert ctypes.sizeof(ReferenceRecord) == 64, ctypes.sizeof(ReferenceRecord)
 assert ctypes.sizeof(MarkAck) == 56, ctypes.sizeof(MarkAck)

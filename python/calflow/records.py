@@ -40,7 +40,11 @@ DESCRIPTIONS = {
         ("unobservable", U32), ("model", U32), ("references", U64), ("motions", U64),
         ("suspects", U64), ("suspect_reference", U64), ("suspect_t0", F64), ("suspect_t1", F64),
         ("suspect_direction", (F64, 3)), ("suspect_distance", F64), ("suspect_residual", F64),
-        ("suspect_score", F64),
+        ("suspect_score", F64), ("thermal", U32), ("thermal_unobservable", U32),
+        ("temp_levels", U32), ("reserved", U32), ("t_ref", F64), ("temp_range", (F64, 2)),
+        ("thermal_scale", (F64, 3)), ("thermal_bias", (F64, 3)), ("thermal_bias2", (F64, 3)),
+        ("std_thermal_scale", (F64, 3)), ("std_thermal_bias", (F64, 3)),
+        ("std_thermal_bias2", (F64, 3)),
     ]),
     "RestFields": ("calflow::Rest", [
         ("t0", F64), ("t1", F64), ("n", U64), ("mean", (F64, 3)), ("std", (F64, 3)),

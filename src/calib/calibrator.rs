@@ -221,11 +221,13 @@ impl Calibrator {
 
     /// The lowest and highest mean temperature of the rests, °C, if any had one.
     pub fn temperature_range(&self) -> Option<(f64, f64)> {
-        let temps = self.rests.iter().map(|r| r.temp).filter(|t| t.is_finite());
-        temps.fold(None, |range, t| match range {
-            None => Some((t, t)),
-            Some((low, high)) => Some((f64::min(low, t), f64::max(high, t))),
-        })
+        self.temperature_coverage().map(|c| (c.low, c.high))
+    }
+
+    /// The temperatures the rests came at, if any had one.
+    pub fn temperature_coverage(&self) -> Option<observability::Coverage> {
+        let temps: Vec<f64> = self.rests.iter().map(|r| r.temp).collect();
+        observability::Coverage::of(&temps)
     }
 
     pub fn config(&self) -> &CalibratorConfig {
@@ -506,8 +508,11 @@ impl Calibrator {
             || self.config.faces == Faces::Auto)
             .then(|| self.faces.iter().filter_map(RestFace::declared).collect());
         let mut hints = observability::hints(self.config.model, &poorly, declared.as_deref());
-        let temps: Vec<f64> = self.rests.iter().map(|r| r.temp).collect();
-        hints.extend(observability::thermal_hints(layout, &poorly, &temps));
+        hints.extend(observability::thermal_hints(
+            layout,
+            &poorly,
+            self.temperature_coverage(),
+        ));
         Status {
             model: self.model(),
             unobservable: poorly.iter().map(|&i| names[i].clone()).collect(),

@@ -96,18 +96,34 @@ pub fn hints(kind: ModelKind, poorly: &[usize], declared: Option<&[Vector3<f64>]
 /// Rest temperatures closer than this, °C, count as one temperature for the thermal hints.
 pub const TEMPERATURE_STEP: f64 = 2.0;
 
-/// The temperatures `temps` (NaN: unknown) cover, in words: `rests at 2 temperatures only,
-/// 24.9–25.1 °C`.
-fn temperatures_seen(temps: &[f64]) -> String {
-    let mut known: Vec<f64> = temps.iter().copied().filter(|t| t.is_finite()).collect();
-    known.sort_by(f64::total_cmp);
-    let Some((&low, &high)) = known.first().zip(known.last()) else {
+/// The temperatures a calibration's rests came at: how many distinct ones (closer than
+/// [`TEMPERATURE_STEP`] count as one), the lowest and the highest, °C.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Coverage {
+    pub levels: usize,
+    pub low: f64,
+    pub high: f64,
+}
+
+impl Coverage {
+    /// What `temps` (NaN: unknown) cover; `None` if no temperature is known.
+    pub fn of(temps: &[f64]) -> Option<Self> {
+        let mut known: Vec<f64> = temps.iter().copied().filter(|t| t.is_finite()).collect();
+        known.sort_by(f64::total_cmp);
+        let (&low, &high) = known.first().zip(known.last())?;
+        let levels = 1 + known
+            .windows(2)
+            .filter(|pair| pair[1] - pair[0] >= TEMPERATURE_STEP)
+            .count();
+        Some(Self { levels, low, high })
+    }
+}
+
+/// `coverage` in words: `rests at 2 temperatures only, 24.9–25.1 °C`.
+fn temperatures_seen(coverage: Option<Coverage>) -> String {
+    let Some(Coverage { levels, low, high }) = coverage else {
         return "no rest has a temperature (the samples carry no `temp`)".to_string();
     };
-    let levels = 1 + known
-        .windows(2)
-        .filter(|pair| pair[1] - pair[0] >= TEMPERATURE_STEP)
-        .count();
     match levels {
         1 => format!("rests at one temperature only ({low:.1}–{high:.1} °C)"),
         n => format!("rests at {n} temperatures only, {low:.1}–{high:.1} °C"),
@@ -116,7 +132,7 @@ fn temperatures_seen(temps: &[f64]) -> String {
 
 /// One hint per group of poorly determined thermal terms, saying which temperatures the
 /// rests covered: the cure is always more temperatures, with rests on several faces.
-pub fn thermal_hints(layout: Layout, poorly: &[usize], temps: &[f64]) -> Vec<String> {
+pub fn thermal_hints(layout: Layout, poorly: &[usize], coverage: Option<Coverage>) -> Vec<String> {
     if layout.thermal == Thermal::None {
         return Vec::new();
     }
@@ -131,7 +147,7 @@ pub fn thermal_hints(layout: Layout, poorly: &[usize], temps: &[f64]) -> Vec<Str
     let mut bias = poor(&|r| layout.bias_slope_index(r));
     bias.extend(poor(&|r| layout.bias_curvature_index(r)));
     let scale = poor(&|r| layout.scale_slope_index(r));
-    let seen = temperatures_seen(temps);
+    let seen = temperatures_seen(coverage);
     let mut hints = Vec::new();
     if !bias.is_empty() {
         hints.push(format!(
@@ -160,7 +176,7 @@ mod tests {
         let poorly: Vec<usize> = (0..layout.len())
             .filter(|&i| layout.is_thermal(i))
             .collect();
-        let hints = thermal_hints(layout, &poorly, &[25.0, 25.2, f64::NAN, 31.0]);
+        let hints = thermal_hints(layout, &poorly, Coverage::of(&[25.0, 25.2, f64::NAN, 31.0]));
         assert_eq!(hints.len(), 2, "{hints:?}");
         assert!(
             hints[0].starts_with(
@@ -170,16 +186,16 @@ mod tests {
             "{hints:?}"
         );
         assert!(hints[1].starts_with("scale against temperature (dT_xx, dT_yy, dT_zz)"));
-        let one = thermal_hints(layout, &poorly[3..4], &[25.0]);
+        let one = thermal_hints(layout, &poorly[3..4], Coverage::of(&[25.0]));
         assert_eq!(one.len(), 1, "{one:?}");
         assert!(
             one[0].contains("(db_x): rests at one temperature only"),
             "{one:?}"
         );
-        let none = thermal_hints(layout, &poorly, &[f64::NAN]);
+        let none = thermal_hints(layout, &poorly, Coverage::of(&[f64::NAN]));
         assert!(none[0].contains("no rest has a temperature"), "{none:?}");
-        assert!(thermal_hints(layout, &[], &[25.0]).is_empty());
-        assert!(thermal_hints(ModelKind::Quadratic.into(), &[0], &[25.0]).is_empty());
+        assert!(thermal_hints(layout, &[], Coverage::of(&[25.0])).is_empty());
+        assert!(thermal_hints(ModelKind::Quadratic.into(), &[0], Coverage::of(&[25.0])).is_empty());
     }
 
     #[test]

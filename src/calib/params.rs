@@ -164,6 +164,14 @@ pub enum Thermal {
 }
 
 impl Thermal {
+    /// The terms `drift` has: quadratic when it has a curvature, else linear.
+    pub fn of(drift: &Drift) -> Self {
+        match drift.bias2 == Vector3::zeros() {
+            true => Thermal::Linear,
+            false => Thermal::Quadratic,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Thermal::None => "none",

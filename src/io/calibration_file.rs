@@ -133,10 +133,7 @@ impl ThermalInfo {
     fn of(drift: &Drift) -> Self {
         let array = |v: &Vector3<f64>| [v.x, v.y, v.z];
         Self {
-            model: match drift.bias2 == Vector3::zeros() {
-                true => Thermal::Linear,
-                false => Thermal::Quadratic,
-            },
+            model: Thermal::of(drift),
             t_ref: drift.t_ref,
             scale: array(&drift.scale),
             bias: array(&drift.bias),

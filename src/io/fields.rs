@@ -104,7 +104,10 @@ mod tests {
             json["g"].as_f64(),
             Some(crate::calib::model::STANDARD_GRAVITY)
         );
-        assert!(row.ends_with(",T_xy b_z"), "{row}");
+        assert!(row.contains(",T_xy b_z,none,"), "{row}");
+        assert_eq!(json["thermal"], "none");
+        // No rest had a temperature: the range is unknown, null rather than NaN.
+        assert_eq!(json["temp_low"], serde_json::Value::Null);
 
         let sample = Sample::new(1.5, [0.1, 0.2, 9.8]);
         let json: serde_json::Value = serde_json::from_str(&json_object(&sample.fields())).unwrap();

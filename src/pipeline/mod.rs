@@ -789,15 +789,6 @@ fn check_wiring(
                     ),
                 ));
             }
-            if let Some(thermal) = thermal_estimate(stages, producer) {
-                return Err(loc.at(
-                    &origin,
-                    format!(
-                        "stage `{}`: input `{port}` reads `{producer}`, whose estimate has thermal terms (`thermal = \"{thermal}\"`) that the live record does not carry yet: it would correct at T_ref; give the stage the calibration file instead (docs/thermal.md)",
-                        stage.spec.name
-                    ),
-                ));
-            }
         }
         for port in kind.inputs.iter().filter(|p| p.required) {
             if !stage.spec.inputs.contains_key(port.name) {
@@ -813,15 +804,6 @@ fn check_wiring(
         }
     }
     Ok(())
-}
-
-/// The `thermal` setting of the estimator behind `producer` (`STAGE/PORT`), if it is an
-/// `rls` stage's calibration with thermal terms: its record carries no thermal terms yet.
-fn thermal_estimate<'a>(stages: &'a [Stage], producer: &str) -> Option<&'a str> {
-    let (name, port) = producer.split_once('/')?;
-    let stage = stages.iter().find(|s| s.spec.name == name)?;
-    let thermal = stage.spec.config.get("thermal")?.as_str()?;
-    (stage.spec.kind == "rls" && port == "calibration" && thermal != "none").then_some(thermal)
 }
 
 /// Topological order (Kahn), ties broken by position in the file; a cycle is an error.

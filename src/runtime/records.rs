@@ -5,6 +5,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+use crate::calib::params::Thermal;
+
 /// A record that can travel on a port.
 pub trait Record: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {
     /// The iceoryx2 type name, also shown by `calflow list`.
@@ -122,6 +124,24 @@ const STD_NAMES: [&str; 21] = [
     "std_T_xx", "std_T_xy", "std_T_xz", "std_T_yx", "std_T_yy", "std_T_yz", "std_T_zx", "std_T_zy",
     "std_T_zz", "std_S_xx", "std_S_xy", "std_S_xz", "std_S_yx", "std_S_yy", "std_S_yz", "std_S_zx",
     "std_S_zy", "std_S_zz", "std_b_x", "std_b_y", "std_b_z",
+];
+
+/// The thermal terms' names in the order of the calibration record's `thermal_unobservable`
+/// bits, as `calib::params::Layout::names` gives them.
+pub const THERMAL_NAMES: [&str; 9] = [
+    "dT_xx", "dT_yy", "dT_zz", "db_x", "db_y", "db_z", "d2b_x", "d2b_y", "d2b_z",
+];
+
+const THERMAL_STD_NAMES: [&str; 9] = [
+    "std_dT_xx",
+    "std_dT_yy",
+    "std_dT_zz",
+    "std_db_x",
+    "std_db_y",
+    "std_db_z",
+    "std_d2b_x",
+    "std_d2b_y",
+    "std_d2b_z",
 ];
 
 /// The `seq` accessors of [`Record`], for a record whose field is named `seq`.
@@ -293,25 +313,8 @@ impl Record for Sample {
 }
 
 /// The estimator's current calibration, published after every update and whenever a
-/// reference or a motion arrives. 400 bytes.
-///
-/// | field        | type      | ctypes          | meaning                                   |
-/// |--------------|-----------|-----------------|-------------------------------------------|
-/// | seq          | u64       | c_uint64        | sequence number on this port              |
-/// | t            | f64       | c_double        | time of the last equation's data, s       |
-/// | equations    | u64       | c_uint64        | equations used so far                     |
-/// | rejected     | u64       | c_uint64        | equations rejected so far                 |
-/// | T            | [f64; 9]  | c_double * 9    | row-major `T`                             |
-/// | S            | [f64; 9]  | c_double * 9    | row-major `S`                             |
-/// | b            | [f64; 3]  | c_double * 3    | bias, m/s^2                               |
-/// | std_T        | [f64; 9]  | c_double * 9    | standard deviation of each `T` entry      |
-/// | std_S        | [f64; 9]  | c_double * 9    | standard deviation of each `S` entry      |
-/// | std_b        | [f64; 3]  | c_double * 3    | standard deviation of each `b` entry      |
-/// | g            | f64       | c_double        | gravity the calibration assumes, m/s^2    |
-/// | unobservable | u32       | c_uint32        | bit i: parameter i still at its prior (T row-major 0..8, S 9..17, b 18..20) |
-/// | model        | u32       | c_uint32        | 0 linear, 1 quadratic, 2 full             |
-/// | references   | u64       | c_uint64        | references received so far (file or marks) |
-/// | motions      | u64       | c_uint64        | motions the detector has reported so far  |
+/// reference or a motion arrives. 664 bytes; docs/records.md has every field's offset and
+/// meaning (and the Python twin, python/calflow/records.py, the same layout).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("calflow::Calibration")]
@@ -342,6 +345,28 @@ pub struct CalibrationRecord {
     pub suspect_distance: f64,
     pub suspect_residual: f64,
     pub suspect_score: f64,
+    /// The thermal terms (docs/thermal.md): 0 none, 1 linear, 2 quadratic.
+    pub thermal: u32,
+    /// Bit i: thermal term i still poorly determined (0..2 `dT_xx..zz`, 3..5 `db_x..z`,
+    /// 6..8 `d2b_x..z`).
+    pub thermal_unobservable: u32,
+    /// The distinct temperatures the rests came at (closer than
+    /// `observability::TEMPERATURE_STEP` count as one); 0: no rest had a temperature.
+    pub temp_levels: u32,
+    pub reserved: u32,
+    /// The temperature `T`, `S` and `b` hold at, °C (0 without thermal terms).
+    pub t_ref: f64,
+    /// The lowest and highest rest temperature, °C (NaN: no rest had one).
+    pub temp_range: [f64; 2],
+    /// Slope of each scale factor (diagonal of `T`), 1/°C.
+    pub thermal_scale: [f64; 3],
+    /// Slope of the bias, m/s^2/°C.
+    pub thermal_bias: [f64; 3],
+    /// Curvature of the bias, m/s^2/°C² (zero unless quadratic).
+    pub thermal_bias2: [f64; 3],
+    pub std_thermal_scale: [f64; 3],
+    pub std_thermal_bias: [f64; 3],
+    pub std_thermal_bias2: [f64; 3],
 }
 
 impl Default for CalibrationRecord {
@@ -386,7 +411,50 @@ impl CalibrationRecord {
             suspect_distance: 0.0,
             suspect_residual: 0.0,
             suspect_score: 0.0,
+            thermal: 0,
+            thermal_unobservable: 0,
+            temp_levels: 0,
+            reserved: 0,
+            t_ref: 0.0,
+            temp_range: [f64::NAN; 2],
+            thermal_scale: [0.0; 3],
+            thermal_bias: [0.0; 3],
+            thermal_bias2: [0.0; 3],
+            std_thermal_scale: [0.0; 3],
+            std_thermal_bias: [0.0; 3],
+            std_thermal_bias2: [0.0; 3],
         }
+        .with_drift(model.thermal)
+    }
+
+    /// The record with `drift`'s terms (thermal linear, or quadratic when it has a
+    /// curvature), or none.
+    fn with_drift(mut self, drift: Option<crate::calib::model::Drift>) -> Self {
+        let Some(drift) = drift else {
+            return self;
+        };
+        self.thermal = Thermal::of(&drift) as u32;
+        self.t_ref = drift.t_ref;
+        self.thermal_scale = drift.scale.into();
+        self.thermal_bias = drift.bias.into();
+        self.thermal_bias2 = drift.bias2.into();
+        self
+    }
+
+    /// The `thermal` code's terms.
+    pub fn thermal_kind(&self) -> Thermal {
+        [Thermal::None, Thermal::Linear, Thermal::Quadratic]
+            .into_iter()
+            .find(|k| *k as u32 == self.thermal)
+            .unwrap_or_default()
+    }
+
+    /// The rests' temperature range, if any rest had a temperature.
+    pub fn temperature_range(&self) -> Option<[f64; 2]> {
+        self.temp_range
+            .iter()
+            .all(|t| t.is_finite())
+            .then_some(self.temp_range)
     }
 
     /// Motions still without a reference: references go to motions in order, so these are
@@ -441,15 +509,50 @@ impl CalibrationRecord {
                 poorly.push(kind.b_index(row));
             }
         }
-        crate::calib::observability::hints(kind, &poorly, None)
+        let mut hints = crate::calib::observability::hints(kind, &poorly, None);
+        let layout = crate::calib::params::Layout::new(kind, self.thermal_kind());
+        let thermal_poorly = (0..3).flat_map(|axis| {
+            [
+                (layout.scale_slope_index(axis), axis),
+                (layout.bias_slope_index(axis), 3 + axis),
+                (layout.bias_curvature_index(axis), 6 + axis),
+            ]
+        });
+        poorly.extend(
+            thermal_poorly
+                .filter(|(_, bit)| self.thermal_unobservable & (1 << bit) != 0)
+                .filter_map(|(index, _)| index),
+        );
+        hints.extend(crate::calib::observability::thermal_hints(
+            layout,
+            &poorly,
+            self.coverage(),
+        ));
+        hints
+    }
+
+    /// The temperatures the rests covered, as the thermal hints word them.
+    pub fn coverage(&self) -> Option<crate::calib::observability::Coverage> {
+        let [low, high] = self.temperature_range()?;
+        Some(crate::calib::observability::Coverage {
+            levels: self.temp_levels as usize,
+            low,
+            high,
+        })
     }
 
     pub fn model(&self) -> crate::calib::model::Model {
+        let drift = (self.thermal_kind() != Thermal::None).then(|| crate::calib::model::Drift {
+            t_ref: self.t_ref,
+            scale: self.thermal_scale.into(),
+            bias: self.thermal_bias.into(),
+            bias2: self.thermal_bias2.into(),
+        });
         crate::calib::model::Model {
             t: nalgebra::Matrix3::from_row_slice(&self.t_matrix),
             s: nalgebra::Matrix3::from_row_slice(&self.s_matrix),
             b: nalgebra::Vector3::from(self.b),
-            thermal: None,
+            thermal: drift,
         }
     }
 }
@@ -490,6 +593,32 @@ impl Record for CalibrationRecord {
         );
         let unobservable = self.unobservable_names().into_iter().map(String::from);
         out.push(field("unobservable", Names(unobservable.collect())));
+        out.push(field("thermal", Word(self.thermal_kind().name())));
+        out.push(field("t_ref", Fixed(self.t_ref, 3)));
+        out.push(field("temp_low", Fixed(self.temp_range[0], 3)));
+        out.push(field("temp_high", Fixed(self.temp_range[1], 3)));
+        let thermal = self
+            .thermal_scale
+            .iter()
+            .chain(&self.thermal_bias)
+            .chain(&self.thermal_bias2);
+        out.extend(
+            THERMAL_NAMES
+                .iter()
+                .zip(thermal)
+                .map(|(n, v)| field(n, Value::Scientific(*v, 6))),
+        );
+        let stds = self
+            .std_thermal_scale
+            .iter()
+            .chain(&self.std_thermal_bias)
+            .chain(&self.std_thermal_bias2);
+        out.extend(
+            THERMAL_STD_NAMES
+                .iter()
+                .zip(stds)
+                .map(|(n, v)| field(n, Value::Scientific(*v, 3))),
+        );
         out
     }
 }

@@ -104,9 +104,13 @@ impl Correction {
         }
     }
 
-    /// A calibration that holds at every temperature (an estimator's record).
-    pub fn plain(model: Model) -> Self {
-        Self { model, range: None }
+    /// An estimator's record: its model, thermal terms included, and the temperatures its
+    /// rests covered so far.
+    pub fn of_record(record: &CalibrationRecord) -> Self {
+        Self {
+            model: record.model(),
+            range: record.temperature_range(),
+        }
     }
 
     /// `sample` (the `index`-th, from 1) corrected, see [`corrected`]; flagged
@@ -137,8 +141,8 @@ impl Correction {
 
 /// The calibration an estimator's record gives, if any: before its first equation it
 /// publishes its prior (counting motions and references), which is no calibration.
-fn calibration_of(record: &CalibrationRecord) -> Option<Model> {
-    (record.equations > 0).then(|| record.model())
+fn calibration_of(record: &CalibrationRecord) -> Option<Correction> {
+    (record.equations > 0).then(|| Correction::of_record(record))
 }
 
 struct Correct {
@@ -206,7 +210,7 @@ impl Stage for Correct {
         if let Some(calibrations) = calibrations {
             calibrations.drain(|batch, _| {
                 if let Some(latest) = batch.iter().rev().find_map(calibration_of) {
-                    *model = Some(Correction::plain(latest));
+                    *model = Some(latest);
                 }
             })?;
         }

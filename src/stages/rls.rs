@@ -9,7 +9,7 @@ use std::time::SystemTime;
 use serde::{Deserialize, Serialize};
 
 use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
-use crate::calib::calibrator::{Calibrator, CalibratorConfig};
+use crate::calib::calibrator::{Calibrator, CalibratorConfig, Status};
 use crate::calib::params::{ModelKind, Thermal};
 use crate::calib::references::{check_face_angle, Faces};
 use crate::io::references::{self, Reference};
@@ -304,6 +304,7 @@ fn record(state: &State, t: f64) -> CalibrationRecord {
         r.std_b[row] = status.std[i];
         bit(i, 18 + row, &mut r);
     }
+    thermal_terms(calibrator, &status, &mut r);
     let suspects = calibrator.suspect_slides();
     r.suspects = suspects.len() as u64;
     if let Some(worst) = suspects.iter().max_by(|a, b| a.score.total_cmp(&b.score)) {
@@ -317,6 +318,32 @@ fn record(state: &State, t: f64) -> CalibrationRecord {
         r.suspect_score = worst.score;
     }
     r
+}
+
+/// The thermal terms' standard deviations and unobservable bits, the temperatures the rests
+/// covered, and the terms the estimator fits (even while they are zero).
+fn thermal_terms(calibrator: &Calibrator, status: &Status, r: &mut CalibrationRecord) {
+    let layout = calibrator.config().layout();
+    r.thermal = layout.thermal as u32;
+    if let Some(coverage) = calibrator.temperature_coverage() {
+        r.temp_range = [coverage.low, coverage.high];
+        r.temp_levels = coverage.levels as u32;
+    }
+    let names = layout.names();
+    for axis in 0..3 {
+        let terms = [
+            (layout.scale_slope_index(axis), &mut r.std_thermal_scale),
+            (layout.bias_slope_index(axis), &mut r.std_thermal_bias),
+            (layout.bias_curvature_index(axis), &mut r.std_thermal_bias2),
+        ];
+        for (group, (index, std)) in terms.into_iter().enumerate() {
+            let Some(i) = index else { continue };
+            std[axis] = status.std[i];
+            if status.unobservable.contains(&names[i]) {
+                r.thermal_unobservable |= 1 << (3 * group + axis);
+            }
+        }
+    }
 }
 
 struct Rls {
