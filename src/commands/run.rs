@@ -2,19 +2,20 @@
 //! stderr: every stage's state, rates, drops and restarts; the motions and references; the
 //! estimate with its standard deviations; what to do next; and a line when it has converged.
 
+use std::collections::BTreeMap;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
 
-use crate::calib::params::ModelKind;
+use crate::calib::params::{ModelKind, Thermal};
 use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Override, Pipeline};
 use crate::runtime::launcher::{Launcher, RunEnd, RunOptions};
 use crate::runtime::logs;
 use crate::runtime::port::{public_name, Flavour, Input};
-use crate::runtime::records::{CalibrationRecord, Record, Sample};
+use crate::runtime::records::{CalibrationRecord, Record, Sample, PARAMETER_NAMES, THERMAL_NAMES};
 use crate::runtime::status::{
     rate_text, text_of, wait_for_latest, LauncherStatus, StageState, StageStats, LAUNCHER,
     STATS_PORT,
@@ -381,9 +382,10 @@ impl StatusView {
             .and_then(|f| f.extra.get("observability"))
             .and_then(|v| serde_json::from_value(v.clone()).ok())
             .unwrap_or_else(|| record.hints());
-        let converged = record.unobservable == 0 && worst < self.target_std;
+        let converged =
+            record.unobservable == 0 && record.thermal_unobservable == 0 && worst < self.target_std;
         match hints.as_slice() {
-            [] if record.unobservable != 0 => {
+            [] if record.unobservable != 0 || record.thermal_unobservable != 0 => {
                 lines.push("next: some parameters are still undetermined".into())
             }
             [] => lines.push(format!(
@@ -433,20 +435,26 @@ fn record_of(file: &CalibrationFile) -> CalibrationRecord {
         Some("full") => 2,
         _ => 1,
     };
-    // Names as `T_xy`, `S_zz`, `b_x`; bits as in the record: T row-major, S, b.
-    let axis = |c: char| "xyz".find(c);
+    // Bits as in the record: by their names' place in the record's lists.
     let names = file.extra.get("unobservable").and_then(|v| v.as_array());
     for name in names.into_iter().flatten().filter_map(|n| n.as_str()) {
-        let mut chars = name.chars();
-        let (kind, _, first, second) = (chars.next(), chars.next(), chars.next(), chars.next());
-        let bit = match (kind, first.and_then(axis), second.and_then(axis)) {
-            (Some('T'), Some(i), Some(j)) => Some(3 * i + j),
-            (Some('S'), Some(i), Some(j)) => Some(9 + 3 * i + j),
-            (Some('b'), Some(i), None) => Some(18 + i),
-            _ => None,
-        };
-        if let Some(bit) = bit {
-            r.unobservable |= 1 << bit;
+        let bit = |names: &[&str]| names.iter().position(|n| *n == name).map(|i| 1 << i);
+        r.unobservable |= bit(&PARAMETER_NAMES).unwrap_or(0);
+        r.thermal_unobservable |= bit(&THERMAL_NAMES).unwrap_or(0);
+    }
+    if let Some(thermal) = &file.thermal {
+        r.thermal = thermal.model as u32;
+        r.temp_range = thermal.range.unwrap_or([f64::NAN; 2]);
+        let std = &file.std["thermal"];
+        let terms = [
+            ("scale", &mut r.std_thermal_scale),
+            ("bias", &mut r.std_thermal_bias),
+            ("bias2", &mut r.std_thermal_bias2),
+        ];
+        for (key, out) in terms {
+            for (axis, v) in out.iter_mut().enumerate() {
+                *v = std[key][axis].as_f64().unwrap_or(0.0);
+            }
         }
     }
     r
@@ -478,46 +486,99 @@ fn suspect_line(record: &CalibrationRecord) -> Option<String> {
     ))
 }
 
-/// Every rest with its face (`3 +x auto 0.4°`), six to a line, then the undeclared ones, from
-/// the calibration file's `rests`: what the operator checks against the faces really turned up.
+/// Rests the view lists one by one; a longer session (a looped or day-long run) is counted by
+/// face, with the latest listed, so the view keeps its height.
+const RESTS_LISTED: usize = 24;
+/// The latest rests a long session's view lists.
+const LATEST_LISTED: usize = 12;
+
+/// The rests and their faces, from the estimator's file: every rest while there are few
+/// (`rests  1 +z rail 0.6°, 2 +x marked 0.9°, ...`), else their count per face and the
+/// latest; the rests still waiting for a reference, and those counted by the magnitude of
+/// gravity only, as ranges.
 fn rest_face_lines(file: &CalibrationFile) -> Vec<String> {
     let Some(rests) = file.extra.get("rests").and_then(|r| r.as_array()) else {
         return Vec::new();
     };
     let mut undeclared = Vec::new();
-    let entries: Vec<String> = rests
-        .iter()
-        .enumerate()
-        .map(|(i, rest)| {
-            let (face, by) = (rest["face"].as_str(), rest["by"].as_str());
-            let angle = rest["angle"]
-                .as_f64()
-                .map_or("–".into(), |a| format!("{a:.1}°"));
-            match (face, by) {
-                (Some(face), Some("undeclared")) => {
-                    undeclared.push((i + 1).to_string());
-                    format!("{} none ({angle} off {face})", i + 1)
-                }
-                (Some(face), Some(by)) => format!("{} {face} {by} {angle}", i + 1),
-                _ => format!("{} waiting", i + 1),
+    let mut waiting = Vec::new();
+    let mut faces: BTreeMap<&str, usize> = BTreeMap::new();
+    let mut largest_angle = 0.0f64;
+    let mut entries = Vec::new();
+    for (i, rest) in rests.iter().enumerate() {
+        let number = i + 1;
+        let (face, by) = (rest["face"].as_str(), rest["by"].as_str());
+        let angle = rest["angle"].as_f64();
+        largest_angle = largest_angle.max(angle.unwrap_or(0.0));
+        let angle = angle.map_or("–".into(), |a| format!("{a:.1}°"));
+        match (face, by) {
+            (Some(face), Some("undeclared")) => {
+                undeclared.push(number);
+                entries.push(format!("{number} none ({angle} off {face})"));
             }
-        })
-        .collect();
-    let mut lines: Vec<String> = entries
-        .chunks(6)
-        .enumerate()
-        .map(|(k, chunk)| {
-            let label = if k == 0 { "rests" } else { "" };
-            format!("{label:<6} {}", chunk.join(", "))
-        })
-        .collect();
+            (Some(face), Some(by)) => {
+                *faces.entry(face).or_default() += 1;
+                entries.push(format!("{number} {face} {by} {angle}"));
+            }
+            _ => waiting.push(number),
+        }
+    }
+    let listed = |label: &str, entries: &[String]| -> Vec<String> {
+        entries
+            .chunks(6)
+            .enumerate()
+            .map(|(k, chunk)| {
+                let label = if k == 0 { label } else { "" };
+                format!("{label:<6} {}", chunk.join(", "))
+            })
+            .collect()
+    };
+    let mut lines = if rests.len() <= RESTS_LISTED {
+        listed("rests", &entries)
+    } else {
+        let counts: Vec<String> = faces.iter().map(|(f, n)| format!("{f} {n}")).collect();
+        let mut lines = vec![format!(
+            "rests  {} with a face ({}), up to {largest_angle:.1}° off it",
+            rests.len() - waiting.len(),
+            counts.join(", ")
+        )];
+        lines.extend(listed(
+            "latest",
+            &entries[entries.len().saturating_sub(LATEST_LISTED)..],
+        ));
+        lines
+    };
+    if !waiting.is_empty() {
+        lines.push(format!(
+            "waiting for a reference: rest {}",
+            ranges(&waiting)
+        ));
+    }
     if !undeclared.is_empty() {
         lines.push(format!(
             "undeclared (gravity magnitude only): rest {}",
-            undeclared.join(", ")
+            ranges(&undeclared)
         ));
     }
     lines
+}
+
+/// Increasing numbers as ranges: `3, 5–9, 12`.
+fn ranges(numbers: &[usize]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut k = 0;
+    while k < numbers.len() {
+        let start = k;
+        while k + 1 < numbers.len() && numbers[k + 1] == numbers[k] + 1 {
+            k += 1;
+        }
+        out.push(match k - start {
+            0 => numbers[start].to_string(),
+            _ => format!("{}–{}", numbers[start], numbers[k]),
+        });
+        k += 1;
+    }
+    out.join(", ")
 }
 
 /// Motions, references and equations so far, as the estimator last published them: it
@@ -558,11 +619,7 @@ fn estimate_table(r: &CalibrationRecord) -> Vec<String> {
     };
     let mut lines: Vec<String> = matrix("T", &r.t_matrix, &r.std_t, false);
     let diagonal = |m: &[f64; 9]| [m[0], m[4], m[8]];
-    let kind = [ModelKind::Linear, ModelKind::Quadratic, ModelKind::Full]
-        .into_iter()
-        .find(|k| *k as u32 == r.model)
-        .unwrap_or_default();
-    match kind {
+    match r.model_kind() {
         ModelKind::Linear => {}
         ModelKind::Quadratic => lines.push(row(
             "S diag",
@@ -573,6 +630,22 @@ fn estimate_table(r: &CalibrationRecord) -> Vec<String> {
         ModelKind::Full => lines.extend(matrix("S", &r.s_matrix, &r.std_s, true)),
     }
     lines.push(row("b", &r.b, &r.std_b, false));
+    let thermal = r.thermal_kind();
+    if thermal != Thermal::None {
+        let range = match r.temperature_range() {
+            Some([low, high]) => format!("rests {low:.1}–{high:.1} °C"),
+            None => "no rest with a temperature yet".into(),
+        };
+        lines.push(format!(
+            "thermal {thermal}, about T_ref {:.2} °C; {range}",
+            r.t_ref
+        ));
+        lines.push(row("dT/°C", &r.thermal_scale, &r.std_thermal_scale, true));
+        lines.push(row("db/°C", &r.thermal_bias, &r.std_thermal_bias, true));
+        if thermal == Thermal::Quadratic {
+            lines.push(row("d2b", &r.thermal_bias2, &r.std_thermal_bias2, true));
+        }
+    }
     lines
 }
 
@@ -590,4 +663,52 @@ fn terminal_size() -> Option<(usize, usize)> {
     let rc = unsafe { libc::ioctl(2, libc::TIOCGWINSZ, &mut size) };
     (rc == 0 && size.ws_col > 0 && size.ws_row > 0)
         .then(|| (size.ws_col as usize, size.ws_row as usize))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_join_consecutive_numbers() {
+        assert_eq!(ranges(&[3, 5, 6, 7, 8, 9, 12]), "3, 5–9, 12");
+        assert_eq!(ranges(&[1]), "1");
+        assert_eq!(ranges(&[]), "");
+    }
+
+    /// A long session's view keeps its height: faces counted, the latest listed, the rests
+    /// waiting for a reference as a range.
+    #[test]
+    fn a_long_session_counts_its_rests_by_face() {
+        let rest = |face: &str| serde_json::json!({"face": face, "by": "marked", "angle": 0.5});
+        let mut rests: Vec<serde_json::Value> =
+            (0..40).map(|i| rest(["+z", "-x"][i % 2])).collect();
+        rests.extend((0..500).map(|_| serde_json::json!({})));
+        let mut file = CalibrationFile::from_model(
+            &crate::calib::model::Model::identity(),
+            crate::calib::model::STANDARD_GRAVITY,
+        );
+        file.extra.insert("rests".into(), rests.into());
+        let lines = rest_face_lines(&file);
+        assert_eq!(
+            lines[0],
+            "rests  40 with a face (+z 20, -x 20), up to 0.5° off it"
+        );
+        assert!(
+            lines[1].starts_with("latest 29 +z marked 0.5°, 30 -x marked 0.5°"),
+            "{lines:?}"
+        );
+        assert_eq!(
+            lines.last().unwrap(),
+            "waiting for a reference: rest 41–540"
+        );
+        assert_eq!(lines.len(), 4, "{lines:?}");
+        // A short one lists every rest.
+        file.extra
+            .insert("rests".into(), serde_json::json!([rest("+z"), {}]));
+        assert_eq!(
+            rest_face_lines(&file),
+            ["rests  1 +z marked 0.5°", "waiting for a reference: rest 2"]
+        );
+    }
 }
