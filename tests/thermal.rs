@@ -92,6 +92,25 @@ fn apply(dir: &Path, calibration: &str, input: &str) -> Vec<Sample> {
         .samples
 }
 
+/// `calflow calibrate --thermal linear` of `session.csv` with `refs.toml` into `output`: its
+/// summary.
+fn calibrate_linear(dir: &Path, output: &str) -> String {
+    ok(
+        dir,
+        &[
+            "calibrate",
+            "--input",
+            "session.csv",
+            "--references",
+            "refs.toml",
+            "--thermal",
+            "linear",
+            "--output",
+            output,
+        ],
+    )
+}
+
 /// Per-axis RMS of corrected minus true.
 fn error_rms(corrected: &[Sample], forces: &[Vector3<f64>]) -> Vector3<f64> {
     assert_eq!(corrected.len(), forces.len());
@@ -122,20 +141,7 @@ fn a_thermal_calibration_holds_from_10_to_50_degrees() {
             "refs.toml",
         ],
     );
-    let summary = ok(
-        dir,
-        &[
-            "calibrate",
-            "--input",
-            "session.csv",
-            "--references",
-            "refs.toml",
-            "--thermal",
-            "linear",
-            "--output",
-            "thermal.json",
-        ],
-    );
+    let summary = calibrate_linear(dir, "thermal.json");
     assert!(
         summary.contains("thermal (linear): about T_ref = 25.00 °C"),
         "{summary}"
@@ -353,4 +359,183 @@ fn a_thermal_calibration_refuses_samples_without_temperature_and_flags_the_range
     );
     assert!(!stderr.contains("restart"), "{stderr}");
     assert_clean(&name);
+}
+
+/// The shipped thermal pipeline, live: its estimate equals `calflow calibrate --thermal linear`
+/// over the same session, and `correct` takes the estimator's thermal terms from the live
+/// record, each sample at its own temperature: over the last round, at 50 °C, the corrected
+/// stream is what `calflow apply` of the final calibration gives, where the same estimate
+/// taken at T_ref is off by far more. Samples hotter than the rests seen so far, during the
+/// ramp, are flagged.
+#[test]
+fn the_thermal_pipeline_corrects_live_with_the_thermal_terms() {
+    use calflow::io::calibration_file::CalibrationFile;
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    let name = unique_name("thermal_pipeline");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/thermal.toml");
+    let text = std::fs::read_to_string(shipped).unwrap()
+        + "\n[stages.sink]\nkind = \"record\"\ninput = \"correct\"\npath = \"corrected.csv\"\n";
+    std::fs::write(dir.join("thermal.toml"), text).unwrap();
+    let pipeline = dir.join("thermal.toml").display().to_string();
+    let mut run = common::Running::spawn(
+        dir,
+        &[
+            "run",
+            &pipeline,
+            "--name",
+            &name,
+            "--status-every",
+            "2",
+            "--set",
+            "source.speed=80",
+        ],
+        &name,
+    );
+    let status = run
+        .wait_timeout(std::time::Duration::from_secs(120))
+        .expect("the thermal pipeline ends by itself");
+    let log = run.stderr();
+    assert!(status.success(), "{log}");
+    assert_clean(&name);
+    // The view's last block: the thermal terms, and the 157 rests counted, not listed.
+    for line in [
+        "thermal linear, about T_ref 25.00 °C; rests 10.0–50.0 °C",
+        "dT/°C  +1.77",
+        "rests  157 with a face (+x 24, +y 24, +z 37, -x 24, -y 24, -z 24)",
+    ] {
+        assert!(log.contains(&format!("[{name}] {line}")), "{line}: {log}");
+    }
+
+    ok(
+        dir,
+        &[
+            "sim",
+            "thermal",
+            "--seed",
+            "1",
+            "--out",
+            "session.csv",
+            "--refs",
+            "refs.toml",
+        ],
+    );
+    let references = |file: &str| std::fs::read_to_string(dir.join(file)).unwrap();
+    assert_eq!(
+        references("refs.toml"),
+        references(&format!("{name}-references.toml")),
+        "the sim stage's thermal scenario is `calflow sim thermal`'s"
+    );
+    calibrate_linear(dir, "offline.json");
+    let online = CalibrationFile::load(&dir.join(format!("{name}-calibration.json"))).unwrap();
+    let offline = CalibrationFile::load(&dir.join("offline.json")).unwrap();
+    let theta = |file: &CalibrationFile| {
+        let thermal = file.thermal.clone().expect("thermal terms");
+        let mut theta: Vec<f64> = file.t.iter().flatten().chain(&file.b).copied().collect();
+        theta.extend(thermal.scale.iter().chain(&thermal.bias));
+        theta.push(thermal.t_ref);
+        theta
+    };
+    let largest = theta(&online)
+        .iter()
+        .zip(theta(&offline))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(largest < 1e-9, "online vs offline: {largest:e}");
+
+    let live = csv::read(&dir.join("corrected.csv"), Units::MetresPerSecond2)
+        .unwrap()
+        .samples;
+    let raw = csv::read(&dir.join("session.csv"), Units::MetresPerSecond2)
+        .unwrap()
+        .samples;
+    let applied = apply(dir, "offline.json", "session.csv");
+    assert_eq!(live.len(), raw.len());
+    let mut at_t_ref = offline.model();
+    at_t_ref.thermal = None;
+    let last_round = live.len() - 20 * 200..live.len();
+    let (mut thermal, mut untempered) = (0.0f64, 0.0f64);
+    for k in last_round {
+        assert!(
+            raw[k].temp > 49.0,
+            "the last round is at 50 °C: {}",
+            raw[k].temp
+        );
+        assert_ne!(live[k].flags & flags::CORRECTED, 0, "sample {k}");
+        let a = Vector3::from(live[k].a());
+        thermal = thermal.max((a - Vector3::from(applied[k].a())).amax());
+        let plain = at_t_ref.apply(&Vector3::from(raw[k].a()));
+        untempered = untempered.max((a - plain).amax());
+    }
+    eprintln!("last round: live vs applied {thermal:e}, vs the estimate at T_ref {untempered:e}");
+    assert!(thermal < 2e-3, "{thermal:e}");
+    assert!(
+        untempered > 0.02 && untempered > 10.0 * thermal,
+        "{untempered:e} vs {thermal:e}"
+    );
+    let flagged = live
+        .iter()
+        .filter(|s| s.flags & flags::OUTSIDE_TEMPERATURE_RANGE != 0)
+        .count();
+    assert!(flagged > 0, "no sample outside the live range was flagged");
+}
+
+/// A sensor in service: the thermal session looped, without references, faces found from
+/// the data. Every pass's rests add their equations at their own temperatures (the estimate
+/// keeps refining, pass after pass), and the thermal terms land on the simulator's truth.
+#[test]
+fn a_looped_thermal_pipeline_keeps_refining_from_its_rests() {
+    use calflow::io::calibration_file::CalibrationFile;
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    let name = unique_name("thermal_loop");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/thermal.toml");
+    let mut run = common::Running::start(
+        dir,
+        &shipped,
+        &name,
+        &[
+            "--set",
+            "source.speed=160",
+            "--set",
+            "source.loop=true",
+            "--set",
+            "rls.references=none",
+            "--set",
+            "rls.faces=auto",
+        ],
+    );
+    let file = dir.join(format!("{name}-calibration.json"));
+    // One pass is 157 rests; wait for the estimate to have rests of a third pass.
+    let refined = common::eventually(std::time::Duration::from_secs(90), || {
+        CalibrationFile::load(&file)
+            .is_ok_and(|f| f.equations["rests"].as_u64().unwrap_or(0) > 2 * 157)
+    });
+    run.signal(libc::SIGINT);
+    let status = run.wait_timeout(std::time::Duration::from_secs(30));
+    let log = run.stderr();
+    assert!(refined, "{log}");
+    assert!(status.is_some_and(|s| s.success()), "{status:?}: {log}");
+    assert_clean(&name);
+    let online = CalibrationFile::load(&file).unwrap();
+    let truth = CalibrationFile::load(&dir.join(format!("{name}-truth.json"))).unwrap();
+    let (online_thermal, truth_thermal) = (online.thermal.unwrap(), truth.thermal.unwrap());
+    let std = &online.std["thermal"];
+    for axis in 0..3 {
+        for (key, estimate, true_value) in [
+            (
+                "scale",
+                online_thermal.scale[axis],
+                truth_thermal.scale[axis],
+            ),
+            ("bias", online_thermal.bias[axis], truth_thermal.bias[axis]),
+        ] {
+            let sigma = std[key][axis].as_f64().unwrap();
+            assert!(
+                (estimate - true_value).abs() < 6.0 * sigma,
+                "{key}[{axis}]: {estimate:e} vs the truth's {true_value:e} (σ {sigma:e})"
+            );
+        }
+    }
+    assert_eq!(online_thermal.range, Some([10.0, 50.0]));
 }

@@ -11,7 +11,7 @@ use crate::io::{atomic, csv, references};
 use crate::runtime::records::Sample;
 use crate::sim::{
     self, Axis, DriftConfig, Profile, RailConfig, RestConfig, SensorConfig, TableConfig, TableRun,
-    Truth,
+    Truth, CHAMBER_RATE, WARM_UP_TAU,
 };
 
 /// The experiment to simulate.
@@ -105,11 +105,6 @@ pub enum ProfileName {
     /// Powered on at 10 °C, warming towards 50 °C (time constant 400 s) from the start.
     WarmUp,
 }
-
-/// The chamber's default ramp, °C per minute.
-const CHAMBER_RATE: f64 = 4.0;
-/// The warm-up's time constant, s.
-const WARM_UP_TAU: f64 = 400.0;
 
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     crate::io::paths::check_distinct(

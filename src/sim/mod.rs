@@ -14,7 +14,7 @@ pub use rail::{rail, Axis, RailConfig, Scenario};
 pub use rest::{rest, RestConfig, RestScenario};
 pub use sensor::{Sensor, SensorConfig};
 pub use table::{table, TableConfig, TableRun, TableScenario};
-pub use thermal::{DriftConfig, Profile};
+pub use thermal::{DriftConfig, Profile, CHAMBER_RATE, WARM_UP_TAU};
 pub use truth::{MotionKind, MotionTime, Truth, TruthError};
 
 use rand::rngs::ChaCha8Rng;

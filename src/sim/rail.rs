@@ -166,7 +166,7 @@ pub fn rail(config: &RailConfig) -> Result<Scenario, ConfigError> {
                 segment += 1;
             }
             let a = plan.segments[segment].specific_force(t, config.gravity);
-            let temp = config.temperature.at(t, plan.chamber_start);
+            let temp = config.temperature.reported(t, plan.chamber_start);
             Reading {
                 t,
                 a: sensor.read_at(&a, temp),

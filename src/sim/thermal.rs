@@ -88,6 +88,14 @@ pub enum Profile {
     },
 }
 
+/// The resolution of the simulated sensor's temperature output: steps of 0.01 °C.
+pub const REPORTED_STEPS_PER_DEGREE: f64 = 100.0;
+
+/// The chamber's default ramp, °C per minute.
+pub const CHAMBER_RATE: f64 = 4.0;
+/// The warm-up's time constant, s.
+pub const WARM_UP_TAU: f64 = 400.0;
+
 impl Profile {
     /// The session: 25 °C on the rail, then a chamber at 10 °C for a minute (two
     /// rounds of rests) and ramped to 50 °C at `per_minute` °C per minute.
@@ -134,6 +142,14 @@ impl Profile {
                 )
             }
         }
+    }
+
+    /// The temperature the sensor reports at time `t` (the chamber, if any, started at
+    /// `chamber_start`), in its steps of 0.01 °C; the sensor drifts by it too. A CSV's
+    /// `temp` column (three decimals) holds it exactly (a step count divided, not multiplied,
+    /// is the nearest double of its decimal), so a recording calibrates as the live stream.
+    pub fn reported(&self, t: f64, chamber_start: f64) -> f64 {
+        (self.at(t, chamber_start) * REPORTED_STEPS_PER_DEGREE).round() / REPORTED_STEPS_PER_DEGREE
     }
 
     /// The temperature at time `t`, with the chamber (if any) started at `chamber_start`.

@@ -1,5 +1,6 @@
 //! `kind = "sim"`: the built-in simulator as a source: the rail experiment (slides and a
-//! six-face tumble) or a two-axis-table run, from a sensor whose true calibration is known.
+//! six-face tumble), the same followed by a chamber's temperature ramp, or a two-axis-table
+//! run, from a sensor whose true calibration is known.
 
 use serde::Deserialize;
 
@@ -13,7 +14,10 @@ use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::Ending;
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
-use crate::sim::{self, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
+use crate::sim::{
+    self, DriftConfig, Profile, RailConfig, SensorConfig, TableConfig, TableRun, Truth,
+    CHAMBER_RATE,
+};
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "sim",
@@ -30,7 +34,7 @@ pub const SPEC: KindSpec = KindSpec {
         KeySpec {
             name: "scenario",
             default: KeyDefault::Str("rail"),
-            help: "rail, table-train or table-verify",
+            help: "rail; thermal (the rail at 25 °C by a sensor that drifts with temperature, then six-face rounds while a chamber ramps 10 → 50 °C, 803 s; docs/thermal.md); table-train or table-verify",
         },
         KeySpec {
             name: "seed",
@@ -60,7 +64,7 @@ pub const SPEC: KindSpec = KindSpec {
         KeySpec {
             name: "tumble",
             default: KeyDefault::Bool(true),
-            help: "rail: end with the six-face tumble",
+            help: "rail and thermal: end the rail run with the six-face tumble",
         },
         KeySpec {
             name: "loop",
@@ -80,7 +84,7 @@ pub const SPEC: KindSpec = KindSpec {
         KeySpec {
             name: "references",
             default: KeyDefault::Optional(ValueType::String),
-            help: "rail: write the references of every motion here (references TOML)",
+            help: "rail and thermal: write the references of every motion here (references TOML)",
         },
     ],
     check: super::check::<Config>,
@@ -114,7 +118,7 @@ impl Keys for Config {
         one_of(
             "scenario",
             &self.scenario,
-            &["rail", "table-train", "table-verify"],
+            &["rail", "thermal", "table-train", "table-verify"],
         )?;
         if self.seed < 0 {
             return Err(KeyError::new(
@@ -156,24 +160,37 @@ fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)
     };
     let invalid = |e: sim::ConfigError| anyhow::anyhow!("stage `{stage}`: {e}");
     let table_run = match config.scenario.as_str() {
-        "rail" => None,
+        "rail" | "thermal" => None,
         "table-train" => Some(TableRun::Train),
         "table-verify" => Some(TableRun::Verify),
         other => anyhow::bail!(
-            "stage `{stage}`: `scenario = \"{other}\"`: expected rail, table-train or table-verify"
+            "stage `{stage}`: `scenario = \"{other}\"`: expected rail, thermal, table-train or table-verify"
         ),
     };
     match table_run {
         None => {
-            let scenario = sim::rail(&RailConfig {
+            let rail = RailConfig {
                 seed,
                 rate: config.rate,
                 gravity: STANDARD_GRAVITY,
                 sensor,
                 tumble: config.tumble,
                 ..RailConfig::default()
-            })
-            .map_err(invalid)?;
+            };
+            let rail = match config.scenario.as_str() {
+                // As `calflow sim thermal` with its defaults.
+                "thermal" => RailConfig {
+                    sensor: SensorConfig {
+                        drift: DriftConfig::issue(),
+                        ..rail.sensor.clone()
+                    },
+                    temperature: Profile::issue_chamber(CHAMBER_RATE),
+                    thermal_rounds: true,
+                    ..rail
+                },
+                _ => rail,
+            };
+            let scenario = sim::rail(&rail).map_err(invalid)?;
             if let Some(path) = &config.references {
                 crate::io::atomic::write(
                     std::path::Path::new(path),
@@ -186,7 +203,9 @@ fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)
         }
         Some(run) => {
             if config.references.is_some() {
-                anyhow::bail!("stage `{stage}`: `references` applies to the rail scenario only");
+                anyhow::bail!(
+                    "stage `{stage}`: `references` applies to the rail and thermal scenarios only"
+                );
             }
             let scenario = sim::table(
                 &TableConfig {
