@@ -10,7 +10,7 @@ use crate::calib::calibrator::{calibrate_recording, CalibratorConfig, OfflineCon
 use crate::calib::detector::{Detector, Segment};
 use crate::calib::equations::{Row, RowKind};
 use crate::calib::model::{Model, Reading};
-use crate::calib::params::ModelKind;
+use crate::calib::params::{Layout, ModelKind, Thermal};
 use crate::calib::rls::Rls;
 use crate::io::calibration_file::CalibrationFile;
 use crate::io::csv::{read_readings, read_table, Units};
@@ -112,7 +112,8 @@ pub struct Verify {
 pub struct Report {
     pub calibration_path: PathBuf,
     pub calibration: CalibrationFile,
-    pub kind: ModelKind,
+    /// The parameters the file holds: its model kind and its thermal terms, if any.
+    pub layout: Layout,
     pub session: Option<Session>,
     pub verify: Option<Verify>,
     /// The sensor's true calibration, when the verify data come with a truth file.
@@ -135,11 +136,16 @@ pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
             .and_then(str::parse)
             .map_err(|e| anyhow!("{}: `model`: {e}", path.display()))?,
     };
+    let thermal = calibration
+        .thermal
+        .as_ref()
+        .map_or(Thermal::None, |t| t.model);
+    let layout = Layout::new(kind, thermal);
     let session = match &inputs.recording {
         Some(recording) => Some(replay(
             recording,
             inputs.references.as_deref(),
-            kind,
+            layout,
             &calibration,
         )?),
         None => None,
@@ -182,7 +188,7 @@ pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
     Ok(Report {
         calibration_path: path.clone(),
         calibration,
-        kind,
+        layout,
         session,
         verify,
         truth,
@@ -192,23 +198,38 @@ pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
 }
 
 /// Runs the session through the offline calibrator, then its equations one by one through a
-/// fresh estimator, keeping the estimate after each.
+/// fresh estimator, keeping the estimate after each. A thermal file's session is replayed
+/// with its thermal terms about its `T_ref`, as `calflow calibrate --thermal` fitted them.
 fn replay(
     recording: &Path,
     references: Option<&Path>,
-    kind: ModelKind,
+    layout: Layout,
     file: &CalibrationFile,
 ) -> anyhow::Result<Session> {
     let readings = read_readings(recording, Units::default())?;
+    if let Some(thermal) = &file.thermal {
+        if let Some(index) = readings.iter().position(|r| !r.temp.is_finite()) {
+            return Err(anyhow!(
+                "{}: the calibration has thermal terms ({}), and sample {} (t = {} s) has no \
+                 temperature (a `temp` column): give the session it was estimated from",
+                recording.display(),
+                thermal.model,
+                index + 1,
+                readings[index].t
+            ));
+        }
+    }
     let refs = match references {
         Some(path) => references::load(path)?,
         None => Vec::new(),
     };
     let config = OfflineConfig {
         calibrator: CalibratorConfig {
-            model: kind,
+            model: layout.kind,
             gravity: file.g,
             references: references.is_some(),
+            thermal: layout.thermal,
+            t_ref: file.thermal.as_ref().map(|t| t.t_ref),
             ..faces_of(file)
         },
         ..OfflineConfig::default()
@@ -216,7 +237,7 @@ fn replay(
     let calibrator = calibrate_recording(&readings, &refs, &config)
         .map_err(|e| anyhow!("{}: {e}", recording.display()))?;
     let c = calibrator.config();
-    let mut rls = Rls::new(kind, &c.prior, c.forgetting);
+    let mut rls = Rls::new(layout, &c.prior, c.forgetting);
     let step = |rls: &Rls| Step {
         theta: rls.theta(),
         std: rls.std(),
@@ -228,11 +249,11 @@ fn replay(
             .with_context(|| format!("{}: replaying the equations", recording.display()))?;
         history.push(step(&rls));
     }
-    let model = rls.model(crate::calib::calibrator::DEFAULT_T_REF);
-    let theta = kind.theta(&model);
+    let model = rls.model(calibrator.t_ref());
+    let theta = layout.theta(&model);
     let disagreement = theta
         .iter()
-        .zip(kind.theta(&file.model()))
+        .zip(layout.theta(&file.model()))
         .fold(0.0_f64, |m, (a, b)| m.max((a - b).abs()));
     let slides = slide_residuals(&rows, &theta);
     let slide_sigma: Vec<Vector3<f64>> = rows
@@ -248,7 +269,7 @@ fn replay(
         .rests()
         .iter()
         .map(|r| {
-            let a = model.apply(&r.mean);
+            let a = model.apply_at(&r.mean, r.temp);
             RestResidual {
                 t0: r.t0,
                 t1: r.t1,

@@ -123,9 +123,17 @@ impl Figure {
                 "Each parameter's standard deviation, expressed as the error it causes in a 1 g \
                  reading (σ_T·g, σ_S·g², σ_b), on a log scale, after each equation in the order \
                  they arrived; the dashed line is the target precision of 1e-3 m/s². The shaded \
-                 strips along the bottom say which kind of equation each was. {} parameters \
+                 strips along the bottom say which kind of equation each was.{} {} parameters \
                  are estimated.",
-                report.kind.len()
+                match max_delta_t(report) {
+                    Some(dt) => format!(
+                        " The thermal terms' σ are the error they cause in a 1 g reading at the \
+                         edge of the temperature range, {dt:.1} °C from T_ref (σ_dT·g·ΔT, \
+                         σ_db·ΔT, σ_d2b·ΔT²)."
+                    ),
+                    None => String::new(),
+                },
+                report.layout.len()
             ),
             Figure::Convergence => format!(
                 "Each parameter minus {against}, with its ±1σ band, after each equation. The \
@@ -136,7 +144,8 @@ impl Figure {
             Figure::Residuals => "Top: for every slide used (its axis and caliper distance \
                  below), the displacement its double integral misses through the final \
                  calibration, per axis, with ±2σ of its noise. Bottom: for every rest (the \
-                 face up below), how far the calibrated magnitude is from g."
+                 face up below), how far the calibrated magnitude is from g (a thermal \
+                 calibration taken at the rest's temperature)."
                 .into(),
             Figure::Segments => "The raw readings; shaded: the motions the detector found \
                  (slides and turns), numbered in order; unshaded: rests."
@@ -151,7 +160,7 @@ impl Figure {
         match self {
             Figure::Uncertainty => (1200, 520),
             Figure::Convergence => {
-                let rows = report.kind.len().div_ceil(3) as u32;
+                let rows = report.layout.len().div_ceil(3) as u32;
                 (1200, 60 + 260 * rows)
             }
             Figure::Residuals => (1200, 900),
@@ -245,11 +254,15 @@ fn headroom(range: Range<f64>, fraction: f64) -> Range<f64> {
     range.start..range.end + width * fraction
 }
 
-/// The unit of a parameter, from its name.
-fn unit_of(name: &str) -> &'static str {
-    match name.as_bytes()[0] {
-        b'T' => "1",
-        b'S' => "1/(m/s²)",
+/// The unit of a parameter, from its name (`T_xy`, `S_xx`, `b_x`; the thermal terms
+/// `dT_xx`, `db_x`, `d2b_x`).
+pub(super) fn unit_of(name: &str) -> &'static str {
+    match name.split('_').next().unwrap_or("") {
+        "T" => "1",
+        "S" => "1/(m/s²)",
+        "dT" => "1/°C",
+        "db" => "m/s²/°C",
+        "d2b" => "m/s²/°C²",
         _ => "m/s²",
     }
 }
@@ -284,10 +297,14 @@ fn uncertainty<DB: DrawingBackend>(
         return Ok(());
     };
     let g = report.calibration.g;
-    let names = report.kind.names();
-    let scale = |name: &str| match name.as_bytes()[0] {
-        b'T' => g,
-        b'S' => g * g,
+    let names = report.layout.names();
+    let dt = max_delta_t(report).unwrap_or(1.0);
+    let scale = |name: &str| match name.split('_').next().unwrap_or("") {
+        "T" => g,
+        "S" => g * g,
+        "dT" => g * dt,
+        "db" => dt,
+        "d2b" => dt * dt,
         _ => 1.0,
     };
     let equations = session.history.len() - 1;
@@ -357,10 +374,12 @@ fn uncertainty<DB: DrawingBackend>(
             .label(label)
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 16, y + 5)], colour.filled()));
     }
+    let thermal_label = format!("thermal (× g·ΔT, ΔT, ΔT²; ΔT = {dt:.1} °C)");
     let groups = [
         ('T', "T (9 lines, × g)", AXIS_COLOURS[2]),
         ('S', "S (× g²)", AXIS_COLOURS[1]),
         ('b', "b", AXIS_COLOURS[0]),
+        ('d', thermal_label.as_str(), THERMAL_COLOUR),
     ];
     for (group, label, colour) in groups {
         let mut first = true;
@@ -418,11 +437,11 @@ fn convergence<DB: DrawingBackend>(
     let Some(session) = &report.session else {
         return Ok(());
     };
-    let names = report.kind.names();
+    let names = report.layout.names();
     let panels = root.split_evenly((names.len().div_ceil(3), 3));
     let equations = session.history.len() - 1;
     let last = &session.history[equations];
-    let truth = report.truth.as_ref().map(|m| report.kind.theta(m));
+    let truth = report.truth.as_ref().map(|m| report.layout.theta(m));
     for (i, (name, panel)) in names.iter().zip(&panels).enumerate() {
         // Against the truth where known, else the final estimate.
         let reference = truth.as_ref().map_or(last.theta[i], |t| t[i]);
@@ -776,4 +795,16 @@ fn verify<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) ->
         legend(&mut chart, 14)?;
     }
     Ok(())
+}
+
+/// The colour of the thermal terms' lines in the uncertainty figure.
+const THERMAL_COLOUR: RGBColor = RGBColor(150, 60, 170);
+
+/// How far from `T_ref` the file's temperature range reaches, °C (1 °C when it names none),
+/// for a thermal calibration.
+fn max_delta_t(report: &Report) -> Option<f64> {
+    let thermal = report.calibration.thermal.as_ref()?;
+    Some(thermal.range.map_or(1.0, |[low, high]| {
+        f64::max((low - thermal.t_ref).abs(), (high - thermal.t_ref).abs())
+    }))
 }

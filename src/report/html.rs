@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 use serde_json::Value;
 
 use super::data::Report;
-use super::figures::Figure;
+use super::figures::{unit_of, Figure};
 use crate::nn::metrics::PAPER_TABLE1;
 
 const STYLE: &str = "body{font-family:sans-serif;max-width:1240px;margin:2em auto;color:#222}\
@@ -121,7 +121,7 @@ fn summary(report: &Report, out: &mut String) {
          a = T·E + S·(E∘E) + b, with E the reading and a the specific force, both in m/s²</p>\n\
          <table id=\"parameters\"><tr><th class=\"name\">parameter</th><th>value</th>\
          <th>σ</th><th class=\"name\">unit</th>{}</tr>\n",
-        report.kind,
+        report.layout,
         file.g,
         if report.truth.is_some() {
             "<th>truth</th><th>error / σ</th>"
@@ -135,10 +135,11 @@ fn summary(report: &Report, out: &mut String) {
         let value = c.map_or(value, |c| &value[c]);
         value.as_f64()
     };
-    let kind = report.kind;
+    let layout = report.layout;
+    let kind = layout.kind;
     let truth = report.truth.as_ref();
     // (θ index, value, σ, truth, group)
-    let mut rows = Vec::with_capacity(kind.len());
+    let mut rows = Vec::with_capacity(layout.len());
     for r in 0..3 {
         for c in 0..3 {
             rows.push((
@@ -166,21 +167,38 @@ fn summary(report: &Report, out: &mut String) {
             'b',
         ));
     }
+    // The thermal terms (docs/thermal.md): `d` scale slope, `c` bias slope, `q` curvature.
+    if let Some(drift) = model.thermal {
+        let truth_drift = truth.and_then(|m| m.thermal);
+        let thermal_std = |key: &str, r: usize| file.std["thermal"][key][r].as_f64();
+        for r in 0..3 {
+            let terms = [
+                (layout.scale_slope_index(r), drift.scale, "scale", 'd'),
+                (layout.bias_slope_index(r), drift.bias, "bias", 'c'),
+                (layout.bias_curvature_index(r), drift.bias2, "bias2", 'q'),
+            ];
+            for (index, values, key, group) in terms {
+                let Some(i) = index else { continue };
+                let true_value = truth_drift.map(|d| match key {
+                    "scale" => d.scale[r],
+                    "bias" => d.bias[r],
+                    _ => d.bias2[r],
+                });
+                rows.push((i, values[r], thermal_std(key, r), true_value, group));
+            }
+        }
+    }
     // In θ order, as the convergence figure shows them.
     rows.sort_by_key(|(i, ..)| *i);
-    let names = kind.names();
+    let names = layout.names();
     for (i, value, sigma, truth, group) in rows {
         // One format per group, so a column of one kind reads at a glance.
-        let (text, unit) = match group {
-            'T' => (format!("{value:.6}"), "1"),
-            'S' => (format!("{value:.3e}"), "1/(m/s²)"),
-            _ => (format!("{value:.5}"), "m/s²"),
-        };
         let fmt = |v: f64| match group {
             'T' => format!("{v:.6}"),
-            'S' => format!("{v:.3e}"),
-            _ => format!("{v:.5}"),
+            'b' => format!("{v:.5}"),
+            _ => format!("{v:.3e}"),
         };
+        let (text, unit) = (fmt(value), unit_of(&names[i]));
         let sigma_text = sigma.map_or("–".into(), |v| format!("{v:.1e}"));
         let truth_cells = match truth {
             Some(t) => format!(
