@@ -11,6 +11,7 @@ use crate::calib::detector::{Detector, Segment};
 use crate::calib::equations::{Row, RowKind};
 use crate::calib::model::{Model, Reading};
 use crate::calib::params::{Layout, ModelKind, Thermal};
+use crate::calib::references::FaceSource;
 use crate::calib::rls::Rls;
 use crate::io::calibration_file::CalibrationFile;
 use crate::io::csv::{read_readings, read_table, Units};
@@ -90,6 +91,8 @@ pub struct Session {
     pub samples: Vec<Reading>,
     /// Largest difference between the replayed estimate and the file's, over θ.
     pub disagreement: f64,
+    /// For a thermal calibration: every rest's drift and the model's, against temperature.
+    pub thermal: Option<ThermalDrift>,
 }
 
 /// Raw and corrected error on data with a known specific force.
@@ -278,6 +281,10 @@ fn replay(
             }
         })
         .collect();
+    let thermal = file
+        .thermal
+        .as_ref()
+        .map(|info| thermal_drift(&calibrator, &file.model(), info.range));
     Ok(Session {
         recording: recording.to_path_buf(),
         history,
@@ -290,7 +297,157 @@ fn replay(
         spans: spans(&readings, &config),
         samples: thin(&readings),
         disagreement,
+        thermal,
     })
+}
+
+/// How a rest lies for one axis: level (the axis horizontal), or pointing up or down.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lie {
+    Level,
+    Up,
+    Down,
+}
+
+impl Lie {
+    pub const ALL: [Lie; 3] = [Lie::Level, Lie::Up, Lie::Down];
+
+    /// How axis `i` lies on the face `up` (a unit axis).
+    pub fn of(up: &Vector3<f64>, i: usize) -> Lie {
+        match up[i] {
+            v if v > 0.5 => Lie::Up,
+            v if v < -0.5 => Lie::Down,
+            _ => Lie::Level,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Lie::Level => "level",
+            Lie::Up => "up",
+            Lie::Down => "down",
+        }
+    }
+}
+
+/// A rest of known temperature and what the calibration at `T_ref` misses there.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriftPoint {
+    /// The rest's mean temperature, °C.
+    pub temp: f64,
+    /// Its face up: a unit sensor axis.
+    pub up: Vector3<f64>,
+    /// `g·up − M_ref(Ē)`, m/s²: what the thermal terms must supply at `temp`, the bias's
+    /// drift on a level axis, the bias's and `±g` times the scale's on a vertical one.
+    pub miss: Vector3<f64>,
+}
+
+/// The thermal terms' own account of the same, against temperature.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ThermalDrift {
+    /// °C.
+    pub t_ref: f64,
+    /// The rest temperatures the estimate saw (the file's `thermal.range`), °C.
+    pub range: Option<[f64; 2]>,
+    pub points: Vec<DriftPoint>,
+    /// Temperatures, °C, for the fitted curves.
+    pub temps: Vec<f64>,
+    /// At each of `temps`, per axis and per [`Lie`] (in `Lie::ALL` order): the model's
+    /// `g·up − M_ref(E)` for the reading `E` its thermal form gives at rest there, m/s².
+    pub fit: Vec<[[f64; 3]; 3]>,
+}
+
+/// Points to draw a fitted curve with.
+const DRIFT_CURVE_POINTS: usize = 121;
+
+/// The rests of a thermal session with a temperature and a face (declared, else the axis
+/// their mean points along, within the face angle), and `model`'s prediction of their miss.
+fn thermal_drift(
+    calibrator: &crate::calib::calibrator::Calibrator,
+    model: &Model,
+    range: Option<[f64; 2]>,
+) -> ThermalDrift {
+    let c = calibrator.config();
+    let t_ref = model.thermal.map_or(calibrator.t_ref(), |d| d.t_ref);
+    let at_ref = model.at(t_ref);
+    let points: Vec<DriftPoint> = calibrator
+        .rests()
+        .iter()
+        .zip(calibrator.faces())
+        .filter(|(rest, face)| {
+            let on_a_face = face.source != FaceSource::Undeclared
+                || face.angle.is_some_and(|a| a <= c.face_angle);
+            rest.temp.is_finite() && on_a_face && face.up.norm() > 0.5
+        })
+        .map(|(rest, face)| DriftPoint {
+            temp: rest.temp,
+            up: face.up,
+            miss: c.gravity * face.up - at_ref.apply(&rest.mean),
+        })
+        .collect();
+    let ends = points
+        .iter()
+        .map(|p| p.temp)
+        .chain(range.into_iter().flatten())
+        .chain([t_ref]);
+    let (low, high) = ends.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| {
+        (l.min(t), h.max(t))
+    });
+    let temps: Vec<f64> = (0..DRIFT_CURVE_POINTS)
+        .map(|k| low + (high - low) * k as f64 / (DRIFT_CURVE_POINTS - 1) as f64)
+        .collect();
+    let fit = temps
+        .iter()
+        .map(|&temp| predicted_miss(model, &at_ref, c.gravity, temp))
+        .collect();
+    ThermalDrift {
+        t_ref,
+        range,
+        points,
+        temps,
+        fit,
+    }
+}
+
+/// Per axis and [`Lie`]: `g·up − M_ref(E)`, with `E` the reading `model` at `temp` maps onto
+/// `g·up`; a level axis's is the mean over the four faces that leave it level.
+fn predicted_miss(model: &Model, at_ref: &Model, g: f64, temp: f64) -> [[f64; 3]; 3] {
+    let at = model.at(temp);
+    let miss = |up: Vector3<f64>| g * up - at_ref.apply(&reading_for(&at, &(g * up)));
+    let faces: Vec<(Vector3<f64>, Vector3<f64>)> = (0..6)
+        .map(|f| {
+            let sign = if f < 3 { 1.0 } else { -1.0 };
+            let up = sign * Vector3::ith(f % 3, 1.0);
+            (up, miss(up))
+        })
+        .collect();
+    [0, 1, 2].map(|i| {
+        Lie::ALL.map(|lie| {
+            let of_lie: Vec<f64> = faces
+                .iter()
+                .filter(|(up, _)| Lie::of(up, i) == lie)
+                .map(|(_, m)| m[i])
+                .collect();
+            of_lie.iter().sum::<f64>() / of_lie.len() as f64
+        })
+    })
+}
+
+/// The reading `E` with `model.apply(E) = a`: Newton's method from the linear solution (`S`
+/// is small, so a few steps reach rounding); NaN when `T` is singular.
+fn reading_for(model: &Model, a: &Vector3<f64>) -> Vector3<f64> {
+    let Some(t_inverse) = model.t.try_inverse() else {
+        return Vector3::repeat(f64::NAN);
+    };
+    let mut e = t_inverse * (a - model.b);
+    for _ in 0..8 {
+        let jacobian = model.t + model.s * nalgebra::Matrix3::from_diagonal(&(2.0 * e));
+        match jacobian.try_inverse() {
+            Some(inverse) => e -= inverse * (model.apply(&e) - a),
+            None => break,
+        }
+    }
+    e
 }
 
 /// The defaults, with the faces the file was made with (`faces`; absent: marked).
@@ -453,4 +610,118 @@ fn verify(data: &VerifyData, model: &Model) -> anyhow::Result<Verify> {
 fn thin<T: Clone>(items: &[T]) -> Vec<T> {
     let step = items.len().div_ceil(MAX_PLOT_POINTS).max(1);
     items.iter().step_by(step).cloned().collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calib::model::STANDARD_GRAVITY;
+    use crate::io::csv::{write_samples, Layout as CsvLayout};
+    use crate::runtime::records::Sample;
+    use crate::sim::{DriftConfig, Profile, RailConfig, SensorConfig};
+
+    /// The simulator's thermal session (rail at 25 °C, then six-face rounds from 10 to
+    /// 50 °C), calibrated with linear thermal terms, and its report's data; the truth too.
+    fn thermal_report(dir: &Path) -> (Report, Model) {
+        let config = RailConfig {
+            seed: 7,
+            sensor: SensorConfig {
+                drift: DriftConfig::issue(),
+                ..SensorConfig::default()
+            },
+            temperature: Profile::issue_chamber(4.0),
+            thermal_rounds: true,
+            ..RailConfig::default()
+        };
+        let scenario = crate::sim::rail(&config).unwrap();
+        let (csv, refs, cal) = (dir.join("s.csv"), dir.join("refs.toml"), dir.join("c.json"));
+        let samples: Vec<Sample> = scenario.readings.iter().map(Sample::from).collect();
+        write_samples(&csv, &CsvLayout::readings_with_temperature(), &samples).unwrap();
+        std::fs::write(&refs, references::to_toml(&scenario.references)).unwrap();
+        let offline = OfflineConfig {
+            calibrator: CalibratorConfig {
+                thermal: Thermal::Linear,
+                ..CalibratorConfig::default()
+            },
+            ..OfflineConfig::default()
+        };
+        let calibrator =
+            calibrate_recording(&scenario.readings, &scenario.references, &offline).unwrap();
+        calibrator.calibration_file().save(&cal).unwrap();
+        let report = gather(&Inputs {
+            calibration: cal,
+            recording: Some(csv),
+            references: Some(refs),
+            verify: None,
+            network: None,
+        })
+        .unwrap();
+        (report, scenario.truth.model)
+    }
+
+    /// Each rest's miss of the calibration at T_ref is the truth's drift at the rest's
+    /// temperature: the bias's alone on a level axis, plus ±g times the scale's on a
+    /// vertical one; and the fitted curves pass through the points.
+    #[test]
+    fn thermal_points_follow_the_true_drift_and_the_fit_through_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let (report, truth) = thermal_report(dir.path());
+        let session = report.session.as_ref().unwrap();
+        assert_eq!(report.layout.thermal, Thermal::Linear);
+        assert!(session.disagreement < 1e-6, "{}", session.disagreement);
+        let thermal = session.thermal.as_ref().unwrap();
+        let drift = truth.thermal.unwrap();
+        assert_eq!(thermal.t_ref, 25.0);
+        assert_eq!(thermal.range, Some([10.0, 50.0]));
+        assert!(thermal.points.len() > 100, "{}", thermal.points.len());
+        // Half a mg: several times a rest mean's noise, a tenth of the drift at the ends.
+        let tolerance = 5e-3;
+        let mut largest = 0.0_f64;
+        let mut lies = [0; 3];
+        for p in &thermal.points {
+            let dt = p.temp - drift.t_ref;
+            // The fit between the two curve points either side of the rest's temperature.
+            let temps = &thermal.temps;
+            let k = temps
+                .partition_point(|t| *t < p.temp)
+                .clamp(1, temps.len() - 1);
+            let w = (p.temp - temps[k - 1]) / (temps[k] - temps[k - 1]);
+            let fit = |i: usize, lie: Lie| {
+                let (a, b) = (
+                    thermal.fit[k - 1][i][lie as usize],
+                    thermal.fit[k][i][lie as usize],
+                );
+                a + w * (b - a)
+            };
+            for i in 0..3 {
+                let lie = Lie::of(&p.up, i);
+                lies[lie as usize] += 1;
+                let bias = drift.bias[i] * dt + drift.bias2[i] * dt * dt;
+                let expected = match lie {
+                    Lie::Level => bias,
+                    _ => bias + p.up[i] * STANDARD_GRAVITY * drift.scale[i] * dt / truth.t[(i, i)],
+                };
+                largest = largest.max(expected.abs());
+                let miss = p.miss[i];
+                assert!(
+                    (miss - expected).abs() < tolerance,
+                    "axis {i} {} at {:.1} °C: {miss} vs the truth's {expected}",
+                    lie.name(),
+                    p.temp
+                );
+                let curve = fit(i, lie);
+                assert!(
+                    (miss - curve).abs() < tolerance,
+                    "axis {i} {} at {:.1} °C: {miss} vs the fit's {curve}",
+                    lie.name(),
+                    p.temp
+                );
+            }
+        }
+        assert!(lies.iter().all(|n| *n > 20), "{lies:?}");
+        assert!(
+            largest > 10.0 * tolerance,
+            "the drift is too small to test: {largest}"
+        );
+    }
 }

@@ -7,13 +7,14 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::anyhow;
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use nalgebra::Vector3;
 
-use super::data::Report;
+use super::data::{Lie, Report};
 
 pub(super) const AXIS_COLOURS: [RGBColor; 3] = [
     RGBColor(200, 40, 40),
@@ -49,6 +50,9 @@ pub enum Figure {
     Convergence,
     /// Position residual of every slide, gravity residual of every rest.
     Residuals,
+    /// What the calibration at T_ref misses at every rest against its temperature, per
+    /// axis and face, with the thermal terms' curves (thermal calibrations only).
+    Thermal,
     /// The motion segments over the raw stream.
     Segments,
     /// Raw and corrected error on the verify data, per axis.
@@ -75,13 +79,16 @@ impl Figure {
     /// The figures the report's inputs allow, in page order.
     pub fn available(report: &Report) -> Vec<Figure> {
         let mut figures = Vec::new();
-        if report.session.is_some() {
-            figures.extend([
-                Figure::Uncertainty,
-                Figure::Convergence,
-                Figure::Residuals,
-                Figure::Segments,
-            ]);
+        if let Some(session) = &report.session {
+            figures.extend([Figure::Uncertainty, Figure::Convergence, Figure::Residuals]);
+            if session
+                .thermal
+                .as_ref()
+                .is_some_and(|t| !t.points.is_empty())
+            {
+                figures.push(Figure::Thermal);
+            }
+            figures.push(Figure::Segments);
         }
         if report.verify.is_some() {
             figures.push(Figure::Verify);
@@ -95,6 +102,7 @@ impl Figure {
             Figure::Uncertainty => "uncertainty",
             Figure::Convergence => "convergence",
             Figure::Residuals => "residuals",
+            Figure::Thermal => "thermal",
             Figure::Segments => "segments",
             Figure::Verify => "verify",
         }
@@ -106,6 +114,7 @@ impl Figure {
             Figure::Uncertainty => "How the uncertainty shrank",
             Figure::Convergence => "Convergence of every parameter",
             Figure::Residuals => "Residuals of the slides and the rests",
+            Figure::Thermal => "Bias and scale against temperature: data and fit",
             Figure::Segments => "The session as the detector saw it",
             Figure::Verify => "Error on the verify data",
         }
@@ -147,6 +156,7 @@ impl Figure {
                  face up below), how far the calibrated magnitude is from g (a thermal \
                  calibration taken at the rest's temperature)."
                 .into(),
+            Figure::Thermal => thermal_caption(report),
             Figure::Segments => "The raw readings; shaded: the motions the detector found \
                  (slides and turns), numbered in order; unshaded: rests."
                 .into(),
@@ -164,6 +174,7 @@ impl Figure {
                 (1200, 60 + 260 * rows)
             }
             Figure::Residuals => (1200, 900),
+            Figure::Thermal => (1200, 1200),
             Figure::Segments => (1200, 520),
             Figure::Verify => (1200, 900),
         }
@@ -210,6 +221,7 @@ impl Figure {
             Figure::Uncertainty => uncertainty(report, root),
             Figure::Convergence => convergence(report, root),
             Figure::Residuals => residuals(report, root),
+            Figure::Thermal => thermal(report, root),
             Figure::Segments => segments(report, root),
             Figure::Verify => verify(report, root),
         }
@@ -753,6 +765,34 @@ fn segments<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) 
     Ok(())
 }
 
+type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// One sensor axis's panel of a figure with a panel per axis: captioned with the axis, its
+/// mesh drawn, each range with its description.
+fn axis_panel<'a, DB: DrawingBackend>(
+    panel: &'a DrawingArea<DB, Shift>,
+    axis: usize,
+    (x, x_desc): (Range<f64>, &str),
+    (y, y_desc): (Range<f64>, &str),
+) -> Result<Chart<'a, DB>, DrawingAreaErrorKind<DB::ErrorType>> {
+    let mut chart = ChartBuilder::on(panel)
+        .caption(format!("axis {}", AXES[axis]), (FONT, 17))
+        .margin(8)
+        .x_label_area_size(45)
+        .y_label_area_size(82)
+        .build_cartesian_2d(x.clone(), y.clone())?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .x_label_formatter(&ticks(&x))
+        .y_label_formatter(&ticks(&y))
+        .label_style((FONT, 13))
+        .axis_desc_style((FONT, 14))
+        .draw()?;
+    Ok(chart)
+}
+
 fn verify<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
     let Some(verify) = &report.verify else {
         return Ok(());
@@ -762,21 +802,7 @@ fn verify<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) ->
     for (axis, panel) in root.split_evenly((3, 1)).iter().enumerate() {
         let errors = verify.raw_error.iter().chain(&verify.corrected_error);
         let y = headroom(span(errors.map(|e| e[axis])), 0.45);
-        let mut chart = ChartBuilder::on(panel)
-            .caption(format!("axis {}", AXES[axis]), (FONT, 17))
-            .margin(8)
-            .x_label_area_size(45)
-            .y_label_area_size(82)
-            .build_cartesian_2d(t.clone(), y.clone())?;
-        chart
-            .configure_mesh()
-            .x_desc("time, s")
-            .y_desc("error, m/s²")
-            .x_label_formatter(&ticks(&t))
-            .y_label_formatter(&ticks(&y))
-            .label_style((FONT, 13))
-            .axis_desc_style((FONT, 14))
-            .draw()?;
+        let mut chart = axis_panel(panel, axis, (t.clone(), "time, s"), (y, "error, m/s²"))?;
         let series = [
             (&verify.raw_error, RGBColor(150, 150, 150)),
             (&verify.corrected_error, AXIS_COLOURS[axis]),
@@ -807,4 +833,130 @@ fn max_delta_t(report: &Report) -> Option<f64> {
     Some(thermal.range.map_or(1.0, |[low, high]| {
         f64::max((low - thermal.t_ref).abs(), (high - thermal.t_ref).abs())
     }))
+}
+
+/// 1 mg, m/s² (of standard gravity, as datasheets count it).
+const MG: f64 = crate::calib::model::STANDARD_GRAVITY / 1000.0;
+
+/// A rest's face group in the thermal figure: its colour (the axis's own for level, where
+/// the points are the axis's bias drift).
+fn lie_colour(lie: Lie, axis: usize) -> RGBColor {
+    match lie {
+        Lie::Level => AXIS_COLOURS[axis],
+        Lie::Up => RGBColor(40, 40, 40),
+        Lie::Down => RGBColor(230, 140, 0),
+    }
+}
+
+fn thermal_caption(report: &Report) -> String {
+    let Some(drift) = report.session.as_ref().and_then(|s| s.thermal.as_ref()) else {
+        return String::new();
+    };
+    let model = report.layout.thermal;
+    let range = match drift.range {
+        Some([low, high]) => format!(
+            "shaded: the rest temperatures the estimate saw, {low:.1} to {high:.1} °C (beyond \
+             them the terms extrapolate)"
+        ),
+        None => "the file names no temperature range".into(),
+    };
+    format!(
+        "Every rest of the session with a temperature ({} of them), per sensor axis: what the \
+         calibration at T_ref = {:.2} °C without its thermal terms misses there, g·up − \
+         M_ref(Ē), in mg, against the rest's mean temperature. Where the rest leaves the axis \
+         level (circles) that is the drift of its bias alone, b(ΔT) − b; where the axis points \
+         up (triangles) or down (crosses) the drift of its scale adds ±g·dT·ΔT, so the three \
+         fan out. The lines are what the fitted thermal terms ({model}) predict for the same \
+         rests: points off their line are drift the model misses (level points that curve \
+         away from a linear model's line ask for --thermal quadratic). Dashed: T_ref; {range}.",
+        drift.points.len(),
+        drift.t_ref,
+    )
+}
+
+/// Per axis: each rest's miss of the calibration at `T_ref` against its temperature, by
+/// face group, with the thermal terms' prediction as lines.
+fn thermal<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
+    let Some(drift) = report.session.as_ref().and_then(|s| s.thermal.as_ref()) else {
+        return Ok(());
+    };
+    let x = span(drift.temps.iter().copied());
+    for (axis, panel) in root.split_evenly((3, 1)).iter().enumerate() {
+        let points = drift.points.iter().map(|p| p.miss[axis] / MG);
+        let fit = drift.fit.iter().flat_map(|f| f[axis].map(|v| v / MG));
+        let y = headroom(span(points.chain(fit).chain([0.0])), 0.55);
+        let x_axis = (x.clone(), "rest temperature, °C");
+        let mut chart = axis_panel(panel, axis, x_axis, (y.clone(), "g·up − M_ref(Ē), mg"))?;
+        if let Some([low, high]) = drift.range {
+            let shade = RGBColor(160, 160, 160).mix(0.15);
+            chart
+                .draw_series([Rectangle::new(
+                    [(low, y.start), (high, y.end)],
+                    shade.filled(),
+                )])?
+                .label(format!("rest temperatures {low:.1}–{high:.1} °C"))
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 5), (x + 20, y + 5)], shade.filled())
+                });
+        }
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(drift.t_ref, y.start), (drift.t_ref, y.end)],
+                8,
+                5,
+                BLACK.stroke_width(1),
+            ))?
+            .label(format!("T_ref = {:.2} °C", drift.t_ref))
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK));
+        chart.draw_series(LineSeries::new(
+            [(x.start, 0.0), (x.end, 0.0)],
+            RGBColor(150, 150, 150).stroke_width(1),
+        ))?;
+        let name = AXES[axis];
+        for (k, lie) in Lie::ALL.into_iter().enumerate() {
+            let colour = lie_colour(lie, axis);
+            chart.draw_series(LineSeries::new(
+                drift
+                    .temps
+                    .iter()
+                    .zip(&drift.fit)
+                    .map(|(t, f)| (*t, f[axis][k] / MG)),
+                colour.stroke_width(2),
+            ))?;
+            let of_lie: Vec<(f64, f64)> = drift
+                .points
+                .iter()
+                .filter(|p| Lie::of(&p.up, axis) == lie)
+                .map(|p| (p.temp, p.miss[axis] / MG))
+                .collect();
+            let label = match lie {
+                Lie::Level => format!("{name} level: bias drift"),
+                Lie::Up => format!("{name} up: bias + g·scale drift"),
+                Lie::Down => format!("{name} down: bias − g·scale drift"),
+            };
+            let label = format!("{label} ({} rests; line: fit)", of_lie.len());
+            // Circles level, triangles up, crosses down; in the legend on the fit's line.
+            let line = move |(x, y)| {
+                EmptyElement::at((x, y))
+                    + PathElement::new([(0, 0), (24, 0)], colour.stroke_width(2))
+            };
+            let at = of_lie.iter().copied();
+            match lie {
+                Lie::Level => chart
+                    .draw_series(at.map(|p| Circle::new(p, 4, colour.filled())))?
+                    .label(label)
+                    .legend(move |c| line(c) + Circle::new((12, 0), 4, colour.filled())),
+                Lie::Up => chart
+                    .draw_series(at.map(|p| TriangleMarker::new(p, 6, colour.filled())))?
+                    .label(label)
+                    .legend(move |c| line(c) + TriangleMarker::new((12, 0), 6, colour.filled())),
+                Lie::Down => chart
+                    .draw_series(at.map(|p| Cross::new(p, 5, colour.stroke_width(2))))?
+                    .label(label)
+                    .legend(move |c| line(c) + Cross::new((12, 0), 5, colour.stroke_width(2))),
+            };
+        }
+        legend(&mut chart, 14)?;
+    }
+    Ok(())
 }
