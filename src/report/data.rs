@@ -161,7 +161,7 @@ pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
         let network = crate::nn::file::load(net_path)?;
         let readings = known_readings(inputs.verify.as_ref().unwrap())?;
         let corrected: Vec<[f64; 3]> = readings
-            .1
+            .readings
             .iter()
             .map(|e| network.correct((*e).into()))
             .collect();
@@ -172,7 +172,7 @@ pub fn gather(inputs: &Inputs) -> anyhow::Result<Report> {
         v.network = Some((
             net_path.clone(),
             mode.to_string(),
-            Metrics::of(&corrected, &readings.2),
+            Metrics::of(&corrected, &readings.reference),
         ));
     }
     let truth = match &inputs.verify {
@@ -551,30 +551,40 @@ fn spans(readings: &[Reading], config: &OfflineConfig) -> Vec<Span> {
         .collect()
 }
 
-type Known = (Vec<f64>, Vec<Vector3<f64>>, Vec<[f64; 3]>);
+/// Verify data: times, readings, their temperatures (°C, NaN unknown) and the true specific
+/// force.
+struct Known {
+    times: Vec<f64>,
+    readings: Vec<Vector3<f64>>,
+    temps: Vec<f64>,
+    reference: Vec<[f64; 3]>,
+}
 
-/// Times, readings and the true specific force of verify data.
+/// Times, readings and the true specific force of verify data (a thermal truth's at each
+/// sample's temperature).
 fn known_readings(data: &VerifyData) -> anyhow::Result<Known> {
     Ok(match data {
         VerifyData::Truth { samples, truth } => {
             let readings = read_readings(samples, Units::default())?;
             let truth = Truth::load(truth)?;
-            (
-                readings.iter().map(|r| r.t).collect(),
-                readings.iter().map(|r| r.a).collect(),
-                readings
+            Known {
+                times: readings.iter().map(|r| r.t).collect(),
+                readings: readings.iter().map(|r| r.a).collect(),
+                temps: readings.iter().map(|r| r.temp).collect(),
+                reference: readings
                     .iter()
-                    .map(|r| truth.model.apply(&r.a).into())
+                    .map(|r| truth.model.apply_at(&r.a, r.temp).into())
                     .collect(),
-            )
+            }
         }
         VerifyData::Table(path) => {
             let rows = read_table(path)?;
-            (
-                rows.iter().map(|r| r.t).collect(),
-                rows.iter().map(|r| Vector3::from(r.a())).collect(),
-                rows.iter().map(|r| r.reference()).collect(),
-            )
+            Known {
+                times: rows.iter().map(|r| r.t).collect(),
+                readings: rows.iter().map(|r| Vector3::from(r.a())).collect(),
+                temps: rows.iter().map(|r| r.temp).collect(),
+                reference: rows.iter().map(|r| r.reference()).collect(),
+            }
         }
     })
 }
@@ -584,9 +594,30 @@ fn verify(data: &VerifyData, model: &Model) -> anyhow::Result<Verify> {
         VerifyData::Truth { samples, .. } => samples,
         VerifyData::Table(path) => path,
     };
-    let (times, readings, reference) = known_readings(data)?;
+    let Known {
+        times,
+        readings,
+        temps,
+        reference,
+    } = known_readings(data)?;
+    if let Some(thermal) = model.thermal {
+        if let Some(index) = temps.iter().position(|t| !t.is_finite()) {
+            return Err(anyhow!(
+                "{}: the calibration has thermal terms (T_ref {} °C), and sample {} (t = {} s) \
+                 has no temperature (a `temp` column) to correct it at",
+                source.display(),
+                thermal.t_ref,
+                index + 1,
+                times[index]
+            ));
+        }
+    }
     let raw: Vec<[f64; 3]> = readings.iter().map(|e| (*e).into()).collect();
-    let corrected: Vec<[f64; 3]> = readings.iter().map(|e| model.apply(e).into()).collect();
+    let corrected: Vec<[f64; 3]> = readings
+        .iter()
+        .zip(&temps)
+        .map(|(e, temp)| model.apply_at(e, *temp).into())
+        .collect();
     let error = |values: &[[f64; 3]]| -> Vec<[f64; 3]> {
         let all: Vec<[f64; 3]> = values
             .iter()
