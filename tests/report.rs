@@ -95,6 +95,10 @@ fn report_has_every_figure_and_the_library_numbers() {
         );
     }
     assert_eq!(html.matches("<svg").count(), 5, "five inline figures");
+    assert!(
+        !html.contains("<section id=\"thermal\""),
+        "a temperature figure without thermal terms"
+    );
     assert!(!html.contains("src=\"http"), "self-contained");
     // One convergence panel per parameter of the quadratic model, against the truth.
     for name in ["T_xx", "T_zy", "S_yy", "b_z"] {
@@ -286,6 +290,169 @@ fn report_of_a_calibration_alone_and_its_errors() {
         stderr.starts_with("error: missing.json: cannot read"),
         "{stderr}"
     );
+}
+
+/// A thermal calibration: the replay fits its thermal terms too (and gives the file's
+/// estimate), the table and the convergence figure have them, and the page has the figure
+/// of bias and scale against temperature, one panel per axis; a recording without
+/// temperatures is refused in one line.
+#[test]
+fn report_of_a_thermal_calibration_has_the_temperature_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        d,
+        &[
+            "sim",
+            "thermal",
+            "--seed",
+            "1",
+            "--out",
+            "s.csv",
+            "--refs",
+            "refs.toml",
+            "--truth",
+            "t.json",
+        ],
+    );
+    ok(
+        d,
+        &[
+            "calibrate",
+            "--input",
+            "s.csv",
+            "--references",
+            "refs.toml",
+            "--thermal",
+            "linear",
+            "--output",
+            "c.json",
+        ],
+    );
+    let report = |recording: &str, output: &str| {
+        calflow(
+            d,
+            &[
+                "report",
+                "--calibration",
+                "c.json",
+                "--recording",
+                recording,
+                "--references",
+                "refs.toml",
+                "--output",
+                output,
+                "--figures",
+                "figs",
+            ],
+        )
+    };
+    let out = report("s.csv", "t.html");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("wrote t.html (5 figures)"), "{stdout}");
+    let html = std::fs::read_to_string(d.join("t.html")).unwrap();
+    // The replay fits the thermal terms as `calibrate --thermal` did: the file's estimate.
+    assert!(
+        html.contains("The figures replay s.csv: 543 equations, giving the file's estimate"),
+        "the replay is not the file's estimate"
+    );
+    assert!(!html.contains("id=\"replay\" class=\"warning\""));
+    assert!(html.contains("model quadratic (thermal linear)"));
+    for (name, unit) in [("dT_yy", "1/°C"), ("db_z", "m/s²/°C")] {
+        assert!(
+            html.contains(&format!("<td class=\"name\">{name}</td>")),
+            "no row {name}"
+        );
+        assert!(
+            html.contains(&format!("{name} − final;  σ = ")),
+            "no panel {name}"
+        );
+        assert!(html.contains(unit), "no unit {unit}");
+    }
+    let section = html
+        .split("<section id=\"thermal\" class=\"figure\">")
+        .nth(1)
+        .expect("a thermal section")
+        .split("</section>")
+        .next()
+        .unwrap();
+    assert!(section.contains("<h2>Bias and scale against temperature: data and fit</h2>"));
+    assert_eq!(section.matches("<svg").count(), 1);
+    for text in [
+        "axis x",
+        "axis y",
+        "axis z",
+        "rest temperature, °C",
+        "g·up − M_ref(Ē), mg",
+        "T_ref = 25.00 °C",
+        "rest temperatures 10.0–50.0 °C",
+        "z level: bias drift",
+        "z up: bias + g·scale drift",
+        "z down: bias − g·scale drift",
+    ] {
+        assert!(section.contains(text), "the figure has no {text:?}");
+    }
+    assert!(
+        section.contains("10.0 to 50.0 °C"),
+        "the caption names the range"
+    );
+    assert!(d.join("figs/thermal.svg").is_file());
+
+    // Verify data are corrected, and their truth taken, at each sample's temperature.
+    ok(
+        d,
+        &[
+            "report",
+            "--calibration",
+            "c.json",
+            "--verify",
+            "s.csv",
+            "--truth",
+            "t.json",
+            "--output",
+            "v.html",
+        ],
+    );
+    let html = std::fs::read_to_string(d.join("v.html")).unwrap();
+    let readings = read_readings(&d.join("s.csv"), Units::default()).unwrap();
+    let truth = Truth::load(&d.join("t.json")).unwrap().model;
+    let model = CalibrationFile::load(&d.join("c.json")).unwrap().model();
+    let at_temp = |m: &calflow::calib::model::Model| -> Vec<[f64; 3]> {
+        readings
+            .iter()
+            .map(|r| m.apply_at(&r.a, r.temp).into())
+            .collect()
+    };
+    let m = Metrics::of(&at_temp(&model), &at_temp(&truth));
+    let row = format!(
+        "<td class=\"name\">calibrated</td><td>{:.4e}</td><td>{:.4e}</td><td>{:.4e}</td>",
+        m.mse[0], m.mse[1], m.mse[2]
+    );
+    assert!(html.contains(&row), "calibrated row {row}");
+
+    // The same session without its `temp` column cannot be the thermal file's session.
+    let text = std::fs::read_to_string(d.join("s.csv")).unwrap();
+    let without: String = text
+        .lines()
+        .map(|line| format!("{}\n", &line[..line.rfind(',').unwrap()]))
+        .collect();
+    assert!(without.starts_with("t,ax,ay,az\n"), "{}", &without[..40]);
+    std::fs::write(d.join("notemp.csv"), without).unwrap();
+    let out = report("notemp.csv", "n.html");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let error: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
+    assert_eq!(error.len(), 1, "{stderr}");
+    assert!(
+        error[0].contains("notemp.csv") && error[0].contains("no temperature"),
+        "{stderr}"
+    );
+    assert!(!d.join("n.html").exists());
 }
 
 /// The network's Table 1 on the verify data, beside the calibration's and the paper's.
