@@ -388,7 +388,7 @@ fn report_of_a_thermal_calibration_has_the_temperature_figure() {
         "axis y",
         "axis z",
         "rest temperature, °C",
-        "g·up − M_ref(Ē), mg",
+        "g up − M_ref(Ē), mg",
         "T_ref = 25.00 °C",
         "rest temperatures 10.0–50.0 °C",
         "z level: bias drift",

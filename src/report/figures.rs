@@ -886,7 +886,7 @@ fn thermal<DB: DrawingBackend>(report: &Report, root: &DrawingArea<DB, Shift>) -
         let fit = drift.fit.iter().flat_map(|f| f[axis].map(|v| v / MG));
         let y = headroom(span(points.chain(fit).chain([0.0])), 0.55);
         let x_axis = (x.clone(), "rest temperature, °C");
-        let mut chart = axis_panel(panel, axis, x_axis, (y.clone(), "g·up − M_ref(Ē), mg"))?;
+        let mut chart = axis_panel(panel, axis, x_axis, (y.clone(), "g up − M_ref(Ē), mg"))?;
         if let Some([low, high]) = drift.range {
             let shade = RGBColor(160, 160, 160).mix(0.15);
             chart
