@@ -340,6 +340,36 @@ mod tests {
         }
     }
 
+    /// A sensor in service whose bias steps (ageing): with a forgetting factor the estimate
+    /// follows it to the new value; without, it settles on the mean of old and new.
+    #[test]
+    fn forgetting_follows_a_drifting_bias() {
+        let prior = Prior::default();
+        let layout = Layout::new(ModelKind::Linear, Thermal::Linear);
+        let bias = layout.kind.b_index(0);
+        let row = |y: f64| {
+            let mut h = vec![0.0; layout.len()];
+            h[bias] = 1.0;
+            Row {
+                kind: RowKind::Pose,
+                h,
+                y,
+                sigma: 1e-3,
+            }
+        };
+        let follow = |forgetting: f64| {
+            let mut rls = Rls::new(layout, &prior, forgetting);
+            for y in [0.10, 0.15] {
+                for _ in 0..2000 {
+                    rls.update(&row(y)).unwrap();
+                }
+            }
+            rls.theta()[bias]
+        };
+        assert!((follow(0.99) - 0.15).abs() < 1e-6, "{}", follow(0.99));
+        assert!((follow(1.0) - 0.125).abs() < 1e-6, "{}", follow(1.0));
+    }
+
     #[test]
     fn refuses_malformed_rows() {
         let mut rls = Rls::new(ModelKind::Linear, &Prior::default(), 1.0);
