@@ -441,7 +441,7 @@ fn the_thermal_pipeline_corrects_live_with_the_thermal_terms() {
         .zip(theta(&offline))
         .map(|(a, b)| (a - b).abs())
         .fold(0.0, f64::max);
-    assert!(largest < 1e-9, "online vs offline: {largest:e}");
+    assert!(largest < 1e-12, "online vs offline: {largest:e}");
 
     let live = csv::read(&dir.join("corrected.csv"), Units::MetresPerSecond2)
         .unwrap()

@@ -224,9 +224,14 @@ impl Calibrator {
         self.temperature_coverage().map(|c| (c.low, c.high))
     }
 
-    /// The temperatures the rests came at, if any had one.
+    /// The temperatures of the rests that have given their equations, if any had one: a rest
+    /// still waiting for its motion's reference has not informed the thermal terms, so its
+    /// temperature is no part of the range the estimate holds over.
     pub fn temperature_coverage(&self) -> Option<observability::Coverage> {
-        let temps: Vec<f64> = self.rests.iter().map(|r| r.temp).collect();
+        let temps: Vec<f64> = self.rests[..self.rests_done]
+            .iter()
+            .map(|r| r.temp)
+            .collect();
         observability::Coverage::of(&temps)
     }
 
@@ -999,6 +1004,49 @@ mod tests {
                 status.unobservable
             );
         }
+    }
+
+    /// References that stop after the 25 °C part: live, the rests past them wait and widen
+    /// neither the range nor the terms' support; at the end of the stream they give their
+    /// gravity rows, at their temperatures, and the range follows.
+    #[test]
+    fn the_temperature_range_is_that_of_the_rests_used() {
+        let mut rec = Recording::new(thermal_sensor(false), 200.0, 0.02, 43);
+        rec.temp = 25.0;
+        rail_slides(&mut rec, 2);
+        six_face_tumble(&mut rec, 6.0);
+        let at_25 = rec.references.len();
+        for temp in [10.0, 50.0] {
+            rec.temp = temp;
+            six_face_tumble(&mut rec, 4.0);
+        }
+        let config = OfflineConfig {
+            calibrator: CalibratorConfig {
+                thermal: Thermal::Linear,
+                ..CalibratorConfig::default()
+            },
+            ..OfflineConfig::default()
+        };
+        let mut detector = Detector::new(config.detector);
+        let mut integrator = Integrator::new(IntegratorConfig::for_detector(&config.detector));
+        let mut calibrator = Calibrator::new(config.calibrator);
+        for reference in &rec.references[..at_25] {
+            calibrator.push_reference(*reference).unwrap();
+        }
+        for reading in &rec.readings {
+            let segment = detector.push(reading);
+            integrator.push_sample(reading);
+            if let Some(segment) = segment {
+                feed(&mut integrator, &mut calibrator, segment).unwrap();
+            }
+        }
+        for segment in detector.finish() {
+            feed(&mut integrator, &mut calibrator, segment).unwrap();
+        }
+        let (_, high) = calibrator.temperature_range().unwrap();
+        assert_eq!(high, 25.0, "{:?}", calibrator.temperature_range());
+        calibrator.finish().unwrap();
+        assert_eq!(calibrator.temperature_range(), Some((10.0, 50.0)));
     }
 
     #[test]

@@ -508,9 +508,8 @@ fn rest_face_lines(file: &CalibrationFile) -> Vec<String> {
     for (i, rest) in rests.iter().enumerate() {
         let number = i + 1;
         let (face, by) = (rest["face"].as_str(), rest["by"].as_str());
-        let angle = rest["angle"].as_f64();
-        largest_angle = largest_angle.max(angle.unwrap_or(0.0));
-        let angle = angle.map_or("–".into(), |a| format!("{a:.1}°"));
+        let degrees = rest["angle"].as_f64();
+        let angle = degrees.map_or("–".into(), |a| format!("{a:.1}°"));
         match (face, by) {
             (Some(face), Some("undeclared")) => {
                 undeclared.push(number);
@@ -518,30 +517,25 @@ fn rest_face_lines(file: &CalibrationFile) -> Vec<String> {
             }
             (Some(face), Some(by)) => {
                 *faces.entry(face).or_default() += 1;
+                largest_angle = largest_angle.max(degrees.unwrap_or(0.0));
                 entries.push(format!("{number} {face} {by} {angle}"));
             }
             _ => waiting.push(number),
         }
     }
-    let listed = |label: &str, entries: &[String]| -> Vec<String> {
-        entries
-            .chunks(6)
-            .enumerate()
-            .map(|(k, chunk)| {
-                let label = if k == 0 { label } else { "" };
-                format!("{label:<6} {}", chunk.join(", "))
-            })
-            .collect()
-    };
     let mut lines = if rests.len() <= RESTS_LISTED {
         listed("rests", &entries)
     } else {
         let counts: Vec<String> = faces.iter().map(|(f, n)| format!("{f} {n}")).collect();
-        let mut lines = vec![format!(
+        let mut summary = format!(
             "rests  {} with a face ({}), up to {largest_angle:.1}° off it",
-            rests.len() - waiting.len(),
+            faces.values().sum::<usize>(),
             counts.join(", ")
-        )];
+        );
+        if !undeclared.is_empty() {
+            summary.push_str(&format!("; {} undeclared", undeclared.len()));
+        }
+        let mut lines = vec![summary];
         lines.extend(listed(
             "latest",
             &entries[entries.len().saturating_sub(LATEST_LISTED)..],
@@ -563,7 +557,34 @@ fn rest_face_lines(file: &CalibrationFile) -> Vec<String> {
     lines
 }
 
-/// Increasing numbers as ranges: `3, 5–9, 12`.
+/// The widest line [`listed`] makes, in characters: an 80-column terminal's and a log's
+/// line stay whole with the `[pipeline] ` prefix.
+const LIST_WIDTH: usize = 100;
+
+/// `entries` joined by commas into lines of at most [`LIST_WIDTH`], the first labelled.
+fn listed(label: &str, entries: &[String]) -> Vec<String> {
+    let mut lines: Vec<String> = Vec::new();
+    for entry in entries {
+        match lines.last_mut() {
+            Some(line) if line.chars().count() + 2 + entry.chars().count() <= LIST_WIDTH => {
+                line.push_str(", ");
+                line.push_str(entry);
+            }
+            _ => {
+                let label = if lines.is_empty() { label } else { "" };
+                lines.push(format!("{label:<6} {entry}"));
+            }
+        }
+    }
+    lines
+}
+
+/// Ranges [`ranges`] shows: a day-long run's scattered rests would make the line grow for ever;
+/// the latest are the ones to look at.
+const RANGES_SHOWN: usize = 12;
+
+/// Increasing numbers as ranges, `3, 5–9, 12`; past [`RANGES_SHOWN`] ranges the latest, after
+/// how many were left out.
 fn ranges(numbers: &[usize]) -> String {
     let mut out: Vec<String> = Vec::new();
     let mut k = 0;
@@ -578,7 +599,12 @@ fn ranges(numbers: &[usize]) -> String {
         });
         k += 1;
     }
-    out.join(", ")
+    match out.len().checked_sub(RANGES_SHOWN) {
+        Some(left_out) if left_out > 0 => {
+            format!("({left_out} earlier) {}", out[left_out..].join(", "))
+        }
+        _ => out.join(", "),
+    }
 }
 
 /// Motions, references and equations so far, as the estimator last published them: it
@@ -601,7 +627,8 @@ fn estimate_table(r: &CalibrationRecord) -> Vec<String> {
         let values: Vec<String> = values
             .iter()
             .map(|v| match exponent {
-                true => format!("{v:+.4e}"),
+                // `+1.7773e-4` and `+0.0000e0` in one column.
+                true => format!("{:<10}", format!("{v:+.4e}")),
                 false => format!("{v:+.6}"),
             })
             .collect();
@@ -649,11 +676,20 @@ fn estimate_table(r: &CalibrationRecord) -> Vec<String> {
     lines
 }
 
-/// The largest standard deviation as an error of a 1 g reading, m/s^2: `T·g`, `S·g²`, `b`.
+/// The largest standard deviation as an error of a 1 g reading, m/s^2: `T·g`, `S·g²`, `b`,
+/// and the thermal terms' at the end of the rests' temperature range farthest from T_ref
+/// (`dT·g·ΔT`, `db·ΔT`, `d2b·ΔT²`).
 fn worst_error(r: &CalibrationRecord) -> f64 {
     let t = r.std_t.iter().map(|s| s * r.g);
     let s = r.std_s.iter().map(|s| s * r.g * r.g);
-    t.chain(s).chain(r.std_b).fold(0.0, f64::max)
+    let dt = match (r.thermal_kind(), r.temperature_range()) {
+        (Thermal::None, _) | (_, None) => 0.0,
+        (_, Some([low, high])) => f64::max((low - r.t_ref).abs(), (high - r.t_ref).abs()),
+    };
+    let thermal = (r.std_thermal_scale.iter().map(|s| s * r.g * dt))
+        .chain(r.std_thermal_bias.iter().map(|s| s * dt))
+        .chain(r.std_thermal_bias2.iter().map(|s| s * dt * dt));
+    t.chain(s).chain(r.std_b).chain(thermal).fold(0.0, f64::max)
 }
 
 /// Columns and rows of the terminal on stderr.
@@ -674,6 +710,11 @@ mod tests {
         assert_eq!(ranges(&[3, 5, 6, 7, 8, 9, 12]), "3, 5–9, 12");
         assert_eq!(ranges(&[1]), "1");
         assert_eq!(ranges(&[]), "");
+        let scattered: Vec<usize> = (1..=30).map(|k| 2 * k).collect();
+        assert_eq!(
+            ranges(&scattered),
+            "(18 earlier) 38, 40, 42, 44, 46, 48, 50, 52, 54, 56, 58, 60"
+        );
     }
 
     /// A long session's view keeps its height: faces counted, the latest listed, the rests
@@ -683,6 +724,9 @@ mod tests {
         let rest = |face: &str| serde_json::json!({"face": face, "by": "marked", "angle": 0.5});
         let mut rests: Vec<serde_json::Value> =
             (0..40).map(|i| rest(["+z", "-x"][i % 2])).collect();
+        rests.extend(
+            (0..2).map(|_| serde_json::json!({"face": "+x", "by": "undeclared", "angle": 9.0})),
+        );
         rests.extend((0..500).map(|_| serde_json::json!({})));
         let mut file = CalibrationFile::from_model(
             &crate::calib::model::Model::identity(),
@@ -692,17 +736,25 @@ mod tests {
         let lines = rest_face_lines(&file);
         assert_eq!(
             lines[0],
-            "rests  40 with a face (+z 20, -x 20), up to 0.5° off it"
+            "rests  40 with a face (+z 20, -x 20), up to 0.5° off it; 2 undeclared"
         );
         assert!(
-            lines[1].starts_with("latest 29 +z marked 0.5°, 30 -x marked 0.5°"),
+            lines[1].starts_with("latest 31 +z marked 0.5°, 32 -x marked 0.5°"),
             "{lines:?}"
         );
         assert_eq!(
-            lines.last().unwrap(),
-            "waiting for a reference: rest 41–540"
+            lines[lines.len() - 2],
+            "waiting for a reference: rest 43–542"
         );
-        assert_eq!(lines.len(), 4, "{lines:?}");
+        assert_eq!(
+            lines.last().unwrap(),
+            "undeclared (gravity magnitude only): rest 41–42"
+        );
+        assert!(
+            lines.iter().all(|l| l.chars().count() <= LIST_WIDTH),
+            "{lines:?}"
+        );
+        assert_eq!(lines.len(), 6, "{lines:?}");
         // A short one lists every rest.
         file.extra
             .insert("rests".into(), serde_json::json!([rest("+z"), {}]));

@@ -225,11 +225,14 @@ impl Harness {
     pub fn finish(&mut self) -> anyhow::Result<Ending> {
         let deadline = Instant::now() + FINISH_TIMEOUT;
         loop {
+            // A stage that failed exits without ending its outputs: its error is the answer.
+            // Looked at before the poll, so the poll takes everything it sent.
+            let exited = self.thread.as_ref().is_some_and(|t| t.is_finished());
             let mut all_ended = true;
             for (_, reader) in &mut self.readers {
                 all_ended &= reader.poll()?;
             }
-            if all_ended {
+            if all_ended || exited {
                 break;
             }
             if Instant::now() > deadline {

@@ -441,12 +441,17 @@ impl CalibrationRecord {
         self
     }
 
-    /// The `thermal` code's terms.
-    pub fn thermal_kind(&self) -> Thermal {
+    /// The terms of a `thermal` code, if it is one this calflow knows.
+    pub fn thermal_of_code(code: u32) -> Option<Thermal> {
         [Thermal::None, Thermal::Linear, Thermal::Quadratic]
             .into_iter()
-            .find(|k| *k as u32 == self.thermal)
-            .unwrap_or_default()
+            .find(|k| *k as u32 == code)
+    }
+
+    /// The `thermal` code's terms (none for a code this calflow does not know: `correct`
+    /// refuses such a record).
+    pub fn thermal_kind(&self) -> Thermal {
+        Self::thermal_of_code(self.thermal).unwrap_or_default()
     }
 
     /// The rests' temperature range, if any rest had a temperature.

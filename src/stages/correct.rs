@@ -130,12 +130,13 @@ impl Correction {
     }
 
     /// Whether a thermal calibration corrects `sample` by extrapolation: its temperature lies
-    /// outside the range the calibration's data covered.
+    /// outside the range the calibration's data covered (every temperature does when no
+    /// range is known: no rest with a temperature has informed the thermal terms).
     pub fn outside(&self, sample: &Sample) -> bool {
         self.model.thermal.is_some()
-            && self
+            && !self
                 .range
-                .is_some_and(|[low, high]| !(low..=high).contains(&sample.temp))
+                .is_some_and(|[low, high]| (low..=high).contains(&sample.temp))
     }
 }
 
@@ -143,6 +144,15 @@ impl Correction {
 /// publishes its prior (counting motions and references), which is no calibration.
 fn calibration_of(record: &CalibrationRecord) -> Option<Correction> {
     (record.equations > 0).then(|| Correction::of_record(record))
+}
+
+/// A record whose thermal terms this calflow does not know (a newer or a foreign writer):
+/// applying it without them would correct at T_ref without a word.
+fn unknown_thermal(batch: &[CalibrationRecord]) -> Option<u32> {
+    batch
+        .iter()
+        .map(|r| r.thermal)
+        .find(|code| CalibrationRecord::thermal_of_code(*code).is_none())
 }
 
 struct Correct {
@@ -208,11 +218,19 @@ impl Stage for Correct {
             ..
         } = self;
         if let Some(calibrations) = calibrations {
+            let mut unknown = None;
             calibrations.drain(|batch, _| {
+                unknown = unknown.or(unknown_thermal(batch));
                 if let Some(latest) = batch.iter().rev().find_map(calibration_of) {
                     *model = Some(latest);
                 }
             })?;
+            if let Some(code) = unknown {
+                return Err(Fatal(anyhow::anyhow!(
+                    "calibration: a record's `thermal` is {code}, which this calflow does not know (0 none, 1 linear, 2 quadratic)"
+                ))
+                .into());
+            }
         }
         let mut failure = None;
         let mut missing = None;
@@ -313,5 +331,68 @@ mod tests {
         let expected = model.apply(&nalgebra::Vector3::new(1.0, 2.0, 3.0));
         assert_eq!(out[1].a(), [expected.x, expected.y, expected.z]);
         assert_ne!(out[1].a(), out[0].a());
+    }
+
+    /// A thermal estimate, `range` the temperatures its rests covered, `code` its `thermal`.
+    fn thermal_estimate(range: [f64; 2], code: u32) -> CalibrationRecord {
+        let mut model = Model::identity();
+        model.thermal = Some(crate::calib::model::Drift {
+            t_ref: 25.0,
+            bias: nalgebra::Vector3::new(0.01, 0.0, 0.0),
+            ..Default::default()
+        });
+        let mut estimate = CalibrationRecord::from_model(&model, 9.80665);
+        estimate.equations = 1;
+        estimate.temp_range = range;
+        estimate.thermal = code;
+        estimate
+    }
+
+    /// Samples at 20 and 40 °C through a stage that has `estimate`.
+    fn correct_with(estimate: CalibrationRecord) -> anyhow::Result<Vec<Sample>> {
+        let mut stage = Harness::new("correct", "")
+            .output::<Sample>("samples")
+            .start()?;
+        stage.send("calibration", &[estimate])?;
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        let samples: Vec<Sample> = [20.0, 40.0]
+            .iter()
+            .enumerate()
+            .map(|(k, temp)| {
+                let mut s = Sample::new(k as f64 * 0.01, [0.0, 0.0, 9.8]);
+                s.temp = *temp;
+                s
+            })
+            .collect();
+        stage.send("samples", &samples)?;
+        stage.end_input::<CalibrationRecord>("calibration")?;
+        stage.end_input::<Sample>("samples")?;
+        stage.finish()?;
+        Ok(stage.received("samples"))
+    }
+
+    /// A live thermal estimate is taken at each sample's temperature and flags what its
+    /// rests did not cover, all of it while they covered none; a `thermal` code this calflow
+    /// does not know ends the stage instead of correcting at T_ref.
+    #[test]
+    fn a_live_thermal_estimate_flags_what_its_rests_did_not_cover() {
+        let outside = |s: &Sample| s.flags & flags::OUTSIDE_TEMPERATURE_RANGE != 0;
+        let out = correct_with(thermal_estimate([15.0, 30.0], 1)).unwrap();
+        assert_eq!(out.len(), 2);
+        assert!(
+            (out[0].ax - 0.01 * (20.0 - 25.0)).abs() < 1e-12,
+            "{:?}",
+            out[0]
+        );
+        assert!(
+            (out[1].ax - 0.01 * (40.0 - 25.0)).abs() < 1e-12,
+            "{:?}",
+            out[1]
+        );
+        assert_eq!([outside(&out[0]), outside(&out[1])], [false, true]);
+        let out = correct_with(thermal_estimate([f64::NAN; 2], 1)).unwrap();
+        assert!(out.iter().all(outside), "{out:?}");
+        let error = correct_with(thermal_estimate([15.0, 30.0], 7)).unwrap_err();
+        assert!(error.to_string().contains("`thermal` is 7"), "{error:#}");
     }
 }
