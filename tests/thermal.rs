@@ -92,9 +92,9 @@ fn apply(dir: &Path, calibration: &str, input: &str) -> Vec<Sample> {
         .samples
 }
 
-/// `calflow calibrate --thermal linear` of `session.csv` with `refs.toml` into `output`: its
+/// `calflow calibrate --thermal THERMAL` of `session.csv` with `refs.toml` into `output`: its
 /// summary.
-fn calibrate_linear(dir: &Path, output: &str) -> String {
+fn calibrate_thermal(dir: &Path, thermal: &str, output: &str) -> String {
     ok(
         dir,
         &[
@@ -104,7 +104,7 @@ fn calibrate_linear(dir: &Path, output: &str) -> String {
             "--references",
             "refs.toml",
             "--thermal",
-            "linear",
+            thermal,
             "--output",
             output,
         ],
@@ -141,7 +141,7 @@ fn a_thermal_calibration_holds_from_10_to_50_degrees() {
             "refs.toml",
         ],
     );
-    let summary = calibrate_linear(dir, "thermal.json");
+    let summary = calibrate_thermal(dir, "linear", "thermal.json");
     assert!(
         summary.contains("thermal (linear): about T_ref = 25.00 °C"),
         "{summary}"
@@ -227,20 +227,7 @@ fn a_thermal_calibration_refuses_samples_without_temperature_and_flags_the_range
             "refs.toml",
         ],
     );
-    ok(
-        dir,
-        &[
-            "calibrate",
-            "--input",
-            "session.csv",
-            "--references",
-            "refs.toml",
-            "--thermal",
-            "quadratic",
-            "--output",
-            "cal.json",
-        ],
-    );
+    calibrate_thermal(dir, "quadratic", "cal.json");
     let truth = Truth::load(&dir.join("truth.json")).unwrap();
     check_samples(dir, &truth, 55.0, "hot.csv");
     check_samples(dir, &truth, 30.0, "mild.csv");
@@ -426,7 +413,7 @@ fn the_thermal_pipeline_corrects_live_with_the_thermal_terms() {
         references(&format!("{name}-references.toml")),
         "the sim stage's thermal scenario is `calflow sim thermal`'s"
     );
-    calibrate_linear(dir, "offline.json");
+    calibrate_thermal(dir, "linear", "offline.json");
     let online = CalibrationFile::load(&dir.join(format!("{name}-calibration.json"))).unwrap();
     let offline = CalibrationFile::load(&dir.join("offline.json")).unwrap();
     let theta = |file: &CalibrationFile| {
