@@ -268,6 +268,19 @@ impl Layout {
         (self.thermal == Thermal::Quadratic).then(|| self.kind.len() + 6 + axis)
     }
 
+    /// Where thermal term `k` lives in θ, if fitted, the terms numbered as the calibration
+    /// record's `thermal_unobservable` bits: 0..2 the scale slopes, 3..5 the bias slopes,
+    /// 6..8 the bias curvatures, x, y, z in each.
+    pub fn thermal_term_index(self, k: usize) -> Option<usize> {
+        let axis = k % 3;
+        match k / 3 {
+            0 => self.scale_slope_index(axis),
+            1 => self.bias_slope_index(axis),
+            2 => self.bias_curvature_index(axis),
+            _ => None,
+        }
+    }
+
     /// Whether θ index `i` is a thermal term.
     pub fn is_thermal(self, i: usize) -> bool {
         i >= self.kind.len() && i < self.len()
@@ -464,6 +477,20 @@ mod tests {
             names.dedup();
             assert_eq!(names.len(), kind.len());
         }
+    }
+
+    /// The record's thermal bits, its column names and θ agree on the order of the terms.
+    #[test]
+    fn thermal_terms_are_numbered_as_the_record_names_them() {
+        let names = crate::runtime::records::THERMAL_NAMES;
+        let layout = Layout::new(ModelKind::Full, Thermal::Quadratic);
+        for (k, name) in names.iter().enumerate() {
+            let i = layout.thermal_term_index(k).unwrap();
+            assert_eq!(layout.names()[i], *name);
+        }
+        let linear = Layout::new(ModelKind::Quadratic, Thermal::Linear);
+        assert!((0..6).all(|k| linear.thermal_term_index(k).is_some()));
+        assert!((6..9).all(|k| linear.thermal_term_index(k).is_none()));
     }
 
     #[test]

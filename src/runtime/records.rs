@@ -516,17 +516,10 @@ impl CalibrationRecord {
         }
         let mut hints = crate::calib::observability::hints(kind, &poorly, None);
         let layout = crate::calib::params::Layout::new(kind, self.thermal_kind());
-        let thermal_poorly = (0..3).flat_map(|axis| {
-            [
-                (layout.scale_slope_index(axis), axis),
-                (layout.bias_slope_index(axis), 3 + axis),
-                (layout.bias_curvature_index(axis), 6 + axis),
-            ]
-        });
         poorly.extend(
-            thermal_poorly
-                .filter(|(_, bit)| self.thermal_unobservable & (1 << bit) != 0)
-                .filter_map(|(index, _)| index),
+            (0..THERMAL_NAMES.len())
+                .filter(|k| self.thermal_unobservable & (1 << k) != 0)
+                .filter_map(|k| layout.thermal_term_index(k)),
         );
         hints.extend(crate::calib::observability::thermal_hints(
             layout,

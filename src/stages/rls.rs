@@ -19,7 +19,9 @@ use std::rc::Rc;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, InputEvents, Output, OutputPort};
-use crate::runtime::records::{segment_kind, CalibrationRecord, Record, RegressorRecord};
+use crate::runtime::records::{
+    segment_kind, CalibrationRecord, Record, RegressorRecord, THERMAL_NAMES,
+};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
 
@@ -330,18 +332,18 @@ fn thermal_terms(calibrator: &Calibrator, status: &Status, r: &mut CalibrationRe
         r.temp_levels = coverage.levels as u32;
     }
     let names = layout.names();
-    for axis in 0..3 {
-        let terms = [
-            (layout.scale_slope_index(axis), &mut r.std_thermal_scale),
-            (layout.bias_slope_index(axis), &mut r.std_thermal_bias),
-            (layout.bias_curvature_index(axis), &mut r.std_thermal_bias2),
+    for k in 0..THERMAL_NAMES.len() {
+        let Some(i) = layout.thermal_term_index(k) else {
+            continue;
+        };
+        let std = [
+            &mut r.std_thermal_scale,
+            &mut r.std_thermal_bias,
+            &mut r.std_thermal_bias2,
         ];
-        for (group, (index, std)) in terms.into_iter().enumerate() {
-            let Some(i) = index else { continue };
-            std[axis] = status.std[i];
-            if status.unobservable.contains(&names[i]) {
-                r.thermal_unobservable |= 1 << (3 * group + axis);
-            }
+        std[k / 3][k % 3] = status.std[i];
+        if status.unobservable.contains(&names[i]) {
+            r.thermal_unobservable |= 1 << k;
         }
     }
 }
