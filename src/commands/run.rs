@@ -705,6 +705,33 @@ fn terminal_size() -> Option<(usize, usize)> {
 mod tests {
     use super::*;
 
+    /// The thermal terms' σ count at the end of the range farthest from T_ref: a scale slope
+    /// known to 1e-5/°C over 10–50 °C about 25 °C is 1e-5·g·25 at 1 g.
+    #[test]
+    fn the_worst_error_takes_the_thermal_terms_at_the_far_end_of_the_range() {
+        let mut model = crate::calib::model::Model::identity();
+        model.thermal = Some(crate::calib::model::Drift {
+            t_ref: 25.0,
+            ..Default::default()
+        });
+        let mut record = CalibrationRecord::from_model(&model, 9.80665);
+        record.std_b = [1e-4; 3];
+        record.std_thermal_scale = [0.0, 1e-5, 0.0];
+        assert_eq!(
+            worst_error(&record),
+            1e-4,
+            "no range: no temperature to take them at"
+        );
+        record.temp_range = [10.0, 50.0];
+        assert!((worst_error(&record) - 1e-5 * 9.80665 * 25.0).abs() < 1e-15);
+        record.thermal = 0;
+        assert_eq!(
+            worst_error(&record),
+            1e-4,
+            "a plain estimate has no thermal terms"
+        );
+    }
+
     #[test]
     fn ranges_join_consecutive_numbers() {
         assert_eq!(ranges(&[3, 5, 6, 7, 8, 9, 12]), "3, 5–9, 12");
