@@ -183,41 +183,77 @@ pub fn dense<S: Simd>(
     output: &mut [Lanes],
 ) {
     let n_in = input.len();
-    let row = |o: usize| (&weights[o * n_in..(o + 1) * n_in], bias[o]);
-    let mut o = 0;
-    while o + TILE <= output.len() {
-        let rows = std::array::from_fn(|r| row(o + r));
-        dense_tile::<TILE, S>(s, rows, tanh_activation, input, &mut output[o..o + TILE]);
-        o += TILE;
-    }
-    while o < output.len() {
-        dense_tile::<1, S>(s, [row(o)], tanh_activation, input, &mut output[o..o + 1]);
-        o += 1;
-    }
+    assert!(weights.len() >= output.len() * n_in && bias.len() >= output.len());
+    // SAFETY: `tiled` asks for `o < output.len()` and `i < n_in` only, within the bounds
+    // just checked; a checked index here keeps the accumulators out of registers.
+    let weight = |o: usize, i: usize| unsafe { *weights.get_unchecked(o * n_in + i) };
+    let bias = |o: usize| unsafe { *bias.get_unchecked(o) };
+    tiled(s, weight, bias, tanh_activation, input, output);
 }
 
-/// `R` output neurons of a dense layer, accumulated in registers.
+/// A layer's deltas carried back to its inputs, `delta_in[i] = Σ_o weights[o·n_in + i]·delta[o]`,
+/// with `weights` as [`dense`] takes them: the transposed product, without a transposed copy.
 #[inline(always)]
-fn dense_tile<const R: usize, S: Simd>(
+pub fn dense_back<S: Simd>(s: S, weights: &[f32], delta: &[Lanes], delta_in: &mut [Lanes]) {
+    let n_in = delta_in.len();
+    assert!(weights.len() >= delta.len() * n_in);
+    // SAFETY: as in `dense`: `i < delta_in.len()` and `o < delta.len()`, checked just above.
+    let weight = |i: usize, o: usize| unsafe { *weights.get_unchecked(o * n_in + i) };
+    tiled(s, weight, |_| 0.0, false, delta, delta_in);
+}
+
+/// `output[o] = act(Σ_i weight(o, i)·input[i] + bias(o))` in tiles of outputs.
+#[inline(always)]
+fn tiled<S: Simd>(
     s: S,
-    rows: [(&[f32], f32); R],
+    weight: impl Fn(usize, usize) -> f32 + Copy,
+    bias: impl Fn(usize) -> f32 + Copy,
     tanh_activation: bool,
     input: &[Lanes],
     output: &mut [Lanes],
 ) {
-    let weights = rows.map(|(w, _)| &w[..input.len()]);
-    let mut acc = rows.map(|(_, b)| [s.splat(b); 2]);
+    let mut o = 0;
+    while o + TILE <= output.len() {
+        dense_tile::<TILE, S>(s, o, weight, bias, tanh_activation, input, &mut output[o..]);
+        o += TILE;
+    }
+    // The narrow layers (three outputs) keep their outputs in registers together too.
+    let out = &mut output[o..];
+    match out.len() {
+        3 => dense_tile::<3, S>(s, o, weight, bias, tanh_activation, input, out),
+        2 => dense_tile::<2, S>(s, o, weight, bias, tanh_activation, input, out),
+        1 => dense_tile::<1, S>(s, o, weight, bias, tanh_activation, input, out),
+        _ => {}
+    }
+}
+
+/// Output neurons `first..first + R`, accumulated in registers.
+#[inline(always)]
+fn dense_tile<const R: usize, S: Simd>(
+    s: S,
+    first: usize,
+    weight: impl Fn(usize, usize) -> f32,
+    bias: impl Fn(usize) -> f32,
+    tanh_activation: bool,
+    input: &[Lanes],
+    output: &mut [Lanes],
+) {
+    let mut acc: [[S::V; 2]; R] = std::array::from_fn(|r| [s.splat(bias(first + r)); 2]);
     for (i, x) in input.iter().enumerate() {
         let x = halves(x);
         let x = [s.load(&x[0]), s.load(&x[1])];
-        for (acc, w) in acc.iter_mut().zip(&weights) {
-            let w = s.splat(w[i]);
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let w = s.splat(weight(first + r, i));
             acc[0] = s.mul_add(w, x[0], acc[0]);
             acc[1] = s.mul_add(w, x[1], acc[1]);
         }
     }
-    for (acc, out) in acc.iter().zip(output) {
-        for (&v, out) in acc.iter().zip(halves_mut(out)) {
+    // Constant indices only: a loop bounded by `output.len()` would index `acc` at run time
+    // and so keep it in memory, a store per multiply-add in the loop above.
+    let output: &mut [Lanes; R] = (&mut output[..R]).try_into().expect("R outputs");
+    for r in 0..R {
+        for (h, out) in halves_mut(&mut output[r]).iter_mut().enumerate() {
+            let v = acc[r][h];
             let v = if tanh_activation { tanh(s, v) } else { v };
             s.store(v, out);
         }
@@ -240,7 +276,7 @@ pub fn tanh_backward<S: Simd>(s: S, delta: &mut [Lanes], h: &[Lanes]) {
 /// Weight gradient of one layer over a batch, `grad[o·n_in + i] = Σ_s delta[o]_s·input[i]_s`.
 /// `deltas` holds `n_out` lanes per block, block after block (padded lanes zero);
 /// `inputs` holds the same samples one after another, `n_in.div_ceil(8)` vectors each
-/// (zero past `n_in`). A tile of outputs × eight inputs stays in registers for the whole
+/// (zero past `n_in`). A tile of outputs × sixteen inputs stays in registers for the whole
 /// batch, so there are no horizontal sums.
 #[inline(always)]
 pub fn weight_gradient<S: Simd>(
@@ -251,54 +287,87 @@ pub fn weight_gradient<S: Simd>(
     n_out: usize,
 ) {
     let n_in = grad.len() / n_out;
-    let chunks = n_in.div_ceil(8);
-    for chunk in 0..chunks {
-        let columns = chunk * 8..(chunk * 8 + 8).min(n_in);
-        let column = inputs.iter().skip(chunk).step_by(chunks);
-        let mut store = |o: usize, acc: &[S::V]| {
-            for (r, &v) in acc.iter().enumerate() {
-                let mut values = [0.0; 8];
-                s.store(v, &mut values);
-                let row = &mut grad[(o + r) * n_in..(o + r + 1) * n_in];
-                row[columns.clone()].copy_from_slice(&values[..columns.len()]);
-            }
-        };
+    let vectors = n_in.div_ceil(8);
+    let at = Tile {
+        deltas,
+        inputs,
+        n_out,
+        vectors,
+    };
+    let mut chunk = 0;
+    while chunk < vectors {
+        let pair = chunk + 2 <= vectors;
         let mut o = 0;
         while o + TILE <= n_out {
-            store(
-                o,
-                &gradient_tile::<TILE, S>(s, deltas, n_out, o, column.clone()),
-            );
+            if pair {
+                at.gradient::<TILE, 2, S>(s, o, chunk, grad);
+            } else {
+                at.gradient::<TILE, 1, S>(s, o, chunk, grad);
+            }
             o += TILE;
         }
         while o < n_out {
-            store(
-                o,
-                &gradient_tile::<1, S>(s, deltas, n_out, o, column.clone()),
-            );
+            if pair {
+                at.gradient::<1, 2, S>(s, o, chunk, grad);
+            } else {
+                at.gradient::<1, 1, S>(s, o, chunk, grad);
+            }
             o += 1;
         }
+        chunk += if pair { 2 } else { 1 };
     }
 }
 
-/// Outputs `o..o + R` of [`weight_gradient`] for one column of eight inputs.
-#[inline(always)]
-fn gradient_tile<'a, const R: usize, S: Simd>(
-    s: S,
-    deltas: &[Lanes],
+/// What every tile of [`weight_gradient`] reads.
+#[derive(Clone, Copy)]
+struct Tile<'a> {
+    deltas: &'a [Lanes],
+    inputs: &'a [[f32; 8]],
     n_out: usize,
-    o: usize,
-    column: impl Iterator<Item = &'a [f32; 8]>,
-) -> [S::V; R] {
-    let mut acc = [s.splat(0.0); R];
-    for (sample, x) in column.enumerate() {
-        let x = s.load(x);
-        let block = &deltas[(sample / BLOCK) * n_out + o..][..R];
-        for (acc, d) in acc.iter_mut().zip(block) {
-            *acc = s.mul_add(s.splat(d[sample % BLOCK]), x, *acc);
+    /// Vectors of eight inputs per sample.
+    vectors: usize,
+}
+
+impl Tile<'_> {
+    /// Outputs `o..o + R` × `C` vectors of eight inputs from vector `chunk` on, into `grad`.
+    #[inline(always)]
+    fn gradient<const R: usize, const C: usize, S: Simd>(
+        self,
+        s: S,
+        o: usize,
+        chunk: usize,
+        grad: &mut [f32],
+    ) {
+        let mut acc = [[s.splat(0.0); C]; R];
+        for (sample, x) in self.inputs.chunks_exact(self.vectors).enumerate() {
+            let x: [S::V; C] = std::array::from_fn(|c| s.load(&x[chunk + c]));
+            let block = &self.deltas[(sample / BLOCK) * self.n_out + o..][..R];
+            for (acc, d) in acc.iter_mut().zip(block) {
+                let d = s.splat(d[sample % BLOCK]);
+                for (acc, &x) in acc.iter_mut().zip(&x) {
+                    *acc = s.mul_add(d, x, *acc);
+                }
+            }
+        }
+        let n_in = grad.len() / self.n_out;
+        for (r, acc) in acc.iter().enumerate() {
+            let row = &mut grad[(o + r) * n_in..(o + r + 1) * n_in];
+            for (c, &v) in acc.iter().enumerate() {
+                let start = (chunk + c) * 8;
+                match row.get_mut(start..start + 8) {
+                    Some(whole) => s.store(v, whole.try_into().expect("eight")),
+                    None => {
+                        // The last vector of a layer whose width is no multiple of eight.
+                        let mut values = [0.0; 8];
+                        s.store(v, &mut values);
+                        for (g, v) in row[start..].iter_mut().zip(values) {
+                            *g = v;
+                        }
+                    }
+                }
+            }
         }
     }
-    acc
 }
 
 /// Stores a block's activations sample by sample, `vectors` eight-lane vectors each (zero
@@ -366,7 +435,7 @@ mod tests {
 
     #[test]
     fn portable_and_dispatched_kernels_agree_with_a_naive_product() {
-        let (n_in, n_out, blocks) = (7, 6, 3);
+        let (n_in, n_out, blocks) = (19, 7, 3);
         let value = |k: usize| ((k * 7919) % 1000) as f32 / 500.0 - 1.0;
         let weights: Vec<f32> = (0..n_in * n_out).map(value).collect();
         let bias: Vec<f32> = (0..n_out).map(|k| value(k + 31)).collect();
@@ -382,7 +451,7 @@ mod tests {
 
         struct Run<'a>(&'a [f32], &'a [f32], &'a [Lanes], &'a [Lanes], &'a [Lanes]);
         impl Kernel for Run<'_> {
-            type Output = (Vec<Lanes>, Vec<f32>);
+            type Output = (Vec<Lanes>, Vec<f32>, Vec<Lanes>);
             fn run<S: Simd>(self, s: S) -> Self::Output {
                 let Run(weights, bias, input, deltas, inputs) = self;
                 let (n_in, n_out) = (input.len(), bias.len());
@@ -395,11 +464,13 @@ mod tests {
                 }
                 let mut grad = vec![0.0; n_in * n_out];
                 weight_gradient(s, deltas, &by_sample, &mut grad, n_out);
-                (output, grad)
+                let mut back = vec![[0.0; BLOCK]; n_in];
+                dense_back(s, weights, &deltas[..n_out], &mut back);
+                (output, grad, back)
             }
         }
         let args = || Run(&weights, &bias, &input, &deltas, &inputs);
-        for (output, grad) in [args().run(Portable), dispatch(args())] {
+        for (output, grad, back) in [args().run(Portable), dispatch(args())] {
             for o in 0..n_out {
                 for l in 0..BLOCK {
                     let z: f64 = f64::from(bias[o])
@@ -418,6 +489,15 @@ mod tests {
                     assert!((f64::from(grad[o * n_in + i]) - g).abs() < 1e-4, "{o} {i}");
                 }
             }
+            for i in 0..n_in {
+                for l in 0..BLOCK {
+                    let b: f64 = (0..n_out)
+                        .map(|o| f64::from(weights[o * n_in + i] * deltas[o][l]))
+                        .sum();
+                    assert!((f64::from(back[i][l]) - b).abs() < 1e-5, "back {i} {l}");
+                }
+            }
         }
     }
 }
+

@@ -373,8 +373,6 @@ struct TrainedLayer {
     tanh: bool,
     weights: Vec<f32>,
     bias: Vec<f32>,
-    /// `weights` transposed (inputs × outputs), for propagating deltas backwards.
-    transposed: Vec<f32>,
     weight_velocity: Vec<f32>,
     bias_velocity: Vec<f32>,
     weight_grad: Vec<f32>,
@@ -392,27 +390,16 @@ impl TrainedLayer {
         };
         let weights = uniform(inputs * outputs);
         let bias = uniform(outputs);
-        let mut layer = Self {
+        Self {
             inputs,
             outputs,
             tanh,
             weights,
             bias,
-            transposed: vec![0.0; inputs * outputs],
             weight_velocity: vec![0.0; inputs * outputs],
             bias_velocity: vec![0.0; outputs],
             weight_grad: vec![0.0; inputs * outputs],
             bias_grad: vec![0.0; outputs],
-        };
-        layer.transpose();
-        layer
-    }
-
-    fn transpose(&mut self) {
-        for o in 0..self.outputs {
-            for i in 0..self.inputs {
-                self.transposed[i * self.outputs + o] = self.weights[o * self.inputs + i];
-            }
         }
     }
 
@@ -430,7 +417,6 @@ impl TrainedLayer {
             &self.weight_grad,
         );
         update(&mut self.bias, &mut self.bias_velocity, &self.bias_grad);
-        self.transpose();
     }
 
     fn to_layer(&self) -> Layer {
@@ -457,7 +443,6 @@ struct Buffers {
     deltas: Vec<Vec<Lanes>>,
     sample_major: Vec<Vec<[f32; 8]>>,
     targets: Vec<Lanes>,
-    zeros: Vec<f32>,
 }
 
 impl Buffers {
@@ -472,7 +457,6 @@ impl Buffers {
                 .map(|&w| vec![[0.0; 8]; blocks * BLOCK * w.div_ceil(8)])
                 .collect(),
             targets: lanes(3),
-            zeros: vec![0.0; widths.iter().copied().max().unwrap_or(0)],
         }
     }
 }
@@ -601,14 +585,7 @@ fn backward<S: Simd>(s: S, layers: &mut [TrainedLayer], buffers: &mut Buffers, b
             .chunks_exact(n_out)
             .zip(previous.chunks_exact_mut(n_in));
         for ((delta, delta_in), activation) in blocks_delta.zip(blocks_in) {
-            kernel::dense(
-                s,
-                &layer.transposed,
-                &buffers.zeros[..n_in],
-                false,
-                delta,
-                delta_in,
-            );
+            kernel::dense_back(s, &layer.weights, delta, delta_in);
             // The previous layer is tanh.
             kernel::tanh_backward(s, delta_in, activation);
         }
