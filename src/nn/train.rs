@@ -63,7 +63,7 @@ impl Default for TrainConfig {
             mode: TrainMode::Paper,
             learning_rate: 0.2,
             momentum: 0.65,
-            epochs: 60,
+            epochs: 40,
             batch_size: 32,
             seed: 0,
             holdout_fraction: 0.1,
