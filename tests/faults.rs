@@ -1,7 +1,8 @@
 //! Fault injection into real pipelines: every built-in stage of the demo and a `command`
 //! stage (the lowpass example) stopped and continued (SIGSTOP, SIGCONT), terminated (SIGTERM)
 //! and killed (SIGKILL) at each phase of its life: as soon as it exists, right after it says
-//! it is ready, mid-run, and while the stream drains. Whatever happens, a run ends by itself
+//! it is ready, mid-run, and while the stream drains; and a writer killed while its reader is
+//! stopped far behind it. Whatever happens, a run ends by itself
 //! and either exits 0 with the fault-free calibration (every parameter within 1e-6, the same
 //! equations) or exits non-zero with an error line naming the stage. Never exit 0 with
 //! another calibration; never a hang.
@@ -184,7 +185,6 @@ fn eventually_fast(timeout: Duration, mut condition: impl FnMut() -> bool) -> bo
 /// Every fault at every phase of `stage`: each run ends, and either exits 0 with the
 /// fault-free calibration or fails naming the stage.
 fn every_fault_of(stage: &str) {
-    let clean = clean();
     let mut outcomes = Vec::new();
     for fault in [Fault::StopContinue, Fault::Terminate, Fault::Kill] {
         for phase in [Phase::Start, Phase::Ready, Phase::MidRun, Phase::Drain] {
@@ -193,41 +193,105 @@ fn every_fault_of(stage: &str) {
             let (status, log) = run_with(dir.path(), &what, |run| {
                 inject(run, dir.path(), stage, fault, phase)
             });
-            if status.success() {
-                let calibration = dir.path().join("calibration.json");
-                assert!(
-                    calibration.exists(),
-                    "{what}: exit 0 without a calibration:\n{log}"
-                );
-                let got = parameters(&calibration);
-                let worst = got
-                    .iter()
-                    .zip(&clean.parameters)
-                    .map(|(g, e)| (g - e).abs())
-                    .fold(0.0, f64::max);
-                assert!(
-                    worst <= 1e-6,
-                    "{what}: exit 0 with another calibration (largest difference {worst:e}):\n{log}"
-                );
-                assert_eq!(
-                    equations(&calibration),
-                    clean.equations,
-                    "{what}: exit 0 with other equations:\n{log}"
-                );
-                outcomes.push(format!("{what}: exit 0, the fault-free calibration"));
-            } else {
-                let error = log
-                    .lines()
-                    .rev()
-                    .find(|l| l.starts_with("error:"))
-                    .unwrap_or_else(|| panic!("{what}: failed without an error line:\n{log}"));
-                assert!(
-                    error.contains(&format!("`{stage}`")),
-                    "{what}: the error does not name the stage: {error}"
-                );
-                outcomes.push(format!("{what}: {error}"));
-            }
+            outcomes.push(verdict(&what, dir.path(), status, &log, &[stage]));
         }
+    }
+    eprintln!("{}", outcomes.join("\n"));
+}
+
+/// The rule every faulty run is held to: exit 0 with the fault-free calibration (every
+/// parameter within 1e-6, the same equations), or non-zero with an error line naming one of
+/// `stages`. Returns what the run did, for the test's log.
+fn verdict(
+    what: &str,
+    dir: &Path,
+    status: std::process::ExitStatus,
+    log: &str,
+    stages: &[&str],
+) -> String {
+    let clean = clean();
+    if status.success() {
+        let calibration = dir.join("calibration.json");
+        assert!(
+            calibration.exists(),
+            "{what}: exit 0 without a calibration:\n{log}"
+        );
+        let got = parameters(&calibration);
+        let worst = got
+            .iter()
+            .zip(&clean.parameters)
+            .map(|(g, e)| (g - e).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst <= 1e-6,
+            "{what}: exit 0 with another calibration (largest difference {worst:e}):\n{log}"
+        );
+        assert_eq!(
+            equations(&calibration),
+            clean.equations,
+            "{what}: exit 0 with other equations:\n{log}"
+        );
+        format!("{what}: exit 0, the fault-free calibration")
+    } else {
+        let error = log
+            .lines()
+            .rev()
+            .find(|l| l.starts_with("error:"))
+            .unwrap_or_else(|| panic!("{what}: failed without an error line:\n{log}"));
+        assert!(
+            stages.iter().any(|stage| error.contains(&format!("`{stage}`"))),
+            "{what}: the error names none of {stages:?}: {error}"
+        );
+        format!("{what}: {error}")
+    }
+}
+
+/// A writer killed while its reader is stopped and far behind: the reader holds a full
+/// buffer it has not read, the restarted writer must give it the rest from where it stands
+/// (its replay ring), and nothing may be lost, repeated or passed off as whole. For each
+/// lossless edge into a stage that checkpoints: the source into the user's stage, the
+/// user's stage into the detector, the detector into the integrator.
+#[test]
+fn a_writer_killed_while_its_reader_lags() {
+    let mut outcomes = Vec::new();
+    for (writer, reader) in [("source", "smooth"), ("smooth", "segment"), ("segment", "integrate")] {
+        let what = format!("{writer} killed while {reader} lags");
+        let dir = tempfile::tempdir().unwrap();
+        let total = clean().rows;
+        let (status, log) = run_with(dir.path(), &what, |run| {
+            let rows = || {
+                std::fs::read_to_string(recording_so_far(&dir.path().join("corrected.csv")))
+                    .map(|t| t.lines().count().saturating_sub(1))
+                    .unwrap_or(0)
+            };
+            // Early in the session, so that the writer still has most of its stream to send.
+            assert!(
+                eventually(Duration::from_secs(30), || rows() >= total / 20),
+                "{what}: the run never got under way"
+            );
+            let launcher = run.pid();
+            let pid = |stage| {
+                pid_of(launcher, stage)
+                    .unwrap_or_else(|| panic!("{what}: `{stage}` is gone already"))
+            };
+            let (writer_pid, reader_pid) = (pid(writer), pid(reader));
+            // SAFETY: plain signals to the launcher's own children.
+            unsafe { libc::kill(reader_pid, libc::SIGSTOP) };
+            // Long enough for the writer to fill the edge's buffer and block on it: 64 batches
+            // of at most 10 ms of samples each, at this speed about 0.6 s of the stream.
+            std::thread::sleep(Duration::from_millis(1500));
+            unsafe { libc::kill(writer_pid, libc::SIGKILL) };
+            // The launcher restarts the writer while the reader is still stopped.
+            assert!(
+                eventually(Duration::from_secs(10), || {
+                    pid_of(launcher, writer).is_some_and(|pid| pid != writer_pid)
+                }),
+                "{what}: the writer was not restarted"
+            );
+            std::thread::sleep(Duration::from_millis(500));
+            unsafe { libc::kill(reader_pid, libc::SIGCONT) };
+        });
+        outcomes.push(verdict(&what, dir.path(), status, &log, &[writer, reader]));
     }
     eprintln!("{}", outcomes.join("\n"));
 }
