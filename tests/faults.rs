@@ -239,7 +239,9 @@ fn verdict(
             .find(|l| l.starts_with("error:"))
             .unwrap_or_else(|| panic!("{what}: failed without an error line:\n{log}"));
         assert!(
-            stages.iter().any(|stage| error.contains(&format!("`{stage}`"))),
+            stages
+                .iter()
+                .any(|stage| error.contains(&format!("`{stage}`"))),
             "{what}: the error names none of {stages:?}: {error}"
         );
         format!("{what}: {error}")
@@ -254,7 +256,11 @@ fn verdict(
 #[test]
 fn a_writer_killed_while_its_reader_lags() {
     let mut outcomes = Vec::new();
-    for (writer, reader) in [("source", "smooth"), ("smooth", "segment"), ("segment", "integrate")] {
+    for (writer, reader) in [
+        ("source", "smooth"),
+        ("smooth", "segment"),
+        ("segment", "integrate"),
+    ] {
         let what = format!("{writer} killed while {reader} lags");
         let dir = tempfile::tempdir().unwrap();
         let total = clean().rows;
