@@ -11,9 +11,7 @@
 use std::path::PathBuf;
 use std::rc::Rc;
 
-use serde::Deserialize;
-
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::allan_file::AllanFile;
 use crate::noise::Recording;
 use crate::pipeline::{Access, PathKey};
@@ -39,34 +37,21 @@ pub const SPEC: KindSpec = KindSpec {
         required: false,
         help: "the Allan deviation and the noise figures so far, after every rewrite of `output`",
     }],
-    keys: &[
-        KeySpec {
-            name: "output",
-            default: KeyDefault::Required(ValueType::String),
-            help: "the ALLAN.json kept current (rewritten atomically)",
-        },
-        KeySpec {
-            name: "every",
-            default: KeyDefault::Float(60.0),
-            help: "seconds of recording between rewrites of `output` and progress lines in the log",
-        },
-        KeySpec {
-            name: "max_tau",
-            default: KeyDefault::Float(1000.0),
-            help: "longest averaging time, s; memory is 48 bytes per sample in it",
-        },
-    ],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[PathKey::new("output", Access::Replace)],
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    output: String,
-    every: f64,
-    max_tau: f64,
+stage_keys! {
+    struct Config {
+        output: String = KeyDefault::Required(ValueType::String),
+            "the ALLAN.json kept current (rewritten atomically)";
+        every: f64 = KeyDefault::Float(60.0),
+            "seconds of recording between rewrites of `output` and progress lines in the log";
+        max_tau: f64 = KeyDefault::Float(1000.0),
+            "longest averaging time, s; memory is 48 bytes per sample in it";
+    }
 }
 
 impl Keys for Config {

@@ -3,9 +3,7 @@
 
 use std::rc::Rc;
 
-use serde::Deserialize;
-
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, ValueType};
+use super::{KeyDefault, KeyError, Keys, KindSpec, PortSpec, Resume, ValueType};
 use crate::calib::model::Model;
 use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Access, PathKey};
@@ -39,20 +37,17 @@ pub const SPEC: KindSpec = KindSpec {
         required: false,
         help: "corrected samples (flag CORRECTED once a calibration is in use)",
     }],
-    keys: &[KeySpec {
-        name: "calibration",
-        default: KeyDefault::Optional(ValueType::String),
-        help: "a calibration JSON to start with (identity if absent)",
-    }],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[PathKey::new("calibration", Access::Read)],
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    calibration: Option<String>,
+stage_keys! {
+    struct Config {
+        calibration: Option<String> = KeyDefault::Optional(ValueType::String),
+            "a calibration JSON to start with (identity if absent)";
+    }
 }
 
 impl Keys for Config {

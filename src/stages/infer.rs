@@ -5,9 +5,7 @@ use std::path::PathBuf;
 use std::rc::Rc;
 use std::time::SystemTime;
 
-use serde::Deserialize;
-
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, Resume, ValueType};
+use super::{KeyDefault, KeyError, Keys, KindSpec, PortSpec, Resume, ValueType};
 use crate::nn::network::Network;
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
@@ -32,20 +30,17 @@ pub const SPEC: KindSpec = KindSpec {
         required: false,
         help: "the network's output (flag CORRECTED)",
     }],
-    keys: &[KeySpec {
-        name: "network",
-        default: KeyDefault::Required(ValueType::String),
-        help: "the network JSON; replace it atomically (as `calflow train` does) to switch",
-    }],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[PathKey::new("network", Access::Follow)],
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    network: String,
+stage_keys! {
+    struct Config {
+        network: String = KeyDefault::Required(ValueType::String),
+            "the network JSON; replace it atomically (as `calflow train` does) to switch";
+    }
 }
 
 impl Keys for Config {

@@ -1,6 +1,55 @@
 //! The stage kinds. Each file is one kind: its [`KindSpec`] (ports and keys, used to validate
 //! pipeline files and to write the reference in `docs/pipeline.md`) and its loop.
 
+/// Declares a stage kind's keys once: each key's name, Rust type, default (a [`KeyDefault`])
+/// and help give both the struct its table is deserialised into and the `SPECS` that its
+/// [`KindSpec::keys`] are (written twice, the two could disagree until a run-time parse).
+/// A key that is not a Rust identifier is written `field as "key"`. The struct's checks, its
+/// `impl Keys`, stay written by hand beside it.
+///
+/// ```ignore
+/// stage_keys! {
+///     struct Config {
+///         path: String = KeyDefault::Required(ValueType::String), "the CSV file";
+///         repeat as "loop": bool = KeyDefault::Bool(false), "start again at the end";
+///     }
+/// }
+/// ```
+macro_rules! stage_keys {
+    (
+        $(#[$meta:meta])*
+        struct $name:ident {
+            $($field:ident $(as $key:literal)?: $ty:ty = $default:expr, $help:literal;)*
+        }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct $name {
+            $(
+                #[doc = $help]
+                $(#[serde(rename = $key)])?
+                $field: $ty,
+            )*
+        }
+
+        impl $name {
+            /// The keys, in the order `calflow stage` and the docs show them.
+            const SPECS: &'static [$crate::stages::KeySpec] = &[$($crate::stages::KeySpec {
+                name: stage_keys!(@key $field $($key)?),
+                default: $default,
+                help: $help,
+            },)*];
+        }
+    };
+    (@key $field:ident $key:literal) => {
+        $key
+    };
+    (@key $field:ident) => {
+        stringify!($field)
+    };
+}
+
 pub mod allan;
 pub mod command;
 pub mod correct;
@@ -351,4 +400,42 @@ pub(crate) fn test_regressors() -> (
         crate::runtime::driver::Ending::Finished
     );
     (integrate.received("regressors"), scenario)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A value of `value_type` for a key with no default.
+    fn sample(value_type: ValueType) -> toml::Value {
+        match value_type {
+            ValueType::Float => toml::Value::Float(100.0),
+            ValueType::Integer => toml::Value::Integer(1),
+            ValueType::String => toml::Value::String("sample".into()),
+            ValueType::Bool => toml::Value::Boolean(false),
+            ValueType::Array => toml::Value::Array(Vec::new()),
+            ValueType::Table => toml::Value::Table(toml::Table::new()),
+        }
+    }
+
+    /// Every kind's keys as its spec declares them (defaults, and a value of the declared type
+    /// where there is none) are what its struct parses and its checks accept: a key's name,
+    /// type or default that the two disagree on fails here, not in a user's pipeline.
+    #[test]
+    fn every_kind_takes_its_own_defaults() {
+        for kind in kinds() {
+            let table: toml::Table = kind
+                .keys
+                .iter()
+                .filter_map(|key| match key.default {
+                    KeyDefault::Optional(_) => None,
+                    KeyDefault::Required(t) => Some((key.name.to_string(), sample(t))),
+                    default => Some((key.name.to_string(), default.value().unwrap())),
+                })
+                .collect();
+            if let Err(e) = (kind.check)(&table, Checks::Values) {
+                panic!("kind `{}`: its own defaults are refused: {e}", kind.kind);
+            }
+        }
+    }
 }

@@ -11,7 +11,7 @@ use std::rc::Rc;
 
 use serde::{Deserialize, Serialize};
 
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::csv::Layout;
 use crate::io::streamed::{Progress, Streamed};
 use crate::pipeline::{Access, PathKey};
@@ -32,20 +32,17 @@ pub const SPEC: KindSpec = KindSpec {
         help: "the stream to record",
     }],
     outputs: &[],
-    keys: &[KeySpec {
-        name: "path",
-        default: KeyDefault::Required(ValueType::String),
-        help: "the CSV file to write, replaced once the stream has ended whole (a failed run's rows go to NAME.partial.csv)",
-    }],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[PathKey::new("path", Access::Stream)],
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    path: String,
+stage_keys! {
+    struct Config {
+        path: String = KeyDefault::Required(ValueType::String),
+            "the CSV file to write, replaced once the stream has ended whole (a failed run's rows go to NAME.partial.csv)";
+    }
 }
 
 impl Keys for Config {

@@ -1,9 +1,7 @@
 //! `kind = "replay"`: a sample CSV at its recorded rate (times `speed`), or as fast as
 //! possible, optionally looping. Without `loop`, the end of the file ends the pipeline.
 
-use serde::Deserialize;
-
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, Keys, KindSpec, PortSpec, ValueType};
 use crate::io::csv::{read, Units};
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::Ending;
@@ -21,41 +19,23 @@ pub const SPEC: KindSpec = KindSpec {
         required: false,
         help: "the file's samples",
     }],
-    keys: &[
-        KeySpec {
-            name: "path",
-            default: KeyDefault::Required(ValueType::String),
-            help: "the CSV file (relative to the working directory)",
-        },
-        KeySpec {
-            name: "speed",
-            default: KeyDefault::Float(1.0),
-            help: "1 real time, 20 twenty times faster, 0 as fast as possible",
-        },
-        KeySpec {
-            name: "loop",
-            default: KeyDefault::Bool(false),
-            help: "start again at the end of the file (the run then never ends by itself)",
-        },
-        KeySpec {
-            name: "batch",
-            default: KeyDefault::Integer(256),
-            help: "most samples per published batch",
-        },
-    ],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[PathKey::new("path", Access::Read)],
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    path: String,
-    speed: f64,
-    #[serde(rename = "loop")]
-    repeat: bool,
-    batch: i64,
+stage_keys! {
+    struct Config {
+        path: String = KeyDefault::Required(ValueType::String),
+            "the CSV file (relative to the working directory)";
+        speed: f64 = KeyDefault::Float(1.0),
+            "1 real time, 20 twenty times faster, 0 as fast as possible";
+        repeat as "loop": bool = KeyDefault::Bool(false),
+            "start again at the end of the file (the run then never ends by itself)";
+        batch: i64 = KeyDefault::Integer(256),
+            "most samples per published batch";
+    }
 }
 
 impl Keys for Config {

@@ -8,7 +8,7 @@ use std::time::SystemTime;
 
 use serde::{Deserialize, Serialize};
 
-use super::{KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType};
+use super::{KeyDefault, KeyError, Keys, KindSpec, PortSpec, ValueType};
 use crate::calib::calibrator::{Calibrator, CalibratorConfig, Status};
 use crate::calib::params::{ModelKind, Thermal};
 use crate::calib::references::{check_face_angle, Faces};
@@ -44,68 +44,7 @@ pub const SPEC: KindSpec = KindSpec {
         required: false,
         help: "the estimate after every update, with standard deviations",
     }],
-    keys: &[
-        KeySpec {
-            name: "references",
-            default: KeyDefault::Str("live"),
-            help: "a references TOML (re-read when it changes), `live` for `calflow mark`, or `none`: every rest of unknown orientation",
-        },
-        KeySpec {
-            name: "output",
-            default: KeyDefault::Optional(ValueType::String),
-            help: "the calibration JSON kept current (rewritten atomically after each update)",
-        },
-        KeySpec {
-            name: "state",
-            default: KeyDefault::Optional(ValueType::String),
-            help: "where the estimate is saved for a later session (the one it replaces is kept as NAME.prev)",
-        },
-        KeySpec {
-            name: "resume",
-            default: KeyDefault::Bool(false),
-            help: "start from the estimate saved in `state` (made under the same model, thermal, gravity, forgetting, rail_up, faces and face_angle) instead of afresh",
-        },
-        KeySpec {
-            name: "model",
-            default: KeyDefault::Str("quadratic"),
-            help: "linear (T, b), quadratic (T, diagonal S, b) or full (T, S, b)",
-        },
-        KeySpec {
-            name: "thermal",
-            default: KeyDefault::Str("none"),
-            help: "temperature terms: none, linear (scale and bias linear in temperature) or quadratic (bias quadratic); needs samples with `temp` (docs/thermal.md)",
-        },
-        KeySpec {
-            name: "gravity",
-            default: KeyDefault::Float(crate::calib::model::STANDARD_GRAVITY),
-            help: "local gravity, m/s^2",
-        },
-        KeySpec {
-            name: "forgetting",
-            default: KeyDefault::Float(1.0),
-            help: "forgetting factor in (0, 1]; below 1 tracks slow drift",
-        },
-        KeySpec {
-            name: "sensor",
-            default: KeyDefault::Optional(ValueType::String),
-            help: "the sensor's id, written into the calibration JSON",
-        },
-        KeySpec {
-            name: "rail_up",
-            default: KeyDefault::Str("+z"),
-            help: "the face up at the rests of the rail, or `unknown`",
-        },
-        KeySpec {
-            name: "faces",
-            default: KeyDefault::Str("marked"),
-            help: "`marked`: only references declare a rest's face; `auto`: a rest no reference declares is declared the face its mean points to, when within `face_angle` of a sensor axis",
-        },
-        KeySpec {
-            name: "face_angle",
-            default: KeyDefault::Float(crate::calib::references::DEFAULT_FACE_ANGLE),
-            help: "`faces = \"auto\"`: how far a rest's mean may point from a sensor axis, degrees (at most 45)",
-        },
-    ],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[
         PathKey {
@@ -118,21 +57,33 @@ pub const SPEC: KindSpec = KindSpec {
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    references: String,
-    output: Option<String>,
-    state: Option<String>,
-    resume: bool,
-    model: String,
-    thermal: String,
-    gravity: f64,
-    forgetting: f64,
-    rail_up: String,
-    sensor: Option<String>,
-    faces: String,
-    face_angle: f64,
+stage_keys! {
+    struct Config {
+        references: String = KeyDefault::Str("live"),
+            "a references TOML (re-read when it changes), `live` for `calflow mark`, or `none`: every rest of unknown orientation";
+        output: Option<String> = KeyDefault::Optional(ValueType::String),
+            "the calibration JSON kept current (rewritten atomically after each update)";
+        state: Option<String> = KeyDefault::Optional(ValueType::String),
+            "where the estimate is saved for a later session (the one it replaces is kept as NAME.prev)";
+        resume: bool = KeyDefault::Bool(false),
+            "start from the estimate saved in `state` (made under the same model, thermal, gravity, forgetting, rail_up, faces and face_angle) instead of afresh";
+        model: String = KeyDefault::Str("quadratic"),
+            "linear (T, b), quadratic (T, diagonal S, b) or full (T, S, b)";
+        thermal: String = KeyDefault::Str("none"),
+            "temperature terms: none, linear (scale and bias linear in temperature) or quadratic (bias quadratic); needs samples with `temp` (docs/thermal.md)";
+        gravity: f64 = KeyDefault::Float(crate::calib::model::STANDARD_GRAVITY),
+            "local gravity, m/s^2";
+        forgetting: f64 = KeyDefault::Float(1.0),
+            "forgetting factor in (0, 1]; below 1 tracks slow drift";
+        sensor: Option<String> = KeyDefault::Optional(ValueType::String),
+            "the sensor's id, written into the calibration JSON";
+        rail_up: String = KeyDefault::Str("+z"),
+            "the face up at the rests of the rail, or `unknown`";
+        faces: String = KeyDefault::Str("marked"),
+            "`marked`: only references declare a rest's face; `auto`: a rest no reference declares is declared the face its mean points to, when within `face_angle` of a sensor axis";
+        face_angle: f64 = KeyDefault::Float(crate::calib::references::DEFAULT_FACE_ANGLE),
+            "`faces = \"auto\"`: how far a rest's mean may point from a sensor axis, degrees (at most 45)";
+    }
 }
 
 impl Config {

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use std::rc::Rc;
 
-use super::{in_range, positive, KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec};
+use super::{in_range, positive, KeyDefault, KeyError, Keys, KindSpec, PortSpec};
 use crate::calib::detector::{Activity, Detector, DetectorConfig, Segment};
 use crate::runtime::driver::{drive, stats, Ending, Stage, Step};
 use crate::runtime::port::{Input, InputEvents, Output, OutputPort};
@@ -39,52 +39,27 @@ pub const SPEC: KindSpec = KindSpec {
             help: "each rest (mean, std, count, times) and motion (start, end) once it has ended",
         },
     ],
-    keys: &[
-        KeySpec {
-            name: "window",
-            default: KeyDefault::Float(DetectorConfig::DEFAULT.window),
-            help: "variance window, s",
-        },
-        KeySpec {
-            name: "learn",
-            default: KeyDefault::Float(DetectorConfig::DEFAULT.learn),
-            help: "initial rest over which the noise is learned, s",
-        },
-        KeySpec {
-            name: "motion_ratio",
-            default: KeyDefault::Float(DetectorConfig::DEFAULT.motion_ratio),
-            help: "window variance over noise variance that starts a motion",
-        },
-        KeySpec {
-            name: "rest_ratio",
-            default: KeyDefault::Float(DetectorConfig::DEFAULT.rest_ratio),
-            help: "ratio below which a rest may begin (hysteresis)",
-        },
-        KeySpec {
-            name: "min_rest",
-            default: KeyDefault::Float(DetectorConfig::DEFAULT.min_rest),
-            help: "shortest rest, s",
-        },
-        KeySpec {
-            name: "min_motion",
-            default: KeyDefault::Float(DetectorConfig::DEFAULT.min_motion),
-            help: "shortest motion, s (shorter disturbances stay part of the rest)",
-        },
-    ],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[],
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    window: f64,
-    learn: f64,
-    motion_ratio: f64,
-    rest_ratio: f64,
-    min_rest: f64,
-    min_motion: f64,
+stage_keys! {
+    struct Config {
+        window: f64 = KeyDefault::Float(DetectorConfig::DEFAULT.window),
+            "variance window, s";
+        learn: f64 = KeyDefault::Float(DetectorConfig::DEFAULT.learn),
+            "initial rest over which the noise is learned, s";
+        motion_ratio: f64 = KeyDefault::Float(DetectorConfig::DEFAULT.motion_ratio),
+            "window variance over noise variance that starts a motion";
+        rest_ratio: f64 = KeyDefault::Float(DetectorConfig::DEFAULT.rest_ratio),
+            "ratio below which a rest may begin (hysteresis)";
+        min_rest: f64 = KeyDefault::Float(DetectorConfig::DEFAULT.min_rest),
+            "shortest rest, s";
+        min_motion: f64 = KeyDefault::Float(DetectorConfig::DEFAULT.min_motion),
+            "shortest motion, s (shorter disturbances stay part of the rest)";
+    }
 }
 
 impl Keys for Config {

@@ -2,11 +2,9 @@
 //! six-face tumble), the same followed by a chamber's temperature ramp, or a two-axis-table
 //! run, from a sensor whose true calibration is known.
 
-use serde::Deserialize;
-
 use super::source::Pacer;
 use super::{
-    in_range, one_of, positive, KeyDefault, KeyError, KeySpec, Keys, KindSpec, PortSpec, ValueType,
+    in_range, one_of, positive, KeyDefault, KeyError, Keys, KindSpec, PortSpec, ValueType,
 };
 use crate::calib::model::STANDARD_GRAVITY;
 use crate::io::references;
@@ -30,63 +28,7 @@ pub const SPEC: KindSpec = KindSpec {
         required: false,
         help: "the simulated sensor's readings",
     }],
-    keys: &[
-        KeySpec {
-            name: "scenario",
-            default: KeyDefault::Str("rail"),
-            help: "rail; thermal (the rail at 25 °C by a sensor that drifts with temperature, then six-face rounds while a chamber ramps 10 → 50 °C, 803 s; docs/thermal.md); table-train or table-verify",
-        },
-        KeySpec {
-            name: "seed",
-            default: KeyDefault::Integer(1),
-            help: "selects the sensor's true calibration, the motion and the noise",
-        },
-        KeySpec {
-            name: "speed",
-            default: KeyDefault::Float(1.0),
-            help: "1 real time, 20 twenty times faster, 0 as fast as possible",
-        },
-        KeySpec {
-            name: "clock",
-            default: KeyDefault::Str("session"),
-            help: "session: `t` counts seconds from the session's start; monotonic: `t` is the host's CLOCK_MONOTONIC when the sample is due, as a sensor read live by this host (real time only, speed = 1), so a tap can measure each sample's latency",
-        },
-        KeySpec {
-            name: "rate",
-            default: KeyDefault::Float(200.0),
-            help: "sample rate, Hz",
-        },
-        KeySpec {
-            name: "noise",
-            default: KeyDefault::Float(0.02),
-            help: "white noise of the sensor, m/s^2 (standard deviation)",
-        },
-        KeySpec {
-            name: "tumble",
-            default: KeyDefault::Bool(true),
-            help: "rail and thermal: end the rail run with the six-face tumble",
-        },
-        KeySpec {
-            name: "loop",
-            default: KeyDefault::Bool(false),
-            help: "repeat the run for ever (continuous calibration); the run then never ends by itself",
-        },
-        KeySpec {
-            name: "batch",
-            default: KeyDefault::Integer(256),
-            help: "most samples per published batch",
-        },
-        KeySpec {
-            name: "truth",
-            default: KeyDefault::Optional(ValueType::String),
-            help: "write the true calibration and motion times here (calibration JSON)",
-        },
-        KeySpec {
-            name: "references",
-            default: KeyDefault::Optional(ValueType::String),
-            help: "rail and thermal: write the references of every motion here (references TOML)",
-        },
-    ],
+    keys: Config::SPECS,
     check: super::check::<Config>,
     paths: &[
         PathKey::new("truth", Access::Replace),
@@ -95,21 +37,31 @@ pub const SPEC: KindSpec = KindSpec {
     run: Some(run),
 };
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Config {
-    scenario: String,
-    seed: i64,
-    speed: f64,
-    clock: String,
-    rate: f64,
-    noise: f64,
-    tumble: bool,
-    #[serde(rename = "loop")]
-    repeat: bool,
-    batch: i64,
-    truth: Option<String>,
-    references: Option<String>,
+stage_keys! {
+    struct Config {
+        scenario: String = KeyDefault::Str("rail"),
+            "rail; thermal (the rail at 25 °C by a sensor that drifts with temperature, then six-face rounds while a chamber ramps 10 → 50 °C, 803 s; docs/thermal.md); table-train or table-verify";
+        seed: i64 = KeyDefault::Integer(1),
+            "selects the sensor's true calibration, the motion and the noise";
+        speed: f64 = KeyDefault::Float(1.0),
+            "1 real time, 20 twenty times faster, 0 as fast as possible";
+        clock: String = KeyDefault::Str("session"),
+            "session: `t` counts seconds from the session's start; monotonic: `t` is the host's CLOCK_MONOTONIC when the sample is due, as a sensor read live by this host (real time only, speed = 1), so a tap can measure each sample's latency";
+        rate: f64 = KeyDefault::Float(200.0),
+            "sample rate, Hz";
+        noise: f64 = KeyDefault::Float(0.02),
+            "white noise of the sensor, m/s^2 (standard deviation)";
+        tumble: bool = KeyDefault::Bool(true),
+            "rail and thermal: end the rail run with the six-face tumble";
+        repeat as "loop": bool = KeyDefault::Bool(false),
+            "repeat the run for ever (continuous calibration); the run then never ends by itself";
+        batch: i64 = KeyDefault::Integer(256),
+            "most samples per published batch";
+        truth: Option<String> = KeyDefault::Optional(ValueType::String),
+            "write the true calibration and motion times here (calibration JSON)";
+        references: Option<String> = KeyDefault::Optional(ValueType::String),
+            "rail and thermal: write the references of every motion here (references TOML)";
+    }
 }
 
 /// The readings and truth of the configured run.
