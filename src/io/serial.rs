@@ -41,6 +41,7 @@ use crate::io::line::{
     Timestamp,
 };
 use crate::runtime::records::Sample;
+use crate::stages::{KeyDefault, ValueType};
 
 /// What the device sends.
 #[derive(Debug, Clone, PartialEq)]
@@ -87,14 +88,14 @@ impl SerialConfig {
     }
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Deserialize)]
 #[serde(rename_all = "lowercase")]
 enum RawFormat {
     Text,
     Binary,
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Deserialize)]
 #[serde(rename_all = "lowercase")]
 enum RawTimestamp {
     None,
@@ -103,7 +104,7 @@ enum RawTimestamp {
     Millis,
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Clone, Copy, Deserialize)]
 enum RawUnits {
     #[serde(rename = "m/s^2")]
     MetresPerSecond2,
@@ -113,7 +114,7 @@ enum RawUnits {
     Counts,
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Deserialize)]
 #[serde(rename_all = "lowercase")]
 enum RawParity {
     None,
@@ -121,7 +122,7 @@ enum RawParity {
     Odd,
 }
 
-#[derive(Deserialize)]
+#[derive(Debug, Deserialize)]
 #[serde(rename_all = "lowercase")]
 enum RawFlowControl {
     None,
@@ -129,68 +130,45 @@ enum RawFlowControl {
     Hardware,
 }
 
-/// The pipeline keys as written; [`SerialConfig`] is this, checked.
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawConfig {
-    port: String,
-    #[serde(default = "default_baud")]
-    baud: u32,
-    #[serde(default = "default_data_bits")]
-    data_bits: u8,
-    #[serde(default = "default_parity")]
-    parity: RawParity,
-    #[serde(default = "default_stop_bits")]
-    stop_bits: u8,
-    #[serde(default = "default_flow_control")]
-    flow_control: RawFlowControl,
-    rate: f64,
-    #[serde(default = "default_format")]
-    format: RawFormat,
-    columns: Option<Vec<Column>>,
-    timestamp: Option<RawTimestamp>,
-    wrap_bits: Option<u32>,
-    #[serde(default = "default_units")]
-    units: RawUnits,
-    scale: Option<[f64; 3]>,
-    offset: Option<[f64; 3]>,
-    #[serde(default = "default_reopen_initial")]
-    reopen_initial: f64,
-    #[serde(default = "default_reopen_max")]
-    reopen_max: f64,
-    #[serde(default = "default_queue")]
-    queue: usize,
-}
-
-fn default_baud() -> u32 {
-    115_200
-}
-fn default_data_bits() -> u8 {
-    8
-}
-fn default_parity() -> RawParity {
-    RawParity::None
-}
-fn default_stop_bits() -> u8 {
-    1
-}
-fn default_flow_control() -> RawFlowControl {
-    RawFlowControl::None
-}
-fn default_format() -> RawFormat {
-    RawFormat::Text
-}
-fn default_units() -> RawUnits {
-    RawUnits::MetresPerSecond2
-}
-fn default_reopen_initial() -> f64 {
-    0.1
-}
-fn default_reopen_max() -> f64 {
-    5.0
-}
-fn default_queue() -> usize {
-    8192
+crate::stages::stage_keys! {
+    /// The pipeline keys as written; [`SerialConfig`] is this, checked. Its `SPECS` are all
+    /// the `serial` stage's keys but `batch`.
+    pub(crate) struct RawConfig {
+        port: String = KeyDefault::Required(ValueType::String),
+            "the device, e.g. /dev/ttyACM0";
+        rate: f64 = KeyDefault::Required(ValueType::Float),
+            "samples per second the device sends";
+        baud: Option<u32> = KeyDefault::Optional(ValueType::Integer),
+            "baud rate (115200)";
+        data_bits: Option<u8> = KeyDefault::Optional(ValueType::Integer),
+            "5, 6, 7 or 8 (8)";
+        parity: Option<RawParity> = KeyDefault::Optional(ValueType::String),
+            "none, even or odd (none)";
+        stop_bits: Option<u8> = KeyDefault::Optional(ValueType::Integer),
+            "1 or 2 (1)";
+        flow_control: Option<RawFlowControl> = KeyDefault::Optional(ValueType::String),
+            "none, software or hardware (none)";
+        format: Option<RawFormat> = KeyDefault::Optional(ValueType::String),
+            "text or binary (text)";
+        columns: Option<Vec<Column>> = KeyDefault::Optional(ValueType::Array),
+            "text: which column is which: t ax ay az temp _ (from the header, else ax ay az)";
+        timestamp: Option<RawTimestamp> = KeyDefault::Optional(ValueType::String),
+            "text: none, seconds, micros or millis (none: receive time smoothed by rate)";
+        wrap_bits: Option<u32> = KeyDefault::Optional(ValueType::Integer),
+            "micros/millis: the counter's width (32)";
+        units: Option<RawUnits> = KeyDefault::Optional(ValueType::String),
+            "m/s^2, g or counts (m/s^2)";
+        scale: Option<[f64; 3]> = KeyDefault::Optional(ValueType::Array),
+            "counts: counts per m/s^2, per axis";
+        offset: Option<[f64; 3]> = KeyDefault::Optional(ValueType::Array),
+            "counts: the zero, per axis ([0, 0, 0])";
+        reopen_initial: Option<f64> = KeyDefault::Optional(ValueType::Float),
+            "seconds before the first reopen of a vanished device (0.1), doubling";
+        reopen_max: Option<f64> = KeyDefault::Optional(ValueType::Float),
+            "longest wait between reopens, seconds (5)";
+        queue: Option<usize> = KeyDefault::Optional(ValueType::Integer),
+            "samples buffered between the reader thread and the stage (8192)";
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -221,22 +199,23 @@ impl TryFrom<RawConfig> for SerialConfig {
     type Error = ConfigError;
 
     fn try_from(raw: RawConfig) -> Result<Self, ConfigError> {
-        let data_bits = match raw.data_bits {
+        let data_bits = match raw.data_bits.unwrap_or(8) {
             5 => DataBits::Five,
             6 => DataBits::Six,
             7 => DataBits::Seven,
             8 => DataBits::Eight,
             other => return Err(ConfigError::DataBits(other)),
         };
-        let stop_bits = match raw.stop_bits {
+        let stop_bits = match raw.stop_bits.unwrap_or(1) {
             1 => StopBits::One,
             2 => StopBits::Two,
             other => return Err(ConfigError::StopBits(other)),
         };
-        if raw.baud == 0 {
+        let baud = raw.baud.unwrap_or(115_200);
+        if baud == 0 {
             return Err(ConfigError::Baud);
         }
-        let units = match raw.units {
+        let units = match raw.units.unwrap_or(RawUnits::MetresPerSecond2) {
             RawUnits::MetresPerSecond2 | RawUnits::G => {
                 if raw.scale.is_some() {
                     return Err(ConfigError::CountsOnly("scale"));
@@ -244,7 +223,7 @@ impl TryFrom<RawConfig> for SerialConfig {
                 if raw.offset.is_some() {
                     return Err(ConfigError::CountsOnly("offset"));
                 }
-                if matches!(raw.units, RawUnits::G) {
+                if matches!(raw.units, Some(RawUnits::G)) {
                     Units::G
                 } else {
                     Units::MetresPerSecond2
@@ -257,7 +236,7 @@ impl TryFrom<RawConfig> for SerialConfig {
         };
         check_units(&units)?;
         check_rate(raw.rate)?;
-        let format = match raw.format {
+        let format = match raw.format.unwrap_or(RawFormat::Text) {
             RawFormat::Binary => {
                 if raw.columns.is_some() {
                     return Err(ConfigError::TextOnly("columns"));
@@ -289,28 +268,30 @@ impl TryFrom<RawConfig> for SerialConfig {
             }
         };
         let seconds = |s: f64| Duration::try_from_secs_f64(s).ok().filter(|d| !d.is_zero());
-        let (Some(reopen_initial), Some(reopen_max)) =
-            (seconds(raw.reopen_initial), seconds(raw.reopen_max))
-        else {
+        let (Some(reopen_initial), Some(reopen_max)) = (
+            seconds(raw.reopen_initial.unwrap_or(0.1)),
+            seconds(raw.reopen_max.unwrap_or(5.0)),
+        ) else {
             return Err(ConfigError::Reopen);
         };
         if reopen_initial > reopen_max {
             return Err(ConfigError::Reopen);
         }
-        if raw.queue == 0 {
+        let queue = raw.queue.unwrap_or(8192);
+        if queue == 0 {
             return Err(ConfigError::Queue);
         }
         Ok(Self {
             port: raw.port,
-            baud: raw.baud,
+            baud,
             data_bits,
-            parity: match raw.parity {
+            parity: match raw.parity.unwrap_or(RawParity::None) {
                 RawParity::None => Parity::None,
                 RawParity::Even => Parity::Even,
                 RawParity::Odd => Parity::Odd,
             },
             stop_bits,
-            flow_control: match raw.flow_control {
+            flow_control: match raw.flow_control.unwrap_or(RawFlowControl::None) {
                 RawFlowControl::None => FlowControl::None,
                 RawFlowControl::Software => FlowControl::Software,
                 RawFlowControl::Hardware => FlowControl::Hardware,
@@ -319,7 +300,7 @@ impl TryFrom<RawConfig> for SerialConfig {
             format,
             reopen_initial,
             reopen_max,
-            queue: raw.queue,
+            queue,
         })
     }
 }

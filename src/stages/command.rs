@@ -1,7 +1,8 @@
 //! `kind = "command"`: a user's own executable as a stage. The launcher runs it with the
 //! stage spec in `CALFLOW_STAGE_SPEC`; the program uses [`crate::runtime::stage::StageContext`]
 //! like any built-in stage (see `examples/lowpass`). Its inputs and outputs carry `Sample`
-//! records; keys other than those below are passed to the program untouched.
+//! records; keys other than those below are passed to the program untouched. The pipeline
+//! loader reads these itself (there is no struct of them to declare with `stage_keys!`).
 
 use super::{KeyDefault, KeySpec, KindSpec, ValueType};
 

@@ -2,10 +2,10 @@
 //! pipeline files and to write the reference in `docs/pipeline.md`) and its loop.
 
 /// Declares a stage kind's keys once: each key's name, Rust type, default (a [`KeyDefault`])
-/// and help give both the struct its table is deserialised into and the `SPECS` that its
-/// [`KindSpec::keys`] are (written twice, the two could disagree until a run-time parse).
-/// A key that is not a Rust identifier is written `field as "key"`. The struct's checks, its
-/// `impl Keys`, stay written by hand beside it.
+/// and help make both the struct its table is deserialised into and the `SPECS` its
+/// [`KindSpec::keys`] are. Written apart, the two could disagree on a key's name or type and
+/// only a run-time parse would tell. A key that is not a Rust identifier is written
+/// `field as "key"`. The struct's checks, its `impl Keys`, stay written by hand beside it.
 ///
 /// ```ignore
 /// stage_keys! {
@@ -18,14 +18,14 @@
 macro_rules! stage_keys {
     (
         $(#[$meta:meta])*
-        struct $name:ident {
+        $vis:vis struct $name:ident {
             $($field:ident $(as $key:literal)?: $ty:ty = $default:expr, $help:literal;)*
         }
     ) => {
         $(#[$meta])*
         #[derive(Debug, serde::Deserialize)]
         #[serde(deny_unknown_fields)]
-        struct $name {
+        $vis struct $name {
             $(
                 #[doc = $help]
                 $(#[serde(rename = $key)])?
@@ -35,8 +35,8 @@ macro_rules! stage_keys {
 
         impl $name {
             /// The keys, in the order `calflow stage` and the docs show them.
-            const SPECS: &'static [$crate::stages::KeySpec] = &[$($crate::stages::KeySpec {
-                name: stage_keys!(@key $field $($key)?),
+            $vis const SPECS: &'static [$crate::stages::KeySpec] = &[$($crate::stages::KeySpec {
+                name: $crate::stages::stage_keys!(@key $field $($key)?),
                 default: $default,
                 help: $help,
             },)*];
@@ -49,6 +49,7 @@ macro_rules! stage_keys {
         stringify!($field)
     };
 }
+pub(crate) use stage_keys;
 
 pub mod allan;
 pub mod command;

@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::RecvTimeoutError;
 
 use super::source::SourceCheckpoint;
-use super::{KeyDefault, KeySpec, Keys, KindSpec, PortSpec, ValueType};
-use crate::io::serial::{DeviceWait, SerialConfig, SerialSource};
+use super::{KeyDefault, KeySpec, Keys, KindSpec, PortSpec};
+use crate::io::serial::{DeviceWait, RawConfig, SerialConfig, SerialSource};
 use crate::pipeline::{Access, PathKey};
 use crate::runtime::checkpoint::MAX_UNSAVED;
 use crate::runtime::driver::{drive, pause, stats, Ending, Stage, Step};
@@ -18,13 +18,20 @@ use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
 use crate::runtime::status::StageStats;
 
-const fn optional(name: &'static str, value: ValueType, help: &'static str) -> KeySpec {
-    KeySpec {
-        name,
-        default: KeyDefault::Optional(value),
-        help,
+/// The serial port's keys, then `batch`.
+const KEYS: [KeySpec; RawConfig::SPECS.len() + 1] = {
+    let mut keys = [KeySpec {
+        name: "batch",
+        default: KeyDefault::Integer(64),
+        help: "most samples per published batch",
+    }; RawConfig::SPECS.len() + 1];
+    let mut i = 0;
+    while i < RawConfig::SPECS.len() {
+        keys[i] = RawConfig::SPECS[i];
+        i += 1;
     }
-}
+    keys
+};
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "serial",
@@ -37,74 +44,7 @@ pub const SPEC: KindSpec = KindSpec {
         required: false,
         help: "the device's samples, converted to m/s^2",
     }],
-    keys: &[
-        KeySpec {
-            name: "port",
-            default: KeyDefault::Required(ValueType::String),
-            help: "the device, e.g. /dev/ttyACM0",
-        },
-        KeySpec {
-            name: "rate",
-            default: KeyDefault::Required(ValueType::Float),
-            help: "samples per second the device sends",
-        },
-        optional("baud", ValueType::Integer, "baud rate (115200)"),
-        optional("data_bits", ValueType::Integer, "5, 6, 7 or 8 (8)"),
-        optional("parity", ValueType::String, "none, even or odd (none)"),
-        optional("stop_bits", ValueType::Integer, "1 or 2 (1)"),
-        optional(
-            "flow_control",
-            ValueType::String,
-            "none, software or hardware (none)",
-        ),
-        optional("format", ValueType::String, "text or binary (text)"),
-        optional(
-            "columns",
-            ValueType::Array,
-            "text: which column is which: t ax ay az temp _ (from the header, else ax ay az)",
-        ),
-        optional(
-            "timestamp",
-            ValueType::String,
-            "text: none, seconds, micros or millis (none: receive time smoothed by rate)",
-        ),
-        optional(
-            "wrap_bits",
-            ValueType::Integer,
-            "micros/millis: the counter's width (32)",
-        ),
-        optional("units", ValueType::String, "m/s^2, g or counts (m/s^2)"),
-        optional(
-            "scale",
-            ValueType::Array,
-            "counts: counts per m/s^2, per axis",
-        ),
-        optional(
-            "offset",
-            ValueType::Array,
-            "counts: the zero, per axis ([0, 0, 0])",
-        ),
-        optional(
-            "reopen_initial",
-            ValueType::Float,
-            "seconds before the first reopen of a vanished device (0.1), doubling",
-        ),
-        optional(
-            "reopen_max",
-            ValueType::Float,
-            "longest wait between reopens, seconds (5)",
-        ),
-        optional(
-            "queue",
-            ValueType::Integer,
-            "samples buffered between the reader thread and the stage (8192)",
-        ),
-        KeySpec {
-            name: "batch",
-            default: KeyDefault::Integer(64),
-            help: "most samples per published batch",
-        },
-    ],
+    keys: &KEYS,
     check: super::check::<Config>,
     paths: &[PathKey::new("port", Access::Read)],
     run: Some(run),
