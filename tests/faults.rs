@@ -185,6 +185,9 @@ fn eventually_fast(timeout: Duration, mut condition: impl FnMut() -> bool) -> bo
 /// Every fault at every phase of `stage`: each run ends, and either exits 0 with the
 /// fault-free calibration or fails naming the stage.
 fn every_fault_of(stage: &str) {
+    // The fault-free run first: made on demand inside a faulty run's injection, it would let
+    // that run end before its phase is looked for.
+    clean();
     let mut outcomes = Vec::new();
     for fault in [Fault::StopContinue, Fault::Terminate, Fault::Kill] {
         for phase in [Phase::Start, Phase::Ready, Phase::MidRun, Phase::Drain] {
