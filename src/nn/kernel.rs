@@ -185,7 +185,8 @@ pub fn dense<S: Simd>(
     let n_in = input.len();
     assert!(weights.len() >= output.len() * n_in && bias.len() >= output.len());
     // SAFETY: `tiled` asks for `o < output.len()` and `i < n_in` only, within the bounds
-    // just checked; a checked index here keeps the accumulators out of registers.
+    // just checked. Checked indexing put a compare and a branch beside every multiply-add
+    // of the innermost loop (seen in a profile; its cost alone was not measured).
     let weight = |o: usize, i: usize| unsafe { *weights.get_unchecked(o * n_in + i) };
     let bias = |o: usize| unsafe { *bias.get_unchecked(o) };
     tiled(s, weight, bias, tanh_activation, input, output);
