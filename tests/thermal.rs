@@ -418,7 +418,11 @@ fn the_thermal_pipeline_corrects_live_with_the_thermal_terms() {
     let offline = CalibrationFile::load(&dir.join("offline.json")).unwrap();
     let theta = |file: &CalibrationFile| {
         let thermal = file.thermal.clone().expect("thermal terms");
-        let mut theta: Vec<f64> = file.t.iter().flatten().chain(&file.b).copied().collect();
+        let mut theta: Vec<f64> = (file.t.iter().flatten())
+            .chain(file.s.iter().flatten())
+            .chain(&file.b)
+            .copied()
+            .collect();
         theta.extend(thermal.scale.iter().chain(&thermal.bias));
         theta.push(thermal.t_ref);
         theta

@@ -557,8 +557,8 @@ fn rest_face_lines(file: &CalibrationFile) -> Vec<String> {
     lines
 }
 
-/// The widest line [`listed`] makes, in characters: an 80-column terminal's and a log's
-/// line stay whole with the `[pipeline] ` prefix.
+/// The widest line [`listed`] makes, in characters: a log's line stays readable with its
+/// `[pipeline] ` prefix. A terminal narrower than this cuts the view's lines at its width.
 const LIST_WIDTH: usize = 100;
 
 /// `entries` joined by commas into lines of at most [`LIST_WIDTH`], the first labelled.

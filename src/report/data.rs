@@ -649,21 +649,16 @@ mod tests {
     use crate::calib::model::STANDARD_GRAVITY;
     use crate::io::csv::{write_samples, Layout as CsvLayout};
     use crate::runtime::records::Sample;
-    use crate::sim::{DriftConfig, Profile, RailConfig, SensorConfig};
+    use crate::sim::RailConfig;
 
     /// The simulator's thermal session (rail at 25 °C, then six-face rounds from 10 to
     /// 50 °C), calibrated with linear thermal terms, and its report's data; the truth too.
     fn thermal_report(dir: &Path) -> (Report, Model) {
         let config = RailConfig {
             seed: 7,
-            sensor: SensorConfig {
-                drift: DriftConfig::issue(),
-                ..SensorConfig::default()
-            },
-            temperature: Profile::issue_chamber(4.0),
-            thermal_rounds: true,
             ..RailConfig::default()
-        };
+        }
+        .thermal();
         let scenario = crate::sim::rail(&config).unwrap();
         let (csv, refs, cal) = (dir.join("s.csv"), dir.join("refs.toml"), dir.join("c.json"));
         let samples: Vec<Sample> = scenario.readings.iter().map(Sample::from).collect();

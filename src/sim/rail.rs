@@ -86,6 +86,22 @@ impl Default for RailConfig {
     }
 }
 
+impl RailConfig {
+    /// The `thermal` scenario as `calflow sim thermal` makes it by default: this run by the
+    /// issue's drifting sensor while the chamber ramps it, with six-face rounds.
+    pub fn thermal(self) -> Self {
+        Self {
+            sensor: SensorConfig {
+                drift: crate::sim::DriftConfig::issue(),
+                ..self.sensor
+            },
+            temperature: Profile::issue_chamber(crate::sim::CHAMBER_RATE),
+            thermal_rounds: true,
+            ..self
+        }
+    }
+}
+
 /// The rests of a thermal round, s: long enough for a rest's mean, short enough that the
 /// chamber moves little during one.
 const ROUND_REST: f64 = 3.0;

@@ -12,10 +12,7 @@ use crate::pipeline::{Access, PathKey};
 use crate::runtime::driver::Ending;
 use crate::runtime::records::{Record, Sample};
 use crate::runtime::stage::StageContext;
-use crate::sim::{
-    self, DriftConfig, Profile, RailConfig, SensorConfig, TableConfig, TableRun, Truth,
-    CHAMBER_RATE,
-};
+use crate::sim::{self, RailConfig, SensorConfig, TableConfig, TableRun, Truth};
 
 pub const SPEC: KindSpec = KindSpec {
     kind: "sim",
@@ -130,16 +127,7 @@ fn generate(config: &Config, stage: &str) -> anyhow::Result<(Vec<Sample>, Truth)
                 ..RailConfig::default()
             };
             let rail = match config.scenario.as_str() {
-                // As `calflow sim thermal` with its defaults.
-                "thermal" => RailConfig {
-                    sensor: SensorConfig {
-                        drift: DriftConfig::issue(),
-                        ..rail.sensor.clone()
-                    },
-                    temperature: Profile::issue_chamber(CHAMBER_RATE),
-                    thermal_rounds: true,
-                    ..rail
-                },
+                "thermal" => rail.thermal(),
                 _ => rail,
             };
             let scenario = sim::rail(&rail).map_err(invalid)?;
