@@ -163,6 +163,8 @@ pub struct Status {
     pub unobservable: Vec<String>,
     /// Which motions would determine them.
     pub hints: Vec<String>,
+    /// The temperatures of the rests that gave equations, if any had one.
+    pub coverage: Option<observability::Coverage>,
     pub updates: u64,
 }
 
@@ -513,12 +515,10 @@ impl Calibrator {
             || self.config.faces == Faces::Auto)
             .then(|| self.faces.iter().filter_map(RestFace::declared).collect());
         let mut hints = observability::hints(self.config.model, &poorly, declared.as_deref());
-        hints.extend(observability::thermal_hints(
-            layout,
-            &poorly,
-            self.temperature_coverage(),
-        ));
+        let coverage = self.temperature_coverage();
+        hints.extend(observability::thermal_hints(layout, &poorly, coverage));
         Status {
+            coverage,
             model: self.model(),
             unobservable: poorly.iter().map(|&i| names[i].clone()).collect(),
             hints,

@@ -278,7 +278,7 @@ fn record(state: &State, t: f64) -> CalibrationRecord {
 fn thermal_terms(calibrator: &Calibrator, status: &Status, r: &mut CalibrationRecord) {
     let layout = calibrator.config().layout();
     r.thermal = layout.thermal as u32;
-    if let Some(coverage) = calibrator.temperature_coverage() {
+    if let Some(coverage) = status.coverage {
         r.temp_range = [coverage.low, coverage.high];
         r.temp_levels = coverage.levels as u32;
     }
