@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # Soak: runs the demo's simulator pipeline at 1 kHz in real time, looping, for SECONDS, and
 # samples every stage's resident memory and CPU from /proc every PERIOD seconds. Prints one
-# table row per sample and, at the end, a verdict per stage: flat when the mean RSS of the last
-# third of the run is within 10 % (and 2 MiB) of the first third's.
+# table row per sample and, at the end, a verdict per stage: flat when the mean anonymous
+# memory of the last third of the run is within 10 % (or 2 MiB) of the first third's.
+#
+# Anonymous memory (RssAnon: heap and stacks) is where a leak grows. The whole RSS also
+# counts the executable's pages, read in the first time a path of code runs (the estimator's
+# first solve, hundreds of KiB at once), which is no growth of what the stage holds.
 #
 #   scripts/soak.sh SECONDS [PERIOD [NAME]]      (exit 0 flat, 1 growing, 2 run failed)
 #
@@ -34,7 +38,7 @@ stages() {
     done
 }
 
-printf 'time_s\tstage\tpid\trss_kib\tcpu_pct\n' | tee "$log"
+printf 'time_s\tstage\tpid\trss_kib\tanon_kib\tcpu_pct\n' | tee "$log"
 declare -A last_cpu
 start=$(date +%s)
 while (( $(date +%s) - start < seconds )); do
@@ -43,18 +47,19 @@ while (( $(date +%s) - start < seconds )); do
     while read -r stage pid; do
         [[ -r /proc/$pid/stat ]] || continue
         rss=$(awk '/^VmRSS/ {print $2}' /proc/"$pid"/status)
+        anon=$(awk '/^RssAnon/ {print $2}' /proc/"$pid"/status)
         cpu=$(awk '{print $14 + $15}' /proc/"$pid"/stat)
         prev=${last_cpu[$pid]:-$cpu}
         last_cpu[$pid]=$cpu
         pct=$(awk -v d=$((cpu - prev)) -v t="$ticks" -v p="$period" 'BEGIN {printf "%.1f", 100 * d / t / p}')
-        printf '%s\t%s\t%s\t%s\t%s\n' "$now" "$stage" "$pid" "$rss" "$pct" | tee -a "$log"
+        printf '%s\t%s\t%s\t%s\t%s\t%s\n' "$now" "$stage" "$pid" "$rss" "$anon" "$pct" | tee -a "$log"
     done < <(stages)
     sleep "$period"
 done
 
-# Verdict: mean RSS of the first and last thirds of the samples, per stage.
+# Verdict: mean anonymous memory of the first and last thirds of the samples, per stage.
 awk -F'\t' -v total="$seconds" '
-    NR > 1 { n[$2]++; t[$2, n[$2]] = $1; r[$2, n[$2]] = $4 }
+    NR > 1 { n[$2]++; t[$2, n[$2]] = $1; r[$2, n[$2]] = $5 }
     END {
         grew = 0
         for (s in n) {

@@ -1,5 +1,5 @@
 //! A short soak: `scripts/soak.sh` runs the demo's pipeline at 1 kHz in real time for 20 s and
-//! samples every stage's RSS and CPU once a second; no stage may grow or spin.
+//! samples every stage's memory and CPU once a second; no stage may grow or spin.
 
 mod common;
 
@@ -12,11 +12,14 @@ use common::*;
 
 const SECONDS: u32 = 20;
 
-/// RSS growth allowed between the mean of the first and of the last third of the samples.
-/// The two means are about 13 s apart: a stage that kept one 80-byte record per sample would
-/// grow ~1 MiB in that time, a batch or a chunk per send far more. What is seen without a
-/// leak is the heap warming up (vectors doubling, the estimator's first equations): at most
-/// 170 KiB, once, in a step.
+/// Growth of anonymous memory (heap and stacks, where a leak would be) allowed between the
+/// mean of the first and of the last third of the samples. The two means are about 13 s
+/// apart: a stage that kept one 80-byte record per sample would grow ~1 MiB in that time, a
+/// batch or a chunk per send far more. What is seen without a leak is the heap warming up
+/// (the integrator's buffer doubling up to the longest slide, the estimator's first
+/// equations): at most ~300 KiB, in steps. The whole RSS is not judged: it also counts the
+/// executable's pages, read in as new code first runs (~300 KiB at the estimator's first
+/// solve), and with them the integrator's warm-up came within a few KiB of this bound.
 const MAX_GROWTH_KIB: f64 = 512.0;
 
 /// Mean CPU of one stage over the run, % of a core. Every stage does microseconds of work per
@@ -24,10 +27,10 @@ const MAX_GROWTH_KIB: f64 = 512.0;
 /// instead of blocking takes a whole core.
 const MAX_CPU_PCT: f64 = 25.0;
 
-/// One row of the script's table: time_s, stage, pid, rss_kib, cpu_pct.
+/// One row of the script's table: time_s, stage, pid, rss_kib, anon_kib, cpu_pct.
 struct Row {
     stage: String,
-    rss_kib: f64,
+    anon_kib: f64,
     cpu_pct: f64,
 }
 
@@ -39,8 +42,8 @@ fn parse(table: &str) -> Vec<Row> {
             let number = |i: usize| f.get(i)?.parse::<f64>().ok();
             Some(Row {
                 stage: f.get(1)?.to_string(),
-                rss_kib: number(3)?,
-                cpu_pct: number(4)?,
+                anon_kib: number(4)?,
+                cpu_pct: number(5)?,
             })
         })
         .collect()
@@ -109,12 +112,12 @@ fn a_short_soak_is_flat_in_memory_and_cpu() {
         assert!(rows.len() >= 15, "{stage}: only {} samples", rows.len());
         // The first sample is taken as the stage starts, before its writer has allocated its
         // replay ring (4 MiB, once): growth is judged from the second on.
-        let rss: Vec<f64> = rows[1..].iter().map(|r| r.rss_kib).collect();
-        let third = rss.len() / 3;
-        let growth = mean(&rss[rss.len() - third..]) - mean(&rss[..third]);
+        let anon: Vec<f64> = rows[1..].iter().map(|r| r.anon_kib).collect();
+        let third = anon.len() / 3;
+        let growth = mean(&anon[anon.len() - third..]) - mean(&anon[..third]);
         assert!(
             growth < MAX_GROWTH_KIB,
-            "{stage} grew {growth:.0} KiB: {rss:?}"
+            "{stage}'s anonymous memory grew {growth:.0} KiB: {anon:?}"
         );
         // The first sample has no earlier one to take the CPU time from.
         let cpu: Vec<f64> = rows[1..].iter().map(|r| r.cpu_pct).collect();

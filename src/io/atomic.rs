@@ -30,10 +30,13 @@ pub fn write(path: &Path, bytes: &[u8]) -> io::Result<()> {
     write_with(path, |w| w.write_all(bytes))
 }
 
-/// Writes a whole byte string atomically for readers that live no longer than the machine
+/// Writes `path` through `fill` atomically for readers that live no longer than the machine
 /// stays up (a run's checkpoints): no sync, which costs milliseconds on a disk.
-pub fn write_unsynced(path: &Path, bytes: &[u8]) -> io::Result<()> {
-    write_to(path, Durability::Process, |w| w.write_all(bytes))
+pub fn write_unsynced_with(
+    path: &Path,
+    fill: impl FnOnce(&mut dyn Write) -> io::Result<()>,
+) -> io::Result<()> {
+    write_to(path, Durability::Process, fill)
 }
 
 /// Whether `path` means standard output.

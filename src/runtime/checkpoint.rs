@@ -87,9 +87,12 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         let Some(path) = &self.path else {
             return Ok(());
         };
-        let text = serde_json::to_vec(state).expect("stage states serialise");
-        crate::io::atomic::write_unsynced(path, &text)
-            .map_err(|e| CheckpointError::Write(path.clone(), e))
+        // Streamed into the file: a state holding a motion's samples is hundreds of kilobytes
+        // of text, which as one buffer would be allocated afresh twice a second.
+        crate::io::atomic::write_unsynced_with(path, |w| {
+            serde_json::to_writer(w, state).map_err(std::io::Error::from)
+        })
+        .map_err(|e| CheckpointError::Write(path.clone(), e))
     }
 }
 

@@ -588,13 +588,14 @@ mod saved {
     /// Version of the file's layout.
     const FORMAT: u32 = 2;
 
+    /// Saved with a borrowed calibrator (`&Calibrator`), read back with an owned one.
     #[derive(Serialize, Deserialize)]
-    struct SavedEstimate {
+    struct SavedEstimate<C = Calibrator> {
         format: u32,
         /// When it was saved, seconds since 1970 (UTC).
         saved_at: f64,
         keys: SessionKeys,
-        calibrator: Calibrator,
+        calibrator: C,
     }
 
     /// Renames `path`, if it exists, to `NAME.prev`, replacing an older one.
@@ -617,11 +618,13 @@ mod saved {
             format: FORMAT,
             saved_at,
             keys: keys.clone(),
-            calibrator: calibrator.clone(),
+            calibrator,
         };
-        let text = serde_json::to_vec(&file).expect("the estimator state serialises");
-        crate::io::atomic::write(path, &text)
-            .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))
+        // Streamed into the file: the estimator's history, as text, grows with the session.
+        crate::io::atomic::write_with(path, |w| {
+            serde_json::to_writer(w, &file).map_err(std::io::Error::from)
+        })
+        .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))
     }
 
     /// The estimate saved in `path`, to which this session's equations are added: refused
