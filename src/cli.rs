@@ -14,6 +14,10 @@ use crate::commands;
     arg_required_else_help = true
 )]
 pub struct Cli {
+    /// Run in the iceoryx2 domain NAME: shared memory apart from every other domain's, so
+    /// that launchers on one machine meet only over Zenoh (docs/hosts.md). Stages inherit it.
+    #[arg(long, global = true, value_name = "NAME")]
+    pub domain: Option<String>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -52,6 +56,9 @@ pub enum Command {
 impl Cli {
     /// Runs the parsed command.
     pub fn execute(&self) -> anyhow::Result<()> {
+        if let Some(domain) = &self.domain {
+            crate::runtime::domain::enter(domain).map_err(anyhow::Error::msg)?;
+        }
         match &self.command {
             Command::Run(args) => commands::run::run(args),
             Command::List(args) => commands::list::run(args),

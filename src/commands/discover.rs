@@ -41,7 +41,7 @@ impl Stream {
 /// Every calflow public stream (not the lossless edges, not the bookkeeping services).
 pub fn streams() -> anyhow::Result<Vec<Stream>> {
     let mut out = Vec::new();
-    ipc::Service::list(iceoryx2::config::Config::global_config(), |service| {
+    ipc::Service::list(crate::runtime::domain::config(), |service| {
         let config = &service.static_details;
         let StaticPattern::PublishSubscribe(pubsub) = config.messaging_pattern() else {
             return CallbackProgression::Continue;
@@ -162,6 +162,7 @@ pub fn tool_node(tool: &str) -> anyhow::Result<Node<ipc::Service>> {
     let name = NodeName::new(&format!("calflow/_{tool}/{}", std::process::id()))
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     NodeBuilder::new()
+        .config(crate::runtime::domain::config())
         .name(&name)
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("cannot create an iceoryx2 node: {e:?}"))

@@ -46,6 +46,10 @@ pub struct RunArgs {
     /// (T·g, S·g², b), is below this, m/s^2 [default: 0.001].
     #[arg(long)]
     pub target_std: Option<f64>,
+    /// Run the stages the pipeline places on `[hosts.NAME]`, bridged to the other hosts over
+    /// Zenoh (docs/hosts.md).
+    #[arg(long, value_name = "NAME")]
+    pub host: Option<String>,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
@@ -62,10 +66,26 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         anyhow::bail!("--status-every must be a number of seconds >= 0, not {status_every}");
     }
     let mut pipeline = Pipeline::load(&path, &args.overrides)?;
-    pipeline.check_files()?;
+    // Renamed whole, before a host takes its part: a file one host writes and another reads
+    // (the simulator's references) is renamed alike on both.
     if let Some(name) = &args.name {
         pipeline.rename(name)?;
     }
+    match &args.host {
+        Some(host) => pipeline = pipeline.for_host(host)?,
+        None if !pipeline.hosts.is_empty() => anyhow::bail!(
+            "{}: the pipeline places its stages on hosts ({}): run each with --host NAME",
+            path.display(),
+            pipeline
+                .hosts
+                .keys()
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        None => {}
+    }
+    pipeline.check_files()?;
     let options = RunOptions {
         executable: std::env::current_exe()?,
         // With no status wanted, the launcher still needs a period; an hour never comes.
@@ -79,7 +99,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         .show
         .clone()
         .or(project.show)
-        .or_else(|| pipeline.stages.last().map(|s| s.spec.name.clone()))
+        .or_else(|| {
+            let own = pipeline
+                .stages
+                .iter()
+                .filter(|s| s.spec.name != crate::pipeline::BRIDGE);
+            own.last().map(|s| s.spec.name.clone())
+        })
         .unwrap_or_default();
     let mut view = (status_every > 0.0).then(|| StatusView::new(&pipeline, &shown, target_std));
     let summaries: Vec<String> = pipeline

@@ -13,6 +13,9 @@ pub fn run(args: &StageArgs) -> ! {
     let span = tracing::info_span!("stage", name = %args.name);
     let _enter = span.enter();
     let code = stage::exit_code(|ctx| {
+        if ctx.spec().kind == crate::pipeline::BRIDGE {
+            return crate::runtime::bridge::run(ctx);
+        }
         let kind = crate::stages::kind(&ctx.spec().kind)
             .ok_or_else(|| anyhow::anyhow!("unknown stage kind `{}`", ctx.spec().kind))?;
         let body = kind

@@ -17,6 +17,7 @@
 //!
 //! Every error is one line naming the file, the line and the key (or the `--set` at fault).
 
+mod hosts;
 mod overrides;
 mod paths;
 
@@ -32,6 +33,7 @@ use crate::runtime::records::Record as _;
 use crate::runtime::stage::StageSpec;
 use crate::stages::{self, ValueType};
 
+pub use hosts::{Bridge, BridgeEdge, Host, BRIDGE};
 pub use overrides::Override;
 pub use paths::{Access, PathKey};
 
@@ -90,6 +92,8 @@ pub struct Stage {
     pub outputs: Vec<(String, String)>,
     /// Key → where it was set (`FILE:LINE` or `--set ...`); "" → the stage's table.
     pub locations: BTreeMap<String, String>,
+    /// The `[hosts.NAME]` it runs on (`None` in a pipeline without hosts).
+    pub host: Option<String>,
 }
 
 /// A validated pipeline, stages in start order (every stage after those it reads from).
@@ -99,6 +103,9 @@ pub struct Pipeline {
     pub path: PathBuf,
     pub supervisor: Supervisor,
     pub stages: Vec<Stage>,
+    /// `[hosts.NAME]`: where the stages run and how the hosts meet over Zenoh; empty for a
+    /// pipeline on one machine.
+    pub hosts: BTreeMap<String, Host>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -127,6 +134,8 @@ type StageTable = BTreeMap<Spanned<String>, Value>;
 struct RawPipeline {
     name: Option<Spanned<String>>,
     supervisor: Option<StageTable>,
+    #[serde(default)]
+    hosts: BTreeMap<Spanned<String>, Host>,
     #[serde(default)]
     stages: BTreeMap<Spanned<String>, Spanned<StageTable>>,
 }
@@ -245,6 +254,7 @@ impl Pipeline {
                 keys.clone(),
             )?);
         }
+        let hosts = hosts::check(&loc, &raw.hosts, &stages)?;
         check_wiring(&loc, &tables, &stages)?;
         paths::check(&loc, &tables, &stages)?;
         let order = start_order(&loc, &tables, &stages)?;
@@ -287,6 +297,7 @@ impl Pipeline {
             path: path.to_path_buf(),
             supervisor,
             stages,
+            hosts,
         })
     }
 
@@ -432,6 +443,7 @@ fn validate_stage(
     let first_port = kind.inputs.first().map_or("samples", |p| p.name);
     let inputs = take_inputs(loc, name, first_port, &mut keys)?;
     let latency_ms = take_latency(loc, name, &mut keys)?.unwrap_or(kind.latency_ms);
+    let host = take_string(loc, name, &mut keys, "host")?;
     let is_command = kind.run.is_none();
     let (command, outputs) = if is_command {
         command_parts(loc, name, &mut keys, &table_origin)?
@@ -517,11 +529,14 @@ fn validate_stage(
         }
     }
 
-    let locations: BTreeMap<String, String> = origins
+    let mut locations: BTreeMap<String, String> = origins
         .iter()
         .map(|(key, origin)| (key.clone(), loc.prefix(origin)))
         .chain([(String::new(), loc.prefix(&table_origin))])
         .collect();
+    if let Some((_, origin)) = &host {
+        locations.insert("host".into(), loc.prefix(origin));
+    }
     if !is_command {
         (kind.check)(&config, stages::Checks::Values).map_err(|e| {
             let origin = origins.get(&e.key).unwrap_or(&table_origin);
@@ -543,6 +558,7 @@ fn validate_stage(
         command,
         outputs,
         locations,
+        host: host.map(|(host, _)| host),
     })
 }
 

@@ -105,7 +105,7 @@ pub struct RunDir {
 impl RunDir {
     pub fn create(pipeline: &str) -> std::io::Result<Self> {
         let base = std::env::temp_dir();
-        let prefix = format!("calflow-{pipeline}-");
+        let prefix = format!("calflow-{pipeline}{}-", super::domain::suffix());
         remove_abandoned(&base, &prefix);
         let path = base.join(format!("{prefix}{}", std::process::id()));
         if path.exists() {

@@ -142,6 +142,7 @@ impl HarnessBuilder {
     /// Subscribes to the outputs, starts the stage and waits until it is ready.
     pub fn start(self) -> anyhow::Result<Harness> {
         let node = NodeBuilder::new()
+            .config(crate::runtime::domain::config())
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| anyhow::anyhow!("harness node: {e:?}"))?;

@@ -164,7 +164,7 @@ fn fatal_reason(run_dir: &RunDir, stage: &str, text: &str) -> String {
 
 /// Removes what crashed calflow processes (or any iceoryx2 process) left in shared memory.
 pub fn clean_stale_resources() {
-    let config = iceoryx2::config::Config::global_config();
+    let config = crate::runtime::domain::config();
     remove_unfinished_shared_memory(config, Duration::from_secs(1));
     let _ = Node::<ipc::Service>::list(config, |state| {
         if let NodeState::Dead(dead) = state {
@@ -271,6 +271,7 @@ impl Launcher {
         clean_stale_resources();
         let signals = forward_signals()?;
         let node = NodeBuilder::new()
+            .config(crate::runtime::domain::config())
             .name(
                 &NodeName::new(&format!("calflow/{}/{LAUNCHER}", pipeline.name))
                     .map_err(|e| RunError::Setup(format!("{e:?}")))?,
@@ -725,7 +726,10 @@ impl Drop for Launcher {
 fn lock_name(pipeline: &str) -> Result<NameLock, RunError> {
     use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
     use std::os::unix::io::AsRawFd;
-    let path = std::env::temp_dir().join(format!("calflow-{pipeline}.lock"));
+    let path = std::env::temp_dir().join(format!(
+        "calflow-{pipeline}{}.lock",
+        super::domain::suffix()
+    ));
     let cannot = |e: std::io::Error| {
         RunError::Setup(format!(
             "{}: cannot lock the pipeline's name: {e}",

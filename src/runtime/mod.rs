@@ -2,7 +2,9 @@
 //! its supervisor, and the driver that runs every stage's life. Stages (in `crate::stages`)
 //! are small implementations of [`driver::Stage`].
 
+pub mod bridge;
 pub mod checkpoint;
+pub mod domain;
 pub mod driver;
 pub mod filter;
 pub mod harness;

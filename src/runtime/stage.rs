@@ -103,6 +103,7 @@ impl StageContext {
         let node_name = NodeName::new(&format!("calflow/{}/{}", spec.pipeline, spec.name))
             .map_err(|e| node_error(format!("{e:?}")))?;
         let node = NodeBuilder::new()
+            .config(crate::runtime::domain::config())
             .name(&node_name)
             // The driver handles SIGTERM itself (see `driver::terminated`).
             .signal_handling_mode(SignalHandlingMode::Disabled)

@@ -1,0 +1,360 @@
+//! Pipelines split across machines: `[hosts.NAME]` tables, a `host` key per stage, and the
+//! part of the pipeline one host runs (`calflow run FILE --host NAME`), with a bridge stage
+//! that carries the edges between hosts over Zenoh (docs/hosts.md).
+//!
+//! ```toml
+//! [hosts.sensor]
+//! listen = ["tcp/127.0.0.1:7447"]
+//!
+//! [hosts.desk]
+//! connect = ["tcp/127.0.0.1:7447"]
+//!
+//! [stages.source]
+//! kind = "sim"
+//! host = "sensor"
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+use toml::Spanned;
+
+use super::{invalid, Locator, Pipeline, PipelineError, Stage};
+use crate::runtime::stage::StageSpec;
+
+/// The name and the kind of the stage that bridges a host's edges to the other hosts. The
+/// leading `_` keeps it apart from every name a pipeline may give.
+pub const BRIDGE: &str = "_bridge";
+
+/// `[hosts.NAME]`: how one host's bridge meets the others over Zenoh.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Host {
+    /// Zenoh endpoints this host listens on (`tcp/127.0.0.1:7447`); nothing listens without.
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// Zenoh endpoints of other hosts this one connects to.
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// A Zenoh configuration file (JSON5) to start from: TLS, access control. `listen` and
+    /// `connect` above replace its endpoints.
+    #[serde(default)]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+/// One stream that crosses between hosts: stage `stage`'s port `port`, of record type
+/// `record`, read by `readers` stages on the receiving host.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BridgeEdge {
+    pub stage: String,
+    pub port: String,
+    pub record: String,
+    pub readers: usize,
+}
+
+impl BridgeEdge {
+    /// The bridge's input port for an exported edge.
+    pub fn input_port(&self) -> String {
+        format!("{}.{}", self.stage, self.port)
+    }
+
+    /// The Zenoh key expression of the stream of `pipeline`.
+    pub fn key(&self, pipeline: &str) -> String {
+        format!("calflow/{pipeline}/{}/{}", self.stage, self.port)
+    }
+}
+
+/// What a host's bridge stage is handed (its spec's keys).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Bridge {
+    pub host: String,
+    pub zenoh: Host,
+    /// Streams of this host's stages that stages elsewhere read: sent over Zenoh.
+    pub exports: Vec<BridgeEdge>,
+    /// Streams of stages elsewhere that this host's stages read: received and published here
+    /// under their producer's name, as if it ran here.
+    pub imports: Vec<BridgeEdge>,
+}
+
+/// Checks `[hosts]` and every stage's `host` against it.
+pub(super) fn check(
+    loc: &Locator,
+    hosts: &BTreeMap<Spanned<String>, Host>,
+    stages: &[Stage],
+) -> Result<BTreeMap<String, Host>, PipelineError> {
+    let mut out = BTreeMap::new();
+    for (name, host) in hosts {
+        let origin = loc.line(name);
+        super::check_name(name.get_ref())
+            .map_err(|m| loc.at(&origin, format!("[hosts.{}]: {m}", name.get_ref())))?;
+        for endpoint in host.listen.iter().chain(&host.connect) {
+            if !endpoint.contains('/') {
+                return Err(loc.at(
+                    &origin,
+                    format!(
+                        "[hosts.{}]: `{endpoint}` is not a Zenoh endpoint (PROTOCOL/ADDRESS:PORT, as `tcp/127.0.0.1:7447`)",
+                        name.get_ref()
+                    ),
+                ));
+            }
+        }
+        out.insert(name.get_ref().clone(), host.clone());
+    }
+    for stage in stages {
+        let at = |key: &str| {
+            stage
+                .locations
+                .get(key)
+                .or_else(|| stage.locations.get(""))
+                .cloned()
+                .unwrap_or_default()
+        };
+        match &stage.host {
+            None if !out.is_empty() => {
+                return Err(invalid(format!(
+                    "{}: stage `{}` has no `host` (the pipeline places its stages on hosts: {})",
+                    at(""),
+                    stage.spec.name,
+                    names(&out)
+                )))
+            }
+            Some(host) if !out.contains_key(host) => {
+                return Err(invalid(format!(
+                    "{}: stage `{}`: `host` `{host}` is not a [hosts.NAME] of the pipeline ({})",
+                    at("host"),
+                    stage.spec.name,
+                    if out.is_empty() {
+                        "it has none".to_string()
+                    } else {
+                        names(&out)
+                    }
+                )))
+            }
+            _ => {}
+        }
+    }
+    Ok(out)
+}
+
+fn names(hosts: &BTreeMap<String, Host>) -> String {
+    hosts.keys().cloned().collect::<Vec<_>>().join(", ")
+}
+
+impl Pipeline {
+    /// The part of the pipeline that runs on `host`: its stages and, if any edge crosses to
+    /// another host, the bridge that carries it, started before every other stage.
+    pub fn for_host(&self, host: &str) -> Result<Pipeline, PipelineError> {
+        if self.hosts.is_empty() {
+            return Err(invalid(format!(
+                "--host {host}: {} places no stage on a host (it has no [hosts.NAME])",
+                self.path.display()
+            )));
+        }
+        let Some(zenoh) = self.hosts.get(host) else {
+            return Err(invalid(format!(
+                "--host {host}: {} has no [hosts.{host}] (it has {})",
+                self.path.display(),
+                names(&self.hosts)
+            )));
+        };
+        let here = |stage: &str| {
+            self.stage(stage)
+                .is_some_and(|s| s.host.as_deref() == Some(host))
+        };
+        let mut exports: Vec<BridgeEdge> = Vec::new();
+        let mut imports: Vec<BridgeEdge> = Vec::new();
+        for reader in &self.stages {
+            for producer in reader.spec.inputs.values() {
+                let (stage, port) = producer.split_once('/').unwrap_or((producer, ""));
+                if here(stage) == here(&reader.spec.name) {
+                    continue;
+                }
+                let record = self
+                    .stage(stage)
+                    .and_then(|s| s.outputs.iter().find(|(p, _)| p == port))
+                    .map(|(_, record)| record.clone())
+                    .unwrap_or_default();
+                let edges = if here(stage) {
+                    &mut exports
+                } else if here(&reader.spec.name) {
+                    &mut imports
+                } else {
+                    continue;
+                };
+                match edges
+                    .iter_mut()
+                    .find(|e| e.stage == stage && e.port == port)
+                {
+                    Some(edge) => edge.readers += 1,
+                    None => edges.push(BridgeEdge {
+                        stage: stage.into(),
+                        port: port.into(),
+                        record,
+                        readers: 1,
+                    }),
+                }
+            }
+        }
+        let mut part = self.clone();
+        part.stages.retain(|s| s.host.as_deref() == Some(host));
+        if part.stages.is_empty() {
+            return Err(invalid(format!(
+                "--host {host}: {} places no stage on `{host}`",
+                self.path.display()
+            )));
+        }
+        for stage in &mut part.stages {
+            // A reader elsewhere is the bridge's to wait for here.
+            let remote = stage.spec.readers.iter().any(|r| !here(r));
+            stage.spec.readers.retain(|r| here(r));
+            if remote {
+                stage.spec.readers.push(BRIDGE.into());
+            }
+        }
+        if exports.is_empty() && imports.is_empty() {
+            return Ok(part);
+        }
+        let bridge = Bridge {
+            host: host.into(),
+            zenoh: zenoh.clone(),
+            exports,
+            imports,
+        };
+        let inputs = bridge
+            .exports
+            .iter()
+            .map(|e| (e.input_port(), format!("{}/{}", e.stage, e.port)))
+            .collect();
+        let readers = part
+            .stages
+            .iter()
+            .filter(|s| {
+                s.spec.inputs.values().any(|p| {
+                    let stage = p.split_once('/').map_or(p.as_str(), |p| p.0);
+                    !here(stage)
+                })
+            })
+            .map(|s| s.spec.name.clone())
+            .collect();
+        let config = match toml::Value::try_from(&bridge) {
+            Ok(toml::Value::Table(table)) => table,
+            _ => unreachable!("a bridge serialises to a table"),
+        };
+        // Last in start order: the launcher starts stages from the last, consumers first,
+        // and the bridge reads this host's exported streams.
+        part.stages.push(Stage {
+            spec: StageSpec {
+                pipeline: self.name.clone(),
+                name: BRIDGE.into(),
+                kind: BRIDGE.into(),
+                inputs,
+                config,
+                upstream: BTreeMap::new(),
+                readers,
+                latency_ms: 0.0,
+            },
+            command: None,
+            outputs: bridge
+                .imports
+                .iter()
+                .map(|e| (format!("{}/{}", e.stage, e.port), e.record.clone()))
+                .collect(),
+            locations: BTreeMap::new(),
+            host: Some(host.into()),
+        });
+        Ok(part)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::records::{Record, Sample};
+    use std::path::Path;
+
+    const SPLIT: &str = r#"
+        [hosts.sensor]
+        listen = ["tcp/127.0.0.1:7447"]
+        [hosts.desk]
+        connect = ["tcp/127.0.0.1:7447"]
+        [stages.source]
+        kind = "sim"
+        host = "sensor"
+        [stages.segment]
+        kind = "segment"
+        input = "source"
+        host = "desk"
+        [stages.integrate]
+        kind = "integrate"
+        inputs = { samples = "segment/samples", segments = "segment/segments" }
+        host = "desk"
+    "#;
+
+    fn parse(text: &str) -> Result<Pipeline, PipelineError> {
+        Pipeline::parse(Path::new("split.toml"), text, &[])
+    }
+
+    #[test]
+    fn each_host_runs_its_stages_and_a_bridge_for_the_edges_between() {
+        let pipeline = parse(SPLIT).unwrap();
+        let sensor = pipeline.for_host("sensor").unwrap();
+        let names: Vec<&str> = sensor.stages.iter().map(|s| s.spec.name.as_str()).collect();
+        assert_eq!(names, ["source", BRIDGE]);
+        assert_eq!(sensor.stages[0].spec.readers, [BRIDGE]);
+        let bridge: Bridge = sensor.stages[1].spec.config.clone().try_into().unwrap();
+        assert_eq!(bridge.imports, []);
+        assert_eq!(
+            bridge.exports,
+            [BridgeEdge {
+                stage: "source".into(),
+                port: "samples".into(),
+                record: Sample::TYPE_NAME.into(),
+                readers: 1
+            }]
+        );
+        assert_eq!(
+            sensor.stages[1].spec.inputs["source.samples"],
+            "source/samples"
+        );
+
+        let desk = pipeline.for_host("desk").unwrap();
+        let names: Vec<&str> = desk.stages.iter().map(|s| s.spec.name.as_str()).collect();
+        assert_eq!(names, ["segment", "integrate", BRIDGE]);
+        let bridge: Bridge = desk.stages[2].spec.config.clone().try_into().unwrap();
+        assert_eq!(bridge.exports, []);
+        assert_eq!(bridge.imports.len(), 1);
+        assert_eq!(bridge.imports[0].stage, "source");
+        assert_eq!(desk.stages[2].spec.readers, ["segment"]);
+    }
+
+    #[test]
+    fn a_bad_placement_is_one_line_naming_its_place() {
+        let unplaced = SPLIT.replace("host = \"sensor\"", "");
+        let e = parse(&unplaced).unwrap_err().to_string();
+        assert!(
+            e.starts_with("split.toml:6: stage `source` has no `host`"),
+            "{e}"
+        );
+        let unknown = SPLIT.replace("host = \"sensor\"", "host = \"pi\"");
+        let e = parse(&unknown).unwrap_err().to_string();
+        assert!(
+            e.starts_with("split.toml:8: stage `source`: `host` `pi` is not a [hosts.NAME]"),
+            "{e}"
+        );
+        let endpoint = SPLIT.replace(
+            "tcp/127.0.0.1:7447\"]\n        [hosts.desk]",
+            "7447\"]\n        [hosts.desk]",
+        );
+        let e = parse(&endpoint).unwrap_err().to_string();
+        assert!(e.contains("`7447` is not a Zenoh endpoint"), "{e}");
+        let pipeline = parse(SPLIT).unwrap();
+        let e = pipeline.for_host("pi").unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "--host pi: split.toml has no [hosts.pi] (it has desk, sensor)"
+        );
+        let single = parse("[stages.source]\nkind = \"sim\"\n").unwrap();
+        assert!(single.for_host("desk").is_err());
+    }
+}

@@ -1,0 +1,473 @@
+//! The bridge stage of a pipeline split across hosts (`calflow run FILE --host NAME`): it
+//! carries every edge between this host and the others over Zenoh, so that the stages on
+//! either side read and write their local iceoryx2 streams as if the pipeline ran on one
+//! machine (docs/hosts.md).
+//!
+//! - An **export** reads a stream of this host's stages on its lossless edge, as any reader
+//!   does, and puts each batch on the Zenoh key `calflow/<pipeline>/<stage>/<port>` with
+//!   blocking congestion control: a slow network holds the writer back, as a slow reader
+//!   would. It sends nothing until the other host's import has subscribed (what Zenoh sends
+//!   to no subscriber is lost), and after the end of the stream it stays until that import
+//!   has let go, so that nothing still queued is lost with its session.
+//! - An **import** subscribes to that key once this host's readers of the stream are there,
+//!   and publishes the records under their producer's name with the sequence numbers they
+//!   came with: a gap anywhere upstream reaches the readers here as a gap.
+//!
+//! A batch is the records' bytes as they are in memory (C layout; hosts of one byte order),
+//! with the record's type name as its attachment, checked on arrival; the end of a stream is
+//! an empty payload with the attachment `end`.
+
+use std::collections::BTreeMap;
+use std::rc::Rc;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+use super::driver::{drive, stats, Ending, Stage, Step};
+use super::port::{Input, InputEvents, Output, OutputPort, PortCounters};
+use super::records::{
+    CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, Sample,
+    SegmentRecord,
+};
+use super::stage::StageContext;
+use super::status::StageStats;
+use crate::pipeline::{Bridge, BridgeEdge, Host};
+
+/// The attachment that ends a stream.
+const END: &[u8] = b"end";
+/// How often an import looks for what Zenoh has received: the bridge waits on its exports'
+/// inputs, and Zenoh's subscriber has no iceoryx2 event to wake it.
+const POLL: Duration = Duration::from_millis(1);
+/// How long an export whose stream has ended waits for the import to let go.
+const LINGER: Duration = Duration::from_secs(10);
+
+pub fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
+    drive(ctx, Bridging::open)
+}
+
+/// The Zenoh session of a host: its own endpoints, nothing else.
+pub fn session(host: &Host) -> anyhow::Result<zenoh::Session> {
+    let mut config = match &host.zenoh_config {
+        Some(path) => zenoh::Config::from_file(path)
+            .map_err(|e| anyhow::anyhow!("{}: not a Zenoh configuration: {e}", path.display()))?,
+        None => zenoh::Config::default(),
+    };
+    let set = |config: &mut zenoh::Config, key: &str, value: String| {
+        config
+            .insert_json5(key, &value)
+            .map_err(|e| anyhow::anyhow!("Zenoh configuration `{key}` = {value}: {e}"))
+    };
+    // Listening only where the pipeline says (Zenoh's default is every interface), and no
+    // multicast scouting: a host meets exactly the endpoints it is given.
+    set(
+        &mut config,
+        "listen/endpoints",
+        serde_json::to_string(&host.listen)?,
+    )?;
+    set(
+        &mut config,
+        "connect/endpoints",
+        serde_json::to_string(&host.connect)?,
+    )?;
+    set(&mut config, "scouting/multicast/enabled", "false".into())?;
+    zenoh::open(config)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))
+}
+
+/// An exported stream, of whatever record type.
+trait Export {
+    fn listener(&self) -> Rc<InputEvents>;
+    /// Puts what its input holds on Zenoh; whether it is done (ended and let go of).
+    fn forward(&mut self) -> anyhow::Result<bool>;
+    fn next_seq(&self) -> Option<u64>;
+    fn counters(&self) -> PortCounters;
+}
+
+/// An imported stream, of whatever record type.
+trait Import {
+    /// Publishes what Zenoh has received; whether its stream has ended.
+    fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool>;
+    fn output(&self) -> &dyn OutputPort;
+    fn counters(&self) -> PortCounters;
+}
+
+struct ExportEdge<T: Record> {
+    key: String,
+    input: Input<T>,
+    publisher: Publisher<'static>,
+    /// The import on the other side has subscribed.
+    matched: bool,
+    /// When the end was put, if it was.
+    ended_at: Option<Instant>,
+    bytes: Vec<u8>,
+}
+
+impl<T: Record> Export for ExportEdge<T> {
+    fn listener(&self) -> Rc<InputEvents> {
+        self.input.listener_handle()
+    }
+
+    fn forward(&mut self) -> anyhow::Result<bool> {
+        let matching = || {
+            self.publisher
+                .matching_status()
+                .wait()
+                .map(|m| m.matching())
+                .map_err(|e| anyhow::anyhow!("{}: {e}", self.key))
+        };
+        if let Some(at) = self.ended_at {
+            return Ok(!matching()? || at.elapsed() > LINGER);
+        }
+        if !self.matched {
+            // Nothing is read meanwhile: the input's buffer fills and holds the writer back.
+            self.matched = matching()?;
+            if !self.matched {
+                return Ok(false);
+            }
+            tracing::info!(key = %self.key, "the other host subscribed");
+        }
+        let (publisher, bytes, key) = (&self.publisher, &mut self.bytes, &self.key);
+        let mut failed = None;
+        self.input.drain(|batch, _lost| {
+            if failed.is_some() {
+                return;
+            }
+            bytes.clear();
+            bytes.extend_from_slice(as_bytes(batch));
+            if let Err(e) = publisher
+                .put(bytes.as_slice())
+                .attachment(T::TYPE_NAME)
+                .wait()
+            {
+                failed = Some(anyhow::anyhow!("{key}: cannot send: {e}"));
+            }
+        })?;
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        if self.input.ended() {
+            self.publisher
+                .put(Vec::<u8>::new())
+                .attachment(END)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{}: cannot send its end: {e}", self.key))?;
+            self.ended_at = Some(Instant::now());
+        }
+        Ok(false)
+    }
+
+    fn next_seq(&self) -> Option<u64> {
+        self.input.next_seq()
+    }
+
+    fn counters(&self) -> PortCounters {
+        self.input.counters()
+    }
+}
+
+struct ImportEdge<T: Record> {
+    key: String,
+    output: Output<T>,
+    /// This host's readers of the stream; the subscription waits for all of them, so that
+    /// none misses the start.
+    readers: usize,
+    subscriber: Option<Subscriber<FifoChannelHandler<zenoh::sample::Sample>>>,
+    ended: bool,
+    records: Vec<T>,
+}
+
+impl<T: Record> Import for ImportEdge<T> {
+    fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool> {
+        if self.ended {
+            return Ok(true);
+        }
+        let subscriber = match &self.subscriber {
+            Some(subscriber) => subscriber,
+            None if self.output.readers() < self.readers => return Ok(false),
+            None => self.subscriber.insert(
+                session
+                    .declare_subscriber(self.key.clone())
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("{}: cannot subscribe: {e}", self.key))?,
+            ),
+        };
+        while let Some(sample) = subscriber
+            .try_recv()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", self.key))?
+        {
+            let kind = sample.attachment().map(|a| a.to_bytes().into_owned());
+            match kind.as_deref() {
+                Some(END) => {
+                    tracing::info!(key = %self.key, "the stream ended on the other host");
+                    self.ended = true;
+                    self.output.end();
+                    // Letting go tells the other host's export that the end has arrived.
+                    self.subscriber = None;
+                    return Ok(true);
+                }
+                Some(name) if name == T::TYPE_NAME.as_bytes() => {
+                    let payload = sample.payload().to_bytes();
+                    from_bytes(&payload, &mut self.records).map_err(|n| {
+                        anyhow::anyhow!(
+                            "{}: a batch of {n} bytes is no whole number of {} records",
+                            self.key,
+                            T::TYPE_NAME
+                        )
+                    })?;
+                    self.output.send_numbered(&self.records)?;
+                }
+                other => anyhow::bail!(
+                    "{}: the other host sends `{}`, this pipeline expects {} records (are both hosts running the same pipeline file?)",
+                    self.key,
+                    String::from_utf8_lossy(other.unwrap_or_default()),
+                    T::TYPE_NAME
+                ),
+            }
+        }
+        Ok(false)
+    }
+
+    fn output(&self) -> &dyn OutputPort {
+        &self.output
+    }
+
+    fn counters(&self) -> PortCounters {
+        self.output.counters()
+    }
+}
+
+/// The records of a batch as bytes.
+fn as_bytes<T: Record>(records: &[T]) -> &[u8] {
+    // SAFETY: records are `#[repr(C)]` plain data, read as bytes for as long as they live.
+    unsafe { std::slice::from_raw_parts(records.as_ptr().cast(), std::mem::size_of_val(records)) }
+}
+
+/// Records from bytes made by [`as_bytes`] (of any alignment); the byte count if it is no
+/// whole number of records.
+fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize> {
+    let size = std::mem::size_of::<T>();
+    if bytes.len() % size != 0 {
+        return Err(bytes.len());
+    }
+    out.clear();
+    out.extend(bytes.chunks_exact(size).map(|chunk| {
+        // SAFETY: `chunk` holds the bytes of one record of this type, whose fields are all
+        // plain numbers (any bit pattern is a value); read unaligned.
+        unsafe { std::ptr::read_unaligned(chunk.as_ptr().cast::<T>()) }
+    }));
+    Ok(())
+}
+
+/// How an edge of each record type is opened: one table, as for the tools.
+struct EdgeKind {
+    record: &'static str,
+    export: fn(
+        &StageContext,
+        &zenoh::Session,
+        &BridgeEdge,
+        Option<u64>,
+    ) -> anyhow::Result<Box<dyn Export>>,
+    import: fn(&StageContext, &BridgeEdge) -> anyhow::Result<Box<dyn Import>>,
+}
+
+const fn edge_kind<T: Record>() -> EdgeKind {
+    EdgeKind {
+        record: T::TYPE_NAME,
+        export: open_export::<T>,
+        import: open_import::<T>,
+    }
+}
+
+static EDGE_KINDS: [EdgeKind; 7] = [
+    edge_kind::<Sample>(),
+    edge_kind::<SegmentRecord>(),
+    edge_kind::<RegressorRecord>(),
+    edge_kind::<CalibrationRecord>(),
+    edge_kind::<ReferenceRecord>(),
+    edge_kind::<MarkAck>(),
+    edge_kind::<NoiseRecord>(),
+];
+
+fn edge_kind_of(edge: &BridgeEdge) -> anyhow::Result<&'static EdgeKind> {
+    EDGE_KINDS
+        .iter()
+        .find(|k| k.record == edge.record)
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "`{}/{}` carries {} records, which cannot cross between hosts",
+                edge.stage,
+                edge.port,
+                edge.record
+            )
+        })
+}
+
+fn open_export<T: Record>(
+    ctx: &StageContext,
+    session: &zenoh::Session,
+    edge: &BridgeEdge,
+    from: Option<u64>,
+) -> anyhow::Result<Box<dyn Export>> {
+    let key = edge.key(&ctx.spec().pipeline);
+    let input = ctx.input::<T>(&edge.input_port())?;
+    input.resume(ctx.node(), from)?;
+    let publisher = session
+        .declare_publisher(key.clone())
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{key}: cannot publish: {e}"))?;
+    Ok(Box::new(ExportEdge {
+        key,
+        input,
+        publisher,
+        matched: false,
+        ended_at: None,
+        bytes: Vec::new(),
+    }))
+}
+
+fn open_import<T: Record>(
+    ctx: &StageContext,
+    edge: &BridgeEdge,
+) -> anyhow::Result<Box<dyn Import>> {
+    Ok(Box::new(ImportEdge {
+        key: edge.key(&ctx.spec().pipeline),
+        output: Output::<T>::open(ctx.node(), &ctx.spec().pipeline, &edge.stage, &edge.port)?,
+        readers: edge.readers,
+        subscriber: None,
+        ended: false,
+        records: Vec::new(),
+    }))
+}
+
+/// Where each exported stream stands, for a restarted bridge to ask its writer for the rest.
+#[derive(Default, Serialize, Deserialize)]
+struct Checkpointed {
+    exports_next: BTreeMap<String, u64>,
+}
+
+struct Bridging {
+    session: zenoh::Session,
+    exports: Vec<(String, Box<dyn Export>)>,
+    imports: Vec<Box<dyn Import>>,
+    state: Checkpointed,
+}
+
+impl Bridging {
+    fn open(ctx: &StageContext, resumed: Option<Checkpointed>) -> anyhow::Result<Self> {
+        let bridge: Bridge = ctx
+            .spec()
+            .config
+            .clone()
+            .try_into()
+            .map_err(|e| anyhow::anyhow!("not a bridge's keys: {e}"))?;
+        let session = session(&bridge.zenoh)?;
+        let resumed = resumed.unwrap_or_default();
+        let mut exports = Vec::new();
+        for edge in &bridge.exports {
+            let port = edge.input_port();
+            let from = resumed.exports_next.get(&port).copied();
+            exports.push((
+                port,
+                (edge_kind_of(edge)?.export)(ctx, &session, edge, from)?,
+            ));
+        }
+        let imports = bridge
+            .imports
+            .iter()
+            .map(|edge| (edge_kind_of(edge)?.import)(ctx, edge))
+            .collect::<anyhow::Result<_>>()?;
+        Ok(Self {
+            session,
+            exports,
+            imports,
+            state: Checkpointed::default(),
+        })
+    }
+}
+
+impl Stage for Bridging {
+    type State = Checkpointed;
+
+    fn listeners(&self) -> Vec<Rc<InputEvents>> {
+        self.exports.iter().map(|(_, e)| e.listener()).collect()
+    }
+
+    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+        let mut done = true;
+        for (_, export) in &mut self.exports {
+            done &= export.forward()?;
+        }
+        for import in &mut self.imports {
+            done &= import.receive(&self.session)?;
+        }
+        Ok(if done { Step::Done } else { Step::Within(POLL) })
+    }
+
+    fn state(&mut self) -> anyhow::Result<&Checkpointed> {
+        self.state.exports_next = self
+            .exports
+            .iter()
+            .filter_map(|(port, e)| Some((port.clone(), e.next_seq()?)))
+            .collect();
+        Ok(&self.state)
+    }
+
+    fn outputs(&self) -> Vec<&dyn OutputPort> {
+        self.imports.iter().map(|i| i.output()).collect()
+    }
+
+    fn stats(&self) -> StageStats {
+        let inputs: Vec<PortCounters> = self.exports.iter().map(|(_, e)| e.counters()).collect();
+        let outputs: Vec<PortCounters> = self.imports.iter().map(|i| i.counters()).collect();
+        stats(&inputs, &outputs, 0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_cross_as_their_bytes() {
+        let samples: Vec<Sample> = (0..5)
+            .map(|i| {
+                let mut s = Sample::default();
+                s.set_seq(i);
+                s
+            })
+            .collect();
+        let bytes = as_bytes(&samples).to_vec();
+        let mut back = Vec::new();
+        from_bytes::<Sample>(&bytes, &mut back).unwrap();
+        assert_eq!(
+            back.iter().map(Record::seq).collect::<Vec<_>>(),
+            [0, 1, 2, 3, 4]
+        );
+        assert_eq!(
+            from_bytes::<Sample>(&bytes[1..], &mut back),
+            Err(bytes.len() - 1)
+        );
+    }
+
+    /// Every record type a stage writes can cross.
+    #[test]
+    fn every_stream_record_has_an_edge_kind() {
+        for kind in crate::stages::kinds() {
+            for port in kind.outputs {
+                assert!(
+                    EDGE_KINDS.iter().any(|k| k.record == port.record),
+                    "{}/{}: {}",
+                    kind.kind,
+                    port.name,
+                    port.record
+                );
+            }
+        }
+    }
+}

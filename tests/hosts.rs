@@ -1,0 +1,133 @@
+//! A pipeline split across hosts: each host a launcher in its own iceoryx2 domain on this
+//! machine, so that nothing passes between them but Zenoh on loopback.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use calflow::io::calibration_file::CalibrationFile;
+use common::*;
+
+const MANIFEST: &str = env!("CARGO_MANIFEST_DIR");
+
+/// A loopback port nothing listens on now.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// `pipelines/split.toml` with its hosts meeting on `port`, written into `dir`.
+fn split_pipeline(dir: &Path, port: u16) -> PathBuf {
+    let text = std::fs::read_to_string(Path::new(MANIFEST).join("pipelines/split.toml")).unwrap();
+    assert!(text.contains("127.0.0.1:7447"));
+    let path = dir.join("split.toml");
+    std::fs::write(
+        &path,
+        text.replace("127.0.0.1:7447", &format!("127.0.0.1:{port}")),
+    )
+    .unwrap();
+    path
+}
+
+/// What a domain left in shared memory, less iceoryx2's one machine-wide file of the domain
+/// (`..._global_mgmt`, made by its first node and kept, as the default domain's is), which
+/// is removed here once every process of the domain has gone.
+fn left_in(domain: &str) -> Vec<String> {
+    let prefix = format!("iox2_{domain}_");
+    let mut left = Vec::new();
+    for entry in std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(|e| e.ok())
+    {
+        let name = entry.file_name().to_string_lossy().to_string();
+        if !name.starts_with(&prefix) {
+            continue;
+        }
+        if name.ends_with("global_mgmt") {
+            let _ = std::fs::remove_file(entry.path());
+        } else {
+            left.push(name);
+        }
+    }
+    left
+}
+
+fn largest_difference(a: &CalibrationFile, b: &CalibrationFile) -> f64 {
+    let mut d: f64 = 0.0;
+    for i in 0..3 {
+        d = d.max((a.b[i] - b.b[i]).abs());
+        for j in 0..3 {
+            d = d.max((a.t[i][j] - b.t[i][j]).abs());
+            d = d.max((a.s[i][j] - b.s[i][j]).abs());
+        }
+    }
+    d
+}
+
+#[test]
+fn the_demo_split_over_zenoh_calibrates_as_on_one_host() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = ["--set", "source.speed=0", "--set", "source.seed=7"];
+
+    let single = unique_name("single");
+    let mut run = Running::start(
+        dir.path(),
+        &Path::new(MANIFEST).join("pipelines/demo.toml"),
+        &single,
+        &session,
+    );
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the demo ends");
+    assert!(status.success(), "{}", run.stderr());
+    let one_host =
+        CalibrationFile::load(&dir.path().join(format!("{single}-calibration.json"))).unwrap();
+
+    let name = unique_name("split");
+    let pipeline = split_pipeline(dir.path(), free_port());
+    let (sensor_domain, desk_domain) = (format!("{name}_s"), format!("{name}_d"));
+    let host = |host: &str, domain: &str| {
+        let mut extra = vec!["--host", host, "--domain", domain];
+        extra.extend(session);
+        Running::start(dir.path(), &pipeline, &name, &extra)
+    };
+    // The desk's estimator reads the references the sensor's simulator writes as it starts.
+    let mut sensor = host("sensor", &sensor_domain);
+    let references = dir.path().join(format!("{name}-references.toml"));
+    assert!(
+        eventually(Duration::from_secs(20), || references.exists()),
+        "the sensor's simulator writes its references"
+    );
+    let mut desk = host("desk", &desk_domain);
+    let desk_status = desk
+        .wait_timeout(Duration::from_secs(90))
+        .expect("the desk ends");
+    let desk_log = desk.stderr();
+    let sensor_status = sensor
+        .wait_timeout(Duration::from_secs(20))
+        .expect("the sensor ends once the desk has its stream");
+    let sensor_log = sensor.stderr();
+    assert!(
+        desk_status.success(),
+        "desk: {desk_log}\nsensor: {sensor_log}"
+    );
+    assert!(sensor_status.success(), "sensor: {sensor_log}");
+
+    let split = CalibrationFile::load(&dir.path().join(format!("{name}-calibration.json")))
+        .unwrap_or_else(|e| panic!("{e}\ndesk: {desk_log}"));
+    let difference = largest_difference(&split, &one_host);
+    assert!(
+        difference <= 1e-6,
+        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
+    );
+
+    for domain in [&sensor_domain, &desk_domain] {
+        assert_eq!(left_in(domain), Vec::<String>::new(), "{domain}");
+    }
+    // Nothing of either host in the default domain.
+    assert_clean(&name);
+}
