@@ -20,16 +20,19 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// `pipelines/split.toml` with its hosts meeting on `port`, written into `dir`.
-fn split_pipeline(dir: &Path, port: u16) -> PathBuf {
+/// `pipelines/split.toml` with its hosts meeting on `port`, written into `dir`; with
+/// `desk_listens`, the desk listens too, for taps on other machines.
+fn split_pipeline(dir: &Path, port: u16, desk_listens: Option<u16>) -> PathBuf {
     let text = std::fs::read_to_string(Path::new(MANIFEST).join("pipelines/split.toml")).unwrap();
-    assert!(text.contains("127.0.0.1:7447"));
+    assert!(text.contains("connect = [\"tcp/127.0.0.1:7447\"]"));
+    let mut text = text.replace("127.0.0.1:7447", &format!("127.0.0.1:{port}"));
+    if let Some(tap_port) = desk_listens {
+        let desk = format!("connect = [\"tcp/127.0.0.1:{port}\"]");
+        let listen = format!("{desk}\nlisten = [\"tcp/127.0.0.1:{tap_port}\"]");
+        text = text.replace(&desk, &listen);
+    }
     let path = dir.join("split.toml");
-    std::fs::write(
-        &path,
-        text.replace("127.0.0.1:7447", &format!("127.0.0.1:{port}")),
-    )
-    .unwrap();
+    std::fs::write(&path, text).unwrap();
     path
 }
 
@@ -88,7 +91,7 @@ fn the_demo_split_over_zenoh_calibrates_as_on_one_host() {
         CalibrationFile::load(&dir.path().join(format!("{single}-calibration.json"))).unwrap();
 
     let name = unique_name("split");
-    let pipeline = split_pipeline(dir.path(), free_port());
+    let pipeline = split_pipeline(dir.path(), free_port(), None);
     let (sensor_domain, desk_domain) = (format!("{name}_s"), format!("{name}_d"));
     let host = |host: &str, domain: &str| {
         let mut extra = vec!["--host", host, "--domain", domain];
@@ -129,5 +132,69 @@ fn the_demo_split_over_zenoh_calibrates_as_on_one_host() {
         assert_eq!(left_in(domain), Vec::<String>::new(), "{domain}");
     }
     // Nothing of either host in the default domain.
+    assert_clean(&name);
+}
+
+/// A third process, outside both hosts' domains, taps the desk's corrected stream over Zenoh.
+#[test]
+fn a_tap_on_another_machine_prints_the_corrected_stream() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = unique_name("remote");
+    let tap_port = free_port();
+    let pipeline = split_pipeline(dir.path(), free_port(), Some(tap_port));
+    let (sensor_domain, desk_domain) = (format!("{name}_s"), format!("{name}_d"));
+    // In real time (the session takes ~5 s): the tap joins while it flows.
+    let session = ["--set", "source.speed=20", "--set", "source.seed=3"];
+    let host = |host: &str, domain: &str| {
+        let mut extra = vec!["--host", host, "--domain", domain];
+        extra.extend(session);
+        Running::start(dir.path(), &pipeline, &name, &extra)
+    };
+    let mut sensor = host("sensor", &sensor_domain);
+    let references = dir.path().join(format!("{name}-references.toml"));
+    assert!(eventually(Duration::from_secs(20), || references.exists()));
+    let mut desk = host("desk", &desk_domain);
+    let out = calflow(
+        dir.path(),
+        &[
+            "tap",
+            "--zenoh",
+            &format!("tcp/127.0.0.1:{tap_port}"),
+            "--pipeline",
+            &name,
+            "correct",
+            "--count",
+            "50",
+            "--timeout",
+            "20",
+        ],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "tap: {stderr}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 51, "a header and 50 records: {text}");
+    assert!(lines[0].starts_with("t,ax,ay,az,"), "{}", lines[0]);
+    let seq_column = lines[0].split(',').position(|c| c == "seq").unwrap();
+    let seqs: Vec<u64> = lines[1..]
+        .iter()
+        .map(|l| l.split(',').nth(seq_column).unwrap().parse().unwrap())
+        .collect();
+    assert!(seqs.windows(2).all(|w| w[1] > w[0]), "in order: {seqs:?}");
+    // Quiet: no Zenoh chatter on the tap's stderr.
+    assert!(stderr.trim().is_empty(), "{stderr}");
+
+    let desk_status = desk
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the desk ends");
+    let desk_log = desk.stderr();
+    assert!(desk_status.success(), "desk: {desk_log}");
+    let sensor_status = sensor
+        .wait_timeout(Duration::from_secs(20))
+        .expect("the sensor ends");
+    assert!(sensor_status.success(), "sensor: {}", sensor.stderr());
+    for domain in [&sensor_domain, &desk_domain] {
+        assert_eq!(left_in(domain), Vec::<String>::new(), "{domain}");
+    }
     assert_clean(&name);
 }

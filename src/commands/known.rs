@@ -6,6 +6,7 @@ use std::io::Write;
 use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::prelude::*;
 
+use super::remote_tap::{tap_remote, Remote};
 use super::tap::{tap, TapArgs};
 use crate::runtime::records::{
     CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, Sample,
@@ -22,6 +23,8 @@ pub struct KnownRecord {
     pub connections: Connections,
     /// Prints a stream of this type (`calflow tap`).
     pub tap: fn(&Node<ipc::Service>, &str, &TapArgs, &mut dyn Write) -> anyhow::Result<()>,
+    /// Prints a stream of this type on another machine (`calflow tap --zenoh`).
+    pub tap_remote: fn(Remote, &TapArgs, &mut dyn Write) -> anyhow::Result<()>,
 }
 
 const fn entry<T: Record>() -> KnownRecord {
@@ -29,6 +32,7 @@ const fn entry<T: Record>() -> KnownRecord {
         type_name: T::TYPE_NAME,
         connections: connections::<T>,
         tap: tap::<T>,
+        tap_remote: tap_remote::<T>,
     }
 }
 

@@ -35,9 +35,16 @@ pub struct TapArgs {
     /// Give up if nothing arrives for this many seconds (default: wait forever).
     #[arg(long)]
     pub timeout: Option<f64>,
+    /// Tap a pipeline on another machine through the Zenoh endpoint of one of its hosts
+    /// (`tcp/HOST:PORT`, a `listen` of its `[hosts.NAME]`; docs/hosts.md).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh: Option<String>,
 }
 
 pub fn run(args: &TapArgs) -> anyhow::Result<()> {
+    if let Some(endpoint) = &args.zenoh {
+        return super::remote_tap::run(endpoint, args);
+    }
     let node = discover::tool_node("tap")?;
     let stream = discover::stream(&node, args.pipeline.as_deref(), &args.stream)?;
     let Some(known) = super::known::known(&stream.type_name) else {
@@ -58,13 +65,23 @@ pub fn tap<T: Record>(
     args: &TapArgs,
     out: &mut dyn Write,
 ) -> anyhow::Result<()> {
+    let timeout = args.timeout.map(Duration::from_secs_f64);
+    follow::<T>(node, service, timeout, printer(args, out)?)
+}
+
+/// Prints the header, then hands back what prints each batch (`--count`, `--format`), saying
+/// whether more are wanted.
+pub fn printer<'a, T: Record>(
+    args: &TapArgs,
+    out: &'a mut dyn Write,
+) -> anyhow::Result<impl FnMut(&[T], Joint) -> anyhow::Result<bool> + 'a> {
     if args.format == Format::Csv {
         writeln!(out, "{}", fields::csv_header(&T::default().fields()))?;
     }
     let wanted = args.count.unwrap_or(u64::MAX);
+    let format = args.format;
     let mut printed = 0u64;
-    let timeout = args.timeout.map(Duration::from_secs_f64);
-    follow::<T>(node, service, timeout, |batch, joint| {
+    Ok(move |batch: &[T], joint| {
         if let Joint::Lost(lost) = joint {
             eprintln!(
                 "tap: {lost} records lost before seq {} (tap too slow)",
@@ -74,7 +91,7 @@ pub fn tap<T: Record>(
         let take = usize::try_from(wanted - printed).map_or(batch.len(), |n| n.min(batch.len()));
         let written = batch[..take]
             .iter()
-            .try_for_each(|record| match args.format {
+            .try_for_each(|record| match format {
                 Format::Csv => writeln!(out, "{}", fields::csv_row(&record.fields())),
                 Format::Json => writeln!(out, "{}", fields::json_object(&record.fields())),
             })

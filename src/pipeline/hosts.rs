@@ -63,6 +63,11 @@ impl BridgeEdge {
     pub fn key(&self, pipeline: &str) -> String {
         format!("calflow/{pipeline}/{}/{}", self.stage, self.port)
     }
+
+    /// The Zenoh key expression of its copy for taps.
+    pub fn tap_key(&self, pipeline: &str) -> String {
+        format!("{}/tap", self.key(pipeline))
+    }
 }
 
 /// What a host's bridge stage is handed (its spec's keys).
@@ -75,6 +80,12 @@ pub struct Bridge {
     /// Streams of stages elsewhere that this host's stages read: received and published here
     /// under their producer's name, as if it ran here.
     pub imports: Vec<BridgeEdge>,
+    /// Every stream of this host's stages, offered to taps on other machines
+    /// (`calflow tap --zenoh`) under `calflow/<pipeline>/<stage>/<port>/tap`.
+    pub taps: Vec<BridgeEdge>,
+    /// The stages here the bridge stays for, serving taps, until they have finished: all but
+    /// those it exports from, which in turn wait for it.
+    pub stays_for: Vec<String>,
 }
 
 /// Checks `[hosts]` and every stage's `host` against it.
@@ -142,8 +153,8 @@ fn names(hosts: &BTreeMap<String, Host>) -> String {
 }
 
 impl Pipeline {
-    /// The part of the pipeline that runs on `host`: its stages and, if any edge crosses to
-    /// another host, the bridge that carries it, started before every other stage.
+    /// The part of the pipeline that runs on `host`: its stages and the bridge that carries
+    /// the edges crossing to other hosts and serves taps, started before every other stage.
     pub fn for_host(&self, host: &str) -> Result<Pipeline, PipelineError> {
         if self.hosts.is_empty() {
             return Err(invalid(format!(
@@ -212,14 +223,31 @@ impl Pipeline {
                 stage.spec.readers.push(BRIDGE.into());
             }
         }
-        if exports.is_empty() && imports.is_empty() {
-            return Ok(part);
-        }
+        let taps = part
+            .stages
+            .iter()
+            .flat_map(|s| {
+                s.outputs.iter().map(|(port, record)| BridgeEdge {
+                    stage: s.spec.name.clone(),
+                    port: port.clone(),
+                    record: record.clone(),
+                    readers: 0,
+                })
+            })
+            .collect();
+        let stays_for = part
+            .stages
+            .iter()
+            .filter(|s| !exports.iter().any(|e| e.stage == s.spec.name))
+            .map(|s| s.spec.name.clone())
+            .collect();
         let bridge = Bridge {
             host: host.into(),
             zenoh: zenoh.clone(),
             exports,
             imports,
+            taps,
+            stays_for,
         };
         let inputs = bridge
             .exports
@@ -326,6 +354,16 @@ mod tests {
         assert_eq!(bridge.imports.len(), 1);
         assert_eq!(bridge.imports[0].stage, "source");
         assert_eq!(desk.stages[2].spec.readers, ["segment"]);
+        assert_eq!(bridge.stays_for, ["segment", "integrate"]);
+        let taps: Vec<String> = bridge.taps.iter().map(|t| t.key("split")).collect();
+        assert_eq!(
+            taps,
+            [
+                "calflow/split/segment/samples",
+                "calflow/split/segment/segments",
+                "calflow/split/integrate/regressors"
+            ]
+        );
     }
 
     #[test]

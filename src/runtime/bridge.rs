@@ -13,6 +13,11 @@
 //!   and publishes the records under their producer's name with the sequence numbers they
 //!   came with: a gap anywhere upstream reaches the readers here as a gap.
 //!
+//! - A **tap** offers a stream of this host's stages to `calflow tap --zenoh` on any machine,
+//!   under `calflow/<pipeline>/<stage>/<port>/tap`: while a remote tap subscribes, the bridge
+//!   reads the public stream, as a local tap would, and puts it with congestion control
+//!   `drop`, so that a slow network loses tap batches and never slows the pipeline.
+//!
 //! A batch is the records' bytes as they are in memory (C layout; hosts of one byte order),
 //! with the record's type name as its attachment, checked on arrival; the end of a stream is
 //! an empty payload with the attachment `end`.
@@ -27,8 +32,8 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-use super::driver::{drive, stats, Ending, Stage, Step};
-use super::port::{Input, InputEvents, Output, OutputPort, PortCounters};
+use super::driver::{drive, stats, Ending, LauncherView, Stage, Step};
+use super::port::{public_name, Flavour, Input, InputEvents, Output, OutputPort, PortCounters};
 use super::records::{
     CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, Sample,
     SegmentRecord,
@@ -38,12 +43,15 @@ use super::status::StageStats;
 use crate::pipeline::{Bridge, BridgeEdge, Host};
 
 /// The attachment that ends a stream.
-const END: &[u8] = b"end";
+pub const END: &[u8] = b"end";
 /// How often an import looks for what Zenoh has received: the bridge waits on its exports'
 /// inputs, and Zenoh's subscriber has no iceoryx2 event to wake it.
 const POLL: Duration = Duration::from_millis(1);
 /// How long an export whose stream has ended waits for the import to let go.
 const LINGER: Duration = Duration::from_secs(10);
+/// How often a tap looks whether a remote tap has come or gone, and the bridge whether the
+/// stages it stays for have finished.
+const LOOK: Duration = Duration::from_millis(100);
 
 pub fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
     drive(ctx, Bridging::open)
@@ -74,6 +82,13 @@ pub fn session(host: &Host) -> anyhow::Result<zenoh::Session> {
         serde_json::to_string(&host.connect)?,
     )?;
     set(&mut config, "scouting/multicast/enabled", "false".into())?;
+    // Open once the endpoints given are connected, not after waiting for the peers they
+    // tell of: what a bridge or a tap needs arrives through them.
+    set(
+        &mut config,
+        "open/return_conditions/connect_scouted",
+        "false".into(),
+    )?;
     zenoh::open(config)
         .wait()
         .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))
@@ -170,6 +185,65 @@ impl<T: Record> Export for ExportEdge<T> {
     }
 }
 
+/// A stream offered to remote taps, of whatever record type.
+trait Tap {
+    fn serve(&mut self, ctx: &StageContext) -> anyhow::Result<()>;
+}
+
+struct TapEdge<T: Record> {
+    key: String,
+    /// The public stream here.
+    service: String,
+    publisher: Publisher<'static>,
+    /// Reading the public stream, while a remote tap subscribes.
+    input: Option<Input<T>>,
+    looked_at: Option<Instant>,
+    /// The stream's end was passed on.
+    ended: bool,
+}
+
+impl<T: Record> Tap for TapEdge<T> {
+    fn serve(&mut self, ctx: &StageContext) -> anyhow::Result<()> {
+        if self.looked_at.is_none_or(|at| at.elapsed() >= LOOK) {
+            self.looked_at = Some(Instant::now());
+            let tapped = self
+                .publisher
+                .matching_status()
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{}: {e}", self.key))?
+                .matching();
+            match (tapped, self.input.is_some()) {
+                // The stream may not exist yet: looked for again next time.
+                (true, false) => {
+                    self.input =
+                        Input::open_existing(ctx.node(), &self.service, Flavour::Public).ok()
+                }
+                (false, true) => self.input = None,
+                _ => {}
+            }
+        }
+        let Some(input) = self.input.as_ref().filter(|_| !self.ended) else {
+            return Ok(());
+        };
+        let (publisher, key) = (&self.publisher, &self.key);
+        input.drain(|batch, _lost| {
+            // Dropped, not refused, when the network is slow: a tap loses, the pipeline not.
+            if let Err(e) = publisher
+                .put(as_bytes(batch))
+                .attachment(T::TYPE_NAME)
+                .wait()
+            {
+                tracing::warn!(key = %key, "tap batch not sent: {e}");
+            }
+        })?;
+        if input.ended() {
+            self.ended = true;
+            let _ = publisher.put(Vec::<u8>::new()).attachment(END).wait();
+        }
+        Ok(())
+    }
+}
+
 struct ImportEdge<T: Record> {
     key: String,
     output: Output<T>,
@@ -249,7 +323,7 @@ fn as_bytes<T: Record>(records: &[T]) -> &[u8] {
 
 /// Records from bytes made by [`as_bytes`] (of any alignment); the byte count if it is no
 /// whole number of records.
-fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize> {
+pub fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize> {
     let size = std::mem::size_of::<T>();
     if bytes.len() % size != 0 {
         return Err(bytes.len());
@@ -273,6 +347,7 @@ struct EdgeKind {
         Option<u64>,
     ) -> anyhow::Result<Box<dyn Export>>,
     import: fn(&StageContext, &BridgeEdge) -> anyhow::Result<Box<dyn Import>>,
+    tap: fn(&StageContext, &zenoh::Session, &BridgeEdge) -> anyhow::Result<Box<dyn Tap>>,
 }
 
 const fn edge_kind<T: Record>() -> EdgeKind {
@@ -280,6 +355,7 @@ const fn edge_kind<T: Record>() -> EdgeKind {
         record: T::TYPE_NAME,
         export: open_export::<T>,
         import: open_import::<T>,
+        tap: open_tap::<T>,
     }
 }
 
@@ -331,6 +407,27 @@ fn open_export<T: Record>(
     }))
 }
 
+fn open_tap<T: Record>(
+    ctx: &StageContext,
+    session: &zenoh::Session,
+    edge: &BridgeEdge,
+) -> anyhow::Result<Box<dyn Tap>> {
+    let key = edge.tap_key(&ctx.spec().pipeline);
+    let publisher = session
+        .declare_publisher(key.clone())
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{key}: cannot publish: {e}"))?;
+    Ok(Box::new(TapEdge::<T> {
+        key,
+        service: public_name(&ctx.spec().pipeline, &edge.stage, &edge.port),
+        publisher,
+        input: None,
+        looked_at: None,
+        ended: false,
+    }))
+}
+
 fn open_import<T: Record>(
     ctx: &StageContext,
     edge: &BridgeEdge,
@@ -355,6 +452,11 @@ struct Bridging {
     session: zenoh::Session,
     exports: Vec<(String, Box<dyn Export>)>,
     imports: Vec<Box<dyn Import>>,
+    taps: Vec<Box<dyn Tap>>,
+    /// The stages here it stays for (see [`Bridge::stays_for`]), and when it last looked.
+    stays_for: Vec<String>,
+    launcher: LauncherView,
+    looked_at: Instant,
     state: Checkpointed,
 }
 
@@ -382,10 +484,19 @@ impl Bridging {
             .iter()
             .map(|edge| (edge_kind_of(edge)?.import)(ctx, edge))
             .collect::<anyhow::Result<_>>()?;
+        let taps = bridge
+            .taps
+            .iter()
+            .map(|edge| (edge_kind_of(edge)?.tap)(ctx, &session, edge))
+            .collect::<anyhow::Result<_>>()?;
         Ok(Self {
             session,
             exports,
             imports,
+            taps,
+            stays_for: bridge.stays_for,
+            launcher: LauncherView::open(ctx),
+            looked_at: Instant::now(),
             state: Checkpointed::default(),
         })
     }
@@ -398,7 +509,7 @@ impl Stage for Bridging {
         self.exports.iter().map(|(_, e)| e.listener()).collect()
     }
 
-    fn step(&mut self, _: &StageContext) -> anyhow::Result<Step> {
+    fn step(&mut self, ctx: &StageContext) -> anyhow::Result<Step> {
         let mut done = true;
         for (_, export) in &mut self.exports {
             done &= export.forward()?;
@@ -406,7 +517,16 @@ impl Stage for Bridging {
         for import in &mut self.imports {
             done &= import.receive(&self.session)?;
         }
-        Ok(if done { Step::Done } else { Step::Within(POLL) })
+        for tap in &mut self.taps {
+            tap.serve(ctx)?;
+        }
+        if done && self.looked_at.elapsed() >= LOOK {
+            self.looked_at = Instant::now();
+            if self.launcher.finished(&self.stays_for) {
+                return Ok(Step::Done);
+            }
+        }
+        Ok(Step::Within(POLL))
     }
 
     fn state(&mut self) -> anyhow::Result<&Checkpointed> {

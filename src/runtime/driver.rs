@@ -410,13 +410,13 @@ fn linger(ctx: &StageContext, outputs: &[&dyn OutputPort]) -> Ending {
 }
 
 /// What the launcher says of the stages: whether those reading this one have finished.
-struct LauncherView {
+pub(crate) struct LauncherView {
     status: Option<super::port::Input<super::status::LauncherStatus>>,
     latest: Option<super::status::LauncherStatus>,
 }
 
 impl LauncherView {
-    fn open(ctx: &StageContext) -> Self {
+    pub(crate) fn open(ctx: &StageContext) -> Self {
         use super::status::{LAUNCHER, STATUS_PORT};
         let service = super::port::public_name(&ctx.spec().pipeline, LAUNCHER, STATUS_PORT);
         // A stage run without a launcher (by hand, in a harness) waits for no one.
@@ -430,7 +430,7 @@ impl LauncherView {
     }
 
     /// Whether every stage in `names` has finished (or the launcher cannot be asked).
-    fn finished(&mut self, names: &[String]) -> bool {
+    pub(crate) fn finished(&mut self, names: &[String]) -> bool {
         use super::status::{text_of, StageState};
         let Some(status) = &self.status else {
             return true;

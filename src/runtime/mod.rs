@@ -17,8 +17,12 @@ pub mod status;
 
 /// Logs go to stderr through `tracing`; `RUST_LOG` sets the level (default `info`).
 pub fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // Zenoh's sessions (hosts, remote taps) say at info level what they open and close.
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(
+            "info,zenoh=warn,zenoh_transport=warn,zenoh_link_commons=warn,zenoh_link_tcp=warn,zenoh_link_tls=warn",
+        )
+    });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         // Through `logs::LogWriter`: `calflow run` on a terminal sends its log to a file.
