@@ -198,3 +198,89 @@ fn a_tap_on_another_machine_prints_the_corrected_stream() {
     }
     assert_clean(&name);
 }
+
+/// kill -9 of the sensor's launcher mid-run, then the sensor started again: the desk keeps
+/// running, says that the sensor's stream started again, and ends with the calibration of
+/// the whole session (the simulator, given the same seed, sends the same records again, and
+/// the desk takes them from where it had stopped).
+#[test]
+fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let single = unique_name("whole");
+    let mut run = Running::start(
+        dir.path(),
+        &Path::new(MANIFEST).join("pipelines/demo.toml"),
+        &single,
+        &["--set", "source.speed=0", "--set", "source.seed=4"],
+    );
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the demo ends");
+    assert!(status.success(), "{}", run.stderr());
+    let one_host =
+        CalibrationFile::load(&dir.path().join(format!("{single}-calibration.json"))).unwrap();
+
+    let name = unique_name("restart");
+    let pipeline = split_pipeline(dir.path(), free_port(), None);
+    let (sensor_domain, desk_domain) = (format!("{name}_s"), format!("{name}_d"));
+    let host = |host: &str, domain: &str| {
+        let extra = [
+            "--host",
+            host,
+            "--domain",
+            domain,
+            "--set",
+            "source.speed=20",
+            "--set",
+            "source.seed=4",
+        ];
+        Running::start(dir.path(), &pipeline, &name, &extra)
+    };
+    let mut sensor = host("sensor", &sensor_domain);
+    let references = dir.path().join(format!("{name}-references.toml"));
+    assert!(eventually(Duration::from_secs(20), || references.exists()));
+    let mut desk = host("desk", &desk_domain);
+    // Mid-run: the session takes ~5 s at this speed.
+    std::thread::sleep(Duration::from_secs(2));
+    let launcher = sensor.pid();
+    let stages = children_of(launcher);
+    assert!(!stages.is_empty(), "the sensor's stages run");
+    sensor.signal(libc::SIGKILL);
+    assert!(sensor.wait_timeout(Duration::from_secs(5)).is_some());
+    assert!(
+        eventually(Duration::from_secs(10), || stages
+            .iter()
+            .all(|&p| !alive(p))),
+        "the sensor's stages die with their launcher"
+    );
+    assert!(
+        desk.child.try_wait().unwrap().is_none(),
+        "the desk keeps running"
+    );
+
+    let mut sensor = host("sensor", &sensor_domain);
+    let desk_status = desk
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the desk ends");
+    let desk_log = desk.stderr();
+    let sensor_status = sensor
+        .wait_timeout(Duration::from_secs(20))
+        .expect("the sensor ends");
+    assert!(desk_status.success(), "desk: {desk_log}");
+    assert!(sensor_status.success(), "sensor: {}", sensor.stderr());
+    assert!(
+        desk_log.contains("the other host's stream started again at seq 0"),
+        "the desk says the sensor started again: {desk_log}"
+    );
+    let split = CalibrationFile::load(&dir.path().join(format!("{name}-calibration.json")))
+        .unwrap_or_else(|e| panic!("{e}\ndesk: {desk_log}"));
+    let difference = largest_difference(&split, &one_host);
+    assert!(
+        difference <= 1e-6,
+        "split vs one host: {difference:e}\ndesk: {desk_log}"
+    );
+    for domain in [&sensor_domain, &desk_domain] {
+        assert_eq!(left_in(domain), Vec::<String>::new(), "{domain}");
+    }
+    assert_clean(&name);
+}

@@ -253,6 +253,46 @@ struct ImportEdge<T: Record> {
     subscriber: Option<Subscriber<FifoChannelHandler<zenoh::sample::Sample>>>,
     ended: bool,
     records: Vec<T>,
+    /// The number after the last record published here.
+    next_seq: u64,
+    /// Records of a restarted run dropped so far, while it has not caught up.
+    dropped: Option<u64>,
+}
+
+impl<T: Record> ImportEdge<T> {
+    /// Publishes a batch, less the records numbered below those already published: a run
+    /// restarted on the other host numbers its stream from 0 again, and the readers here
+    /// would take those as records they already had. The restart and what it cost are said.
+    fn publish(&mut self) -> anyhow::Result<()> {
+        let Some(first) = self.records.first().map(Record::seq) else {
+            return Ok(());
+        };
+        let next = self.next_seq;
+        if first < next && self.dropped.is_none() {
+            tracing::warn!(
+                key = %self.key,
+                "the other host's stream started again at seq {first} (its run restarted): its records numbered below {next} are dropped, this host had records of those numbers"
+            );
+            self.dropped = Some(0);
+        }
+        let before = self.records.len();
+        self.records.retain(|r| r.seq() >= next);
+        if let Some(dropped) = &mut self.dropped {
+            *dropped += (before - self.records.len()) as u64;
+        }
+        let Some(last) = self.records.last().map(Record::seq) else {
+            return Ok(());
+        };
+        if let Some(dropped) = self.dropped.take() {
+            tracing::warn!(
+                key = %self.key,
+                "the other host's restarted stream caught up at seq {next}: {dropped} of its records were dropped"
+            );
+        }
+        self.next_seq = last + 1;
+        self.output.send_numbered(&self.records)?;
+        Ok(())
+    }
 }
 
 impl<T: Record> Import for ImportEdge<T> {
@@ -260,16 +300,15 @@ impl<T: Record> Import for ImportEdge<T> {
         if self.ended {
             return Ok(true);
         }
-        let subscriber = match &self.subscriber {
+        let subscriber = match self.subscriber.take() {
             Some(subscriber) => subscriber,
             None if self.output.readers() < self.readers => return Ok(false),
-            None => self.subscriber.insert(
-                session
-                    .declare_subscriber(self.key.clone())
-                    .wait()
-                    .map_err(|e| anyhow::anyhow!("{}: cannot subscribe: {e}", self.key))?,
-            ),
+            None => session
+                .declare_subscriber(self.key.clone())
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{}: cannot subscribe: {e}", self.key))?,
         };
+        // Held outside `self` while its batches are published; put back unless it ended.
         while let Some(sample) = subscriber
             .try_recv()
             .map_err(|e| anyhow::anyhow!("{}: {e}", self.key))?
@@ -281,7 +320,6 @@ impl<T: Record> Import for ImportEdge<T> {
                     self.ended = true;
                     self.output.end();
                     // Letting go tells the other host's export that the end has arrived.
-                    self.subscriber = None;
                     return Ok(true);
                 }
                 Some(name) if name == T::TYPE_NAME.as_bytes() => {
@@ -293,7 +331,7 @@ impl<T: Record> Import for ImportEdge<T> {
                             T::TYPE_NAME
                         )
                     })?;
-                    self.output.send_numbered(&self.records)?;
+                    self.publish()?;
                 }
                 other => anyhow::bail!(
                     "{}: the other host sends `{}`, this pipeline expects {} records (are both hosts running the same pipeline file?)",
@@ -303,6 +341,7 @@ impl<T: Record> Import for ImportEdge<T> {
                 ),
             }
         }
+        self.subscriber = Some(subscriber);
         Ok(false)
     }
 
@@ -439,6 +478,8 @@ fn open_import<T: Record>(
         subscriber: None,
         ended: false,
         records: Vec::new(),
+        next_seq: 0,
+        dropped: None,
     }))
 }
 
