@@ -59,6 +59,30 @@ fn left_in(domain: &str) -> Vec<String> {
     left
 }
 
+/// The references of the simulated session of `seed`, as the operator at the desk would have
+/// written them (files do not cross between hosts).
+fn desk_references(dir: &Path, seed: u32) {
+    let seed = seed.to_string();
+    let out = calflow(
+        dir,
+        &[
+            "sim",
+            "rail",
+            "--seed",
+            &seed,
+            "--out",
+            "session.csv",
+            "--refs",
+            "split-references.toml",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 fn largest_difference(a: &CalibrationFile, b: &CalibrationFile) -> f64 {
     let mut d: f64 = 0.0;
     for i in 0..3 {
@@ -98,13 +122,8 @@ fn the_demo_split_over_zenoh_calibrates_as_on_one_host() {
         extra.extend(session);
         Running::start(dir.path(), &pipeline, &name, &extra)
     };
-    // The desk's estimator reads the references the sensor's simulator writes as it starts.
+    desk_references(dir.path(), 7);
     let mut sensor = host("sensor", &sensor_domain);
-    let references = dir.path().join(format!("{name}-references.toml"));
-    assert!(
-        eventually(Duration::from_secs(20), || references.exists()),
-        "the sensor's simulator writes its references"
-    );
     let mut desk = host("desk", &desk_domain);
     let desk_status = desk
         .wait_timeout(Duration::from_secs(90))
@@ -150,9 +169,8 @@ fn a_tap_on_another_machine_prints_the_corrected_stream() {
         extra.extend(session);
         Running::start(dir.path(), &pipeline, &name, &extra)
     };
+    desk_references(dir.path(), 3);
     let mut sensor = host("sensor", &sensor_domain);
-    let references = dir.path().join(format!("{name}-references.toml"));
-    assert!(eventually(Duration::from_secs(20), || references.exists()));
     let mut desk = host("desk", &desk_domain);
     let out = calflow(
         dir.path(),
@@ -236,9 +254,8 @@ fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
         ];
         Running::start(dir.path(), &pipeline, &name, &extra)
     };
+    desk_references(dir.path(), 4);
     let mut sensor = host("sensor", &sensor_domain);
-    let references = dir.path().join(format!("{name}-references.toml"));
-    assert!(eventually(Duration::from_secs(20), || references.exists()));
     let mut desk = host("desk", &desk_domain);
     // Mid-run: the session takes ~5 s at this speed.
     std::thread::sleep(Duration::from_secs(2));

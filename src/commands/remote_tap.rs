@@ -16,7 +16,7 @@ use zenoh::Wait;
 
 use super::tap::{printer, Joint, TapArgs};
 use crate::pipeline::Host;
-use crate::runtime::bridge::{from_bytes, session, END};
+use crate::runtime::bridge::{from_bytes, record_tag, session, END};
 use crate::runtime::records::Record;
 
 /// How long one wait for a batch lasts before Ctrl-C and `--timeout` are looked at.
@@ -47,11 +47,13 @@ pub fn run(endpoint: &str, args: &TapArgs) -> anyhow::Result<()> {
     let Some(first) = next(&batches, &key, timeout, &stop)? else {
         return Ok(());
     };
-    let type_name = first
+    let tag = first
         .attachment()
         .map(|a| String::from_utf8_lossy(&a.to_bytes()).into_owned())
         .unwrap_or_default();
-    let Some(known) = super::known::known(&type_name) else {
+    // `TYPE/SIZE` (see `bridge::record_tag`).
+    let type_name = tag.rsplit_once('/').map_or(tag.as_str(), |(name, _)| name);
+    let Some(known) = super::known::known(type_name) else {
         anyhow::bail!(
             "`{}` carries `{type_name}` records, which tap cannot print",
             first.key_expr()
@@ -114,6 +116,14 @@ pub fn tap_remote<T: Record>(
         let kind = batch.attachment().map(|a| a.to_bytes().into_owned());
         if kind.as_deref() == Some(END) {
             return Ok(());
+        }
+        if kind.as_deref() != Some(record_tag::<T>().as_bytes()) {
+            anyhow::bail!(
+                "{}: the host sends `{}`, this calflow reads `{}` (another version?)",
+                remote.key,
+                String::from_utf8_lossy(kind.as_deref().unwrap_or_default()),
+                record_tag::<T>()
+            );
         }
         if batch.key_expr().as_str() != pipeline_key {
             anyhow::bail!(

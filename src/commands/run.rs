@@ -72,7 +72,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         pipeline.rename(name)?;
     }
     match &args.host {
-        Some(host) => pipeline = pipeline.for_host(host)?,
+        Some(host) => {
+            pipeline = pipeline.for_host(host)?;
+            let zenoh = &pipeline.hosts[host];
+            crate::runtime::bridge::zenoh_config(zenoh)
+                .map_err(|e| anyhow::anyhow!("{}: [hosts.{host}]: {e}", path.display()))?;
+        }
         None if !pipeline.hosts.is_empty() => anyhow::bail!(
             "{}: the pipeline places its stages on hosts ({}): run each with --host NAME",
             path.display(),

@@ -100,15 +100,12 @@ pub(super) fn check(
         super::check_name(name.get_ref())
             .map_err(|m| loc.at(&origin, format!("[hosts.{}]: {m}", name.get_ref())))?;
         for endpoint in host.listen.iter().chain(&host.connect) {
-            if !endpoint.contains('/') {
-                return Err(loc.at(
+            check_endpoint(endpoint).map_err(|m| {
+                loc.at(
                     &origin,
-                    format!(
-                        "[hosts.{}]: `{endpoint}` is not a Zenoh endpoint (PROTOCOL/ADDRESS:PORT, as `tcp/127.0.0.1:7447`)",
-                        name.get_ref()
-                    ),
-                ));
-            }
+                    format!("[hosts.{}]: `{endpoint}` {m}", name.get_ref()),
+                )
+            })?;
         }
         out.insert(name.get_ref().clone(), host.clone());
     }
@@ -145,7 +142,40 @@ pub(super) fn check(
             _ => {}
         }
     }
+    for name in hosts.keys() {
+        let host = name.get_ref();
+        if !stages.iter().any(|s| s.host.as_ref() == Some(host)) {
+            return Err(loc.at(
+                &loc.line(name),
+                format!("[hosts.{host}]: no stage is placed on it (`host = \"{host}\"`)"),
+            ));
+        }
+    }
     Ok(out)
+}
+
+/// The transports this calflow carries (its Zenoh is built with these alone).
+const PROTOCOLS: [&str; 2] = ["tcp", "tls"];
+
+/// `PROTOCOL/ADDRESS:PORT`, of a transport calflow's Zenoh has.
+fn check_endpoint(endpoint: &str) -> Result<(), String> {
+    let form = "PROTOCOL/ADDRESS:PORT, as `tcp/127.0.0.1:7447`";
+    let (protocol, address) = endpoint
+        .split_once('/')
+        .ok_or(format!("is not a Zenoh endpoint ({form})"))?;
+    if !PROTOCOLS.contains(&protocol) {
+        return Err(format!(
+            "uses `{protocol}`, not a transport of calflow ({})",
+            PROTOCOLS.join(", ")
+        ));
+    }
+    let port = address
+        .rsplit_once(':')
+        .map(|(host, port)| (host, port.parse::<u16>()));
+    match port {
+        Some((host, Ok(_))) if !host.is_empty() => Ok(()),
+        _ => Err(format!("has no ADDRESS:PORT ({form})")),
+    }
 }
 
 fn names(hosts: &BTreeMap<String, Host>) -> String {
@@ -235,10 +265,29 @@ impl Pipeline {
                 })
             })
             .collect();
+        // A stage exported from waits for the bridge (its reader), and so, through their
+        // readers, do the stages upstream of it here: the bridge cannot wait for those.
+        let mut waits_for_bridge: Vec<&str> = exports.iter().map(|e| e.stage.as_str()).collect();
+        let mut grew = true;
+        while grew {
+            grew = false;
+            for stage in &part.stages {
+                if !waits_for_bridge.contains(&stage.spec.name.as_str()) {
+                    continue;
+                }
+                for producer in stage.spec.inputs.values() {
+                    let producer = producer.split_once('/').map_or(producer.as_str(), |p| p.0);
+                    if here(producer) && !waits_for_bridge.contains(&producer) {
+                        waits_for_bridge.push(producer);
+                        grew = true;
+                    }
+                }
+            }
+        }
         let stays_for = part
             .stages
             .iter()
-            .filter(|s| !exports.iter().any(|e| e.stage == s.spec.name))
+            .filter(|s| !waits_for_bridge.contains(&s.spec.name.as_str()))
             .map(|s| s.spec.name.clone())
             .collect();
         let bridge = Bridge {
@@ -366,6 +415,43 @@ mod tests {
         );
     }
 
+    /// A file one host's stage writes and another host's reads would be two files, one of
+    /// them missing or stale: refused where the reader names it.
+    #[test]
+    fn a_file_does_not_cross_between_hosts() {
+        let text = SPLIT.replace(
+            "kind = \"sim\"",
+            "kind = \"sim\"\n        references = \"refs.toml\"",
+        ) + "        [stages.rls]\n        kind = \"rls\"\n        input = \"integrate/regressors\"\n        references = \"refs.toml\"\n        host = \"desk\"\n";
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(
+            e.contains("stage `rls`: `references` = `refs.toml`")
+                && e.contains("a file does not cross between hosts"),
+            "{e}"
+        );
+    }
+
+    /// A stage exported from waits for the bridge, and through their readers so do those
+    /// upstream of it: the bridge stays only for the others, or both would wait for ever.
+    #[test]
+    fn the_bridge_does_not_stay_for_stages_that_wait_for_it() {
+        let text = SPLIT.to_string()
+            + "        [stages.rls]\n        kind = \"rls\"\n        input = \"integrate/regressors\"\n        host = \"desk\"\n        [stages.correct]\n        kind = \"correct\"\n        inputs = { samples = \"source\", calibration = \"rls/calibration\" }\n        host = \"sensor\"\n";
+        let desk = parse(&text).unwrap().for_host("desk").unwrap();
+        let bridge: Bridge = desk
+            .stages
+            .last()
+            .unwrap()
+            .spec
+            .config
+            .clone()
+            .try_into()
+            .unwrap();
+        assert_eq!(bridge.exports.len(), 1);
+        assert_eq!(bridge.exports[0].stage, "rls");
+        assert_eq!(bridge.stays_for, Vec::<String>::new());
+    }
+
     #[test]
     fn a_bad_placement_is_one_line_naming_its_place() {
         let unplaced = SPLIT.replace("host = \"sensor\"", "");
@@ -386,6 +472,26 @@ mod tests {
         );
         let e = parse(&endpoint).unwrap_err().to_string();
         assert!(e.contains("`7447` is not a Zenoh endpoint"), "{e}");
+        let e = parse(&SPLIT.replace(
+            "tcp/127.0.0.1:7447\"]\n        [hosts.desk]",
+            "udp/127.0.0.1:7447\"]\n        [hosts.desk]",
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("uses `udp`, not a transport of calflow (tcp, tls)"),
+            "{e}"
+        );
+        let e = parse(&SPLIT.replace(
+            "connect = [\"tcp/127.0.0.1:7447\"]",
+            "connect = [\"tcp/127.0.0.1\"]",
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("has no ADDRESS:PORT"), "{e}");
+        let idle = format!("{SPLIT}\n[hosts.spare]\n");
+        let e = parse(&idle).unwrap_err().to_string();
+        assert!(e.contains("[hosts.spare]: no stage is placed on it"), "{e}");
         let pipeline = parse(SPLIT).unwrap();
         let e = pipeline.for_host("pi").unwrap_err().to_string();
         assert_eq!(

@@ -64,6 +64,7 @@ impl PathKey {
 /// One path one stage uses.
 struct Use<'a> {
     stage: &'a str,
+    host: Option<&'a str>,
     kind: &'a str,
     key: &'static str,
     access: Access,
@@ -97,6 +98,7 @@ pub(super) fn check(
             };
             uses.push(Use {
                 stage: &stage.spec.name,
+                host: stage.host.as_deref(),
                 kind: kind.kind,
                 key: path_key.key,
                 access: path_key.access,
@@ -151,6 +153,13 @@ fn clash(a: &Use, b: &Use) -> Option<String> {
     let (writer, reader) = if a.access.writes() { (a, b) } else { (b, a) };
     if writer.stage == reader.stage {
         return Some("a stage may not read what it writes under another key".into());
+    }
+    if writer.host != reader.host {
+        return Some(format!(
+            "a file does not cross between hosts: on host `{}` it would be a file of its own, missing or left from another run; give `{}` its own file there",
+            reader.host.unwrap_or_default(),
+            reader.stage
+        ));
     }
     if writer.access == Access::Replace && reader.access == Access::Follow {
         return None;

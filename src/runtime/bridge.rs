@@ -22,7 +22,7 @@
 //! with the record's type name as its attachment, checked on arrival; the end of a stream is
 //! an empty payload with the attachment `end`.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::rc::Rc;
 use std::time::{Duration, Instant};
 
@@ -49,6 +49,12 @@ pub const END: &[u8] = b"end";
 const POLL: Duration = Duration::from_millis(1);
 /// How long an export whose stream has ended waits for the import to let go.
 const LINGER: Duration = Duration::from_secs(10);
+/// How long a put blocked by a slow other host may wait before Zenoh closes the link.
+const BLOCKED_PUT_LIMIT: Duration = Duration::from_secs(60);
+/// Batches an export holds while the other host has not subscribed.
+const HOLD: usize = 64;
+/// How long an export waits for the other host before it says so.
+const WAITING: Duration = Duration::from_secs(5);
 /// How often a tap looks whether a remote tap has come or gone, and the bridge whether the
 /// stages it stays for have finished.
 const LOOK: Duration = Duration::from_millis(100);
@@ -59,6 +65,13 @@ pub fn run(ctx: &mut StageContext) -> anyhow::Result<Ending> {
 
 /// The Zenoh session of a host: its own endpoints, nothing else.
 pub fn session(host: &Host) -> anyhow::Result<zenoh::Session> {
+    zenoh::open(zenoh_config(host)?)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))
+}
+
+/// The Zenoh configuration of a host (checked by `calflow run` before it starts a stage).
+pub fn zenoh_config(host: &Host) -> anyhow::Result<zenoh::Config> {
     let mut config = match &host.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
             .map_err(|e| anyhow::anyhow!("{}: not a Zenoh configuration: {e}", path.display()))?,
@@ -89,9 +102,15 @@ pub fn session(host: &Host) -> anyhow::Result<zenoh::Session> {
         "open/return_conditions/connect_scouted",
         "false".into(),
     )?;
-    zenoh::open(config)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("cannot open the Zenoh session: {e}"))
+    // A blocked put waits as long as a reader on the other host is slow (Zenoh's default
+    // closes the link after 5 s, and what was in flight with it); a host that is gone is
+    // found by Zenoh's lease, not by this.
+    set(
+        &mut config,
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        BLOCKED_PUT_LIMIT.as_micros().to_string(),
+    )?;
+    Ok(config)
 }
 
 /// An exported stream, of whatever record type.
@@ -115,11 +134,33 @@ struct ExportEdge<T: Record> {
     key: String,
     input: Input<T>,
     publisher: Publisher<'static>,
-    /// The import on the other side has subscribed.
-    matched: bool,
+    /// Batches read and not yet put: the input is read even while the other host has not
+    /// subscribed, since a writer gives up a reader that never reads; once this holds
+    /// [`HOLD`] batches it is not read, and the writer waits.
+    pending: VecDeque<Vec<T>>,
+    /// Since when the other host has not subscribed, and whether that was said.
+    alone_since: Option<(Instant, bool)>,
     /// When the end was put, if it was.
     ended_at: Option<Instant>,
-    bytes: Vec<u8>,
+}
+
+impl<T: Record> ExportEdge<T> {
+    /// Whether the other host's import subscribes now.
+    fn matched(&self) -> anyhow::Result<bool> {
+        self.publisher
+            .matching_status()
+            .wait()
+            .map(|m| m.matching())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", self.key))
+    }
+
+    fn put(&self, payload: &[u8], attachment: &[u8]) -> anyhow::Result<()> {
+        self.publisher
+            .put(payload)
+            .attachment(attachment)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{}: cannot send: {e}", self.key))
+    }
 }
 
 impl<T: Record> Export for ExportEdge<T> {
@@ -128,61 +169,59 @@ impl<T: Record> Export for ExportEdge<T> {
     }
 
     fn forward(&mut self) -> anyhow::Result<bool> {
-        let matching = || {
-            self.publisher
-                .matching_status()
-                .wait()
-                .map(|m| m.matching())
-                .map_err(|e| anyhow::anyhow!("{}: {e}", self.key))
-        };
         if let Some(at) = self.ended_at {
-            return Ok(!matching()? || at.elapsed() > LINGER);
+            return Ok(!self.matched()? || at.elapsed() > LINGER);
         }
-        if !self.matched {
-            // Nothing is read meanwhile: the input's buffer fills and holds the writer back.
-            self.matched = matching()?;
-            if !self.matched {
-                return Ok(false);
+        if self.pending.len() < HOLD {
+            let pending = &mut self.pending;
+            self.input
+                .drain(|batch, _lost| pending.push_back(batch.to_vec()))?;
+        }
+        // Looked at before every send: what is put while nobody subscribes is lost.
+        if !self.matched()? {
+            let (since, said) = self.alone_since.get_or_insert((Instant::now(), false));
+            if !*said && since.elapsed() > WAITING {
+                *said = true;
+                tracing::warn!(
+                    key = %self.key,
+                    "waiting for the other host to subscribe (is its run started, with endpoints that meet this host's?)"
+                );
             }
+            return Ok(false);
+        }
+        if self.alone_since.take().is_some_and(|(_, said)| said) {
             tracing::info!(key = %self.key, "the other host subscribed");
         }
-        let (publisher, bytes, key) = (&self.publisher, &mut self.bytes, &self.key);
-        let mut failed = None;
-        self.input.drain(|batch, _lost| {
-            if failed.is_some() {
-                return;
-            }
-            bytes.clear();
-            bytes.extend_from_slice(as_bytes(batch));
-            if let Err(e) = publisher
-                .put(bytes.as_slice())
-                .attachment(T::TYPE_NAME)
-                .wait()
-            {
-                failed = Some(anyhow::anyhow!("{key}: cannot send: {e}"));
-            }
-        })?;
-        if let Some(e) = failed {
-            return Err(e);
+        while let Some(batch) = self.pending.front() {
+            self.put(as_bytes(batch), record_tag::<T>().as_bytes())?;
+            self.pending.pop_front();
         }
         if self.input.ended() {
-            self.publisher
-                .put(Vec::<u8>::new())
-                .attachment(END)
-                .wait()
-                .map_err(|e| anyhow::anyhow!("{}: cannot send its end: {e}", self.key))?;
+            // The writer's count: records it sent that never reached this input are a gap
+            // at the end of the stream on the other host too.
+            let count = self.input.next_seq().unwrap_or(0);
+            self.put(&count.to_le_bytes(), END)?;
             self.ended_at = Some(Instant::now());
         }
         Ok(false)
     }
 
     fn next_seq(&self) -> Option<u64> {
-        self.input.next_seq()
+        match self.pending.front().and_then(|b| b.first()) {
+            Some(first) => Some(first.seq()),
+            None => self.input.next_seq(),
+        }
     }
 
     fn counters(&self) -> PortCounters {
         self.input.counters()
     }
+}
+
+/// The attachment of a batch: the record type and its size, so that two builds whose records
+/// differ do not read each other's bytes.
+pub fn record_tag<T: Record>() -> String {
+    format!("{}/{}", T::TYPE_NAME, std::mem::size_of::<T>())
 }
 
 /// A stream offered to remote taps, of whatever record type.
@@ -230,7 +269,7 @@ impl<T: Record> Tap for TapEdge<T> {
             // Dropped, not refused, when the network is slow: a tap loses, the pipeline not.
             if let Err(e) = publisher
                 .put(as_bytes(batch))
-                .attachment(T::TYPE_NAME)
+                .attachment(record_tag::<T>())
                 .wait()
             {
                 tracing::warn!(key = %key, "tap batch not sent: {e}");
@@ -317,12 +356,19 @@ impl<T: Record> Import for ImportEdge<T> {
             match kind.as_deref() {
                 Some(END) => {
                     tracing::info!(key = %self.key, "the stream ended on the other host");
+                    let count = <[u8; 8]>::try_from(sample.payload().to_bytes().as_ref())
+                        .map(u64::from_le_bytes)
+                        .unwrap_or(0);
+                    // What the writer sent and never came is a gap at the end here too.
+                    if count > self.next_seq {
+                        self.output.resume_at(count);
+                    }
                     self.ended = true;
                     self.output.end();
                     // Letting go tells the other host's export that the end has arrived.
                     return Ok(true);
                 }
-                Some(name) if name == T::TYPE_NAME.as_bytes() => {
+                Some(tag) if tag == record_tag::<T>().as_bytes() => {
                     let payload = sample.payload().to_bytes();
                     from_bytes(&payload, &mut self.records).map_err(|n| {
                         anyhow::anyhow!(
@@ -334,10 +380,10 @@ impl<T: Record> Import for ImportEdge<T> {
                     self.publish()?;
                 }
                 other => anyhow::bail!(
-                    "{}: the other host sends `{}`, this pipeline expects {} records (are both hosts running the same pipeline file?)",
+                    "{}: the other host sends `{}`, this host expects `{}` (do both hosts run the same calflow and the same pipeline file?)",
                     self.key,
                     String::from_utf8_lossy(other.unwrap_or_default()),
-                    T::TYPE_NAME
+                    record_tag::<T>()
                 ),
             }
         }
@@ -440,9 +486,9 @@ fn open_export<T: Record>(
         key,
         input,
         publisher,
-        matched: false,
+        pending: VecDeque::new(),
+        alone_since: None,
         ended_at: None,
-        bytes: Vec::new(),
     }))
 }
 
