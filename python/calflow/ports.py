@@ -10,6 +10,7 @@ restarted reader asks for what it missed.
 """
 
 import ctypes
+import os
 import sys
 import time
 
@@ -42,6 +43,19 @@ class PortError(Exception):
 
 class Stopped(Exception):
     """A stop was requested (SIGTERM, SIGINT) while a send waited for a reader."""
+
+
+DOMAIN_ENV = "CALFLOW_DOMAIN"  # set by `calflow --domain NAME` for its stages
+
+
+def config():
+    """iceoryx2's configuration in this process's domain: `CALFLOW_DOMAIN`, which `calflow run
+    --domain NAME` hands its stages, gives the prefix `iox2_NAME_` as it does in calflow."""
+    cfg = iox2.config.default()
+    domain = os.environ.get(DOMAIN_ENV)
+    if domain:
+        cfg.global_cfg.prefix = iox2.FileName.new(f"iox2_{domain}_")
+    return cfg
 
 
 def public_name(pipeline, stage, port):

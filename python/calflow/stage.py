@@ -162,6 +162,7 @@ class Stage:
         self.ready = False
         self.node = (
             iox2.NodeBuilder.new()
+            .config(ports.config())
             .name(iox2.NodeName.new(f"calflow/{self.pipeline}/{self.name}"))
             .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
             .create(iox2.ServiceType.Ipc)

@@ -30,7 +30,7 @@ class Tap:
                                   "the public stream")
         self.service = ports.public_name(pipeline, stage, port)
         iox2.set_log_level_from_env_or(iox2.LogLevel.Fatal)
-        self._node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        self._node = iox2.NodeBuilder.new().config(ports.config()).create(iox2.ServiceType.Ipc)
         self.record = record or _record_of(self._node, self.service)
         self._input = ports.Input(self._node, self.service, self.record, lossless=False,
                                   create=False)
@@ -115,7 +115,7 @@ def _record_of(node, service):
 
 def _only_pipeline():
     names = set()
-    for details in iox2.Service.list(iox2.config.global_config(), iox2.ServiceType.Ipc):
+    for details in iox2.Service.list(ports.config(), iox2.ServiceType.Ipc):
         parts = details.name().to_string().split("/")
         if len(parts) > 2 and parts[0] == "calflow":
             names.add(parts[1])

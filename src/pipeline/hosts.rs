@@ -142,6 +142,31 @@ pub(super) fn check(
             _ => {}
         }
     }
+    // An export sends once the other side subscribes, and knows of one other side only.
+    let mut reader_hosts: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+    for reader in stages {
+        for producer in reader.spec.inputs.values() {
+            let stage = producer.split_once('/').map_or(producer.as_str(), |p| p.0);
+            let from = stages
+                .iter()
+                .find(|s| s.spec.name == stage)
+                .and_then(|s| s.host.as_deref());
+            let Some(to) = reader.host.as_deref().filter(|&to| Some(to) != from) else {
+                continue;
+            };
+            let hosts = reader_hosts.entry(producer).or_default();
+            if !hosts.contains(&to) {
+                hosts.push(to);
+            }
+            if let [first, second, ..] = hosts[..] {
+                let at = reader.locations.get("").cloned().unwrap_or_default();
+                return Err(invalid(format!(
+                    "{at}: stage `{}`: `{producer}` is read on hosts `{first}` and `{second}`; a stream crosses to one other host only (read it there and pass it on)",
+                    reader.spec.name
+                )));
+            }
+        }
+    }
     for name in hosts.keys() {
         let host = name.get_ref();
         if !stages.iter().any(|s| s.host.as_ref() == Some(host)) {
@@ -412,6 +437,17 @@ mod tests {
                 "calflow/split/segment/segments",
                 "calflow/split/integrate/regressors"
             ]
+        );
+    }
+
+    #[test]
+    fn a_stream_crosses_to_one_other_host_only() {
+        let text = SPLIT.replace("[hosts.desk]", "[hosts.pi]\n        connect = [\"tcp/127.0.0.1:7447\"]\n        [hosts.desk]")
+            + "        [stages.other]\n        kind = \"segment\"\n        input = \"source\"\n        host = \"pi\"\n";
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(
+            e.contains("`source/samples` is read on hosts `pi` and `desk`"),
+            "{e}"
         );
     }
 

@@ -30,9 +30,11 @@ pub fn check(name: &str) -> Result<(), String> {
     }
 }
 
-/// This process's domain, if it has one.
+/// This process's domain, if it has one (`--domain` checks the name it is given).
 pub fn name() -> Option<String> {
-    std::env::var(DOMAIN_ENV).ok().filter(|d| !d.is_empty())
+    std::env::var(DOMAIN_ENV)
+        .ok()
+        .filter(|d| !d.is_empty() && check(d).is_ok())
 }
 
 /// Enters `domain` for this process and every process it starts. Call before the first
@@ -50,7 +52,7 @@ pub fn config() -> &'static Config {
     static CONFIG: OnceLock<Config> = OnceLock::new();
     CONFIG.get_or_init(|| {
         let mut config = Config::global_config().clone();
-        if let Some(domain) = name().filter(|d| check(d).is_ok()) {
+        if let Some(domain) = name() {
             config.global.prefix = FileName::new(format!("iox2_{domain}_").as_bytes())
                 .expect("a checked domain makes a valid file name");
         }
