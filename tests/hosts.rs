@@ -59,28 +59,110 @@ fn left_in(domain: &str) -> Vec<String> {
     left
 }
 
-/// The references of the simulated session of `seed`, as the operator at the desk would have
-/// written them (files do not cross between hosts).
-fn desk_references(dir: &Path, seed: u32) {
-    let seed = seed.to_string();
-    let out = calflow(
-        dir,
-        &[
-            "sim",
-            "rail",
-            "--seed",
-            &seed,
-            "--out",
-            "session.csv",
-            "--refs",
-            "split-references.toml",
-        ],
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+/// A split run of `pipelines/split.toml` in a scratch directory, each host in a domain of its
+/// own, with the references of the simulated session written on the desk (files do not cross
+/// between hosts), as the operator there would have written them.
+struct Split {
+    dir: tempfile::TempDir,
+    pipeline: PathBuf,
+    name: String,
+    seed: u32,
+    speed: u32,
+}
+
+impl Split {
+    fn new(tag: &str, seed: u32, speed: u32, desk_listens: Option<u16>) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let pipeline = split_pipeline(dir.path(), free_port(), desk_listens);
+        let seed_arg = seed.to_string();
+        let out = calflow(
+            dir.path(),
+            &[
+                "sim",
+                "rail",
+                "--seed",
+                &seed_arg,
+                "--out",
+                "session.csv",
+                "--refs",
+                "split-references.toml",
+            ],
+        );
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        Self {
+            dir,
+            pipeline,
+            name: unique_name(tag),
+            seed,
+            speed,
+        }
+    }
+
+    fn path(&self) -> &Path {
+        self.dir.path()
+    }
+
+    fn domain(&self, host: &str) -> String {
+        format!("{}_{host}", self.name)
+    }
+
+    /// `calflow run split.toml --host HOST` in its domain.
+    fn start(&self, host: &str) -> Running {
+        let (domain, speed, seed) = (
+            self.domain(host),
+            format!("source.speed={}", self.speed),
+            format!("source.seed={}", self.seed),
+        );
+        let extra = [
+            "--host", host, "--domain", &domain, "--set", &speed, "--set", &seed,
+        ];
+        Running::start(self.path(), &self.pipeline, &self.name, &extra)
+    }
+
+    /// The same session on one host: the demo, as fast as it goes.
+    fn one_host(&self) -> CalibrationFile {
+        let single = unique_name("single");
+        let seed = format!("source.seed={}", self.seed);
+        let mut run = Running::start(
+            self.path(),
+            &Path::new(MANIFEST).join("pipelines/demo.toml"),
+            &single,
+            &["--set", "source.speed=0", "--set", &seed],
+        );
+        let status = run
+            .wait_timeout(Duration::from_secs(60))
+            .expect("the demo ends");
+        assert!(status.success(), "{}", run.stderr());
+        CalibrationFile::load(&self.path().join(format!("{single}-calibration.json"))).unwrap()
+    }
+
+    fn calibration(&self, desk_log: &str) -> CalibrationFile {
+        CalibrationFile::load(&self.path().join(format!("{}-calibration.json", self.name)))
+            .unwrap_or_else(|e| panic!("{e}\ndesk: {desk_log}"))
+    }
+
+    /// Waits for a host's run to end well; its log.
+    fn ends_well(run: &mut Running, what: &str, limit: u64) -> String {
+        let status = run
+            .wait_timeout(Duration::from_secs(limit))
+            .unwrap_or_else(|| panic!("the {what} ends"));
+        let log = run.stderr();
+        assert!(status.success(), "{what}: {log}");
+        log
+    }
+
+    /// Nothing left in either host's domain, nor in the default one.
+    fn assert_clean(&self) {
+        for host in ["sensor", "desk"] {
+            let domain = self.domain(host);
+            assert_eq!(left_in(&domain), Vec::<String>::new(), "{domain}");
+        }
+        assert_clean(&self.name);
+    }
 }
 
 fn largest_difference(a: &CalibrationFile, b: &CalibrationFile) -> f64 {
@@ -97,89 +179,37 @@ fn largest_difference(a: &CalibrationFile, b: &CalibrationFile) -> f64 {
 
 #[test]
 fn the_demo_split_over_zenoh_calibrates_as_on_one_host() {
-    let dir = tempfile::tempdir().unwrap();
-    let session = ["--set", "source.speed=0", "--set", "source.seed=7"];
-
-    let single = unique_name("single");
-    let mut run = Running::start(
-        dir.path(),
-        &Path::new(MANIFEST).join("pipelines/demo.toml"),
-        &single,
-        &session,
-    );
-    let status = run
-        .wait_timeout(Duration::from_secs(60))
-        .expect("the demo ends");
-    assert!(status.success(), "{}", run.stderr());
-    let one_host =
-        CalibrationFile::load(&dir.path().join(format!("{single}-calibration.json"))).unwrap();
-
-    let name = unique_name("split");
-    let pipeline = split_pipeline(dir.path(), free_port(), None);
-    let (sensor_domain, desk_domain) = (format!("{name}_s"), format!("{name}_d"));
-    let host = |host: &str, domain: &str| {
-        let mut extra = vec!["--host", host, "--domain", domain];
-        extra.extend(session);
-        Running::start(dir.path(), &pipeline, &name, &extra)
-    };
-    desk_references(dir.path(), 7);
-    let mut sensor = host("sensor", &sensor_domain);
-    let mut desk = host("desk", &desk_domain);
-    let desk_status = desk
-        .wait_timeout(Duration::from_secs(90))
-        .expect("the desk ends");
-    let desk_log = desk.stderr();
-    let sensor_status = sensor
-        .wait_timeout(Duration::from_secs(20))
-        .expect("the sensor ends once the desk has its stream");
-    let sensor_log = sensor.stderr();
-    assert!(
-        desk_status.success(),
-        "desk: {desk_log}\nsensor: {sensor_log}"
-    );
-    assert!(sensor_status.success(), "sensor: {sensor_log}");
-
-    let split = CalibrationFile::load(&dir.path().join(format!("{name}-calibration.json")))
-        .unwrap_or_else(|e| panic!("{e}\ndesk: {desk_log}"));
-    let difference = largest_difference(&split, &one_host);
+    let split = Split::new("split", 7, 0, None);
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    let desk_log = Split::ends_well(&mut desk, "desk", 90);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
     assert!(
         difference <= 1e-6,
         "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
     );
-
-    for domain in [&sensor_domain, &desk_domain] {
-        assert_eq!(left_in(domain), Vec::<String>::new(), "{domain}");
-    }
-    // Nothing of either host in the default domain.
-    assert_clean(&name);
+    split.assert_clean();
 }
 
 /// A third process, outside both hosts' domains, taps the desk's corrected stream over Zenoh.
 #[test]
 fn a_tap_on_another_machine_prints_the_corrected_stream() {
-    let dir = tempfile::tempdir().unwrap();
-    let name = unique_name("remote");
     let tap_port = free_port();
-    let pipeline = split_pipeline(dir.path(), free_port(), Some(tap_port));
-    let (sensor_domain, desk_domain) = (format!("{name}_s"), format!("{name}_d"));
     // In real time (the session takes ~5 s): the tap joins while it flows.
-    let session = ["--set", "source.speed=20", "--set", "source.seed=3"];
-    let host = |host: &str, domain: &str| {
-        let mut extra = vec!["--host", host, "--domain", domain];
-        extra.extend(session);
-        Running::start(dir.path(), &pipeline, &name, &extra)
-    };
-    desk_references(dir.path(), 3);
-    let mut sensor = host("sensor", &sensor_domain);
-    let mut desk = host("desk", &desk_domain);
+    let split = Split::new("remote", 3, 20, Some(tap_port));
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    let endpoint = format!("tcp/127.0.0.1:{tap_port}");
     let out = calflow(
-        dir.path(),
+        split.path(),
         &[
             "tap",
             "--zenoh",
-            &format!("tcp/127.0.0.1:{tap_port}"),
+            &endpoint,
             "--pipeline",
-            &name,
+            &split.name,
             "correct",
             "--count",
             "50",
@@ -201,20 +231,9 @@ fn a_tap_on_another_machine_prints_the_corrected_stream() {
     assert!(seqs.windows(2).all(|w| w[1] > w[0]), "in order: {seqs:?}");
     // Quiet: no Zenoh chatter on the tap's stderr.
     assert!(stderr.trim().is_empty(), "{stderr}");
-
-    let desk_status = desk
-        .wait_timeout(Duration::from_secs(60))
-        .expect("the desk ends");
-    let desk_log = desk.stderr();
-    assert!(desk_status.success(), "desk: {desk_log}");
-    let sensor_status = sensor
-        .wait_timeout(Duration::from_secs(20))
-        .expect("the sensor ends");
-    assert!(sensor_status.success(), "sensor: {}", sensor.stderr());
-    for domain in [&sensor_domain, &desk_domain] {
-        assert_eq!(left_in(domain), Vec::<String>::new(), "{domain}");
-    }
-    assert_clean(&name);
+    Split::ends_well(&mut desk, "desk", 60);
+    Split::ends_well(&mut sensor, "sensor", 20);
+    split.assert_clean();
 }
 
 /// kill -9 of the sensor's launcher mid-run, then the sensor started again: the desk keeps
@@ -223,44 +242,13 @@ fn a_tap_on_another_machine_prints_the_corrected_stream() {
 /// the desk takes them from where it had stopped).
 #[test]
 fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
-    let dir = tempfile::tempdir().unwrap();
-    let single = unique_name("whole");
-    let mut run = Running::start(
-        dir.path(),
-        &Path::new(MANIFEST).join("pipelines/demo.toml"),
-        &single,
-        &["--set", "source.speed=0", "--set", "source.seed=4"],
-    );
-    let status = run
-        .wait_timeout(Duration::from_secs(60))
-        .expect("the demo ends");
-    assert!(status.success(), "{}", run.stderr());
-    let one_host =
-        CalibrationFile::load(&dir.path().join(format!("{single}-calibration.json"))).unwrap();
-
-    let name = unique_name("restart");
-    let pipeline = split_pipeline(dir.path(), free_port(), None);
-    let (sensor_domain, desk_domain) = (format!("{name}_s"), format!("{name}_d"));
-    let host = |host: &str, domain: &str| {
-        let extra = [
-            "--host",
-            host,
-            "--domain",
-            domain,
-            "--set",
-            "source.speed=20",
-            "--set",
-            "source.seed=4",
-        ];
-        Running::start(dir.path(), &pipeline, &name, &extra)
-    };
-    desk_references(dir.path(), 4);
-    let mut sensor = host("sensor", &sensor_domain);
-    let mut desk = host("desk", &desk_domain);
+    let split = Split::new("restart", 4, 20, None);
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
     // Mid-run: the session takes ~5 s at this speed.
     std::thread::sleep(Duration::from_secs(2));
-    let launcher = sensor.pid();
-    let stages = children_of(launcher);
+    let stages = children_of(sensor.pid());
     assert!(!stages.is_empty(), "the sensor's stages run");
     sensor.signal(libc::SIGKILL);
     assert!(sensor.wait_timeout(Duration::from_secs(5)).is_some());
@@ -275,29 +263,17 @@ fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
         "the desk keeps running"
     );
 
-    let mut sensor = host("sensor", &sensor_domain);
-    let desk_status = desk
-        .wait_timeout(Duration::from_secs(60))
-        .expect("the desk ends");
-    let desk_log = desk.stderr();
-    let sensor_status = sensor
-        .wait_timeout(Duration::from_secs(20))
-        .expect("the sensor ends");
-    assert!(desk_status.success(), "desk: {desk_log}");
-    assert!(sensor_status.success(), "sensor: {}", sensor.stderr());
+    let mut sensor = split.start("sensor");
+    let desk_log = Split::ends_well(&mut desk, "desk", 60);
+    Split::ends_well(&mut sensor, "sensor", 20);
     assert!(
         desk_log.contains("the other host's stream started again at seq 0"),
         "the desk says the sensor started again: {desk_log}"
     );
-    let split = CalibrationFile::load(&dir.path().join(format!("{name}-calibration.json")))
-        .unwrap_or_else(|e| panic!("{e}\ndesk: {desk_log}"));
-    let difference = largest_difference(&split, &one_host);
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
     assert!(
         difference <= 1e-6,
         "split vs one host: {difference:e}\ndesk: {desk_log}"
     );
-    for domain in [&sensor_domain, &desk_domain] {
-        assert_eq!(left_in(domain), Vec::<String>::new(), "{domain}");
-    }
-    assert_clean(&name);
+    split.assert_clean();
 }

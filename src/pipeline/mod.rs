@@ -382,8 +382,9 @@ fn parse_supervisor(loc: &Locator, table: &StageTable) -> Result<Supervisor, Pip
         .expect("every key was checked on its own"))
 }
 
-/// Pipeline and stage names become parts of iceoryx2 service names.
-fn check_name(name: &str) -> Result<(), String> {
+/// Pipeline and stage names become parts of iceoryx2 service names (and a domain's name, of
+/// its files' names).
+pub(crate) fn check_name(name: &str) -> Result<(), String> {
     let ok = !name.is_empty()
         && name.len() <= 32
         && !name.starts_with('_')

@@ -16,18 +16,7 @@ pub const DOMAIN_ENV: &str = "CALFLOW_DOMAIN";
 
 /// The domain's name, checked: it becomes part of file names.
 pub fn check(name: &str) -> Result<(), String> {
-    let ok = !name.is_empty()
-        && name.len() <= 32
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
-    if ok {
-        Ok(())
-    } else {
-        Err(format!(
-            "--domain `{name}`: must be 1 to 32 letters, digits, `_` or `-`"
-        ))
-    }
+    crate::pipeline::check_name(name).map_err(|m| format!("--domain {m}"))
 }
 
 /// This process's domain, if it has one (`--domain` checks the name it is given).
