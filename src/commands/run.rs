@@ -105,11 +105,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         .clone()
         .or(project.show)
         .or_else(|| {
-            let own = pipeline
+            let mut own = pipeline
                 .stages
                 .iter()
                 .filter(|s| s.spec.name != crate::pipeline::BRIDGE);
-            own.last().map(|s| s.spec.name.clone())
+            own.next_back().map(|s| s.spec.name.clone())
         })
         .unwrap_or_default();
     let mut view = (status_every > 0.0).then(|| StatusView::new(&pipeline, &shown, target_std));

@@ -410,7 +410,7 @@ fn as_bytes<T: Record>(records: &[T]) -> &[u8] {
 /// whole number of records.
 pub fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize> {
     let size = std::mem::size_of::<T>();
-    if bytes.len() % size != 0 {
+    if !bytes.len().is_multiple_of(size) {
         return Err(bytes.len());
     }
     out.clear();
@@ -422,17 +422,18 @@ pub fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize
     Ok(())
 }
 
+/// Opens an export from where a restarted bridge left off.
+type OpenExport =
+    fn(&StageContext, &zenoh::Session, &BridgeEdge, Option<u64>) -> anyhow::Result<Box<dyn Export>>;
+type OpenImport = fn(&StageContext, &BridgeEdge) -> anyhow::Result<Box<dyn Import>>;
+type OpenTap = fn(&StageContext, &zenoh::Session, &BridgeEdge) -> anyhow::Result<Box<dyn Tap>>;
+
 /// How an edge of each record type is opened: one table, as for the tools.
 struct EdgeKind {
     record: &'static str,
-    export: fn(
-        &StageContext,
-        &zenoh::Session,
-        &BridgeEdge,
-        Option<u64>,
-    ) -> anyhow::Result<Box<dyn Export>>,
-    import: fn(&StageContext, &BridgeEdge) -> anyhow::Result<Box<dyn Import>>,
-    tap: fn(&StageContext, &zenoh::Session, &BridgeEdge) -> anyhow::Result<Box<dyn Tap>>,
+    export: OpenExport,
+    import: OpenImport,
+    tap: OpenTap,
 }
 
 const fn edge_kind<T: Record>() -> EdgeKind {
