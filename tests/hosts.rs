@@ -270,6 +270,11 @@ fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
         desk_log.contains("the other host's stream started again at seq 0"),
         "the desk says the sensor started again: {desk_log}"
     );
+    // The simulator sends the same stream again: the desk carries on without a gap.
+    assert!(
+        desk_log.contains("the same as this host had"),
+        "the desk finds the restarted stream the same: {desk_log}"
+    );
     let difference = largest_difference(&split.calibration(&desk_log), &one_host);
     assert!(
         difference <= 1e-6,

@@ -294,44 +294,71 @@ struct ImportEdge<T: Record> {
     records: Vec<T>,
     /// The number after the last record published here.
     next_seq: u64,
-    /// Records of a restarted run dropped so far, while it has not caught up.
-    dropped: Option<u64>,
+    /// The last record published here.
+    last: Option<T>,
+    /// A restarted run on the other host, while it has not caught up.
+    restart: Option<Restart>,
 }
 
 impl<T: Record> ImportEdge<T> {
     /// Publishes a batch, less the records numbered below those already published: a run
     /// restarted on the other host numbers its stream from 0 again, and the readers here
     /// would take those as records they already had. The restart and what it cost are said.
+    /// When the restarted run catches up, its record numbered like the last one published
+    /// here tells whether it sends the same stream again (the simulator, from its seed) or
+    /// another (a live sensor): then the first new record is dropped too, so that the readers
+    /// here see a gap where the stream breaks, and no motion is integrated across it.
     fn publish(&mut self) -> anyhow::Result<()> {
         let Some(first) = self.records.first().map(Record::seq) else {
             return Ok(());
         };
         let next = self.next_seq;
-        if first < next && self.dropped.is_none() {
+        if first < next && self.restart.is_none() {
             tracing::warn!(
                 key = %self.key,
                 "the other host's stream started again at seq {first} (its run restarted): its records numbered below {next} are dropped, this host had records of those numbers"
             );
-            self.dropped = Some(0);
+            self.restart = Some(Restart::default());
         }
-        let before = self.records.len();
-        self.records.retain(|r| r.seq() >= next);
-        if let Some(dropped) = &mut self.dropped {
-            *dropped += (before - self.records.len()) as u64;
+        if let Some(restart) = &mut self.restart {
+            if let Some(again) = self.records.iter().find(|r| r.seq() + 1 == next) {
+                restart.same = self
+                    .last
+                    .is_some_and(|last| as_bytes(&[last]) == as_bytes(&[*again]));
+            }
+            let before = self.records.len();
+            self.records.retain(|r| r.seq() >= next);
+            restart.dropped += (before - self.records.len()) as u64;
+            if !self.records.is_empty() {
+                let restart = self.restart.take().expect("a restart is under way");
+                if !restart.same {
+                    self.records.remove(0);
+                }
+                tracing::warn!(
+                    key = %self.key,
+                    "the other host's restarted stream caught up at seq {next}: {} of its records were dropped{}",
+                    restart.dropped + u64::from(!restart.same),
+                    if restart.same { ", the same as this host had" } else { "; it is not the stream this host had, so it goes on after a gap" }
+                );
+            }
         }
-        let Some(last) = self.records.last().map(Record::seq) else {
+        let Some(last) = self.records.last().copied() else {
             return Ok(());
         };
-        if let Some(dropped) = self.dropped.take() {
-            tracing::warn!(
-                key = %self.key,
-                "the other host's restarted stream caught up at seq {next}: {dropped} of its records were dropped"
-            );
-        }
-        self.next_seq = last + 1;
+        self.next_seq = last.seq() + 1;
+        self.last = Some(last);
         self.output.send_numbered(&self.records)?;
         Ok(())
     }
+}
+
+/// A restarted run on the other host, until it has caught up.
+#[derive(Default)]
+struct Restart {
+    /// Its records dropped so far.
+    dropped: u64,
+    /// Its record numbered like the last one published here was that record.
+    same: bool,
 }
 
 impl<T: Record> Import for ImportEdge<T> {
@@ -526,7 +553,8 @@ fn open_import<T: Record>(
         ended: false,
         records: Vec::new(),
         next_seq: 0,
-        dropped: None,
+        last: None,
+        restart: None,
     }))
 }
 
