@@ -15,15 +15,15 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
-use calflow::io::csv::write_table;
 use calflow::nn::{self, TrainConfig, TrainMode};
 use calflow::runtime::records::Sample;
 use calflow::sim::{self, SensorConfig, TableConfig, TableRun};
 
-// Shared with tests/nn.rs; the benchmark needs only its least-squares calibration fit.
+// Shared with tests/nn.rs: scikit-learn's run and the least-squares calibration fit.
 #[allow(dead_code)]
 #[path = "../tests/support/nn_table.rs"]
 mod nn_table;
+use nn_table::{scikit_learn, Trained};
 
 /// (sensor seed, pose set): the designed grid and two jittered ones.
 const SESSIONS: [(u64, u64); 3] = [(12, 0), (13, 3), (14, 4)];
@@ -51,14 +51,6 @@ fn cpu_seconds() -> f64 {
     t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
 }
 
-/// What one trainer did on one session.
-struct Outcome {
-    /// Training, CPU seconds.
-    seconds: f64,
-    mse: [f64; 3],
-    r: [f64; 3],
-}
-
 fn main() {
     let python = std::env::var("CALFLOW_PYTHON").unwrap_or_else(|_| "python3".into());
     let sklearn = Command::new(&python)
@@ -84,7 +76,7 @@ fn main() {
         let report = nn::train(&train, &config, None).expect("training succeeds");
         let seconds = cpu_seconds() - start;
         let metrics = nn::evaluate(&report.network, &verify, None).network;
-        let calflow = Outcome {
+        let calflow = Trained {
             seconds,
             mse: metrics.mse,
             r: metrics.axis_correlation,
@@ -94,7 +86,7 @@ fn main() {
         if !sklearn {
             continue;
         }
-        match reference(&python, dir.path(), &train, &verify) {
+        match scikit_learn(Path::new(&python), dir.path(), &train, &verify) {
             Ok(reference) => {
                 print_row(&session, "scikit-learn", &reference);
                 let ratio = [0, 1, 2].map(|c| calflow.mse[c] / reference.mse[c]);
@@ -160,53 +152,9 @@ fn main() {
     }
 }
 
-fn print_row(session: &str, who: &str, o: &Outcome) {
+fn print_row(session: &str, who: &str, o: &Trained) {
     println!(
         "{session:<8} {who:<14} {:>11.2} {:>9.5} {:>9.5} {:>9.5} {:>8.5} {:>8.5} {:>8.5}",
         o.seconds, o.mse[0], o.mse[1], o.mse[2], o.r[0], o.r[1], o.r[2]
     );
-}
-
-/// Runs `nn_reference.py` on the session's rows: its training time and verification figures.
-fn reference(
-    python: &str,
-    dir: &Path,
-    train: &[Sample],
-    verify: &[Sample],
-) -> Result<Outcome, String> {
-    let (train_csv, verify_csv) = (dir.join("train.csv"), dir.join("verify.csv"));
-    write_table(&train_csv, train).map_err(|e| e.to_string())?;
-    write_table(&verify_csv, verify).map_err(|e| e.to_string())?;
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/nn_reference.py");
-    let output = Command::new(python)
-        .arg(script)
-        .arg(&train_csv)
-        .arg("--verify")
-        .arg(&verify_csv)
-        // One core, as the Rust side uses.
-        .env("OMP_NUM_THREADS", "1")
-        .env("OPENBLAS_NUM_THREADS", "1")
-        .env("MKL_NUM_THREADS", "1")
-        .output()
-        .map_err(|e| format!("cannot run {python}: {e}"))?;
-    if !output.status.success() {
-        return Err(String::from_utf8_lossy(&output.stderr).trim().to_string());
-    }
-    let line = String::from_utf8_lossy(&output.stdout);
-    let json: serde_json::Value = serde_json::from_str(line.trim()).map_err(|e| e.to_string())?;
-    let three = |key: &str| -> Result<[f64; 3], String> {
-        let values: Option<Vec<f64>> = json[key]
-            .as_array()
-            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect());
-        values
-            .and_then(|v| v.try_into().ok())
-            .ok_or(format!("reference printed no `{key}`"))
-    };
-    Ok(Outcome {
-        seconds: json["train_cpu_seconds"]
-            .as_f64()
-            .ok_or("reference printed no `train_cpu_seconds`")?,
-        mse: three("verify_mse")?,
-        r: three("verify_r")?,
-    })
 }

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite, on a fresh machine too: installs what the tests need (a Python venv
-# with the iceoryx2 package, the iox2 command-line tool, Chromium for the report), then runs
-# every test.
+# with the iceoryx2 package and scikit-learn, the iox2 command-line tool, Chromium for the
+# report), then runs every test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -10,6 +10,11 @@ if ! .venv/bin/python -c "import iceoryx2" 2>/dev/null; then
   echo "test.sh: creating .venv with iceoryx2 0.10.0" >&2
   python3 -m venv .venv
   .venv/bin/pip install --quiet --disable-pip-version-check iceoryx2==0.10.0
+fi
+# The network test compares paper mode with scikit-learn's same network on the same data.
+if ! .venv/bin/python -c "import sklearn" 2>/dev/null; then
+  echo "test.sh: installing scikit-learn 1.9.1 into .venv" >&2
+  .venv/bin/pip install --quiet --disable-pip-version-check scikit-learn==1.9.1
 fi
 # The Python package tests run the calflow package (python/), which needs numpy; installed
 # again every run (it is pure Python, and pip keeps numpy) so .venv has the tree's version.

@@ -10,9 +10,11 @@ use calflow::runtime::records::Sample;
 use calflow::sim::{self, TableConfig, TableRun};
 use nalgebra::Vector3;
 
+mod common;
+#[allow(dead_code)] // the benchmark's training time
 #[path = "support/nn_table.rs"]
 mod nn_table;
-use nn_table::{fit_calibration, table_train, table_verify, NOISE_STD};
+use nn_table::{fit_calibration, scikit_learn, table_train, table_verify, NOISE_STD};
 
 fn config(mode: TrainMode, epochs: usize) -> TrainConfig {
     TrainConfig {
@@ -42,22 +44,14 @@ fn paper_mode_lowers_the_error_far_below_the_raw_sensor() {
     assert!(verify.network.correlation > 0.999, "{verify:?}");
 }
 
-/// The training before issue 17: a constant learning rate of 0.1 for up to 300 epochs, the
-/// network of the best held-back epoch kept as it is (trained without the held-back poses).
-fn held_back_only() -> TrainConfig {
-    TrainConfig {
-        learning_rate: 0.1,
-        final_rate_fraction: 1.0,
-        refit: false,
-        ..config(TrainMode::Paper, 300)
-    }
-}
-
 #[test]
-fn paper_mode_generalises_to_unseen_table_motion_better_than_held_back_training_alone() {
-    // Simulated sessions of different sensors and pose sets; the verify run is motion the
-    // network never saw. The baseline is the same network trained as before issue 17.
-    for (seed, pose_set) in [(11, 0), (31, 2)] {
+fn paper_mode_generalises_to_unseen_table_motion_at_least_as_well_as_scikit_learn() {
+    // scikit-learn's MLPRegressor with the same network (benches/nn_reference.py), on
+    // simulated sessions of different sensors and pose sets; the verify run is motion
+    // neither network saw.
+    let python = common::python_with("sklearn", "scikit-learn==1.9.1");
+    let dir = tempfile::tempdir().unwrap();
+    for (seed, pose_set) in [(11, 0), (31, 2), (5, 8)] {
         let table = TableConfig {
             seed,
             pose_set,
@@ -65,16 +59,17 @@ fn paper_mode_generalises_to_unseen_table_motion_better_than_held_back_training_
         };
         let train = sim::table(&table, TableRun::Train).unwrap().rows;
         let verify = sim::table(&table, TableRun::Verify).unwrap().rows;
-        let verify_mse = |config: &TrainConfig| {
-            let report = nn::train(&train, config, None).unwrap();
-            nn::evaluate(&report.network, &verify, None).network.mse
-        };
-        let baseline = verify_mse(&held_back_only());
-        let trained = verify_mse(&TrainConfig::default());
+        let report = nn::train(&train, &TrainConfig::default(), None).unwrap();
+        let trained = nn::evaluate(&report.network, &verify, None).network;
+        let reference = scikit_learn(&python, dir.path(), &train, &verify).unwrap();
         for axis in 0..3 {
+            let (mse, r) = (trained.mse[axis], trained.axis_correlation[axis]);
             assert!(
-                trained[axis] < 0.95 * baseline[axis],
-                "session {seed}:{pose_set} axis {axis}: {trained:?} vs baseline {baseline:?}"
+                mse <= reference.mse[axis] && r >= reference.r[axis],
+                "session {seed}:{pose_set} axis {axis}: MSE {mse}, R {r} against scikit-learn's \
+                 {}, {}",
+                reference.mse[axis],
+                reference.r[axis]
             );
         }
     }

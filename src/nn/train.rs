@@ -63,8 +63,11 @@ impl Default for TrainConfig {
             mode: TrainMode::Paper,
             learning_rate: 0.2,
             momentum: 0.65,
-            epochs: 40,
-            batch_size: 32,
+            // Batches of 16 give twice the steps of 32 for the same arithmetic; with them
+            // 12 epochs beat scikit-learn's same network on unseen motion in less of its
+            // time (docs/table.md, benches/nn.rs).
+            epochs: 12,
+            batch_size: 16,
             seed: 0,
             holdout_fraction: 0.1,
             patience: 30,

@@ -375,22 +375,27 @@ pub fn input_signal(t: f64) -> [f64; 3] {
 /// A Python with the iceoryx2 package: `$CALFLOW_PYTHON`, else `<manifest>/.venv/bin/python`;
 /// panics with the set-up steps if there is none (the tests that need it must not pass silently).
 pub fn python() -> PathBuf {
+    python_with("iceoryx2", "iceoryx2==0.10.0")
+}
+
+/// Like [`python`], for a Python that can import `module`, which `pip install {package}` gives.
+pub fn python_with(module: &str, package: &str) -> PathBuf {
     let candidate = std::env::var_os("CALFLOW_PYTHON")
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python"));
     let setup = format!(
-        "set up a Python with iceoryx2 for this test: `python3 -m venv {dir}/.venv && \
-         {dir}/.venv/bin/pip install iceoryx2==0.10.0`, or point CALFLOW_PYTHON at a Python \
-         that has it",
+        "set up a Python with {module} for this test: `python3 -m venv {dir}/.venv && \
+         {dir}/.venv/bin/pip install {package}` (scripts/test.sh does), or point CALFLOW_PYTHON \
+         at a Python that has it",
         dir = env!("CARGO_MANIFEST_DIR")
     );
     let probe = Command::new(&candidate)
-        .args(["-c", "import iceoryx2"])
+        .args(["-c", &format!("import {module}")])
         .output();
     match probe {
         Ok(out) if out.status.success() => candidate,
         Ok(out) => panic!(
-            "{} cannot import iceoryx2 ({}): {setup}",
+            "{} cannot import {module} ({}): {setup}",
             candidate.display(),
             String::from_utf8_lossy(&out.stderr)
                 .lines()

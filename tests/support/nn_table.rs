@@ -2,7 +2,11 @@
 //! benchmark: true specific forces in constant-acceleration experiments up to 1.5 g, read
 //! through scale, cross-axis, quadratic and bias errors with seeded white noise.
 
+use std::path::Path;
+use std::process::Command;
+
 use calflow::calib::model::Model;
+use calflow::io::csv::write_table;
 use calflow::runtime::records::Sample;
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
@@ -97,4 +101,57 @@ pub fn fit_calibration(rows: &[Sample]) -> Model {
         model.b[axis] = theta[6];
     }
     model
+}
+
+/// What one trainer did on one session: training CPU seconds, and per axis the MSE and the
+/// correlation of output and reference on the verify rows.
+pub struct Trained {
+    pub seconds: f64,
+    pub mse: [f64; 3],
+    pub r: [f64; 3],
+}
+
+/// scikit-learn's MLPRegressor with the paper's network (`benches/nn_reference.py`) run by
+/// `python` on the session's rows, the CSVs written into `dir`.
+pub fn scikit_learn(
+    python: &Path,
+    dir: &Path,
+    train: &[Sample],
+    verify: &[Sample],
+) -> Result<Trained, String> {
+    let (train_csv, verify_csv) = (dir.join("train.csv"), dir.join("verify.csv"));
+    write_table(&train_csv, train).map_err(|e| e.to_string())?;
+    write_table(&verify_csv, verify).map_err(|e| e.to_string())?;
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/nn_reference.py");
+    let output = Command::new(python)
+        .arg(script)
+        .arg(&train_csv)
+        .arg("--verify")
+        .arg(&verify_csv)
+        // One core, as the Rust side uses.
+        .env("OMP_NUM_THREADS", "1")
+        .env("OPENBLAS_NUM_THREADS", "1")
+        .env("MKL_NUM_THREADS", "1")
+        .output()
+        .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
+    if !output.status.success() {
+        return Err(String::from_utf8_lossy(&output.stderr).trim().to_string());
+    }
+    let line = String::from_utf8_lossy(&output.stdout);
+    let json: serde_json::Value = serde_json::from_str(line.trim()).map_err(|e| e.to_string())?;
+    let three = |key: &str| -> Result<[f64; 3], String> {
+        let values: Option<Vec<f64>> = json[key]
+            .as_array()
+            .map(|a| a.iter().filter_map(|v| v.as_f64()).collect());
+        values
+            .and_then(|v| v.try_into().ok())
+            .ok_or(format!("reference printed no `{key}`"))
+    };
+    Ok(Trained {
+        seconds: json["train_cpu_seconds"]
+            .as_f64()
+            .ok_or("reference printed no `train_cpu_seconds`")?,
+        mse: three("verify_mse")?,
+        r: three("verify_r")?,
+    })
 }
