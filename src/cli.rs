@@ -88,6 +88,8 @@ pub fn usage_error_line(error: &clap::Error) -> String {
         .unwrap_or("error: bad command line")
         .to_string();
     let mut command = "calflow".to_string();
+    // What clap lists under its first line (the missing arguments, one a line).
+    let mut listed = Vec::new();
     for line in lines {
         if let Some(tip) = line.strip_prefix("tip:") {
             out.push_str(&format!("; tip:{tip}"));
@@ -97,7 +99,13 @@ pub fn usage_error_line(error: &clap::Error) -> String {
                 .take_while(|w| !w.starts_with(['[', '<', '-']))
                 .collect();
             command = words.join(" ");
+            break;
+        } else if !line.starts_with("For more information") {
+            listed.push(line);
         }
+    }
+    if !listed.is_empty() {
+        out.push_str(&format!(" {}", listed.join(", ")));
     }
     format!("{out} (see `{command} --help`)")
 }
@@ -118,15 +126,20 @@ mod tests {
             "error: unexpected argument '--cout' found; tip: a similar argument exists: \
              '--count' (see `calflow tap --help`)"
         );
-        let missing = usage_error(&["calflow", "mark", "slide", "--axis", "x"]);
-        assert!(
-            missing.starts_with("error: the following required arguments were not provided:"),
-            "{missing}"
+        assert_eq!(
+            usage_error(&["calflow", "mark", "slide", "--axis", "x"]),
+            "error: the following required arguments were not provided: --distance <DISTANCE> \
+             (see `calflow mark slide --help`)"
         );
-        assert!(!missing.contains('\n'), "{missing}");
-        assert!(
-            missing.ends_with("(see `calflow mark slide --help`)"),
-            "{missing}"
+        assert_eq!(
+            usage_error(&["calflow", "sim", "table-train"]),
+            "error: the following required arguments were not provided: --seed <SEED>, \
+             --out <OUT> (see `calflow sim --help`)"
+        );
+        assert_eq!(
+            usage_error(&["calflow", "tap", "--count", "x", "correct"]),
+            "error: invalid value 'x' for '--count <COUNT>': invalid digit found in string \
+             (see `calflow --help`)"
         );
     }
 
