@@ -282,3 +282,72 @@ fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
     );
     split.assert_clean();
 }
+
+/// Each host's `calflow list` shows its links to the other, waiting until the other comes,
+/// then up; `calflow list --zenoh` from a third process shows the hosts, their stages and
+/// links.
+#[test]
+fn the_links_between_hosts_are_listed_here_and_from_another_machine() {
+    let tap_port = free_port();
+    let split = Split::new("links", 5, 20, Some(tap_port));
+    let list = |host: &str| {
+        let domain = split.domain(host);
+        let out = calflow(
+            split.path(),
+            &["--domain", &domain, "list", "--pipeline", &split.name],
+        );
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let link_of = |listing: &str| {
+        listing
+            .lines()
+            .find(|l| l.trim_start().starts_with("source/samples"))
+            .map(|l| l.split_whitespace().collect::<Vec<_>>().join(" "))
+    };
+    let mut desk = split.start("desk");
+    let mut seen = String::new();
+    assert!(
+        eventually(Duration::from_secs(20), || {
+            seen = list("desk");
+            link_of(&seen).is_some_and(|l| l.starts_with("source/samples from sensor waiting"))
+        }),
+        "the desk's link waits for the sensor: {seen}"
+    );
+    let mut sensor = split.start("sensor");
+    assert!(
+        eventually(Duration::from_secs(20), || {
+            seen = list("desk");
+            link_of(&seen).is_some_and(|l| l.starts_with("source/samples from sensor up"))
+        }),
+        "the desk's link is up: {seen}"
+    );
+    assert!(
+        eventually(Duration::from_secs(10), || {
+            seen = list("sensor");
+            link_of(&seen).is_some_and(|l| l.starts_with("source/samples to desk up"))
+        }),
+        "the sensor's link is up: {seen}"
+    );
+
+    let endpoint = format!("tcp/127.0.0.1:{tap_port}");
+    let out = calflow(
+        split.path(),
+        &["list", "--zenoh", &endpoint, "--pipeline", &split.name],
+    );
+    let remote = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let header = format!("pipeline {}, host desk (launcher pid {})", split.name, desk.pid());
+    assert!(remote.contains(&header), "{remote}");
+    assert!(
+        remote.lines().any(|l| l.trim_start().starts_with("rls ")),
+        "the desk's stages: {remote}"
+    );
+    assert!(
+        link_of(&remote).is_some_and(|l| l.starts_with("source/samples from sensor")),
+        "{remote}"
+    );
+    Split::ends_well(&mut desk, "desk", 60);
+    Split::ends_well(&mut sensor, "sensor", 20);
+    split.assert_clean();
+}

@@ -1,10 +1,14 @@
-//! `calflow list`: running pipelines, their stages (pid, state, restarts), streams and rates.
+//! `calflow list`: running pipelines, their stages (pid, state, restarts), streams and rates,
+//! and the links of a split pipeline's host to the others.
 
 use std::fmt::Write as _;
 
 use std::time::Instant;
 
 use super::discover::{self, Stream};
+use crate::pipeline::BRIDGE;
+use crate::runtime::checkpoint::RunDir;
+use crate::runtime::links;
 use crate::runtime::driver::STATS_PERIOD;
 use crate::runtime::port::{Flavour, Input};
 use crate::runtime::status::{
@@ -16,9 +20,16 @@ pub struct ListArgs {
     /// Only this pipeline.
     #[arg(long)]
     pub pipeline: Option<String>,
+    /// List split pipelines on other machines through the Zenoh endpoint of one of their
+    /// hosts (`tcp/HOST:PORT`, a `listen` of its `[hosts.NAME]`; docs/hosts.md).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub zenoh: Option<String>,
 }
 
 pub fn run(args: &ListArgs) -> anyhow::Result<()> {
+    if let Some(endpoint) = &args.zenoh {
+        return super::remote_list::run(endpoint, args.pipeline.as_deref());
+    }
     print!("{}", render(args.pipeline.as_deref())?);
     Ok(())
 }
@@ -92,6 +103,14 @@ pub fn render(only: Option<&str>) -> anyhow::Result<String> {
                 stats.lost,
                 stats.bad_input
             );
+        }
+        // A split pipeline's host: its bridge's report on the links to the others.
+        if status.stages().iter().any(|s| text_of(&s.name) == BRIDGE) {
+            let run_dir = RunDir::path_of(&pipeline, status.launcher_pid);
+            match links::load(&run_dir) {
+                Some(report) => out.push_str(&links::table(&report.links, "  ")),
+                None => out.push_str("  links: not reported yet\n"),
+            }
         }
         let _ = writeln!(out, "  streams");
         // Listed after the status, so that streams of stages that just started are there.

@@ -9,6 +9,7 @@ pub mod list;
 pub mod logs;
 pub mod mark;
 pub mod record;
+pub mod remote_list;
 pub mod remote_tap;
 pub mod report;
 

@@ -44,13 +44,15 @@ pub struct Host {
 }
 
 /// One stream that crosses between hosts: stage `stage`'s port `port`, of record type
-/// `record`, read by `readers` stages on the receiving host.
+/// `record`, read by `readers` stages on the receiving host; `peer` is the other host (none
+/// for a tap, which any machine may read).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BridgeEdge {
     pub stage: String,
     pub port: String,
     pub record: String,
     pub readers: usize,
+    pub peer: String,
 }
 
 impl BridgeEdge {
@@ -241,10 +243,11 @@ impl Pipeline {
                     .and_then(|s| s.outputs.iter().find(|(p, _)| p == port))
                     .map(|(_, record)| record.clone())
                     .unwrap_or_default();
-                let edges = if here(stage) {
-                    &mut exports
+                let host_of = |name: &str| self.stage(name).and_then(|s| s.host.clone());
+                let (edges, peer) = if here(stage) {
+                    (&mut exports, host_of(&reader.spec.name))
                 } else if here(&reader.spec.name) {
-                    &mut imports
+                    (&mut imports, host_of(stage))
                 } else {
                     continue;
                 };
@@ -258,6 +261,7 @@ impl Pipeline {
                         port: port.into(),
                         record,
                         readers: 1,
+                        peer: peer.unwrap_or_default(),
                     }),
                 }
             }
@@ -287,6 +291,7 @@ impl Pipeline {
                     port: port.clone(),
                     record: record.clone(),
                     readers: 0,
+                    peer: String::new(),
                 })
             })
             .collect();
@@ -412,7 +417,8 @@ mod tests {
                 stage: "source".into(),
                 port: "samples".into(),
                 record: Sample::TYPE_NAME.into(),
-                readers: 1
+                readers: 1,
+                peer: "desk".into(),
             }]
         );
         assert_eq!(
@@ -427,6 +433,7 @@ mod tests {
         assert_eq!(bridge.exports, []);
         assert_eq!(bridge.imports.len(), 1);
         assert_eq!(bridge.imports[0].stage, "source");
+        assert_eq!(bridge.imports[0].peer, "sensor");
         assert_eq!(desk.stages[2].spec.readers, ["segment"]);
         assert_eq!(bridge.stays_for, ["segment", "integrate"]);
         let taps: Vec<String> = bridge.taps.iter().map(|t| t.key("split")).collect();

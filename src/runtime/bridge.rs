@@ -23,16 +23,20 @@
 //! an empty payload with the attachment `end`.
 
 use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
 use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::query::{Query, Queryable};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
+use super::checkpoint::RUN_DIR_ENV;
 use super::driver::{drive, stats, Ending, LauncherView, Stage, Step};
+use super::links::{self, Direction, HostReport, Link, LinkState};
 use super::port::{public_name, Flavour, Input, InputEvents, Output, OutputPort, PortCounters};
 use super::records::{
     CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, Sample,
@@ -120,6 +124,7 @@ trait Export {
     fn forward(&mut self) -> anyhow::Result<bool>;
     fn next_seq(&self) -> Option<u64>;
     fn counters(&self) -> PortCounters;
+    fn link(&self) -> Link;
 }
 
 /// An imported stream, of whatever record type.
@@ -128,10 +133,14 @@ trait Import {
     fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool>;
     fn output(&self) -> &dyn OutputPort;
     fn counters(&self) -> PortCounters;
+    fn link(&self) -> Link;
 }
 
 struct ExportEdge<T: Record> {
     key: String,
+    /// `stage/port`, and the host whose stages read it.
+    stream: String,
+    peer: String,
     input: Input<T>,
     publisher: Publisher<'static>,
     /// Batches read and not yet put: the input is read even while the other host has not
@@ -216,6 +225,23 @@ impl<T: Record> Export for ExportEdge<T> {
     fn counters(&self) -> PortCounters {
         self.input.counters()
     }
+
+    fn link(&self) -> Link {
+        let state = if self.ended_at.is_some() {
+            LinkState::Ended
+        } else if self.alone_since.is_some() {
+            LinkState::Waiting
+        } else {
+            LinkState::Up
+        };
+        Link {
+            stream: self.stream.clone(),
+            direction: Direction::To,
+            peer: self.peer.clone(),
+            state,
+            records: self.input.counters().records,
+        }
+    }
 }
 
 /// The attachment of a batch: the record type and its size, so that two builds whose records
@@ -285,6 +311,9 @@ impl<T: Record> Tap for TapEdge<T> {
 
 struct ImportEdge<T: Record> {
     key: String,
+    /// `stage/port`, and the host of that stage.
+    stream: String,
+    peer: String,
     output: Output<T>,
     /// This host's readers of the stream; the subscription waits for all of them, so that
     /// none misses the start.
@@ -425,6 +454,25 @@ impl<T: Record> Import for ImportEdge<T> {
     fn counters(&self) -> PortCounters {
         self.output.counters()
     }
+
+    fn link(&self) -> Link {
+        let state = if self.ended {
+            LinkState::Ended
+        } else if self.restart.is_some() {
+            LinkState::Restarted
+        } else if self.last.is_none() {
+            LinkState::Waiting
+        } else {
+            LinkState::Up
+        };
+        Link {
+            stream: self.stream.clone(),
+            direction: Direction::From,
+            peer: self.peer.clone(),
+            state,
+            records: self.output.counters().records,
+        }
+    }
 }
 
 /// The records of a batch as bytes.
@@ -512,6 +560,8 @@ fn open_export<T: Record>(
         .map_err(|e| anyhow::anyhow!("{key}: cannot publish: {e}"))?;
     Ok(Box::new(ExportEdge {
         key,
+        stream: format!("{}/{}", edge.stage, edge.port),
+        peer: edge.peer.clone(),
         input,
         publisher,
         pending: VecDeque::new(),
@@ -547,6 +597,8 @@ fn open_import<T: Record>(
 ) -> anyhow::Result<Box<dyn Import>> {
     Ok(Box::new(ImportEdge {
         key: edge.key(&ctx.spec().pipeline),
+        stream: format!("{}/{}", edge.stage, edge.port),
+        peer: edge.peer.clone(),
         output: Output::<T>::open(ctx.node(), &ctx.spec().pipeline, &edge.stage, &edge.port)?,
         readers: edge.readers,
         subscriber: None,
@@ -566,6 +618,7 @@ struct Checkpointed {
 
 struct Bridging {
     session: zenoh::Session,
+    host: String,
     exports: Vec<(String, Box<dyn Export>)>,
     imports: Vec<Box<dyn Import>>,
     taps: Vec<Box<dyn Tap>>,
@@ -574,6 +627,13 @@ struct Bridging {
     launcher: LauncherView,
     looked_at: Instant,
     state: Checkpointed,
+    /// Answers `calflow list --zenoh` with [`Bridging::report`], under its own key: replies
+    /// under the query's (a wildcard) would be taken for one and the same.
+    queryable: Queryable<FifoChannelHandler<Query>>,
+    report_key: String,
+    /// The report as last written into the run directory (none without one).
+    reported: Vec<u8>,
+    run_dir: Option<PathBuf>,
 }
 
 impl Bridging {
@@ -605,8 +665,14 @@ impl Bridging {
             .iter()
             .map(|edge| (edge_kind_of(edge)?.tap)(ctx, &session, edge))
             .collect::<anyhow::Result<_>>()?;
+        let key = links::key(&ctx.spec().pipeline, &bridge.host);
+        let queryable = session
+            .declare_queryable(key.clone())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{key}: cannot answer queries: {e}"))?;
         Ok(Self {
             session,
+            host: bridge.host,
             exports,
             imports,
             taps,
@@ -614,7 +680,46 @@ impl Bridging {
             launcher: LauncherView::open(ctx),
             looked_at: Instant::now(),
             state: Checkpointed::default(),
+            queryable,
+            report_key: key,
+            reported: Vec::new(),
+            run_dir: std::env::var_os(RUN_DIR_ENV).map(PathBuf::from),
         })
+    }
+
+    /// This host's stages and links, as JSON.
+    fn report(&self, ctx: &StageContext) -> Vec<u8> {
+        let status = self.launcher.latest();
+        let report = HostReport {
+            pipeline: ctx.spec().pipeline.clone(),
+            host: self.host.clone(),
+            launcher_pid: status.map_or(0, |s| s.launcher_pid),
+            stages: status.map(HostReport::stages_of).unwrap_or_default(),
+            links: (self.exports.iter().map(|(_, e)| e.link()))
+                .chain(self.imports.iter().map(|i| i.link()))
+                .collect(),
+        };
+        serde_json::to_vec(&report).expect("a report serialises")
+    }
+
+    /// Answers the queries that have come, and writes the report into the run directory
+    /// when it has changed.
+    fn tell(&mut self, ctx: &StageContext, looked: bool) -> anyhow::Result<()> {
+        let mut report = None;
+        while let Ok(Some(query)) = self.queryable.try_recv() {
+            let json = report.get_or_insert_with(|| self.report(ctx));
+            // A reply to a query already given up is nothing to stop for.
+            let _ = query.reply(self.report_key.clone(), json.clone()).wait();
+        }
+        if let (true, Some(dir)) = (looked, &self.run_dir) {
+            let json = report.unwrap_or_else(|| self.report(ctx));
+            if json != self.reported {
+                links::save(dir, &json)
+                    .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", dir.display()))?;
+                self.reported = json;
+            }
+        }
+        Ok(())
     }
 }
 
@@ -636,11 +741,17 @@ impl Stage for Bridging {
         for tap in &mut self.taps {
             tap.serve(ctx)?;
         }
-        if done && self.looked_at.elapsed() >= LOOK {
+        let look = self.looked_at.elapsed() >= LOOK;
+        if look {
             self.looked_at = Instant::now();
-            if self.launcher.finished(&self.stays_for) {
+            // Read before the report, which shows what the launcher said.
+            let finished = self.launcher.finished(&self.stays_for);
+            self.tell(ctx, true)?;
+            if done && finished {
                 return Ok(Step::Done);
             }
+        } else {
+            self.tell(ctx, false)?;
         }
         Ok(Step::Within(POLL))
     }

@@ -105,9 +105,8 @@ pub struct RunDir {
 impl RunDir {
     pub fn create(pipeline: &str) -> std::io::Result<Self> {
         let base = std::env::temp_dir();
-        let prefix = format!("calflow-{pipeline}{}-", super::domain::suffix());
-        remove_abandoned(&base, &prefix);
-        let path = base.join(format!("{prefix}{}", std::process::id()));
+        remove_abandoned(&base, &Self::prefix(pipeline));
+        let path = Self::path_of(pipeline, std::process::id());
         if path.exists() {
             std::fs::remove_dir_all(&path)?;
         }
@@ -118,6 +117,15 @@ impl RunDir {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Where the launcher `pid` of `pipeline` in this domain has its run directory.
+    pub fn path_of(pipeline: &str, pid: u32) -> PathBuf {
+        std::env::temp_dir().join(format!("{}{pid}", Self::prefix(pipeline)))
+    }
+
+    fn prefix(pipeline: &str) -> String {
+        format!("calflow-{pipeline}{}-", super::domain::suffix())
     }
 }
 

@@ -429,6 +429,11 @@ impl LauncherView {
         }
     }
 
+    /// The launcher's status as last read.
+    pub(crate) fn latest(&self) -> Option<&super::status::LauncherStatus> {
+        self.latest.as_ref()
+    }
+
     /// Whether every stage in `names` has finished (or the launcher cannot be asked).
     pub(crate) fn finished(&mut self, names: &[String]) -> bool {
         use super::status::{text_of, StageState};

@@ -9,6 +9,7 @@ pub mod driver;
 pub mod filter;
 pub mod harness;
 pub mod launcher;
+pub mod links;
 pub mod logs;
 pub mod port;
 pub mod records;
