@@ -48,8 +48,9 @@ use crate::pipeline::{Bridge, BridgeEdge, Host};
 
 /// The attachment that ends a stream.
 pub const END: &[u8] = b"end";
-/// How often an import looks for what Zenoh has received: the bridge waits on its exports'
-/// inputs, and Zenoh's subscriber has no iceoryx2 event to wake it.
+/// How often an import, or a tap someone reads, looks for what has come: the bridge waits on
+/// its exports' inputs, and neither Zenoh's subscriber nor a tap's public stream wakes it.
+/// With neither, it looks every [`LOOK`].
 const POLL: Duration = Duration::from_millis(1);
 /// How long an export whose stream has ended waits for the import to let go.
 const LINGER: Duration = Duration::from_secs(10);
@@ -253,6 +254,8 @@ pub fn record_tag<T: Record>() -> String {
 /// A stream offered to remote taps, of whatever record type.
 trait Tap {
     fn serve(&mut self, ctx: &StageContext) -> anyhow::Result<()>;
+    /// A remote tap reads it, and it has not ended.
+    fn busy(&self) -> bool;
 }
 
 struct TapEdge<T: Record> {
@@ -306,6 +309,10 @@ impl<T: Record> Tap for TapEdge<T> {
             let _ = publisher.put(Vec::<u8>::new()).attachment(END).wait();
         }
         Ok(())
+    }
+
+    fn busy(&self) -> bool {
+        self.input.is_some() && !self.ended
     }
 }
 
@@ -735,8 +742,11 @@ impl Stage for Bridging {
         for (_, export) in &mut self.exports {
             done &= export.forward()?;
         }
+        let mut receiving = false;
         for import in &mut self.imports {
-            done &= import.receive(&self.session)?;
+            let ended = import.receive(&self.session)?;
+            receiving |= !ended;
+            done &= ended;
         }
         for tap in &mut self.taps {
             tap.serve(ctx)?;
@@ -753,7 +763,11 @@ impl Stage for Bridging {
         } else {
             self.tell(ctx, false)?;
         }
-        Ok(Step::Within(POLL))
+        if receiving || self.taps.iter().any(|t| t.busy()) {
+            Ok(Step::Within(POLL))
+        } else {
+            Ok(Step::Within(LOOK))
+        }
     }
 
     fn state(&mut self) -> anyhow::Result<&Checkpointed> {

@@ -236,7 +236,9 @@ pub fn drive<S: Stage>(
     let mut next_tick = Instant::now() + S::TICK;
     let mut next_stats = Instant::now();
     let mut processed = 0;
-    let mut step = Step::Wait;
+    // The first step comes at once, as at a tick: a stage with no input to wake its first
+    // wait (a bridge that only receives over Zenoh) would otherwise begin a tick late.
+    let mut step = Step::Within(Duration::ZERO);
     let mut last_step = Instant::now();
     loop {
         let now = Instant::now();
