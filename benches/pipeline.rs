@@ -21,64 +21,19 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context as _};
 use calflow::calib::model::Model;
 use calflow::io::calibration_file::CalibrationFile;
-use calflow::runtime::driver::pause;
-use calflow::runtime::port::{event, lossless_name, public_name, Flavour, Input};
+use calflow::runtime::port::{event, lossless_name, public_name, Flavour};
 use calflow::runtime::records::{flags, Sample};
-use calflow::runtime::stage::StageContext;
 use common::raw::{iox, raw_node, RawReader, RawWriter};
-use common::{arg_value, children_of, cpu_ticks, median, mono, Guard};
+use common::report::{at_least, at_most, machine, Getter, Goal, Table};
+use common::stream::{
+    open_reader, publish, read_to_end, role_source, source_stage, Lengths, Mode, Stats,
+    BURST_BATCH, CALIBRATION, PACED_HZ, WARMUP_SECONDS,
+};
+use common::{arg_value, children_of, cpu_ticks, launch, log_of, mono, Guard, Settings};
 use iceoryx2::prelude::*;
 
-/// The real launcher, built by `cargo bench` beside this benchmark (release profile).
-const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
-
-/// Records per batch at full rate (the issue's batch size; also the relay's).
-const BURST_BATCH: usize = 256;
-/// Rate of a paced run (batch 1).
-const PACED_HZ: f64 = 1000.0;
-/// Received data before this much time after the first record is warm-up, not measured.
-const WARMUP_SECONDS: f64 = 0.2;
-/// Throughput windows.
-const WINDOW_SECONDS: f64 = 0.1;
-/// Default number of repeats (`CALFLOW_BENCH_REPEATS` overrides).
-const REPEATS: usize = 3;
 /// Correcting stages after the source: five stage processes in all.
 const CORRECT_STAGES: usize = 4;
-
-const CALIBRATION: &str = r#"{"T": [[1.01,0.002,-0.001],[0.0,0.99,0.003],[0.0,0.0,1.005]], "S": [[0,0,0],[0,0,0],[0,0,0]], "b": [0.01, -0.02, 0.03], "g": 9.80665}"#;
-
-/// How long each kind of run lasts, seconds.
-#[derive(Debug, Clone, Copy)]
-struct Lengths {
-    /// A full-rate run publishes this long.
-    burst: f64,
-    /// A paced run publishes this long.
-    paced: f64,
-    /// The idle pipeline's CPU is sampled this long.
-    idle: f64,
-}
-
-impl Lengths {
-    const FULL: Lengths = Lengths {
-        burst: 2.0,
-        paced: 3.0,
-        idle: 5.0,
-    };
-    /// `CALFLOW_BENCH_QUICK=1`: a smoke run, figures too short to quote.
-    const QUICK: Lengths = Lengths {
-        burst: 1.0,
-        paced: 1.0,
-        idle: 1.0,
-    };
-
-    fn of(&self, mode: Mode) -> f64 {
-        match mode {
-            Mode::Burst => self.burst,
-            Mode::Paced => self.paced,
-            Mode::Idle => 0.0,
-        }
-    }
-}
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -93,131 +48,6 @@ fn main() -> anyhow::Result<()> {
 
 // ---------------------------------------------------------------------------------------------
 // Roles
-
-/// What a source publishes.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Mode {
-    /// As fast as the pipeline takes it, batches of [`BURST_BATCH`], for [`Lengths::burst`].
-    Burst,
-    /// [`PACED_HZ`], batch 1, for [`Lengths::paced`].
-    Paced,
-    /// Nothing: ready, then sleep until SIGTERM.
-    Idle,
-}
-
-impl Mode {
-    fn label(self) -> &'static str {
-        match self {
-            Mode::Burst => "burst",
-            Mode::Paced => "paced",
-            Mode::Idle => "idle",
-        }
-    }
-
-    fn parse(s: &str) -> anyhow::Result<Self> {
-        Ok(match s {
-            "burst" => Mode::Burst,
-            "paced" => Mode::Paced,
-            "idle" => Mode::Idle,
-            _ => bail!("unknown mode `{s}`"),
-        })
-    }
-}
-
-/// Publishes `mode` for `seconds` through `send`, each batch stamped with the monotonic time
-/// just before it is sent. `pause` sleeps, and says false on SIGTERM. Returns records sent.
-fn publish(
-    mode: Mode,
-    seconds: f64,
-    mut send: impl FnMut(&mut [Sample]) -> anyhow::Result<()>,
-    mut pause: impl FnMut(Duration) -> bool,
-) -> anyhow::Result<u64> {
-    let template = Sample::new(0.0, [0.12, -0.34, 9.81]);
-    let mut sent = 0u64;
-    match mode {
-        // In slices: `driver::pause` sleeps with `std::thread::sleep`, which a signal does not
-        // cut short, so one long pause would outlast the launcher's SIGTERM grace period.
-        Mode::Idle => while pause(Duration::from_millis(100)) {},
-        Mode::Burst => {
-            let mut batch = vec![template; BURST_BATCH];
-            let start = mono();
-            let mut n = 0u64;
-            loop {
-                let now = mono();
-                if now - start >= seconds {
-                    break;
-                }
-                for s in batch.iter_mut() {
-                    s.t = now;
-                }
-                send(&mut batch)?;
-                sent += batch.len() as u64;
-                n += 1;
-                if n.is_multiple_of(1024) && !pause(Duration::ZERO) {
-                    break;
-                }
-            }
-        }
-        Mode::Paced => {
-            let mut batch = [template];
-            let period = 1.0 / PACED_HZ;
-            let start = mono();
-            let mut due = start;
-            while due - start < seconds {
-                let wait = due - mono();
-                if wait > 0.0 && !pause(Duration::from_secs_f64(wait)) {
-                    break;
-                }
-                batch[0].t = mono();
-                send(&mut batch)?;
-                sent += 1;
-                // Absolute deadlines: the rate does not drift with the time a send takes.
-                due += period;
-            }
-        }
-    }
-    Ok(sent)
-}
-
-/// `--role source`: the pipeline's `command` stage. Keys: `mode`, `seconds`, `go` (a file
-/// whose existence starts the run, so that the bench's reader is attached first).
-fn role_source() -> anyhow::Result<()> {
-    calflow::runtime::init_logging();
-    calflow::runtime::driver::handle_termination()?;
-    let mut ctx = StageContext::from_env()?;
-    let config = ctx.spec().config.clone();
-    let mode = Mode::parse(
-        config
-            .get("mode")
-            .and_then(|v| v.as_str())
-            .unwrap_or("idle"),
-    )?;
-    let seconds = config
-        .get("seconds")
-        .and_then(|v| v.as_float())
-        .unwrap_or(0.0);
-    let go = config.get("go").and_then(|v| v.as_str()).map(PathBuf::from);
-    let mut output = ctx.output::<Sample>("samples")?;
-    ctx.ready();
-    if let (Some(go), false) = (&go, mode == Mode::Idle) {
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while !go.exists() {
-            if pause(Duration::from_millis(1)).is_err() || Instant::now() > deadline {
-                output.end();
-                return Ok(());
-            }
-        }
-    }
-    let sent = publish(
-        mode,
-        seconds,
-        |batch| Ok(output.send(batch)?),
-        |d| pause(d).is_ok(),
-    )?;
-    output.end();
-    tracing::info!(sent, "bench source ended");
-    Ok(())
-}
 
 /// `--role relay-pub --service NAME --mode burst|paced --seconds S`: the raw chain's source
 /// (and the relay's publisher): plain iceoryx2, one loan + copy + send + notify per batch,
@@ -309,121 +139,6 @@ fn role_relay_stage(args: &[String]) -> anyhow::Result<()> {
 // ---------------------------------------------------------------------------------------------
 // Measuring
 
-/// What a reader saw.
-#[derive(Default)]
-struct Stats {
-    /// (latency seconds, records with it), from records after the warm-up.
-    latency: Vec<(f64, u64)>,
-    /// (receive time, sequence number after the batch), one per batch.
-    marks: Vec<(f64, u64)>,
-    records: u64,
-    lost: u64,
-    next_seq: Option<u64>,
-    first_receive: Option<f64>,
-}
-
-impl Stats {
-    fn batch(&mut self, records: &[Sample], now: f64) {
-        let (Some(first), Some(last)) = (records.first(), records.last()) else {
-            return;
-        };
-        if let Some(expected) = self.next_seq {
-            self.lost += first.seq.saturating_sub(expected);
-        }
-        self.next_seq = Some(last.seq + 1);
-        self.records += records.len() as u64;
-        self.marks.push((now, last.seq + 1));
-        let start = *self.first_receive.get_or_insert(now);
-        if now - start < WARMUP_SECONDS {
-            return;
-        }
-        // Records stamped together (one batch) share one latency.
-        let mut i = 0;
-        while i < records.len() {
-            let t = records[i].t;
-            let mut j = i;
-            while j < records.len() && records[j].t == t {
-                j += 1;
-            }
-            self.latency.push((now - t, (j - i) as u64));
-            i = j;
-        }
-    }
-
-    /// Latency quantile `q` (0..1) in µs, weighted by records.
-    fn latency_us(&mut self, q: f64) -> f64 {
-        self.latency.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let total: u64 = self.latency.iter().map(|l| l.1).sum();
-        if total == 0 {
-            return f64::NAN;
-        }
-        let target = (q * total as f64).ceil().max(1.0) as u64;
-        let mut seen = 0;
-        for &(lat, n) in &self.latency {
-            seen += n;
-            if seen >= target {
-                return lat * 1e6;
-            }
-        }
-        self.latency.last().map(|l| l.0 * 1e6).unwrap_or(f64::NAN)
-    }
-
-    /// Share of records (after the warm-up) later than `seconds`, %.
-    fn late_percent(&self, seconds: f64) -> f64 {
-        let total: u64 = self.latency.iter().map(|l| l.1).sum();
-        let late: u64 = self
-            .latency
-            .iter()
-            .filter(|l| l.0 > seconds)
-            .map(|l| l.1)
-            .sum();
-        100.0 * late as f64 / total.max(1) as f64
-    }
-
-    /// Median over windows of Δseq/Δt, samples/s, the first and last window left out.
-    fn throughput(&self) -> f64 {
-        let mut rates = Vec::new();
-        let mut start: Option<(f64, u64)> = None;
-        for &(t, seq) in &self.marks {
-            match start {
-                None => start = Some((t, seq)),
-                Some((t0, s0)) if t - t0 >= WINDOW_SECONDS => {
-                    rates.push((seq - s0) as f64 / (t - t0));
-                    start = Some((t, seq));
-                }
-                _ => {}
-            }
-        }
-        if rates.len() >= 3 {
-            rates.remove(0);
-            rates.pop();
-            median(&mut rates)
-        } else {
-            match (self.marks.first(), self.marks.last()) {
-                (Some(a), Some(b)) if b.0 > a.0 => (b.1 - a.1) as f64 / (b.0 - a.0),
-                _ => f64::NAN,
-            }
-        }
-    }
-
-    /// Mean rate from the end of the warm-up to the last batch, samples/s: unlike the
-    /// median of windows it includes every stall.
-    fn mean_throughput(&self) -> f64 {
-        let Some(&(t0, _)) = self.marks.first() else {
-            return f64::NAN;
-        };
-        let start = self.marks.iter().find(|m| m.0 - t0 >= WARMUP_SECONDS);
-        match (start, self.marks.last()) {
-            (Some(a), Some(b)) if b.0 > a.0 => (b.1 - a.1) as f64 / (b.0 - a.0),
-            _ => f64::NAN,
-        }
-    }
-
-    fn lost_percent(&self) -> f64 {
-        100.0 * self.lost as f64 / (self.lost + self.records).max(1) as f64
-    }
-}
-
 /// CPU the chain's processes spend per sample, from the end of the warm-up to the end of the
 /// stream: unlike throughput it does not depend much on how much of the machine others take.
 /// Includes what a blocked writer spends retrying (iceoryx2's adaptive wait).
@@ -500,25 +215,8 @@ impl Bench {
 
     /// A pipeline file: the bench's own source in `mode`, then four `correct` stages.
     fn pipeline_file(&self, name: &str, mode: Mode, go: &Path) -> anyhow::Result<PathBuf> {
-        let mut text = format!(
-            r#"name = "{name}"
-
-[supervisor]
-max_restarts = 0
-
-[stages.src]
-kind = "command"
-executable = "{exe}"
-args = ["--role", "source"]
-mode = "{mode}"
-seconds = {seconds:?}
-go = "{go}"
-"#,
-            exe = self.exe.display(),
-            mode = mode.label(),
-            seconds = self.lengths.of(mode),
-            go = go.display(),
-        );
+        let mut text = format!("name = \"{name}\"\n\n[supervisor]\nmax_restarts = 0\n");
+        text += &source_stage("src", &self.exe, mode, self.lengths.of(mode), go, "");
         let mut upstream = "src".to_string();
         for i in 1..=CORRECT_STAGES {
             text += &format!(
@@ -532,79 +230,34 @@ go = "{go}"
         Ok(path)
     }
 
-    fn launch(&self, name: &str, file: &Path) -> anyhow::Result<Guard> {
-        let log = fs::File::create(self.dir.path().join(format!("{name}.log")))?;
-        let child = Command::new(CALFLOW)
-            .arg("run")
-            .arg(file)
-            .args(["--status-every", "0"])
-            .current_dir(self.dir.path())
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .with_context(|| format!("start {CALFLOW}"))?;
-        Ok(Guard(child))
-    }
-
-    fn log_of(&self, name: &str) -> String {
-        fs::read_to_string(self.dir.path().join(format!("{name}.log"))).unwrap_or_default()
-    }
-
     /// source → c1 → c2 → c3 → c4; the bench reads c4's public stream or lossless edge.
     fn pipeline(&self, mode: Mode, read: Read) -> anyhow::Result<(Stats, f64)> {
         let name = self.unique(mode.label());
         let go = self.dir.path().join(format!("{name}.go"));
         let file = self.pipeline_file(&name, mode, &go)?;
-        let mut launcher = self.launch(&name, &file)?;
+        let mut launcher = launch(self.dir.path(), &name, &file, &[])?;
+        let log = || log_of(self.dir.path(), &name);
         let last = format!("c{CORRECT_STAGES}");
         let (service, flavour) = match read {
             Read::Tap => (public_name(&name, &last, "samples"), Flavour::Public),
             Read::Lossless => (lossless_name(&name, &last, "samples"), Flavour::Lossless),
         };
-        let deadline = Instant::now() + Duration::from_secs(15);
-        let reader = loop {
-            match Input::<Sample>::open_existing(&self.node, &service, flavour) {
-                Ok(reader) => break reader,
-                Err(e) => {
-                    if Instant::now() > deadline {
-                        bail!("{e}\n{}", self.log_of(&name));
-                    }
-                    if let Ok(Some(status)) = launcher.0.try_wait() {
-                        bail!("calflow run exited ({status}):\n{}", self.log_of(&name));
-                    }
-                    std::thread::sleep(Duration::from_millis(5));
-                }
-            }
-        };
+        let reader = open_reader(&self.node, &service, flavour, || launcher.running())
+            .map_err(|e| anyhow::anyhow!("calflow run: {e}\n{}", log()))?;
         fs::write(&go, "")?;
         let mut stats = Stats::default();
         let mut cpu = CpuMeter::new();
         let launcher_pid = launcher.pid();
-        let mut ended = false;
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while !ended {
-            reader
-                .listener()
-                .timed_wait(
-                    |a| ended |= a.id.as_value() == event::END_OF_STREAM,
-                    Duration::from_millis(100),
-                )
-                .map_err(iox)?;
-            reader.drain(|batch, _| stats.batch(batch, mono()))?;
-            ended |= reader.ended();
-            cpu.poll(&stats, || children_of(launcher_pid));
-            if Instant::now() > deadline {
-                bail!("pipeline {name} never ended:\n{}", self.log_of(&name));
-            }
-        }
+        read_to_end(&reader, &mut stats, |stats| {
+            cpu.poll(stats, || children_of(launcher_pid))
+        })
+        .map_err(|e| anyhow::anyhow!("pipeline {name}: {e}\n{}", log()))?;
         let cpu = cpu.finish(&stats);
         drop(reader);
         match launcher.wait_timeout(Duration::from_secs(15)) {
             Some(status) if status.success() => Ok((stats, cpu)),
-            Some(status) => bail!("calflow run {status}:\n{}", self.log_of(&name)),
-            None => bail!("pipeline {name} did not drain:\n{}", self.log_of(&name)),
+            Some(status) => bail!("calflow run {status}:\n{}", log()),
+            None => bail!("pipeline {name} did not drain:\n{}", log()),
         }
     }
 
@@ -693,7 +346,8 @@ go = "{go}"
         let name = self.unique("idle");
         let go = self.dir.path().join(format!("{name}.go"));
         let file = self.pipeline_file(&name, Mode::Idle, &go)?;
-        let mut launcher = self.launch(&name, &file)?;
+        let mut launcher = launch(self.dir.path(), &name, &file, &[])?;
+        let log = || log_of(self.dir.path(), &name);
         let pid = launcher.pid();
         // Running once all five stages exist and the source (started last) has its port.
         let source = public_name(&name, "src", "samples");
@@ -709,7 +363,7 @@ go = "{go}"
                 break;
             }
             if Instant::now() > deadline {
-                bail!("idle pipeline never ran:\n{}", self.log_of(&name));
+                bail!("idle pipeline never ran:\n{}", log());
             }
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -729,7 +383,7 @@ go = "{go}"
         let own = percent(launcher_after.saturating_sub(launcher_before));
         match launcher.terminate() {
             Some(status) if status.success() => Ok((stages, own)),
-            other => bail!("idle pipeline stop: {other:?}\n{}", self.log_of(&name)),
+            other => bail!("idle pipeline stop: {other:?}\n{}", log()),
         }
     }
 }
@@ -814,11 +468,7 @@ impl Bench {
 
 fn orchestrate() -> anyhow::Result<()> {
     calflow::runtime::init_logging();
-    let quick = std::env::var("CALFLOW_BENCH_QUICK").is_ok_and(|v| v != "0" && !v.is_empty());
-    let repeats = std::env::var("CALFLOW_BENCH_REPEATS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(if quick { 1 } else { REPEATS });
+    let Settings { quick, repeats } = Settings::from_env();
     let dir = tempfile::tempdir()?;
     let calibration = dir.path().join("cal.json");
     fs::write(&calibration, CALIBRATION)?;
@@ -875,32 +525,14 @@ fn orchestrate() -> anyhow::Result<()> {
 }
 
 fn report(runs: &[Run], lengths: Lengths, quick: bool, elapsed: Duration) {
-    let column = |f: &dyn Fn(&Run) -> f64| -> (Vec<f64>, f64) {
-        let mut v: Vec<f64> = runs.iter().map(f).collect();
-        let m = median(&mut v);
-        (v, m)
-    };
-    let fmt = |v: f64, digits: usize| {
-        if v.is_finite() {
-            format!("{v:.digits$}")
-        } else {
-            "–".into()
-        }
-    };
-    // SAFETY: sysconf has no preconditions.
-    let cores = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
-    let load = fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!();
     println!("## calflow runtime benchmark");
     println!();
     println!(
-        "`cargo bench --bench pipeline`{}: {} repeats, {cores} cores, load average {}, {:.0} s.",
+        "`cargo bench --bench pipeline`{}: {} repeats, {}, {:.0} s.",
         if quick { " (CALFLOW_BENCH_QUICK)" } else { "" },
         runs.len(),
-        load.split_whitespace()
-            .take(3)
-            .collect::<Vec<_>>()
-            .join(" "),
+        machine(),
         elapsed.as_secs_f64()
     );
     println!(
@@ -921,14 +553,6 @@ fn report(runs: &[Run], lengths: Lengths, quick: bool, elapsed: Duration) {
         100.0 / hz / lengths.idle
     );
     println!();
-    let header: Vec<String> = (1..=runs.len()).map(|i| format!("run {i}")).collect();
-    println!("| measure | {} | median | goal | met |", header.join(" | "));
-    println!("|---|{}---|---|---|", "---|".repeat(runs.len()));
-    type Getter = Box<dyn Fn(&Run) -> f64>;
-    /// A goal's text and whether a median meets it.
-    type Goal = Option<(String, Box<dyn Fn(f64) -> bool>)>;
-    /// Label, value of one run, digits shown, goal.
-    type Row = (String, Getter, usize, Goal);
     const RELAY: usize = 0;
     const CHAIN: usize = 1;
     const TAP: usize = 2;
@@ -939,11 +563,9 @@ fn report(runs: &[Run], lengths: Lengths, quick: bool, elapsed: Duration) {
         "calflow, tap",
         "calflow, lossless reader",
     ];
-    let at_least = |x: f64| -> Goal { Some((format!("≥ {x}"), Box::new(move |m| m >= x))) };
-    let at_most = |x: f64| -> Goal { Some((format!("≤ {x}"), Box::new(move |m| m <= x))) };
-    let mut rows: Vec<Row> = Vec::new();
-    let mut row = |label: String, get: Getter, digits: usize, goal: Goal| {
-        rows.push((label, get, digits, goal))
+    let mut table = Table::<Run>::new();
+    let mut row = |label: String, get: Getter<Run>, digits: usize, goal: Goal| {
+        table.row(label, get, digits, goal)
     };
     // Full rate.
     for i in [RELAY, CHAIN, TAP, LOSSLESS] {
@@ -1086,18 +708,5 @@ fn report(runs: &[Run], lengths: Lengths, quick: bool, elapsed: Duration) {
         2,
         None,
     );
-    for (label, get, digits, goal) in rows {
-        let (values, m) = column(&*get);
-        let cells: Vec<String> = values.iter().map(|v| fmt(*v, digits)).collect();
-        let (goal_text, met) = match goal {
-            Some((text, ok)) => (text, if ok(m) { "yes" } else { "**no**" }),
-            None => (String::new(), ""),
-        };
-        println!(
-            "| {label} | {} | {} | {goal_text} | {met} |",
-            cells.join(" | "),
-            fmt(m, digits)
-        );
-    }
-    println!();
+    table.print(runs);
 }

@@ -1,13 +1,67 @@
 //! What the benchmarks that start processes share: the clock every process reads, CPU
-//! time of processes, medians, and a guard that stops a child.
+//! time of processes, medians, a guard that stops a child, the real launcher and the
+//! settings of a run.
 
 #![allow(dead_code)] // each benchmark uses its own part
 
 pub mod raw;
+pub mod report;
+pub mod stream;
 
 use std::fs;
-use std::process::{Child, ExitStatus};
+use std::path::Path;
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+
+/// The real launcher, built by `cargo bench` beside this benchmark (release profile).
+pub const CALFLOW: &str = env!("CARGO_BIN_EXE_calflow");
+/// Default number of repeats (`CALFLOW_BENCH_REPEATS` overrides).
+pub const REPEATS: usize = 3;
+
+/// How a benchmark is asked to run, from the environment.
+#[derive(Debug, Clone, Copy)]
+pub struct Settings {
+    /// `CALFLOW_BENCH_QUICK=1`: a smoke run, figures too short to quote.
+    pub quick: bool,
+    /// `CALFLOW_BENCH_REPEATS`, else [`REPEATS`] (1 when quick).
+    pub repeats: usize,
+}
+
+impl Settings {
+    pub fn from_env() -> Self {
+        let quick = std::env::var("CALFLOW_BENCH_QUICK").is_ok_and(|v| v != "0" && !v.is_empty());
+        let repeats = std::env::var("CALFLOW_BENCH_REPEATS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(if quick { 1 } else { REPEATS });
+        Self { quick, repeats }
+    }
+}
+
+/// `calflow run FILE ARGS… --status-every 0` in `dir`, its stderr into `dir/LOG.log`.
+pub fn launch(dir: &Path, log: &str, file: &Path, args: &[&str]) -> anyhow::Result<Guard> {
+    let log = fs::File::create(dir.join(format!("{log}.log")))?;
+    let child = Command::new(CALFLOW)
+        .arg("run")
+        .arg(file)
+        .args(args)
+        .args(["--status-every", "0"])
+        .current_dir(dir)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .with_context(|| format!("start {CALFLOW}"))?;
+    Ok(Guard(child))
+}
+
+/// What [`launch`] wrote to `dir/LOG.log`.
+pub fn log_of(dir: &Path, log: &str) -> String {
+    fs::read_to_string(dir.join(format!("{log}.log"))).unwrap_or_default()
+}
 
 /// CLOCK_MONOTONIC in seconds: system-wide, so comparable between processes.
 pub use calflow::stages::source::monotonic_seconds as mono;
@@ -50,6 +104,14 @@ impl Guard {
                 return None;
             }
             std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Fails once the process has exited.
+    pub fn running(&mut self) -> anyhow::Result<()> {
+        match self.0.try_wait() {
+            Ok(Some(status)) => anyhow::bail!("exited ({status})"),
+            _ => Ok(()),
         }
     }
 
