@@ -26,7 +26,7 @@ use calflow::runtime::records::{flags, Sample};
 use common::raw::{iox, raw_node, RawReader, RawWriter};
 use common::report::{at_least, at_most, machine, Getter, Goal, Table};
 use common::stream::{
-    open_reader, publish, read_to_end, role_source, source_stage, Lengths, Mode, Stats,
+    one_repeat, open_reader, publish, read_to_end, role_source, source_stage, Lengths, Mode, Stats,
     BURST_BATCH, CALIBRATION, PACED_HZ, WARMUP_SECONDS,
 };
 use common::{arg_value, children_of, cpu_ticks, launch, log_of, mono, Guard, Settings};
@@ -483,23 +483,12 @@ fn orchestrate() -> anyhow::Result<()> {
     let started = Instant::now();
     let mut runs = Vec::new();
     for r in 0..repeats {
-        // Interleaved, so that the baselines and the pipeline see the same machine, and in an
-        // order rotated each repeat, so that none always runs first or after the same one.
-        let mut run = Run::default();
-        let mut order = SUBJECTS;
-        order.rotate_left(r % SUBJECTS.len());
-        for mode in [Mode::Burst, Mode::Paced] {
-            for subject in order {
-                let i = SUBJECTS.iter().position(|s| *s == subject).unwrap_or(0);
-                let measured = bench
-                    .measure(subject, mode)
-                    .with_context(|| format!("{subject:?}, {}", mode.label()))?;
-                match mode {
-                    Mode::Burst => run.burst[i] = measured,
-                    _ => run.paced[i] = measured,
-                }
-            }
-        }
+        let [burst, paced] = one_repeat(SUBJECTS, r, |s, m| bench.measure(s, m))?;
+        let mut run = Run {
+            burst,
+            paced,
+            ..Run::default()
+        };
         (run.idle_stages, run.idle_launcher) = bench.idle()?;
         let [relay, chain, tap, lossless] = run.burst;
         let [_, chain_1k, tap_1k, lossless_1k] = run.paced;

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::bail;
+use anyhow::{bail, Context as _};
 use calflow::runtime::driver::pause;
 use calflow::runtime::port::{event, Flavour, Input};
 use calflow::runtime::records::Sample;
@@ -146,7 +146,8 @@ pub fn publish(
 }
 
 /// `--role source`: the pipeline's `command` stage. Keys: `mode`, `seconds`, `go` (a file
-/// whose existence starts the run, so that the bench's reader is attached first).
+/// whose existence starts the run, so that the bench's reader is attached first), `prime`
+/// (one record sent before waiting for `go`, see [`await_prime`]).
 pub fn role_source() -> anyhow::Result<()> {
     calflow::runtime::init_logging();
     calflow::runtime::driver::handle_termination()?;
@@ -163,8 +164,15 @@ pub fn role_source() -> anyhow::Result<()> {
         .and_then(|v| v.as_float())
         .unwrap_or(0.0);
     let go = config.get("go").and_then(|v| v.as_str()).map(PathBuf::from);
+    let prime = config
+        .get("prime")
+        .and_then(|v| v.as_bool())
+        .unwrap_or(false);
     let mut output = ctx.output::<Sample>("samples")?;
     ctx.ready();
+    if prime {
+        output.send(&mut [Sample::new(mono(), [0.0; 3])])?;
+    }
     if let (Some(go), false) = (&go, mode == Mode::Idle) {
         let deadline = Instant::now() + Duration::from_secs(30);
         while !go.exists() {
@@ -183,6 +191,27 @@ pub fn role_source() -> anyhow::Result<()> {
     output.end();
     tracing::info!(sent, "bench source ended");
     Ok(())
+}
+
+/// One repeat: every subject at full rate, then every subject at 1 kHz, interleaved so that
+/// all see the same machine, in an order rotated by `repeat` so that none always runs first
+/// or after the same one. The figures of each mode, indexed like `subjects`.
+pub fn one_repeat<S: Copy + PartialEq + std::fmt::Debug, M: Default + Copy, const N: usize>(
+    subjects: [S; N],
+    repeat: usize,
+    mut measure: impl FnMut(S, Mode) -> anyhow::Result<M>,
+) -> anyhow::Result<[[M; N]; 2]> {
+    let mut figures = [[M::default(); N]; 2];
+    let mut order = subjects;
+    order.rotate_left(repeat % N);
+    for (m, mode) in [Mode::Burst, Mode::Paced].into_iter().enumerate() {
+        for subject in order {
+            let i = subjects.iter().position(|s| *s == subject).unwrap_or(0);
+            figures[m][i] =
+                measure(subject, mode).with_context(|| format!("{subject:?}, {}", mode.label()))?;
+        }
+    }
+    Ok(figures)
 }
 
 /// The `[stages.NAME]` table of a `command` stage that runs `exe --role source` (the
@@ -230,6 +259,30 @@ pub fn open_reader(
             }
         }
     }
+}
+
+/// Waits for a `prime` source's one record: once it has come, the chain carries records end
+/// to end (a split pipeline's bridges take a while to meet), and `go` starts a run that is
+/// measured from its first record, not held up behind the chain's start. Fails after 15 s,
+/// or as soon as `running` fails.
+pub fn await_prime(
+    reader: &Input<Sample>,
+    mut running: impl FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let mut primed = false;
+    while !primed {
+        reader
+            .listener()
+            .timed_wait(|_| {}, Duration::from_millis(10))
+            .map_err(iox)?;
+        reader.drain(|batch, _| primed |= !batch.is_empty())?;
+        running()?;
+        if Instant::now() > deadline {
+            bail!("the source's first record never came");
+        }
+    }
+    Ok(())
 }
 
 /// Reads `reader` into `stats` to its end of stream, `poll` after each drain; fails after

@@ -427,8 +427,8 @@ impl<T: Record> Import for ImportEdge<T> {
     }
 }
 
-/// The records of a batch as bytes.
-fn as_bytes<T: Record>(records: &[T]) -> &[u8] {
+/// The records of a batch as bytes, as they cross between hosts.
+pub fn as_bytes<T: Record>(records: &[T]) -> &[u8] {
     // SAFETY: records are `#[repr(C)]` plain data, read as bytes for as long as they live.
     unsafe { std::slice::from_raw_parts(records.as_ptr().cast(), std::mem::size_of_val(records)) }
 }
