@@ -262,9 +262,9 @@ pub fn open_reader(
 }
 
 /// Waits for a `prime` source's one record: once it has come, the chain carries records end
-/// to end (a split pipeline's bridges take a while to meet), and `go` starts a run that is
-/// measured from its first record, not held up behind the chain's start. Fails after 15 s,
-/// or as soon as `running` fails.
+/// to end (a split pipeline's receiving bridge subscribes only at its first tick, 1 s in), and
+/// `go` starts a run that is measured from its first record, not held up behind the chain's
+/// start. Fails after 15 s, or as soon as `running` fails.
 pub fn await_prime(
     reader: &Input<Sample>,
     mut running: impl FnMut() -> anyhow::Result<()>,
