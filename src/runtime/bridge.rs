@@ -27,6 +27,7 @@ use std::path::PathBuf;
 use std::rc::Rc;
 use std::time::{Duration, Instant};
 
+use crossbeam_channel::{Receiver, Sender};
 use serde::{Deserialize, Serialize};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::{Publisher, Subscriber};
@@ -48,9 +49,9 @@ use crate::pipeline::{Bridge, BridgeEdge, Host};
 
 /// The attachment that ends a stream.
 pub const END: &[u8] = b"end";
-/// How often an import, or a tap someone reads, looks for what has come: the bridge waits on
-/// its exports' inputs, and neither Zenoh's subscriber nor a tap's public stream wakes it.
-/// With neither, it looks every [`LOOK`].
+/// How often a bridge that waits on its exports' inputs looks whether an import has received
+/// a batch or a tap someone reads has records: neither wakes that wait. A bridge with
+/// imports alone waits for their batches instead, and one with neither looks every [`LOOK`].
 const POLL: Duration = Duration::from_millis(1);
 /// How long an export whose stream has ended waits for the import to let go.
 const LINGER: Duration = Duration::from_secs(10);
@@ -58,6 +59,8 @@ const LINGER: Duration = Duration::from_secs(10);
 const BLOCKED_PUT_LIMIT: Duration = Duration::from_secs(60);
 /// Batches an export holds while the other host has not subscribed.
 const HOLD: usize = 64;
+/// Batches an import holds that the bridge has not taken yet (as Zenoh's FIFO handler).
+const IMPORT_QUEUE: usize = 256;
 /// How long an export waits for the other host before it says so.
 const WAITING: Duration = Duration::from_secs(5);
 /// How often a tap looks whether a remote tap has come or gone, and the bridge whether the
@@ -325,7 +328,10 @@ struct ImportEdge<T: Record> {
     /// This host's readers of the stream; the subscription waits for all of them, so that
     /// none misses the start.
     readers: usize,
-    subscriber: Option<Subscriber<FifoChannelHandler<zenoh::sample::Sample>>>,
+    subscriber: Option<Subscriber<()>>,
+    /// What the subscriber has received, and the bridge's wake-up when it comes.
+    batches: (Sender<zenoh::sample::Sample>, Receiver<zenoh::sample::Sample>),
+    arrived: Sender<()>,
     ended: bool,
     records: Vec<T>,
     /// The number after the last record published here.
@@ -402,19 +408,25 @@ impl<T: Record> Import for ImportEdge<T> {
         if self.ended {
             return Ok(true);
         }
-        let subscriber = match self.subscriber.take() {
-            Some(subscriber) => subscriber,
-            None if self.output.readers() < self.readers => return Ok(false),
-            None => session
+        if self.subscriber.is_none() {
+            if self.output.readers() < self.readers {
+                return Ok(false);
+            }
+            let (batches, arrived) = (self.batches.0.clone(), self.arrived.clone());
+            let subscriber = session
                 .declare_subscriber(self.key.clone())
+                .callback(move |sample| {
+                    // Blocks Zenoh's receiving while the bridge is behind, as its own FIFO
+                    // handler would; then wakes the bridge if it waits.
+                    if batches.send(sample).is_ok() {
+                        let _ = arrived.try_send(());
+                    }
+                })
                 .wait()
-                .map_err(|e| anyhow::anyhow!("{}: cannot subscribe: {e}", self.key))?,
-        };
-        // Held outside `self` while its batches are published; put back unless it ended.
-        while let Some(sample) = subscriber
-            .try_recv()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", self.key))?
-        {
+                .map_err(|e| anyhow::anyhow!("{}: cannot subscribe: {e}", self.key))?;
+            self.subscriber = Some(subscriber);
+        }
+        while let Ok(sample) = self.batches.1.try_recv() {
             let kind = sample.attachment().map(|a| a.to_bytes().into_owned());
             match kind.as_deref() {
                 Some(END) => {
@@ -429,6 +441,7 @@ impl<T: Record> Import for ImportEdge<T> {
                     self.ended = true;
                     self.output.end();
                     // Letting go tells the other host's export that the end has arrived.
+                    self.subscriber = None;
                     return Ok(true);
                 }
                 Some(tag) if tag == record_tag::<T>().as_bytes() => {
@@ -450,7 +463,6 @@ impl<T: Record> Import for ImportEdge<T> {
                 ),
             }
         }
-        self.subscriber = Some(subscriber);
         Ok(false)
     }
 
@@ -507,7 +519,7 @@ pub fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize
 /// Opens an export from where a restarted bridge left off.
 type OpenExport =
     fn(&StageContext, &zenoh::Session, &BridgeEdge, Option<u64>) -> anyhow::Result<Box<dyn Export>>;
-type OpenImport = fn(&StageContext, &BridgeEdge) -> anyhow::Result<Box<dyn Import>>;
+type OpenImport = fn(&StageContext, &BridgeEdge, &Sender<()>) -> anyhow::Result<Box<dyn Import>>;
 type OpenTap = fn(&StageContext, &zenoh::Session, &BridgeEdge) -> anyhow::Result<Box<dyn Tap>>;
 
 /// How an edge of each record type is opened: one table, as for the tools.
@@ -601,6 +613,7 @@ fn open_tap<T: Record>(
 fn open_import<T: Record>(
     ctx: &StageContext,
     edge: &BridgeEdge,
+    arrived: &Sender<()>,
 ) -> anyhow::Result<Box<dyn Import>> {
     Ok(Box::new(ImportEdge {
         key: edge.key(&ctx.spec().pipeline),
@@ -609,6 +622,8 @@ fn open_import<T: Record>(
         output: Output::<T>::open(ctx.node(), &ctx.spec().pipeline, &edge.stage, &edge.port)?,
         readers: edge.readers,
         subscriber: None,
+        batches: crossbeam_channel::bounded(IMPORT_QUEUE),
+        arrived: arrived.clone(),
         ended: false,
         records: Vec::new(),
         next_seq: 0,
@@ -628,6 +643,8 @@ struct Bridging {
     host: String,
     exports: Vec<(String, Box<dyn Export>)>,
     imports: Vec<Box<dyn Import>>,
+    /// Signalled when an import's subscriber has received a batch.
+    arrived: Receiver<()>,
     taps: Vec<Box<dyn Tap>>,
     /// The stages here it stays for (see [`Bridge::stays_for`]), and when it last looked.
     stays_for: Vec<String>,
@@ -662,10 +679,11 @@ impl Bridging {
                 (edge_kind_of(edge)?.export)(ctx, &session, edge, from)?,
             ));
         }
+        let arrived = crossbeam_channel::bounded(1);
         let imports = bridge
             .imports
             .iter()
-            .map(|edge| (edge_kind_of(edge)?.import)(ctx, edge))
+            .map(|edge| (edge_kind_of(edge)?.import)(ctx, edge, &arrived.0))
             .collect::<anyhow::Result<_>>()?;
         let taps = bridge
             .taps
@@ -682,6 +700,7 @@ impl Bridging {
             host: bridge.host,
             exports,
             imports,
+            arrived: arrived.1,
             taps,
             stays_for: bridge.stays_for,
             launcher: LauncherView::open(ctx),
@@ -763,7 +782,13 @@ impl Stage for Bridging {
         } else {
             self.tell(ctx, false)?;
         }
-        if receiving || self.taps.iter().any(|t| t.busy()) {
+        let tapped = self.taps.iter().any(|t| t.busy());
+        if receiving && self.exports.is_empty() && !tapped {
+            // Nothing else to wake for (no export's input): waits here for a batch, which
+            // then is taken at once, not at the next look.
+            let _ = self.arrived.recv_timeout(LOOK);
+            Ok(Step::Within(Duration::ZERO))
+        } else if receiving || tapped {
             Ok(Step::Within(POLL))
         } else {
             Ok(Step::Within(LOOK))
