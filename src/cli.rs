@@ -1,7 +1,7 @@
 //! The command line's grammar, in the library so that tests can parse the commands the docs
 //! show against it (`tests/docs.rs`) without running them.
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 
 use crate::commands;
 
@@ -77,29 +77,21 @@ impl Cli {
     }
 }
 
-/// A usage error in one line, as every error a user can cause is: clap's message with its
-/// tip, and where the usage is (`error: unexpected argument '--cout' found; tip: a similar
-/// argument exists: '--count' (see `calflow tap --help`)`).
-pub fn usage_error_line(error: &clap::Error) -> String {
+/// A usage error in one line, as every error a user can cause is: clap's message with what
+/// it lists under it (missing arguments, possible values) and its tip, and which command's
+/// help to see (`error: unexpected argument '--cout' found; tip: a similar argument exists:
+/// '--count' (see `calflow tap --help`)`). `args` is the command line that failed.
+pub fn usage_error_line(error: &clap::Error, args: &[String]) -> String {
     let text = error.to_string();
     let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty());
     let mut out = lines
         .next()
         .unwrap_or("error: bad command line")
         .to_string();
-    let mut command = "calflow".to_string();
-    // What clap lists under its first line (the missing arguments, one a line).
-    let mut listed = Vec::new();
-    for line in lines {
+    let (mut listed, mut tips) = (Vec::new(), Vec::new());
+    for line in lines.take_while(|l| !l.starts_with("Usage:")) {
         if let Some(tip) = line.strip_prefix("tip:") {
-            out.push_str(&format!("; tip:{tip}"));
-        } else if let Some(usage) = line.strip_prefix("Usage:") {
-            let words = usage.split_whitespace();
-            let words: Vec<&str> = words
-                .take_while(|w| !w.starts_with(['[', '<', '-']))
-                .collect();
-            command = words.join(" ");
-            break;
+            tips.push(tip.trim());
         } else if !line.starts_with("For more information") {
             listed.push(line);
         }
@@ -107,7 +99,29 @@ pub fn usage_error_line(error: &clap::Error) -> String {
     if !listed.is_empty() {
         out.push_str(&format!(" {}", listed.join(", ")));
     }
-    format!("{out} (see `{command} --help`)")
+    for tip in tips {
+        out.push_str(&format!("; tip: {tip}"));
+    }
+    format!("{out} (see `{} --help`)", command_path(args))
+}
+
+/// The (sub)command `args` name, as far as they name one: `calflow mark slide`.
+fn command_path(args: &[String]) -> String {
+    let mut command = Cli::command();
+    let mut path = vec!["calflow".to_string()];
+    for arg in args.iter().skip(1).filter(|a| !a.starts_with('-')) {
+        match command.find_subcommand(arg) {
+            Some(sub) => {
+                path.push(sub.get_name().to_string());
+                let sub = sub.clone();
+                command = sub;
+            }
+            // An option's value: a subcommand may follow.
+            None if command.has_subcommands() => continue,
+            None => break,
+        }
+    }
+    path.join(" ")
 }
 
 #[cfg(test)]
@@ -116,7 +130,8 @@ mod tests {
 
     fn usage_error(args: &[&str]) -> String {
         let error = Cli::try_parse_from(args).expect_err("a usage error");
-        usage_error_line(&error)
+        let args: Vec<String> = args.iter().map(|a| a.to_string()).collect();
+        usage_error_line(&error, &args)
     }
 
     #[test]
@@ -139,7 +154,12 @@ mod tests {
         assert_eq!(
             usage_error(&["calflow", "tap", "--count", "x", "correct"]),
             "error: invalid value 'x' for '--count <COUNT>': invalid digit found in string \
-             (see `calflow --help`)"
+             (see `calflow tap --help`)"
+        );
+        assert_eq!(
+            usage_error(&["calflow", "--domain", "d", "tap", "--format", "jsn", "correct"]),
+            "error: invalid value 'jsn' for '--format <FORMAT>' [possible values: csv, json]; \
+             tip: a similar value exists: 'json' (see `calflow tap --help`)"
         );
     }
 

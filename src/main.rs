@@ -18,7 +18,8 @@ fn main() {
             e.exit()
         }
         Err(e) => {
-            eprintln!("{}", calflow::cli::usage_error_line(&e));
+            let args: Vec<String> = std::env::args().collect();
+            eprintln!("{}", calflow::cli::usage_error_line(&e, &args));
             std::process::exit(2);
         }
     };
