@@ -77,6 +77,7 @@ fn main() {
         let seconds = cpu_seconds() - start;
         let metrics = nn::evaluate(&report.network, &verify, None).network;
         let calflow = Trained {
+            version: env!("CARGO_PKG_VERSION").into(),
             seconds,
             mse: metrics.mse,
             r: metrics.axis_correlation,
@@ -88,7 +89,7 @@ fn main() {
         }
         match scikit_learn(Path::new(&python), dir.path(), &train, &verify) {
             Ok(reference) => {
-                print_row(&session, "scikit-learn", &reference);
+                print_row(&session, &format!("sklearn {}", reference.version), &reference);
                 let ratio = [0, 1, 2].map(|c| calflow.mse[c] / reference.mse[c]);
                 println!(
                     "{session:<8} {:<14} {:>10.1}x {:>9.2} {:>9.2} {:>9.2}",

@@ -18,6 +18,7 @@ import time
 import warnings
 
 import numpy as np
+import sklearn
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.neural_network import MLPRegressor
 
@@ -80,6 +81,7 @@ def main():
     predicted = network.predict(x) * y_std + y_mean
     infer_seconds = time.perf_counter() - start
     result = {
+        "sklearn_version": sklearn.__version__,
         "train_seconds": train_seconds,
         "train_cpu_seconds": train_cpu_seconds,
         "epochs": network.n_iter_,

@@ -11,8 +11,10 @@ if ! .venv/bin/python -c "import iceoryx2" 2>/dev/null; then
   python3 -m venv .venv
   .venv/bin/pip install --quiet --disable-pip-version-check iceoryx2==0.10.0
 fi
-# The network test compares paper mode with scikit-learn's same network on the same data.
-if ! .venv/bin/python -c "import sklearn" 2>/dev/null; then
+# The network test compares paper mode with scikit-learn's same network on the same data,
+# the version its figures were measured with.
+if ! .venv/bin/python -c "import sklearn, sys; sys.exit(sklearn.__version__ != '1.9.1')" \
+    2>/dev/null; then
   echo "test.sh: installing scikit-learn 1.9.1 into .venv" >&2
   .venv/bin/pip install --quiet --disable-pip-version-check scikit-learn==1.9.1
 fi

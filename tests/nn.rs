@@ -11,7 +11,7 @@ use calflow::sim::{self, TableConfig, TableRun};
 use nalgebra::Vector3;
 
 mod common;
-#[allow(dead_code)] // the benchmark's training time
+#[allow(dead_code)] // the benchmark's training time and calibration fit
 #[path = "support/nn_table.rs"]
 mod nn_table;
 use nn_table::{fit_calibration, scikit_learn, table_train, table_verify, NOISE_STD};
@@ -66,8 +66,9 @@ fn paper_mode_generalises_to_unseen_table_motion_at_least_as_well_as_scikit_lear
             let (mse, r) = (trained.mse[axis], trained.axis_correlation[axis]);
             assert!(
                 mse <= reference.mse[axis] && r >= reference.r[axis],
-                "session {seed}:{pose_set} axis {axis}: MSE {mse}, R {r} against scikit-learn's \
-                 {}, {}",
+                "session {seed}:{pose_set} axis {axis}: MSE {mse}, R {r} against scikit-learn \
+                 {}'s {}, {}",
+                reference.version,
                 reference.mse[axis],
                 reference.r[axis]
             );

@@ -106,6 +106,8 @@ pub fn fit_calibration(rows: &[Sample]) -> Model {
 /// What one trainer did on one session: training CPU seconds, and per axis the MSE and the
 /// correlation of output and reference on the verify rows.
 pub struct Trained {
+    /// The trainer's version: calflow's, or scikit-learn's for a reference run.
+    pub version: String,
     pub seconds: f64,
     pub mse: [f64; 3],
     pub r: [f64; 3],
@@ -148,6 +150,7 @@ pub fn scikit_learn(
             .ok_or(format!("reference printed no `{key}`"))
     };
     Ok(Trained {
+        version: json["sklearn_version"].as_str().unwrap_or("?").to_string(),
         seconds: json["train_cpu_seconds"]
             .as_f64()
             .ok_or("reference printed no `train_cpu_seconds`")?,
