@@ -4,6 +4,10 @@
 
 #![allow(dead_code)] // each benchmark uses its own part
 
+#[path = "../../tests/support/procs.rs"]
+mod procs;
+#[allow(unused_imports)] // each bench uses some
+pub use procs::{children_of, cpu_ticks};
 pub mod raw;
 pub mod report;
 pub mod stream;
@@ -134,44 +138,3 @@ impl Drop for Guard {
     }
 }
 
-/// utime + stime of a process, clock ticks.
-pub fn cpu_ticks(pid: i32) -> u64 {
-    let Ok(stat) = fs::read_to_string(format!("/proc/{pid}/stat")) else {
-        return 0;
-    };
-    let fields: Vec<&str> = stat
-        .rsplit(')')
-        .next()
-        .unwrap_or("")
-        .split_whitespace()
-        .collect();
-    // After "pid (comm)": state ppid ... utime is the 12th, stime the 13th.
-    let field = |i: usize| {
-        fields
-            .get(i)
-            .and_then(|v| v.parse::<u64>().ok())
-            .unwrap_or(0)
-    };
-    field(11) + field(12)
-}
-
-/// Pids whose parent is `pid`.
-pub fn children_of(pid: i32) -> Vec<i32> {
-    let mut out = Vec::new();
-    for entry in fs::read_dir("/proc").into_iter().flatten().flatten() {
-        let Ok(child) = entry.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        if let Ok(stat) = fs::read_to_string(format!("/proc/{child}/stat")) {
-            let ppid = stat
-                .rsplit(')')
-                .next()
-                .and_then(|rest| rest.split_whitespace().nth(1))
-                .and_then(|p| p.parse::<i32>().ok());
-            if ppid == Some(pid) {
-                out.push(child);
-            }
-        }
-    }
-    out
-}

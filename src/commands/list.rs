@@ -12,7 +12,7 @@ use crate::runtime::links;
 use crate::runtime::driver::STATS_PERIOD;
 use crate::runtime::port::{Flavour, Input};
 use crate::runtime::status::{
-    rate_text, text_of, wait_for_latest, StageState, StageStats, STATS_PORT,
+    rate_text, text_of, unix_time, wait_for_latest, StageState, StageStats, STATS_PORT,
 };
 
 #[derive(clap::Args, Debug)]
@@ -105,10 +105,20 @@ pub fn render(only: Option<&str>) -> anyhow::Result<String> {
             );
         }
         // A split pipeline's host: its bridge's report on the links to the others.
-        if status.stages().iter().any(|s| text_of(&s.name) == BRIDGE) {
+        if let Some(bridge) = status.stages().iter().find(|s| text_of(&s.name) == BRIDGE) {
             let run_dir = RunDir::path_of(&pipeline, status.launcher_pid);
             match links::load(&run_dir) {
-                Some(report) => out.push_str(&links::table(&report.links, "  ")),
+                Some(report) => {
+                    let age = unix_time() - report.written_at;
+                    if report.bridge_pid != bridge.pid || age > 3.0 * links::REWRITE {
+                        let _ = writeln!(
+                            out,
+                            "  links, as the bridge (pid {}) last said {age:.0} s ago:",
+                            report.bridge_pid
+                        );
+                    }
+                    out.push_str(&links::table(&report.links, "  "));
+                }
                 None => out.push_str("  links: not reported yet\n"),
             }
         }

@@ -44,7 +44,7 @@ use super::records::{
     SegmentRecord,
 };
 use super::stage::StageContext;
-use super::status::StageStats;
+use super::status::{unix_time, StageStats};
 use crate::pipeline::{Bridge, BridgeEdge, Host};
 
 /// The attachment that ends a stream.
@@ -155,6 +155,8 @@ struct ExportEdge<T: Record> {
     alone_since: Option<(Instant, bool)>,
     /// When the end was put, if it was.
     ended_at: Option<Instant>,
+    /// Records put on Zenoh.
+    sent: u64,
 }
 
 impl<T: Record> ExportEdge<T> {
@@ -189,6 +191,10 @@ impl<T: Record> Export for ExportEdge<T> {
             let pending = &mut self.pending;
             self.input
                 .drain(|batch, _lost| pending.push_back(batch.to_vec()))?;
+        } else {
+            // Left in the input, so that the writer waits; their notifications are taken,
+            // or they would wake the bridge at once after every wait (a core spent waiting).
+            self.input.hold_notifications()?;
         }
         // Looked at before every send: what is put while nobody subscribes is lost.
         if !self.matched()? {
@@ -207,6 +213,7 @@ impl<T: Record> Export for ExportEdge<T> {
         }
         while let Some(batch) = self.pending.front() {
             self.put(as_bytes(batch), record_tag::<T>().as_bytes())?;
+            self.sent += batch.len() as u64;
             self.pending.pop_front();
         }
         if self.input.ended() {
@@ -243,7 +250,7 @@ impl<T: Record> Export for ExportEdge<T> {
             direction: Direction::To,
             peer: self.peer.clone(),
             state,
-            records: self.input.counters().records,
+            records: self.sent,
         }
     }
 }
@@ -586,6 +593,7 @@ fn open_export<T: Record>(
         pending: VecDeque::new(),
         alone_since: None,
         ended_at: None,
+        sent: 0,
     }))
 }
 
@@ -639,7 +647,6 @@ struct Checkpointed {
 }
 
 struct Bridging {
-    session: zenoh::Session,
     host: String,
     exports: Vec<(String, Box<dyn Export>)>,
     imports: Vec<Box<dyn Import>>,
@@ -655,9 +662,13 @@ struct Bridging {
     /// under the query's (a wildcard) would be taken for one and the same.
     queryable: Queryable<FifoChannelHandler<Query>>,
     report_key: String,
-    /// The report as last written into the run directory (none without one).
-    reported: Vec<u8>,
+    /// The links as last written into the run directory (none without one), and when.
+    reported: Vec<Link>,
+    reported_at: Option<Instant>,
+    report_failed: bool,
     run_dir: Option<PathBuf>,
+    /// Last, so that it closes after the imports, whose receivers its callbacks may block on.
+    session: zenoh::Session,
 }
 
 impl Bridging {
@@ -709,48 +720,67 @@ impl Bridging {
             queryable,
             report_key: key,
             reported: Vec::new(),
+            reported_at: None,
+            report_failed: false,
             run_dir: std::env::var_os(RUN_DIR_ENV).map(PathBuf::from),
         })
     }
 
-    /// This host's stages and links, as JSON.
-    fn report(&self, ctx: &StageContext) -> Vec<u8> {
+    /// This host's stages and links, as JSON, and the links alone (to tell a change).
+    fn report(&self, ctx: &StageContext) -> (Vec<u8>, Vec<Link>) {
         let status = self.launcher.latest();
         let report = HostReport {
             pipeline: ctx.spec().pipeline.clone(),
             host: self.host.clone(),
             launcher_pid: status.map_or(0, |s| s.launcher_pid),
+            bridge_pid: std::process::id(),
+            written_at: unix_time(),
             stages: status.map(HostReport::stages_of).unwrap_or_default(),
             links: (self.exports.iter().map(|(_, e)| e.link()))
                 .chain(self.imports.iter().map(|i| i.link()))
                 .collect(),
         };
-        serde_json::to_vec(&report).expect("a report serialises")
+        let json = serde_json::to_vec(&report).expect("a report serialises");
+        (json, report.links)
     }
 
     /// Answers the queries that have come, and writes the report into the run directory
-    /// when it has changed.
-    fn tell(&mut self, ctx: &StageContext, looked: bool) -> anyhow::Result<()> {
+    /// when it has changed, and every [`links::REWRITE`] seconds so that a stale one shows.
+    /// The report is for people: a failure to write it is said once, and the bridge goes on.
+    fn tell(&mut self, ctx: &StageContext, looked: bool) {
         let mut report = None;
         while let Ok(Some(query)) = self.queryable.try_recv() {
-            let json = report.get_or_insert_with(|| self.report(ctx));
+            let (json, _) = report.get_or_insert_with(|| self.report(ctx));
             // A reply to a query already given up is nothing to stop for.
             let _ = query.reply(self.report_key.clone(), json.clone()).wait();
         }
-        if let (true, Some(dir)) = (looked, &self.run_dir) {
-            let json = report.unwrap_or_else(|| self.report(ctx));
-            if json != self.reported {
-                links::save(dir, &json)
-                    .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", dir.display()))?;
-                self.reported = json;
-            }
+        let Some(dir) = self.run_dir.as_ref().filter(|_| looked) else {
+            return;
+        };
+        let (json, links) = report.unwrap_or_else(|| self.report(ctx));
+        let due = self.reported_at.is_none_or(|at| at.elapsed().as_secs_f64() >= links::REWRITE);
+        if links == self.reported && !due {
+            return;
         }
-        Ok(())
+        match links::save(dir, &json) {
+            Ok(()) => {
+                (self.reported, self.reported_at) = (links, Some(Instant::now()));
+            }
+            Err(e) if !self.report_failed => {
+                self.report_failed = true;
+                tracing::warn!("{}: cannot write the links' report: {e}", dir.display());
+            }
+            Err(_) => {}
+        }
     }
 }
 
 impl Stage for Bridging {
     type State = Checkpointed;
+
+    // A bridge that only receives has no input to wake its first wait, and subscribes to the
+    // other host's streams in a step: a tick late, had it waited.
+    const STEP_AT_ONCE: bool = true;
 
     fn listeners(&self) -> Vec<Rc<InputEvents>> {
         self.exports.iter().map(|(_, e)| e.listener()).collect()
@@ -775,12 +805,12 @@ impl Stage for Bridging {
             self.looked_at = Instant::now();
             // Read before the report, which shows what the launcher said.
             let finished = self.launcher.finished(&self.stays_for);
-            self.tell(ctx, true)?;
+            self.tell(ctx, true);
             if done && finished {
                 return Ok(Step::Done);
             }
         } else {
-            self.tell(ctx, false)?;
+            self.tell(ctx, false);
         }
         let tapped = self.taps.iter().any(|t| t.busy());
         if receiving && self.exports.is_empty() && !tapped {

@@ -95,6 +95,10 @@ pub trait Stage: Sized {
     /// How often [`Stage::tick`] runs and new readers of the outputs are connected.
     const TICK: Duration = STATS_PERIOD;
 
+    /// Whether the first step comes at once rather than after the first wait (news on an
+    /// input, or a tick): for a stage that must act before anything can wake it.
+    const STEP_AT_ONCE: bool = false;
+
     /// The listeners of the inputs to wait on; none for a source.
     fn listeners(&self) -> Vec<Rc<InputEvents>>;
 
@@ -236,9 +240,11 @@ pub fn drive<S: Stage>(
     let mut next_tick = Instant::now() + S::TICK;
     let mut next_stats = Instant::now();
     let mut processed = 0;
-    // The first step comes at once, as at a tick: a stage with no input to wake its first
-    // wait (a bridge that only receives over Zenoh) would otherwise begin a tick late.
-    let mut step = Step::Within(Duration::ZERO);
+    let mut step = if S::STEP_AT_ONCE {
+        Step::Within(Duration::ZERO)
+    } else {
+        Step::Wait
+    };
     let mut last_step = Instant::now();
     loop {
         let now = Instant::now();

@@ -1,10 +1,11 @@
 //! Where a split pipeline's links between hosts stand. Each host's bridge keeps a
 //! [`HostReport`]: its launcher's stages and every edge it carries with its state. It writes
-//! the report into the run directory, for `calflow list` and the status view on its machine,
-//! and answers Zenoh queries on `calflow/<pipeline>/@host/<host>` with it, for `calflow list
-//! --zenoh` on any machine (docs/hosts.md).
+//! the report into the run directory, for `calflow list` on its machine, and answers Zenoh
+//! queries on `calflow/<pipeline>/@host/<host>` with it, for `calflow list --zenoh` on any
+//! machine (docs/hosts.md).
 
 use std::fmt::Write as _;
+use std::io::Write as _;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -23,7 +24,7 @@ pub struct Link {
     /// The other host.
     pub peer: String,
     pub state: LinkState,
-    /// Records sent (`to`) or received and published here (`from`).
+    /// Records put on Zenoh (`to`), or received and published here (`from`).
     pub records: u64,
 }
 
@@ -74,6 +75,10 @@ pub struct HostReport {
     pub host: String,
     /// 0 while the launcher has not been heard from.
     pub launcher_pid: u32,
+    /// The bridge that wrote it, and when (seconds since the Unix epoch): a report of a
+    /// bridge that has died stays in its file until the next one writes.
+    pub bridge_pid: u32,
+    pub written_at: f64,
     pub stages: Vec<StageLine>,
     pub links: Vec<Link>,
 }
@@ -102,9 +107,17 @@ pub fn key(pipeline: &str, host: &str) -> String {
     format!("calflow/{pipeline}/@host/{host}")
 }
 
-/// Writes the report into the run directory, replacing the last one atomically.
+/// How often a bridge writes its report though nothing changed, so that a report older
+/// than a few of these is known to be stale.
+pub const REWRITE: f64 = 1.0;
+
+/// Writes the report into the run directory, replacing the last one by a rename (which
+/// replaces whatever is at the name, a link included, and follows none).
 pub fn save(run_dir: &Path, json: &[u8]) -> std::io::Result<()> {
-    crate::io::atomic::write_unsynced_with(&run_dir.join(FILE), |out| out.write_all(json))
+    let mut file = tempfile::NamedTempFile::new_in(run_dir)?;
+    file.write_all(json)?;
+    file.persist(run_dir.join(FILE)).map_err(|e| e.error)?;
+    Ok(())
 }
 
 /// The report the bridge of the run in `run_dir` last wrote, if there is one.
@@ -151,6 +164,8 @@ mod tests {
             pipeline: "split".into(),
             host: "desk".into(),
             launcher_pid: 42,
+            bridge_pid: 43,
+            written_at: 0.0,
             stages: vec![],
             links: vec![Link {
                 stream: "source/samples".into(),
@@ -161,6 +176,14 @@ mod tests {
             }],
         };
         save(dir.path(), &serde_json::to_vec(&report).unwrap()).unwrap();
+        assert_eq!(load(dir.path()), Some(report.clone()));
+        // A link planted at the name is replaced, not written through.
+        let elsewhere = dir.path().join("elsewhere");
+        std::fs::write(&elsewhere, "keep").unwrap();
+        std::fs::remove_file(dir.path().join(FILE)).unwrap();
+        std::os::unix::fs::symlink(&elsewhere, dir.path().join(FILE)).unwrap();
+        save(dir.path(), &serde_json::to_vec(&report).unwrap()).unwrap();
+        assert_eq!(std::fs::read_to_string(&elsewhere).unwrap(), "keep");
         assert_eq!(load(dir.path()), Some(report.clone()));
         let table = table(&report.links, "  ");
         assert!(table.lines().nth(1).unwrap().contains("source/samples"), "{table}");

@@ -15,7 +15,7 @@ pub const LAUNCHER: &str = "_launcher";
 /// Port of the launcher's status.
 pub const STATUS_PORT: &str = "status";
 
-fn unix_time() -> f64 {
+pub(crate) fn unix_time() -> f64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_secs_f64())

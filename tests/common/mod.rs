@@ -3,6 +3,10 @@
 #![allow(dead_code)]
 
 pub mod demo;
+#[path = "../support/procs.rs"]
+mod procs;
+#[allow(unused_imports)] // each test crate uses some
+pub use procs::{alive, children_of, cpu_ticks};
 pub mod pty;
 
 use std::path::{Path, PathBuf};
@@ -265,17 +269,6 @@ pub fn assert_clean(pipeline: &str) {
     );
 }
 
-/// Whether a process exists (and is not a zombie).
-pub fn alive(pid: i32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => !stat
-            .rsplit(')')
-            .next()
-            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
-        Err(_) => false,
-    }
-}
-
 /// Pid of the stage called `stage` among the launcher's children.
 pub fn stage_pid(launcher: i32, stage: &str) -> Option<i32> {
     children_of(launcher).into_iter().find(|pid| {
@@ -313,29 +306,6 @@ pub fn kill_child(run: &Running, what: &str, find: impl Fn(i32) -> Option<i32>) 
     );
 }
 
-/// Pids of the processes whose parent is `pid`.
-pub fn children_of(pid: i32) -> Vec<i32> {
-    let mut out = Vec::new();
-    if let Ok(entries) = std::fs::read_dir("/proc") {
-        for entry in entries.flatten() {
-            let Ok(child) = entry.file_name().to_string_lossy().parse::<i32>() else {
-                continue;
-            };
-            if let Ok(stat) = std::fs::read_to_string(format!("/proc/{child}/stat")) {
-                let fields: Vec<&str> = stat
-                    .rsplit(')')
-                    .next()
-                    .unwrap_or("")
-                    .split_whitespace()
-                    .collect();
-                if fields.get(1).and_then(|p| p.parse::<i32>().ok()) == Some(pid) {
-                    out.push(child);
-                }
-            }
-        }
-    }
-    out
-}
 
 /// Writes a sample CSV: `n` samples at `rate` Hz of `f(t)`.
 pub fn write_csv(path: &Path, n: usize, rate: f64, f: impl Fn(f64) -> [f64; 3]) {

@@ -62,6 +62,8 @@ pub struct Input<T: Record> {
     /// until the writer reads it.
     replay_request: RefCell<Option<Publisher<ipc::Service, u64, ()>>>,
     ended: Cell<bool>,
+    /// Markers of notifications taken by [`Input::hold_notifications`], for the next drain.
+    held: Cell<Markers>,
     /// A pipeline edge's reader (not a tap's).
     lossless: bool,
     _record: PhantomData<T>,
@@ -126,6 +128,7 @@ impl<T: Record> Input<T> {
             replay_request: RefCell::new(None),
             writer_gone: Cell::new(false),
             ended: Cell::new(false),
+            held: Cell::new(Markers::default()),
             lossless: flavour == Flavour::Lossless,
             _record: PhantomData,
         })
@@ -248,19 +251,12 @@ impl<T: Record> Input<T> {
     /// Takes the pending notifications, then hands every waiting batch to `each`; which of
     /// the markers were among the notifications.
     fn receive(&self, mut each: impl FnMut(&[T])) -> Result<Markers, ReceiveError> {
-        let mut markers = Markers::default();
         // A writer that has gone sends no more notifications: what it left is taken now.
         if self.events.quiet.get() && !self.writer_gone.get() {
-            return Ok(markers);
+            return Ok(Markers::default());
         }
-        self.events
-            .listener
-            .try_wait(|activation| match activation.id.as_value() {
-                event::END_OF_STREAM => markers.end = true,
-                event::REPLAY_DONE => markers.replay_done = true,
-                _ => {}
-            })
-            .map_err(|e| self.receive_error(e))?;
+        let mut markers = self.held.take();
+        self.take_notifications(&mut markers)?;
         // Data sent before the end marker is already in our buffer, so draining after seeing
         // the marker loses nothing.
         while let Some(sample) = self
@@ -279,6 +275,28 @@ impl<T: Record> Input<T> {
         Ok(markers)
     }
 
+    /// Takes the pending notifications without reading what they announce, their markers
+    /// kept for the next drain. A reader that holds back (a bridge while the other host is
+    /// away) would otherwise be woken by them at once after every wait.
+    pub fn hold_notifications(&self) -> Result<(), ReceiveError> {
+        let mut held = self.held.take();
+        let taken = self.take_notifications(&mut held);
+        self.held.set(held);
+        taken
+    }
+
+    fn take_notifications(&self, markers: &mut Markers) -> Result<(), ReceiveError> {
+        self.events
+            .listener
+            .try_wait(|activation| match activation.id.as_value() {
+                event::END_OF_STREAM => markers.end = true,
+                event::REPLAY_DONE => markers.replay_done = true,
+                _ => {}
+            })
+            .map(|_| ())
+            .map_err(|e| self.receive_error(e))
+    }
+
     fn receive_error(&self, e: impl core::fmt::Debug) -> ReceiveError {
         ReceiveError {
             port: self.name.clone(),
@@ -288,7 +306,7 @@ impl<T: Record> Input<T> {
 }
 
 /// The markers a writer sent among its notifications.
-#[derive(Default)]
+#[derive(Default, Clone, Copy)]
 struct Markers {
     /// The end of stream.
     end: bool,
