@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use calflow::io::calibration_file::CalibrationFile;
+use calflow::pipeline::BRIDGE;
 use common::*;
 
 const MANIFEST: &str = env!("CARGO_MANIFEST_DIR");
@@ -123,21 +124,9 @@ impl Split {
         Running::start(self.path(), &self.pipeline, &self.name, &extra)
     }
 
-    /// The same session on one host: the demo, as fast as it goes.
+    /// The same session on one host.
     fn one_host(&self) -> CalibrationFile {
-        let single = unique_name("single");
-        let seed = format!("source.seed={}", self.seed);
-        let mut run = Running::start(
-            self.path(),
-            &Path::new(MANIFEST).join("pipelines/demo.toml"),
-            &single,
-            &["--set", "source.speed=0", "--set", &seed],
-        );
-        let status = run
-            .wait_timeout(Duration::from_secs(60))
-            .expect("the demo ends");
-        assert!(status.success(), "{}", run.stderr());
-        CalibrationFile::load(&self.path().join(format!("{single}-calibration.json"))).unwrap()
+        one_host(self.path(), self.seed)
     }
 
     fn calibration(&self, desk_log: &str) -> CalibrationFile {
@@ -163,6 +152,23 @@ impl Split {
         }
         assert_clean(&self.name);
     }
+}
+
+/// The simulated session of `seed` on one host: the demo, as fast as it goes, in `dir`.
+fn one_host(dir: &Path, seed: u32) -> CalibrationFile {
+    let single = unique_name("single");
+    let seed = format!("source.seed={seed}");
+    let mut run = Running::start(
+        dir,
+        &Path::new(MANIFEST).join("pipelines/demo.toml"),
+        &single,
+        &["--set", "source.speed=0", "--set", &seed],
+    );
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the demo ends");
+    assert!(status.success(), "{}", run.stderr());
+    CalibrationFile::load(&dir.join(format!("{single}-calibration.json"))).unwrap()
 }
 
 fn largest_difference(a: &CalibrationFile, b: &CalibrationFile) -> f64 {
@@ -349,5 +355,101 @@ fn the_links_between_hosts_are_listed_here_and_from_another_machine() {
     );
     Split::ends_well(&mut desk, "desk", 60);
     Split::ends_well(&mut sensor, "sensor", 20);
+    split.assert_clean();
+}
+
+/// A station (`pipelines/station.toml`): four simulated sensors, each rail a host in its own
+/// domain, report to one desk, whose four estimators each give their sensor's one-host
+/// calibration and whose status view shows the four estimates side by side.
+#[test]
+fn a_station_of_four_sensors_reports_to_one_desk() {
+    let dir = tempfile::tempdir().unwrap();
+    let text =
+        std::fs::read_to_string(Path::new(MANIFEST).join("pipelines/station.toml")).unwrap();
+    assert!(text.contains("127.0.0.1:7450"));
+    let pipeline = dir.path().join("station.toml");
+    let port = free_port().to_string();
+    std::fs::write(&pipeline, text.replace("7450", &port)).unwrap();
+    for seed in 1..=4 {
+        let (seed, out, refs) = (
+            seed.to_string(),
+            format!("station-{seed}.csv"),
+            format!("station-references-{seed}.toml"),
+        );
+        let args = ["sim", "rail", "--seed", &seed, "--out", &out, "--refs", &refs];
+        let made = calflow(dir.path(), &args);
+        assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    }
+    let name = unique_name("station");
+    let domain = |host: &str| format!("{name}_{host}");
+    let pipeline_arg = pipeline.display().to_string();
+    let desk_domain = domain("desk");
+    let desk_args = [
+        "run", &pipeline_arg, "--name", &name, "--host", "desk", "--domain", &desk_domain,
+        "--status-every", "0.5",
+    ];
+    let mut desk = Running::spawn(dir.path(), &desk_args, &name);
+    let mut rails: Vec<Running> = (1..=4)
+        .map(|i| {
+            let (host, domain) = (format!("rail{i}"), domain(&format!("rail{i}")));
+            let extra = ["--host", host.as_str(), "--domain", domain.as_str()];
+            Running::start(dir.path(), &pipeline, &name, &extra)
+        })
+        .collect();
+    let desk_log = Split::ends_well(&mut desk, "desk", 120);
+    for (i, rail) in rails.iter_mut().enumerate() {
+        Split::ends_well(rail, &format!("rail{}", i + 1), 20);
+    }
+    let header = desk_log
+        .lines()
+        .find(|l| l.contains("estimates") && l.contains("rls1"))
+        .unwrap_or_else(|| panic!("the four estimates side by side: {desk_log}"));
+    let columns: Vec<&str> = header.split_whitespace().skip(2).collect();
+    assert_eq!(columns, ["rls1", "rls2", "rls3", "rls4"], "{header}");
+    for seed in 1..=4 {
+        let path = dir.path().join(format!("{name}-calibration-{seed}.json"));
+        let station = CalibrationFile::load(&path).unwrap_or_else(|e| panic!("{e}\n{desk_log}"));
+        let difference = largest_difference(&station, &one_host(dir.path(), seed));
+        assert!(difference <= 1e-6, "sensor {seed}: {difference:e}");
+    }
+    for host in ["desk", "rail1", "rail2", "rail3", "rail4"] {
+        assert_eq!(left_in(&domain(host)), Vec::<String>::new(), "{host}");
+    }
+    assert_clean(&name);
+}
+
+/// The sensor's run started long before the desk's: its bridge holds what it has read while
+/// the desk is away, without spending a core on waiting, and once the desk comes the whole
+/// session reaches it: the one-host calibration.
+#[test]
+fn a_sensor_waiting_for_its_desk_waits_idle_and_loses_nothing() {
+    let split = Split::new("early", 6, 20, None);
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut bridge = None;
+    assert!(
+        eventually(Duration::from_secs(10), || {
+            bridge = stage_pid(sensor.pid(), BRIDGE);
+            bridge.is_some()
+        }),
+        "the sensor's bridge runs"
+    );
+    let bridge = bridge.unwrap();
+    // Its hold fills in a fraction of a second and the simulator then waits on it, each
+    // batch up to 5 s before it goes on without the bridge: the desk comes well before.
+    std::thread::sleep(Duration::from_millis(500));
+    let before = cpu_ticks(bridge);
+    std::thread::sleep(Duration::from_millis(1500));
+    let spent = cpu_ticks(bridge) - before;
+    let fifth_of_a_core = 3 * unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as u64 / 10;
+    assert!(
+        spent < fifth_of_a_core,
+        "the waiting bridge spent {spent} ticks of CPU in 1.5 s (a fifth of a core: {fifth_of_a_core})"
+    );
+    let mut desk = split.start("desk");
+    let desk_log = Split::ends_well(&mut desk, "desk", 90);
+    Split::ends_well(&mut sensor, "sensor", 20);
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
+    assert!(difference <= 1e-6, "{difference:e}\ndesk: {desk_log}");
     split.assert_clean();
 }

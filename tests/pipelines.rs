@@ -23,21 +23,21 @@ fn every_shipped_pipeline_is_valid_and_names_its_stages_as_documented() {
             .iter()
             .map(|s| s.spec.name.as_str())
             .collect();
-        for stage in ["source", "correct"] {
-            assert!(
-                names.contains(&stage),
-                "{}: no stage `{stage}` ({names:?})",
-                path.display()
-            );
-        }
-        let calibrates = names.contains(&"rls");
-        if calibrates {
-            for stage in ["segment", "integrate"] {
-                assert!(
-                    names.contains(&stage),
-                    "{}: no stage `{stage}`",
-                    path.display()
-                );
+        // One sensor's chain is `source` … `correct`; a station's are numbered, `source1` …
+        // `correct1`, `source2` …, each named as one sensor's would be.
+        let chains: Vec<&str> = names
+            .iter()
+            .filter_map(|n| n.strip_prefix("source"))
+            .filter(|n| n.chars().all(|c| c.is_ascii_digit()))
+            .collect();
+        assert!(!chains.is_empty(), "{}: no stage `source` ({names:?})", path.display());
+        for chain in chains {
+            let has = |stage: &str| names.contains(&format!("{stage}{chain}").as_str());
+            assert!(has("correct"), "{}: no stage `correct{chain}`", path.display());
+            if has("rls") {
+                for stage in ["segment", "integrate"] {
+                    assert!(has(stage), "{}: no stage `{stage}{chain}`", path.display());
+                }
             }
         }
         seen += 1;

@@ -192,8 +192,9 @@ impl<T: Record> Follow<T> {
     }
 }
 
-/// The estimator the view reports on: the pipeline's (first) `rls` stage.
+/// An estimator the view reports on: an `rls` stage of the pipeline.
 struct Estimator {
+    stage: String,
     record: Follow<CalibrationRecord>,
     /// Its calibration JSON (`rls.output`), read only when the run ended before any record
     /// reached the view.
@@ -208,7 +209,8 @@ struct StatusView {
     node: Option<Node<ipc::Service>>,
     stages: Vec<Follow<StageStats>>,
     shown: (String, Follow<Sample>),
-    estimator: Option<Estimator>,
+    /// One estimate in full; several (a station's desk) side by side.
+    estimators: Vec<Estimator>,
     target_std: f64,
     terminal: bool,
     /// Lines of the block last drawn on the terminal, to move back over.
@@ -225,11 +227,12 @@ impl StatusView {
     fn new(pipeline: &Pipeline, shown: &str, target_std: f64) -> Self {
         let name = &pipeline.name;
         let (stage, port) = shown.split_once('/').unwrap_or((shown, "samples"));
-        let estimator = pipeline
+        let estimators = pipeline
             .stages
             .iter()
-            .find(|s| s.spec.kind == "rls")
+            .filter(|s| s.spec.kind == "rls")
             .map(|s| Estimator {
+                stage: s.spec.name.clone(),
                 record: Follow::new(public_name(name, &s.spec.name, "calibration")),
                 file: s
                     .spec
@@ -237,7 +240,8 @@ impl StatusView {
                     .get("output")
                     .and_then(|v| v.as_str())
                     .map(PathBuf::from),
-            });
+            })
+            .collect();
         Self {
             pipeline: name.clone(),
             node: super::discover::tool_node("run").ok(),
@@ -250,7 +254,7 @@ impl StatusView {
                 format!("{stage}/{port}"),
                 Follow::new(public_name(name, stage, port)),
             ),
-            estimator,
+            estimators,
             target_std,
             terminal: std::io::stderr().is_terminal(),
             drawn: 0,
@@ -279,7 +283,10 @@ impl StatusView {
         let mut lines = self.stage_lines(&status);
         lines.extend(self.extrapolated_line());
         lines.extend(self.stream_line());
-        let (estimate, converged) = self.estimate_lines();
+        let (estimate, converged) = match self.estimators.len() {
+            0 | 1 => self.estimate_lines(),
+            _ => (self.side_by_side(), None),
+        };
         lines.extend(estimate);
         let mut out = String::new();
         if self.terminal && self.drawn > 0 {
@@ -367,7 +374,7 @@ impl StatusView {
 
     /// The estimate's lines, and the converged line if it has converged.
     fn estimate_lines(&mut self) -> (Vec<String>, Option<String>) {
-        let Some(estimator) = self.estimator.as_mut() else {
+        let Some(estimator) = self.estimators.first_mut() else {
             return (Vec::new(), None);
         };
         let polled = estimator.record.poll(self.node.as_ref()).copied();
@@ -434,6 +441,51 @@ impl StatusView {
             )
         });
         (lines, converged)
+    }
+}
+
+impl StatusView {
+    /// The estimates of several estimators side by side, a column each: their equations,
+    /// the scale factors and biases, the worst standard deviation and whether it is below
+    /// the target.
+    fn side_by_side(&mut self) -> Vec<String> {
+        const WIDTH: usize = 13;
+        let node = self.node.as_ref();
+        let records: Vec<Option<CalibrationRecord>> = (self.estimators.iter_mut())
+            .map(|e| e.record.poll(node).copied())
+            .collect();
+        let row = |label: &str, cell: &dyn Fn(&CalibrationRecord) -> String| {
+            let cells: String = records
+                .iter()
+                .map(|r| format!("{:>WIDTH$}", r.as_ref().map_or(String::new(), cell)))
+                .collect();
+            format!("{label:<10}{cells}")
+        };
+        let names: String = (self.estimators.iter())
+            .map(|e| format!("{:>WIDTH$}", e.stage))
+            .collect();
+        let mut lines = vec![format!("{:<10}{names}", "estimates")];
+        lines.push(row("equations", &|r| r.equations.to_string()));
+        for (label, i) in [("T xx", 0), ("T yy", 4), ("T zz", 8)] {
+            lines.push(row(label, &|r| format!("{:+.6}", r.t_matrix[i])));
+        }
+        for (label, i) in [("b x", 0), ("b y", 1), ("b z", 2)] {
+            lines.push(row(label, &|r| format!("{:+.6}", r.b[i])));
+        }
+        let target = self.target_std;
+        lines.push(row("worst σ", &|r| format!("{:.1e}", worst_error(r))));
+        lines.push(row("state", &|r| {
+            let undetermined = r.unobservable != 0 || r.thermal_unobservable != 0;
+            match (undetermined, worst_error(r) < target) {
+                (true, _) => "undetermined".into(),
+                (false, true) => "CONVERGED".into(),
+                (false, false) => "refining".into(),
+            }
+        }));
+        if records.iter().any(Option::is_none) {
+            lines.push("(an empty column: no equation yet)".into());
+        }
+        lines
     }
 }
 
