@@ -406,6 +406,11 @@ fn a_station_of_four_sensors_reports_to_one_desk() {
         .unwrap_or_else(|| panic!("the four estimates side by side: {desk_log}"));
     let columns: Vec<&str> = header.split_whitespace().skip(2).collect();
     assert_eq!(columns, ["rls1", "rls2", "rls3", "rls4"], "{header}");
+    // And each link to a rail, with its state.
+    for i in 1..=4 {
+        let link = format!("link source{i}/samples from rail{i}: ");
+        assert!(desk_log.contains(&link), "no `{link}` in the desk's view: {desk_log}");
+    }
     for seed in 1..=4 {
         let path = dir.path().join(format!("{name}-calibration-{seed}.json"));
         let station = CalibrationFile::load(&path).unwrap_or_else(|e| panic!("{e}\n{desk_log}"));

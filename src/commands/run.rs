@@ -12,7 +12,9 @@ use iceoryx2::prelude::*;
 use crate::calib::params::{ModelKind, Thermal};
 use crate::io::calibration_file::CalibrationFile;
 use crate::pipeline::{Override, Pipeline};
+use crate::runtime::checkpoint::RunDir;
 use crate::runtime::launcher::{Launcher, RunEnd, RunOptions};
+use crate::runtime::links;
 use crate::runtime::logs;
 use crate::runtime::port::{public_name, Flavour, Input};
 use crate::runtime::records::{CalibrationRecord, Record, Sample, PARAMETER_NAMES, THERMAL_NAMES};
@@ -211,6 +213,8 @@ struct StatusView {
     shown: (String, Follow<Sample>),
     /// One estimate in full; several (a station's desk) side by side.
     estimators: Vec<Estimator>,
+    /// A split pipeline's host: the run directory its bridge reports its links in.
+    links: Option<PathBuf>,
     target_std: f64,
     terminal: bool,
     /// Lines of the block last drawn on the terminal, to move back over.
@@ -255,6 +259,9 @@ impl StatusView {
                 Follow::new(public_name(name, stage, port)),
             ),
             estimators,
+            links: (pipeline.stages.iter())
+                .any(|s| s.spec.name == crate::pipeline::BRIDGE)
+                .then(|| RunDir::path_of(name, std::process::id())),
             target_std,
             terminal: std::io::stderr().is_terminal(),
             drawn: 0,
@@ -281,6 +288,7 @@ impl StatusView {
         };
         self.last_status = Some(status);
         let mut lines = self.stage_lines(&status);
+        lines.extend(self.link_lines());
         lines.extend(self.extrapolated_line());
         lines.extend(self.stream_line());
         let (estimate, converged) = match self.estimators.len() {
@@ -346,6 +354,23 @@ impl StatusView {
             ));
         }
         lines
+    }
+
+    /// Each link to another host and its state, as the bridge last reported.
+    fn link_lines(&self) -> Vec<String> {
+        let Some(report) = self.links.as_deref().and_then(links::load) else {
+            return Vec::new();
+        };
+        (report.links.iter())
+            .map(|l| {
+                let direction = match l.direction {
+                    links::Direction::To => "to",
+                    links::Direction::From => "from",
+                };
+                let (stream, peer, state) = (&l.stream, &l.peer, l.state.label());
+                format!("link {stream} {direction} {peer}: {state}, {} records", l.records)
+            })
+            .collect()
     }
 
     /// How many samples a thermal calibration corrected outside the temperature range its
