@@ -89,7 +89,11 @@ fn main() {
         }
         match scikit_learn(Path::new(&python), dir.path(), &train, &verify) {
             Ok(reference) => {
-                print_row(&session, &format!("sklearn {}", reference.version), &reference);
+                print_row(
+                    &session,
+                    &format!("sklearn {}", reference.version),
+                    &reference,
+                );
                 let ratio = [0, 1, 2].map(|c| calflow.mse[c] / reference.mse[c]);
                 println!(
                     "{session:<8} {:<14} {:>10.1}x {:>9.2} {:>9.2} {:>9.2}",

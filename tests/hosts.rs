@@ -302,7 +302,11 @@ fn the_links_between_hosts_are_listed_here_and_from_another_machine() {
             split.path(),
             &["--domain", &domain, "list", "--pipeline", &split.name],
         );
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         String::from_utf8_lossy(&out.stdout).to_string()
     };
     let link_of = |listing: &str| {
@@ -342,8 +346,16 @@ fn the_links_between_hosts_are_listed_here_and_from_another_machine() {
         &["list", "--zenoh", &endpoint, "--pipeline", &split.name],
     );
     let remote = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let header = format!("pipeline {}, host desk (launcher pid {})", split.name, desk.pid());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let header = format!(
+        "pipeline {}, host desk (launcher pid {})",
+        split.name,
+        desk.pid()
+    );
     assert!(remote.contains(&header), "{remote}");
     assert!(
         remote.lines().any(|l| l.trim_start().starts_with("rls ")),
@@ -364,8 +376,7 @@ fn the_links_between_hosts_are_listed_here_and_from_another_machine() {
 #[test]
 fn a_station_of_four_sensors_reports_to_one_desk() {
     let dir = tempfile::tempdir().unwrap();
-    let text =
-        std::fs::read_to_string(Path::new(MANIFEST).join("pipelines/station.toml")).unwrap();
+    let text = std::fs::read_to_string(Path::new(MANIFEST).join("pipelines/station.toml")).unwrap();
     assert!(text.contains("127.0.0.1:7450"));
     let pipeline = dir.path().join("station.toml");
     let port = free_port().to_string();
@@ -376,17 +387,31 @@ fn a_station_of_four_sensors_reports_to_one_desk() {
             format!("station-{seed}.csv"),
             format!("station-references-{seed}.toml"),
         );
-        let args = ["sim", "rail", "--seed", &seed, "--out", &out, "--refs", &refs];
+        let args = [
+            "sim", "rail", "--seed", &seed, "--out", &out, "--refs", &refs,
+        ];
         let made = calflow(dir.path(), &args);
-        assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+        assert!(
+            made.status.success(),
+            "{}",
+            String::from_utf8_lossy(&made.stderr)
+        );
     }
     let name = unique_name("station");
     let domain = |host: &str| format!("{name}_{host}");
     let pipeline_arg = pipeline.display().to_string();
     let desk_domain = domain("desk");
     let desk_args = [
-        "run", &pipeline_arg, "--name", &name, "--host", "desk", "--domain", &desk_domain,
-        "--status-every", "0.5",
+        "run",
+        &pipeline_arg,
+        "--name",
+        &name,
+        "--host",
+        "desk",
+        "--domain",
+        &desk_domain,
+        "--status-every",
+        "0.5",
     ];
     let mut desk = Running::spawn(dir.path(), &desk_args, &name);
     let mut rails: Vec<Running> = (1..=4)
@@ -409,7 +434,10 @@ fn a_station_of_four_sensors_reports_to_one_desk() {
     // And each link to a rail, with its state.
     for i in 1..=4 {
         let link = format!("link source{i}/samples from rail{i}: ");
-        assert!(desk_log.contains(&link), "no `{link}` in the desk's view: {desk_log}");
+        assert!(
+            desk_log.contains(&link),
+            "no `{link}` in the desk's view: {desk_log}"
+        );
     }
     for seed in 1..=4 {
         let path = dir.path().join(format!("{name}-calibration-{seed}.json"));

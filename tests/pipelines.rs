@@ -30,10 +30,18 @@ fn every_shipped_pipeline_is_valid_and_names_its_stages_as_documented() {
             .filter_map(|n| n.strip_prefix("source"))
             .filter(|n| n.chars().all(|c| c.is_ascii_digit()))
             .collect();
-        assert!(!chains.is_empty(), "{}: no stage `source` ({names:?})", path.display());
+        assert!(
+            !chains.is_empty(),
+            "{}: no stage `source` ({names:?})",
+            path.display()
+        );
         for chain in chains {
             let has = |stage: &str| names.contains(&format!("{stage}{chain}").as_str());
-            assert!(has("correct"), "{}: no stage `correct{chain}`", path.display());
+            assert!(
+                has("correct"),
+                "{}: no stage `correct{chain}`",
+                path.display()
+            );
             if has("rls") {
                 for stage in ["segment", "integrate"] {
                     assert!(has(stage), "{}: no stage `{stage}{chain}`", path.display());

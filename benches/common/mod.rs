@@ -137,4 +137,3 @@ impl Drop for Guard {
         }
     }
 }
-

@@ -8,8 +8,8 @@ use std::time::Instant;
 use super::discover::{self, Stream};
 use crate::pipeline::BRIDGE;
 use crate::runtime::checkpoint::RunDir;
-use crate::runtime::links;
 use crate::runtime::driver::STATS_PERIOD;
+use crate::runtime::links;
 use crate::runtime::port::{Flavour, Input};
 use crate::runtime::status::{
     rate_text, text_of, unix_time, wait_for_latest, StageState, StageStats, STATS_PORT,

@@ -368,7 +368,10 @@ impl StatusView {
                     links::Direction::From => "from",
                 };
                 let (stream, peer, state) = (&l.stream, &l.peer, l.state.label());
-                format!("link {stream} {direction} {peer}: {state}, {} records", l.records)
+                format!(
+                    "link {stream} {direction} {peer}: {state}, {} records",
+                    l.records
+                )
             })
             .collect()
     }

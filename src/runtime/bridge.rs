@@ -31,8 +31,8 @@ use crossbeam_channel::{Receiver, Sender};
 use serde::{Deserialize, Serialize};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::{Publisher, Subscriber};
-use zenoh::query::{Query, Queryable};
 use zenoh::qos::CongestionControl;
+use zenoh::query::{Query, Queryable};
 use zenoh::Wait;
 
 use super::checkpoint::RUN_DIR_ENV;
@@ -337,7 +337,10 @@ struct ImportEdge<T: Record> {
     readers: usize,
     subscriber: Option<Subscriber<()>>,
     /// What the subscriber has received, and the bridge's wake-up when it comes.
-    batches: (Sender<zenoh::sample::Sample>, Receiver<zenoh::sample::Sample>),
+    batches: (
+        Sender<zenoh::sample::Sample>,
+        Receiver<zenoh::sample::Sample>,
+    ),
     arrived: Sender<()>,
     ended: bool,
     records: Vec<T>,
@@ -758,7 +761,9 @@ impl Bridging {
             return;
         };
         let (json, links) = report.unwrap_or_else(|| self.report(ctx));
-        let due = self.reported_at.is_none_or(|at| at.elapsed().as_secs_f64() >= links::REWRITE);
+        let due = self
+            .reported_at
+            .is_none_or(|at| at.elapsed().as_secs_f64() >= links::REWRITE);
         if links == self.reported && !due {
             return;
         }

@@ -186,7 +186,10 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&elsewhere).unwrap(), "keep");
         assert_eq!(load(dir.path()), Some(report.clone()));
         let table = table(&report.links, "  ");
-        assert!(table.lines().nth(1).unwrap().contains("source/samples"), "{table}");
+        assert!(
+            table.lines().nth(1).unwrap().contains("source/samples"),
+            "{table}"
+        );
         assert!(table.contains("from") && table.contains("sensor") && table.contains(" up "));
     }
 }

@@ -306,7 +306,6 @@ pub fn kill_child(run: &Running, what: &str, find: impl Fn(i32) -> Option<i32>) 
     );
 }
 
-
 /// Writes a sample CSV: `n` samples at `rate` Hz of `f(t)`.
 pub fn write_csv(path: &Path, n: usize, rate: f64, f: impl Fn(f64) -> [f64; 3]) {
     let mut text = String::from("t,ax,ay,az\n");

@@ -18,7 +18,12 @@ pub fn cpu_ticks(pid: i32) -> u64 {
         return 0;
     };
     // utime is the 12th field after "pid (comm)", stime the 13th.
-    let field = |i: usize| fields.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+    let field = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+    };
     field(11) + field(12)
 }
 
@@ -31,8 +36,7 @@ pub fn children_of(pid: i32) -> Vec<i32> {
         .flatten()
         .filter_map(|entry| entry.file_name().to_string_lossy().parse::<i32>().ok())
         .filter(|&child| {
-            stat_fields(child)
-                .and_then(|f| f.get(1).and_then(|p| p.parse::<i32>().ok()))
+            stat_fields(child).and_then(|f| f.get(1).and_then(|p| p.parse::<i32>().ok()))
                 == Some(pid)
         })
         .collect()
