@@ -363,11 +363,8 @@ impl StatusView {
         };
         (report.links.iter())
             .map(|l| {
-                let direction = match l.direction {
-                    links::Direction::To => "to",
-                    links::Direction::From => "from",
-                };
                 let (stream, peer, state) = (&l.stream, &l.peer, l.state.label());
+                let direction = l.direction.label();
                 format!(
                     "link {stream} {direction} {peer}: {state}, {} records",
                     l.records

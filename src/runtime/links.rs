@@ -47,6 +47,15 @@ pub enum LinkState {
     Ended,
 }
 
+impl Direction {
+    pub fn label(self) -> &'static str {
+        match self {
+            Direction::To => "to",
+            Direction::From => "from",
+        }
+    }
+}
+
 impl LinkState {
     pub fn label(self) -> &'static str {
         match self {
@@ -135,15 +144,11 @@ pub fn table(links: &[Link], indent: &str) -> String {
         "link", "", "host", "state", "records"
     );
     for link in links {
-        let direction = match link.direction {
-            Direction::To => "to",
-            Direction::From => "from",
-        };
         let _ = writeln!(
             out,
             "{indent}{:<28} {:<4} {:<12} {:<10} {:>10}",
             link.stream,
-            direction,
+            link.direction.label(),
             link.peer,
             link.state.label(),
             link.records
