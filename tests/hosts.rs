@@ -2,6 +2,8 @@
 //! machine, so that nothing passes between them but Zenoh on loopback.
 
 mod common;
+#[path = "support/link.rs"]
+mod link;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -105,6 +107,26 @@ impl Split {
 
     fn path(&self) -> &Path {
         self.dir.path()
+    }
+
+    /// The desk reaches the sensor through `link` instead of directly.
+    fn through(&self, link: &link::Link) {
+        let text = std::fs::read_to_string(&self.pipeline).unwrap();
+        let connect = text
+            .lines()
+            .find(|l| l.starts_with("connect = "))
+            .expect("the desk connects")
+            .to_string();
+        let relayed = format!("connect = [\"tcp/127.0.0.1:{}\"]", link.port);
+        std::fs::write(&self.pipeline, text.replace(&connect, &relayed)).unwrap();
+    }
+
+    /// The port the sensor listens on.
+    fn sensor_port(&self) -> u16 {
+        let text = std::fs::read_to_string(&self.pipeline).unwrap();
+        let listen = text.lines().find(|l| l.starts_with("listen = ")).unwrap();
+        let port = listen.rsplit(':').next().unwrap().trim_end_matches("\"]");
+        port.parse().unwrap()
     }
 
     fn domain(&self, host: &str) -> String {
@@ -484,5 +506,101 @@ fn a_sensor_waiting_for_its_desk_waits_idle_and_loses_nothing() {
     Split::ends_well(&mut sensor, "sensor", 20);
     let difference = largest_difference(&split.calibration(&desk_log), &one_host);
     assert!(difference <= 1e-6, "{difference:e}\ndesk: {desk_log}");
+    split.assert_clean();
+}
+
+/// kill -9 of the desk's bridge mid-run: its successor asks the sensor for the stream again
+/// from its checkpoint, and the run goes on to the one-host calibration.
+#[test]
+fn a_desk_bridge_killed_mid_run_asks_for_what_it_missed_and_the_run_goes_on() {
+    let split = Split::new("deskbridge", 8, 20, None);
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    // Mid-run: the session takes ~5 s at this speed.
+    std::thread::sleep(Duration::from_secs(2));
+    kill_stage(&desk, BRIDGE);
+    let desk_log = Split::ends_well(&mut desk, "desk", 60);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    assert!(
+        desk_log.contains("the other host sends the stream again from seq")
+            && sensor_log.contains("the other host asked for the stream again from seq"),
+        "the restarted bridge asks for the rest, the sensor sends it: {desk_log}\nsensor: {sensor_log}"
+    );
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
+    assert!(
+        difference <= 1e-6,
+        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
+    );
+    split.assert_clean();
+}
+
+/// The desk's whole run killed mid-run and started again: the new run asks the sensor for
+/// the stream from its start, which the sensor still keeps (the whole session at this
+/// rate), and ends with the one-host calibration; the sensor's run, which waited meanwhile,
+/// ends well too.
+#[test]
+fn a_desk_run_killed_and_started_again_gets_the_whole_stream_again() {
+    let split = Split::new("deskrun", 9, 20, None);
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    std::thread::sleep(Duration::from_secs(2));
+    let stages = children_of(desk.pid());
+    assert!(!stages.is_empty(), "the desk's stages run");
+    desk.signal(libc::SIGKILL);
+    assert!(desk.wait_timeout(Duration::from_secs(5)).is_some());
+    assert!(
+        eventually(Duration::from_secs(10), || stages
+            .iter()
+            .all(|&p| !alive(p))),
+        "the desk's stages die with their launcher"
+    );
+    let mut desk = split.start("desk");
+    let desk_log = Split::ends_well(&mut desk, "desk", 60);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    assert!(
+        sensor_log.contains("the other host asked for the stream again from seq 0"),
+        "the new desk asks for all of it: {sensor_log}"
+    );
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
+    assert!(
+        difference <= 1e-6,
+        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
+    );
+    split.assert_clean();
+}
+
+/// The link between the hosts broken three times mid-run (a relay between them drops its
+/// connections, and with them what was in flight): Zenoh connects again, the desk asks for
+/// what did not arrive, and the run ends with the one-host calibration.
+#[test]
+fn a_link_broken_mid_run_is_reconnected_and_nothing_is_lost() {
+    // A quarter of real speed: the session takes ~20 s, the link is cut while it flows.
+    let split = Split::new("cut", 10, 5, None);
+    let link = link::Link::to(split.sensor_port());
+    split.through(&link);
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    let mut cut = 0;
+    for _ in 0..3 {
+        std::thread::sleep(Duration::from_secs(3));
+        cut += link.cut();
+    }
+    assert!(cut >= 3, "the link was cut three times ({cut} connections)");
+    let desk_log = Split::ends_well(&mut desk, "desk", 60);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    // Each cut loses what was in flight (a record or a few, here, every time it was tried).
+    assert!(
+        desk_log.contains("did not arrive: asking the other host for them again")
+            && sensor_log.contains("the other host asked for the stream again from seq"),
+        "the desk asks for what the cuts lost, the sensor sends it: {desk_log}\nsensor: {sensor_log}"
+    );
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
+    assert!(
+        difference <= 1e-6,
+        "through a broken link vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
+    );
     split.assert_clean();
 }

@@ -70,6 +70,12 @@ impl BridgeEdge {
     pub fn tap_key(&self, pipeline: &str) -> String {
         format!("{}/tap", self.key(pipeline))
     }
+
+    /// The Zenoh key expression on which the importing host asks the exporting one to send
+    /// the stream again from a sequence number.
+    pub fn replay_key(&self, pipeline: &str) -> String {
+        format!("{}/replay", self.key(pipeline))
+    }
 }
 
 /// What a host's bridge stage is handed (its spec's keys).

@@ -38,7 +38,9 @@ use zenoh::Wait;
 use super::checkpoint::RUN_DIR_ENV;
 use super::driver::{drive, stats, Ending, LauncherView, Stage, Step};
 use super::links::{self, Direction, HostReport, Link, LinkState};
-use super::port::{public_name, Flavour, Input, InputEvents, Output, OutputPort, PortCounters};
+use super::port::{
+    public_name, Flavour, Input, InputEvents, Output, OutputPort, PortCounters, Qos, Recent,
+};
 use super::records::{
     CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, Sample,
     SegmentRecord,
@@ -49,6 +51,19 @@ use crate::pipeline::{Bridge, BridgeEdge, Host};
 
 /// The attachment that ends a stream.
 pub const END: &[u8] = b"end";
+/// The attachment that starts an export's answer to a replay request: the payload is the
+/// sequence number asked from and the first one the export still had (both u64, little
+/// endian); the batches it sends again follow, then [`REPLAYED`].
+const REPLAY: &[u8] = b"replay";
+/// The attachment that ends the batches sent again.
+const REPLAYED: &[u8] = b"replayed";
+/// Records of a low-rate stream (segments, regressors, calibrations) an export keeps for a
+/// replay: its local writers keep a history instead, in batches.
+const KEPT_LOW_RATE: usize = 4096;
+/// How often an import asks again while no answer has come (its request may have gone
+/// before the other host's export was there), and how long it waits for one.
+const ASK_AGAIN: Duration = Duration::from_secs(1);
+const REPLAY_WAIT: Duration = Duration::from_secs(5);
 /// How often a bridge that waits on its exports' inputs looks whether an import has received
 /// a batch or a tap someone reads has records: neither wakes that wait. A bridge with
 /// imports alone waits for their batches instead, and one with neither looks every [`LOOK`].
@@ -135,6 +150,8 @@ trait Export {
 trait Import {
     /// Publishes what Zenoh has received; whether its stream has ended.
     fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool>;
+    /// The number after the last record published, for a restarted bridge to ask from.
+    fn next_seq(&self) -> u64;
     fn output(&self) -> &dyn OutputPort;
     fn counters(&self) -> PortCounters;
     fn link(&self) -> Link;
@@ -153,13 +170,48 @@ struct ExportEdge<T: Record> {
     pending: VecDeque<Vec<T>>,
     /// Since when the other host has not subscribed, and whether that was said.
     alone_since: Option<(Instant, bool)>,
-    /// When the end was put, if it was.
-    ended_at: Option<Instant>,
+    /// When the end was put, if it was, and the count it carried.
+    ended_at: Option<(Instant, u64)>,
     /// Records put on Zenoh.
     sent: u64,
+    /// The last records put, for the other host to ask for again, and its requests (the
+    /// sequence number each asks from) with their subscriber.
+    recent: Recent<T>,
+    requests: Receiver<u64>,
+    _requests: Subscriber<()>,
 }
 
 impl<T: Record> ExportEdge<T> {
+    /// Sends again what the other host asked for (from the oldest number asked), between a
+    /// [`REPLAY`] and a [`REPLAYED`]; after the end, the end again. Its import may have
+    /// restarted, or missed what was in flight when the link between the hosts broke.
+    fn serve_replays(&mut self) -> anyhow::Result<()> {
+        let Some(from) = self.requests.try_iter().min() else {
+            return Ok(());
+        };
+        let records = self.recent.since(from);
+        let first = records.first().map_or(from, Record::seq).max(from);
+        // Every import asks when it subscribes: at the start of a run that is nothing to say.
+        if !records.is_empty() {
+            tracing::info!(
+                key = %self.key,
+                "the other host asked for the stream again from seq {from}: sending {} records from seq {first}",
+                records.len()
+            );
+        }
+        let marker = [from.to_le_bytes(), first.to_le_bytes()].concat();
+        self.put(&marker, REPLAY)?;
+        for batch in records.chunks(Qos::MAX_BATCH) {
+            self.put(as_bytes(batch), record_tag::<T>().as_bytes())?;
+        }
+        self.put(&[], REPLAYED)?;
+        if let Some((_, count)) = self.ended_at {
+            self.put(&count.to_le_bytes(), END)?;
+            self.ended_at = Some((Instant::now(), count));
+        }
+        Ok(())
+    }
+
     /// Whether the other host's import subscribes now.
     fn matched(&self) -> anyhow::Result<bool> {
         self.publisher
@@ -184,7 +236,8 @@ impl<T: Record> Export for ExportEdge<T> {
     }
 
     fn forward(&mut self) -> anyhow::Result<bool> {
-        if let Some(at) = self.ended_at {
+        self.serve_replays()?;
+        if let Some((at, _)) = self.ended_at {
             return Ok(!self.matched()? || at.elapsed() > LINGER);
         }
         if self.pending.len() < HOLD {
@@ -214,14 +267,15 @@ impl<T: Record> Export for ExportEdge<T> {
         while let Some(batch) = self.pending.front() {
             self.put(as_bytes(batch), record_tag::<T>().as_bytes())?;
             self.sent += batch.len() as u64;
-            self.pending.pop_front();
+            let batch = self.pending.pop_front().expect("the batch just put");
+            self.recent.keep(&batch);
         }
         if self.input.ended() {
             // The writer's count: records it sent that never reached this input are a gap
             // at the end of the stream on the other host too.
             let count = self.input.next_seq().unwrap_or(0);
             self.put(&count.to_le_bytes(), END)?;
-            self.ended_at = Some(Instant::now());
+            self.ended_at = Some((Instant::now(), count));
         }
         Ok(false)
     }
@@ -328,6 +382,7 @@ impl<T: Record> Tap for TapEdge<T> {
 
 struct ImportEdge<T: Record> {
     key: String,
+    replay_key: String,
     /// `stage/port`, and the host of that stage.
     stream: String,
     peer: String,
@@ -336,6 +391,8 @@ struct ImportEdge<T: Record> {
     /// none misses the start.
     readers: usize,
     subscriber: Option<Subscriber<()>>,
+    /// Where requests for a replay go, declared with the subscriber.
+    requests: Option<Publisher<'static>>,
     /// What the subscriber has received, and the bridge's wake-up when it comes.
     batches: (
         Sender<zenoh::sample::Sample>,
@@ -350,9 +407,169 @@ struct ImportEdge<T: Record> {
     last: Option<T>,
     /// A restarted run on the other host, while it has not caught up.
     restart: Option<Restart>,
+    catch_up: CatchUp<T>,
+}
+
+/// An import's replay from the other host's export, which sends again what the import asks
+/// for: all it had missed when it (re)subscribes, the hole when records are lost on the way.
+/// While the answer has not come, what arrives live is held: the answer holds it too.
+struct CatchUp<T: Record> {
+    asked: Option<Asked>,
+    /// Between the answer's [`REPLAY`] and [`REPLAYED`]: records this host has are dropped
+    /// without a word (they are no restart of the other host).
+    replaying: bool,
+    /// The last number asked from: a hole the export could not fill is not asked for again.
+    last_asked: Option<u64>,
+    /// What arrived live while waiting, since when, and its end (the count it carried), if
+    /// it came.
+    held: Vec<T>,
+    held_since: Option<Instant>,
+    held_end: Option<u64>,
+}
+
+struct Asked {
+    from: u64,
+    since: Instant,
+    /// When the request was last put (none yet: at the next look).
+    sent_at: Option<Instant>,
+}
+
+impl<T: Record> CatchUp<T> {
+    fn new(from: u64) -> Self {
+        let mut catch_up = Self {
+            asked: None,
+            replaying: false,
+            last_asked: None,
+            held: Vec::new(),
+            held_since: None,
+            held_end: None,
+        };
+        catch_up.ask_from(from);
+        catch_up
+    }
+
+    fn ask_from(&mut self, from: u64) {
+        self.asked = Some(Asked {
+            from,
+            since: Instant::now(),
+            sent_at: None,
+        });
+        self.last_asked = Some(from);
+    }
+
+    /// Most records held while waiting: what the export keeps, no more.
+    fn hold_limit() -> usize {
+        T::DELIVERY.replay.max(KEPT_LOW_RATE)
+    }
 }
 
 impl<T: Record> ImportEdge<T> {
+    /// Asks the export for what this import wants, again every [`ASK_AGAIN`] while no answer
+    /// comes (a request put before the export's subscription reached this host is lost).
+    /// [`REPLAY_WAIT`] after it began to hold, or after it asked while nothing came, it goes
+    /// on with what it holds: the hole then reaches the readers here as a gap. What that
+    /// hands on, to publish, and the end that came meanwhile.
+    fn ask(&mut self) -> anyhow::Result<Option<(Vec<T>, Option<u64>)>> {
+        let Some(requests) = &self.requests else {
+            return Ok(None);
+        };
+        let catch_up = &mut self.catch_up;
+        let Some(asked) = &mut catch_up.asked else {
+            return Ok(None);
+        };
+        let waiting_since = catch_up.held_since.unwrap_or(asked.since);
+        if waiting_since.elapsed() > REPLAY_WAIT || catch_up.held.len() > CatchUp::<T>::hold_limit()
+        {
+            let from = asked.from;
+            if !catch_up.held.is_empty() || catch_up.held_end.is_some() {
+                tracing::warn!(
+                    key = %self.key,
+                    "the other host did not send the stream again from seq {from}: what it had sent from there and did not arrive is lost (a gap)"
+                );
+            }
+            catch_up.asked = None;
+            catch_up.held_since = None;
+            return Ok(Some((
+                std::mem::take(&mut catch_up.held),
+                catch_up.held_end.take(),
+            )));
+        }
+        if asked.sent_at.is_none_or(|at| at.elapsed() >= ASK_AGAIN) {
+            asked.sent_at = Some(Instant::now());
+            requests
+                .put(asked.from.to_le_bytes())
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{}: cannot ask: {e}", self.replay_key))?;
+        }
+        Ok(None)
+    }
+
+    /// The export's [`REPLAY`]: the answer to this import's request if it sends from no
+    /// later than asked (an earlier one's answer may come first), which replaces what was
+    /// held. What it no longer had is a gap, said here.
+    fn replay_starts(&mut self, payload: &[u8]) {
+        let number = |k: usize| {
+            payload
+                .get(8 * k..8 * k + 8)
+                .and_then(|b| <[u8; 8]>::try_from(b).ok())
+                .map(u64::from_le_bytes)
+        };
+        let (Some(from), Some(first)) = (number(0), number(1)) else {
+            return;
+        };
+        let catch_up = &mut self.catch_up;
+        match &catch_up.asked {
+            Some(asked) if from <= asked.from => {
+                if first > asked.from {
+                    tracing::warn!(
+                        key = %self.key,
+                        "the other host no longer had the records from seq {} to {}: they are lost (a gap)",
+                        asked.from,
+                        first - 1
+                    );
+                } else if from > 0 {
+                    tracing::info!(key = %self.key, "the other host sends the stream again from seq {from}");
+                }
+                catch_up.asked = None;
+                catch_up.held.clear();
+                catch_up.held_since = None;
+                catch_up.held_end = None;
+                catch_up.replaying = true;
+            }
+            Some(_) => {}
+            None => catch_up.replaying = true,
+        }
+    }
+
+    /// A batch that came live: held while a replay is awaited; a hole before it,
+    /// not asked for yet, is asked for (and the batch held). Whether it is to be published
+    /// now.
+    fn admit_live(&mut self) -> bool {
+        let catch_up = &mut self.catch_up;
+        if catch_up.replaying {
+            return true;
+        }
+        let Some(first) = self.records.first().map(Record::seq) else {
+            return false;
+        };
+        let waiting = catch_up.asked.is_some();
+        let hole = first > self.next_seq && self.restart.is_none();
+        if !waiting && hole && catch_up.last_asked != Some(self.next_seq) {
+            tracing::warn!(
+                key = %self.key,
+                "records from seq {} to {} did not arrive: asking the other host for them again",
+                self.next_seq,
+                first - 1
+            );
+            catch_up.ask_from(self.next_seq);
+        } else if !waiting {
+            return true;
+        }
+        catch_up.held_since.get_or_insert_with(Instant::now);
+        catch_up.held.append(&mut self.records);
+        false
+    }
+
     /// Publishes a batch, less the records numbered below those already published: a run
     /// restarted on the other host numbers its stream from 0 again, and the readers here
     /// would take those as records they already had. The restart and what it cost are said.
@@ -360,12 +577,15 @@ impl<T: Record> ImportEdge<T> {
     /// here tells whether it sends the same stream again (the simulator, from its seed) or
     /// another (a live sensor): then the first new record is dropped too, so that the readers
     /// here see a gap where the stream breaks, and no motion is integrated across it.
+    /// Records sent again in a replay that this host has are only dropped.
     fn publish(&mut self) -> anyhow::Result<()> {
         let Some(first) = self.records.first().map(Record::seq) else {
             return Ok(());
         };
         let next = self.next_seq;
-        if first < next && self.restart.is_none() {
+        if self.catch_up.replaying {
+            self.records.retain(|r| r.seq() >= next);
+        } else if first < next && self.restart.is_none() {
             tracing::warn!(
                 key = %self.key,
                 "the other host's stream started again at seq {first} (its run restarted): its records numbered below {next} are dropped, this host had records of those numbers"
@@ -402,6 +622,42 @@ impl<T: Record> ImportEdge<T> {
         self.output.send_numbered(&self.records)?;
         Ok(())
     }
+
+    /// The end of the stream, with the writer's count of records: what it sent and never came
+    /// is a gap at the end here too. Letting go tells the other host's export that the end has
+    /// arrived.
+    fn end(&mut self, count: u64) {
+        tracing::info!(key = %self.key, "the stream ended on the other host");
+        if count > self.next_seq {
+            self.output.resume_at(count);
+        }
+        self.ended = true;
+        self.output.end();
+        self.subscriber = None;
+        self.requests = None;
+    }
+
+    fn subscribe(&mut self, session: &zenoh::Session) -> anyhow::Result<()> {
+        let (batches, arrived) = (self.batches.0.clone(), self.arrived.clone());
+        let subscriber = session
+            .declare_subscriber(self.key.clone())
+            .callback(move |sample| {
+                // Blocks Zenoh's receiving while the bridge is behind, as its own FIFO
+                // handler would; then wakes the bridge if it waits.
+                if batches.send(sample).is_ok() {
+                    let _ = arrived.try_send(());
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{}: cannot subscribe: {e}", self.key))?;
+        let requests = session
+            .declare_publisher(self.replay_key.clone())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{}: cannot publish: {e}", self.replay_key))?;
+        self.subscriber = Some(subscriber);
+        self.requests = Some(requests);
+        Ok(())
+    }
 }
 
 /// A restarted run on the other host, until it has caught up.
@@ -413,6 +669,13 @@ struct Restart {
     same: bool,
 }
 
+/// The count an end carries (0 if it carries none).
+fn end_count(payload: &[u8]) -> u64 {
+    <[u8; 8]>::try_from(payload)
+        .map(u64::from_le_bytes)
+        .unwrap_or(0)
+}
+
 impl<T: Record> Import for ImportEdge<T> {
     fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool> {
         if self.ended {
@@ -422,40 +685,33 @@ impl<T: Record> Import for ImportEdge<T> {
             if self.output.readers() < self.readers {
                 return Ok(false);
             }
-            let (batches, arrived) = (self.batches.0.clone(), self.arrived.clone());
-            let subscriber = session
-                .declare_subscriber(self.key.clone())
-                .callback(move |sample| {
-                    // Blocks Zenoh's receiving while the bridge is behind, as its own FIFO
-                    // handler would; then wakes the bridge if it waits.
-                    if batches.send(sample).is_ok() {
-                        let _ = arrived.try_send(());
-                    }
-                })
-                .wait()
-                .map_err(|e| anyhow::anyhow!("{}: cannot subscribe: {e}", self.key))?;
-            self.subscriber = Some(subscriber);
+            self.subscribe(session)?;
+        }
+        if let Some((held, end)) = self.ask()? {
+            self.records = held;
+            self.publish()?;
+            if let Some(count) = end {
+                self.end(count);
+                return Ok(true);
+            }
         }
         while let Ok(sample) = self.batches.1.try_recv() {
             let kind = sample.attachment().map(|a| a.to_bytes().into_owned());
+            let payload = sample.payload().to_bytes();
             match kind.as_deref() {
+                Some(END) if self.catch_up.asked.is_some() => {
+                    // Sent again after the replay asked for; kept in case none comes.
+                    let catch_up = &mut self.catch_up;
+                    catch_up.held_end = Some(end_count(&payload));
+                    catch_up.held_since.get_or_insert_with(Instant::now);
+                }
                 Some(END) => {
-                    tracing::info!(key = %self.key, "the stream ended on the other host");
-                    let count = <[u8; 8]>::try_from(sample.payload().to_bytes().as_ref())
-                        .map(u64::from_le_bytes)
-                        .unwrap_or(0);
-                    // What the writer sent and never came is a gap at the end here too.
-                    if count > self.next_seq {
-                        self.output.resume_at(count);
-                    }
-                    self.ended = true;
-                    self.output.end();
-                    // Letting go tells the other host's export that the end has arrived.
-                    self.subscriber = None;
+                    self.end(end_count(&payload));
                     return Ok(true);
                 }
+                Some(REPLAY) => self.replay_starts(&payload),
+                Some(REPLAYED) => self.catch_up.replaying = false,
                 Some(tag) if tag == record_tag::<T>().as_bytes() => {
-                    let payload = sample.payload().to_bytes();
                     from_bytes(&payload, &mut self.records).map_err(|n| {
                         anyhow::anyhow!(
                             "{}: a batch of {n} bytes is no whole number of {} records",
@@ -463,7 +719,9 @@ impl<T: Record> Import for ImportEdge<T> {
                             T::TYPE_NAME
                         )
                     })?;
-                    self.publish()?;
+                    if self.admit_live() {
+                        self.publish()?;
+                    }
                 }
                 other => anyhow::bail!(
                     "{}: the other host sends `{}`, this host expects `{}` (do both hosts run the same calflow and the same pipeline file?)",
@@ -474,6 +732,10 @@ impl<T: Record> Import for ImportEdge<T> {
             }
         }
         Ok(false)
+    }
+
+    fn next_seq(&self) -> u64 {
+        self.next_seq
     }
 
     fn output(&self) -> &dyn OutputPort {
@@ -489,6 +751,8 @@ impl<T: Record> Import for ImportEdge<T> {
             LinkState::Ended
         } else if self.restart.is_some() {
             LinkState::Restarted
+        } else if self.catch_up.asked.is_some() || self.catch_up.replaying {
+            LinkState::Replaying
         } else if self.last.is_none() {
             LinkState::Waiting
         } else {
@@ -529,7 +793,8 @@ pub fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize
 /// Opens an export from where a restarted bridge left off.
 type OpenExport =
     fn(&StageContext, &zenoh::Session, &BridgeEdge, Option<u64>) -> anyhow::Result<Box<dyn Export>>;
-type OpenImport = fn(&StageContext, &BridgeEdge, &Sender<()>) -> anyhow::Result<Box<dyn Import>>;
+type OpenImport =
+    fn(&StageContext, &BridgeEdge, &Sender<()>, Option<u64>) -> anyhow::Result<Box<dyn Import>>;
 type OpenTap = fn(&StageContext, &zenoh::Session, &BridgeEdge) -> anyhow::Result<Box<dyn Tap>>;
 
 /// How an edge of each record type is opened: one table, as for the tools.
@@ -587,6 +852,19 @@ fn open_export<T: Record>(
         .congestion_control(CongestionControl::Block)
         .wait()
         .map_err(|e| anyhow::anyhow!("{key}: cannot publish: {e}"))?;
+    let (ask, requests) = crossbeam_channel::bounded(16);
+    let replay_key = edge.replay_key(&ctx.spec().pipeline);
+    let requests_subscriber = session
+        .declare_subscriber(replay_key.clone())
+        .callback(move |request| {
+            // A request that is no sequence number is no request; one that finds the queue
+            // full is asked again.
+            if let Ok(from) = <[u8; 8]>::try_from(request.payload().to_bytes().as_ref()) {
+                let _ = ask.try_send(u64::from_le_bytes(from));
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{replay_key}: cannot subscribe: {e}"))?;
     Ok(Box::new(ExportEdge {
         key,
         stream: format!("{}/{}", edge.stage, edge.port),
@@ -597,6 +875,9 @@ fn open_export<T: Record>(
         alone_since: None,
         ended_at: None,
         sent: 0,
+        recent: Recent::with_capacity(T::DELIVERY.replay.max(KEPT_LOW_RATE)),
+        requests,
+        _requests: requests_subscriber,
     }))
 }
 
@@ -625,34 +906,48 @@ fn open_import<T: Record>(
     ctx: &StageContext,
     edge: &BridgeEdge,
     arrived: &Sender<()>,
+    from: Option<u64>,
 ) -> anyhow::Result<Box<dyn Import>> {
+    let pipeline = &ctx.spec().pipeline;
+    let mut output = Output::<T>::open(ctx.node(), pipeline, &edge.stage, &edge.port)?;
+    let next_seq = from.unwrap_or(0);
+    output.resume_at(next_seq);
     Ok(Box::new(ImportEdge {
-        key: edge.key(&ctx.spec().pipeline),
+        key: edge.key(pipeline),
+        replay_key: edge.replay_key(pipeline),
         stream: format!("{}/{}", edge.stage, edge.port),
         peer: edge.peer.clone(),
-        output: Output::<T>::open(ctx.node(), &ctx.spec().pipeline, &edge.stage, &edge.port)?,
+        output,
         readers: edge.readers,
         subscriber: None,
+        requests: None,
         batches: crossbeam_channel::bounded(IMPORT_QUEUE),
         arrived: arrived.clone(),
         ended: false,
         records: Vec::new(),
-        next_seq: 0,
+        next_seq,
         last: None,
         restart: None,
+        // Whatever this host missed: all of the stream, or, restarted, the rest from where
+        // its checkpoint left off.
+        catch_up: CatchUp::new(next_seq),
     }))
 }
 
-/// Where each exported stream stands, for a restarted bridge to ask its writer for the rest.
+/// Where each stream stands, for a restarted bridge to ask for the rest: an exported one of
+/// its writer here, an imported one of the other host's export.
 #[derive(Default, Serialize, Deserialize)]
 struct Checkpointed {
     exports_next: BTreeMap<String, u64>,
+    // absent from the checkpoints of bridges that did not save it: all is asked for again
+    #[serde(default)]
+    imports_next: BTreeMap<String, u64>,
 }
 
 struct Bridging {
     host: String,
     exports: Vec<(String, Box<dyn Export>)>,
-    imports: Vec<Box<dyn Import>>,
+    imports: Vec<(String, Box<dyn Import>)>,
     /// Signalled when an import's subscriber has received a batch.
     arrived: Receiver<()>,
     taps: Vec<Box<dyn Tap>>,
@@ -697,7 +992,13 @@ impl Bridging {
         let imports = bridge
             .imports
             .iter()
-            .map(|edge| (edge_kind_of(edge)?.import)(ctx, edge, &arrived.0))
+            .map(|edge| {
+                let from = resumed.imports_next.get(&edge.input_port()).copied();
+                Ok((
+                    edge.input_port(),
+                    (edge_kind_of(edge)?.import)(ctx, edge, &arrived.0, from)?,
+                ))
+            })
             .collect::<anyhow::Result<_>>()?;
         let taps = bridge
             .taps
@@ -740,7 +1041,7 @@ impl Bridging {
             written_at: unix_time(),
             stages: status.map(HostReport::stages_of).unwrap_or_default(),
             links: (self.exports.iter().map(|(_, e)| e.link()))
-                .chain(self.imports.iter().map(|i| i.link()))
+                .chain(self.imports.iter().map(|(_, i)| i.link()))
                 .collect(),
         };
         let json = serde_json::to_vec(&report).expect("a report serialises");
@@ -797,7 +1098,7 @@ impl Stage for Bridging {
             done &= export.forward()?;
         }
         let mut receiving = false;
-        for import in &mut self.imports {
+        for (_, import) in &mut self.imports {
             let ended = import.receive(&self.session)?;
             receiving |= !ended;
             done &= ended;
@@ -836,16 +1137,21 @@ impl Stage for Bridging {
             .iter()
             .filter_map(|(port, e)| Some((port.clone(), e.next_seq()?)))
             .collect();
+        self.state.imports_next = self
+            .imports
+            .iter()
+            .map(|(port, i)| (port.clone(), i.next_seq()))
+            .collect();
         Ok(&self.state)
     }
 
     fn outputs(&self) -> Vec<&dyn OutputPort> {
-        self.imports.iter().map(|i| i.output()).collect()
+        self.imports.iter().map(|(_, i)| i.output()).collect()
     }
 
     fn stats(&self) -> StageStats {
         let inputs: Vec<PortCounters> = self.exports.iter().map(|(_, e)| e.counters()).collect();
-        let outputs: Vec<PortCounters> = self.imports.iter().map(|i| i.counters()).collect();
+        let outputs: Vec<PortCounters> = self.imports.iter().map(|(_, i)| i.counters()).collect();
         stats(&inputs, &outputs, 0)
     }
 }

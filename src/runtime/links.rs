@@ -43,6 +43,9 @@ pub enum LinkState {
     Up,
     /// The other host's run started again and its stream has not caught up.
     Restarted,
+    /// This host asked the other to send again what it missed (it restarted, or records were
+    /// lost on the way), and has not had all of it yet.
+    Replaying,
     /// The stream ended.
     Ended,
 }
@@ -62,6 +65,7 @@ impl LinkState {
             LinkState::Waiting => "waiting",
             LinkState::Up => "up",
             LinkState::Restarted => "restarted",
+            LinkState::Replaying => "replaying",
             LinkState::Ended => "ended",
         }
     }

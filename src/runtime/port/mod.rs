@@ -37,6 +37,7 @@ pub use names::{lossless_name, public_name};
 pub use open::Flavour;
 pub use output::{Output, OutputPort, SendError};
 pub use qos::Qos;
+pub use replay::Recent;
 
 /// Event ids on a port's event service.
 pub mod event {

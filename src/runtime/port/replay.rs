@@ -42,16 +42,56 @@ pub(super) fn replay_service(
     )
 }
 
-/// The last records a writer sent, kept for readers that ask for a replay.
-pub(super) struct ReplayRing<T: Record> {
-    requests: Subscriber<ipc::Service, u64, ()>,
+/// The last records a writer sent, at most `capacity` of them, oldest first: what a reader
+/// that asks for a replay is sent again (here, and by a bridge's export across hosts).
+pub struct Recent<T: Record> {
     capacity: usize,
-    /// When to look next for requests and for readers that can resume: looking costs more
-    /// than sending a batch, so it is done at most every [`REPLAY_LOOK`].
-    next_look: Cell<Instant>,
     /// Allocated and touched when the writer opens, so that neither its first send (for a
     /// segment stream, seconds into a run) nor the ring filling up shows as growth later.
     records: VecDeque<T>,
+}
+
+impl<T: Record> Recent<T> {
+    /// Room for the record type's [`Delivery::replay`](crate::runtime::records::Delivery::replay).
+    pub fn of_delivery() -> Self {
+        Self::with_capacity(T::DELIVERY.replay)
+    }
+
+    pub fn with_capacity(capacity: usize) -> Self {
+        let mut records = VecDeque::with_capacity(capacity);
+        records.resize(capacity, T::default());
+        records.clear();
+        Self { capacity, records }
+    }
+
+    /// Keeps `sent`, forgetting the oldest records beyond the capacity.
+    pub fn keep(&mut self, sent: &[T]) {
+        let records = &mut self.records;
+        let sent = &sent[sent.len().saturating_sub(self.capacity)..];
+        let overflow = (records.len() + sent.len()).saturating_sub(self.capacity);
+        records.drain(..overflow);
+        records.extend(sent.iter().copied());
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
+    }
+
+    /// The records kept from sequence number `from` on.
+    pub fn since(&self, from: u64) -> Vec<T> {
+        let records = &self.records;
+        let start = records.partition_point(|r| r.seq() < from);
+        records.range(start..).copied().collect()
+    }
+}
+
+/// A writer's [`Recent`] records and the requests of the readers that want them again.
+pub(super) struct ReplayRing<T: Record> {
+    requests: Subscriber<ipc::Service, u64, ()>,
+    /// When to look next for requests and for readers that can resume: looking costs more
+    /// than sending a batch, so it is done at most every [`REPLAY_LOOK`].
+    next_look: Cell<Instant>,
+    recent: Recent<T>,
 }
 
 impl<T: Record> ReplayRing<T> {
@@ -59,8 +99,7 @@ impl<T: Record> ReplayRing<T> {
         node: &Node<ipc::Service>,
         lossless: &str,
     ) -> Result<Option<Self>, PortError> {
-        let capacity = T::DELIVERY.replay;
-        if capacity == 0 {
+        if T::DELIVERY.replay == 0 {
             return Ok(None);
         }
         let service = replay_service(node, lossless)?;
@@ -70,9 +109,8 @@ impl<T: Record> ReplayRing<T> {
             .map_err(|e| open_error(lossless)(&e))?;
         Ok(Some(Self {
             requests,
-            capacity,
             next_look: Cell::new(Instant::now()),
-            records: touched(capacity),
+            recent: Recent::of_delivery(),
         }))
     }
 
@@ -89,16 +127,12 @@ impl<T: Record> ReplayRing<T> {
     pub(super) fn keep(&mut self, sent: &[T]) {
         // From the first record on, whether or not a reader that can resume is subscribed
         // now: one may be between its crash and its restart, and ask for all of it.
-        let records = &mut self.records;
-        let sent = &sent[sent.len().saturating_sub(self.capacity)..];
-        let overflow = (records.len() + sent.len()).saturating_sub(self.capacity);
-        records.drain(..overflow);
-        records.extend(sent.iter().copied());
+        self.recent.keep(sent);
     }
 
     /// Whether anything has been sent (and kept) yet.
     pub(super) fn has_kept(&self) -> bool {
-        !self.records.is_empty()
+        !self.recent.is_empty()
     }
 
     /// The oldest sequence number asked for since the last look, if any. Asked before the
@@ -116,16 +150,41 @@ impl<T: Record> ReplayRing<T> {
 
     /// The records kept from `from` on.
     pub(super) fn since(&self, from: u64) -> Vec<T> {
-        let records = &self.records;
-        let start = records.partition_point(|r| r.seq() < from);
-        records.range(start..).copied().collect()
+        self.recent.since(from)
     }
 }
 
-/// An empty ring of `capacity` records whose memory has been written once.
-fn touched<T: Record>(capacity: usize) -> VecDeque<T> {
-    let mut records = VecDeque::with_capacity(capacity);
-    records.resize(capacity, T::default());
-    records.clear();
-    records
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::records::Sample;
+
+    fn numbered(seqs: std::ops::Range<u64>) -> Vec<Sample> {
+        seqs.map(|seq| {
+            let mut s = Sample::default();
+            s.set_seq(seq);
+            s
+        })
+        .collect()
+    }
+
+    fn seqs(records: &[Sample]) -> Vec<u64> {
+        records.iter().map(Record::seq).collect()
+    }
+
+    /// The newest records are kept, at most the capacity, and given again from any number.
+    #[test]
+    fn the_newest_records_are_kept_and_given_again_from_a_number() {
+        let mut recent = Recent::<Sample>::with_capacity(5);
+        assert!(recent.is_empty());
+        recent.keep(&numbered(0..3));
+        assert_eq!(seqs(&recent.since(1)), [1, 2]);
+        recent.keep(&numbered(3..6));
+        assert_eq!(seqs(&recent.since(0)), [1, 2, 3, 4, 5]);
+        // A batch larger than the ring leaves its last records.
+        recent.keep(&numbered(6..14));
+        assert_eq!(seqs(&recent.since(0)), [9, 10, 11, 12, 13]);
+        assert_eq!(seqs(&recent.since(12)), [12, 13]);
+        assert!(recent.since(14).is_empty());
+    }
 }
