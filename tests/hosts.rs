@@ -604,3 +604,25 @@ fn a_link_broken_mid_run_is_reconnected_and_nothing_is_lost() {
     );
     split.assert_clean();
 }
+
+/// Ctrl-C on the sensor's run mid-session: its bridge tells the desk that the stream ends
+/// there, and the desk's stages finish with what they had (as a run on one host does when it
+/// is stopped): both runs end by themselves, exit 0, and the desk writes its calibration.
+#[test]
+fn a_sensor_stopped_with_ctrl_c_ends_the_desks_stream_there() {
+    let split = Split::new("stopped", 11, 5, None);
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    std::thread::sleep(Duration::from_secs(4));
+    sensor.signal(libc::SIGINT);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    let desk_log = Split::ends_well(&mut desk, "desk", 20);
+    assert!(
+        desk_log.contains("the other host's run was stopped: the stream ends here"),
+        "the desk is told: {desk_log}\nsensor: {sensor_log}"
+    );
+    // Written from part of the session (the simulated one lasts ~20 s at this speed).
+    let calibration = split.calibration(&desk_log);
+    assert!(calibration.t[0][0].is_finite(), "{desk_log}");
+    split.assert_clean();
+}

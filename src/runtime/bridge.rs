@@ -39,7 +39,7 @@ use super::checkpoint::RUN_DIR_ENV;
 use super::driver::{drive, stats, Ending, LauncherView, Stage, Step};
 use super::links::{self, Direction, HostReport, Link, LinkState};
 use super::port::{
-    public_name, Flavour, Input, InputEvents, Output, OutputPort, PortCounters, Qos, Recent,
+    batches, public_name, Flavour, Input, InputEvents, Output, OutputPort, PortCounters, Recent,
 };
 use super::records::{
     CalibrationRecord, MarkAck, NoiseRecord, Record, ReferenceRecord, RegressorRecord, Sample,
@@ -51,6 +51,12 @@ use crate::pipeline::{Bridge, BridgeEdge, Host};
 
 /// The attachment that ends a stream.
 pub const END: &[u8] = b"end";
+/// The attachment that ends a stream because the sending host's run was stopped (Ctrl-C):
+/// the payload is the count, as [`END`]'s; the other host's stages then finish with what
+/// they had, as the stages of a run on one host do when it is stopped.
+const STOPPED: &[u8] = b"stopped";
+/// How long a stopped bridge waits for the other host to take the end of its streams.
+const STOP_LINGER: Duration = Duration::from_secs(1);
 /// The attachment that starts an export's answer to a replay request: the payload is the
 /// sequence number asked from and the first one the export still had (both u64, little
 /// endian); the batches it sends again follow, then [`REPLAYED`].
@@ -64,6 +70,9 @@ const KEPT_LOW_RATE: usize = 4096;
 /// before the other host's export was there), and how long it waits for one.
 const ASK_AGAIN: Duration = Duration::from_secs(1);
 const REPLAY_WAIT: Duration = Duration::from_secs(5);
+/// How long an export takes a request for what it has just sent again as the same request
+/// asked again.
+const ANSWERED: Duration = Duration::from_secs(2);
 /// How often a bridge that waits on its exports' inputs looks whether an import has received
 /// a batch or a tap someone reads has records: neither wakes that wait. A bridge with
 /// imports alone waits for their batches instead, and one with neither looks every [`LOOK`].
@@ -141,6 +150,10 @@ trait Export {
     fn listener(&self) -> Rc<InputEvents>;
     /// Puts what its input holds on Zenoh; whether it is done (ended and let go of).
     fn forward(&mut self) -> anyhow::Result<bool>;
+    /// The run stops: puts what it holds and a [`STOPPED`] end, if the other host listens.
+    fn stop(&mut self) -> anyhow::Result<()>;
+    /// Whether the other host's import still subscribes.
+    fn matched(&self) -> anyhow::Result<bool>;
     fn next_seq(&self) -> Option<u64>;
     fn counters(&self) -> PortCounters;
     fn link(&self) -> Link;
@@ -150,8 +163,8 @@ trait Export {
 trait Import {
     /// Publishes what Zenoh has received; whether its stream has ended.
     fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool>;
-    /// The number after the last record published, for a restarted bridge to ask from.
-    fn next_seq(&self) -> u64;
+    /// Where it stands, for a restarted bridge to ask from.
+    fn state(&self) -> ImportState;
     fn output(&self) -> &dyn OutputPort;
     fn counters(&self) -> PortCounters;
     fn link(&self) -> Link;
@@ -170,8 +183,8 @@ struct ExportEdge<T: Record> {
     pending: VecDeque<Vec<T>>,
     /// Since when the other host has not subscribed, and whether that was said.
     alone_since: Option<(Instant, bool)>,
-    /// When the end was put, if it was, and the count it carried.
-    ended_at: Option<(Instant, u64)>,
+    /// The end, once put.
+    end: Option<PutEnd>,
     /// Records put on Zenoh.
     sent: u64,
     /// The last records put, for the other host to ask for again, and its requests (the
@@ -179,18 +192,51 @@ struct ExportEdge<T: Record> {
     recent: Recent<T>,
     requests: Receiver<u64>,
     _requests: Subscriber<()>,
+    /// The last request answered, and when.
+    served: Option<(u64, Instant)>,
+    /// This host's run (its launcher's pid), in every batch: a restarted run on this host is
+    /// then told from this one by the other host, whatever its numbers.
+    run: u32,
+}
+
+/// An end an export has put: when, with which count, and which kind ([`END`] or [`STOPPED`]).
+struct PutEnd {
+    at: Instant,
+    count: u64,
+    kind: &'static [u8],
 }
 
 impl<T: Record> ExportEdge<T> {
     /// Sends again what the other host asked for (from the oldest number asked), between a
     /// [`REPLAY`] and a [`REPLAYED`]; after the end, the end again. Its import may have
-    /// restarted, or missed what was in flight when the link between the hosts broke.
+    /// restarted, or missed what was in flight when the link between the hosts broke. A
+    /// request for what was just sent again is the same import asking again while the answer
+    /// is on its way: not answered twice.
     fn serve_replays(&mut self) -> anyhow::Result<()> {
         let Some(from) = self.requests.try_iter().min() else {
             return Ok(());
         };
+        if self
+            .served
+            .is_some_and(|(served, at)| served == from && at.elapsed() < ANSWERED)
+        {
+            return Ok(());
+        }
+        self.served = Some((from, Instant::now()));
         let records = self.recent.since(from);
-        let first = records.first().map_or(from, Record::seq).max(from);
+        // What is sent again starts where this export's keeping does, or, with nothing kept
+        // from there, where its next record will.
+        let first = match records.first() {
+            Some(record) => record.seq(),
+            None => Export::next_seq(self).unwrap_or(from),
+        }
+        .max(from);
+        if first > from {
+            tracing::warn!(
+                key = %self.key,
+                "the other host asked for the stream again from seq {from}; this host keeps it from seq {first} only: the records before are lost (a gap)"
+            );
+        }
         // Every import asks when it subscribes: at the start of a run that is nothing to say.
         if !records.is_empty() {
             tracing::info!(
@@ -201,13 +247,40 @@ impl<T: Record> ExportEdge<T> {
         }
         let marker = [from.to_le_bytes(), first.to_le_bytes()].concat();
         self.put(&marker, REPLAY)?;
-        for batch in records.chunks(Qos::MAX_BATCH) {
-            self.put(as_bytes(batch), record_tag::<T>().as_bytes())?;
+        let again = batch_tag::<T>(self.run, true);
+        for batch in batches(&records) {
+            self.put(as_bytes(batch), again.as_bytes())?;
         }
         self.put(&[], REPLAYED)?;
-        if let Some((_, count)) = self.ended_at {
-            self.put(&count.to_le_bytes(), END)?;
-            self.ended_at = Some((Instant::now(), count));
+        if let Some(end) = &mut self.end {
+            end.at = Instant::now();
+            let (count, kind) = (end.count, end.kind);
+            self.put(&count.to_le_bytes(), kind)?;
+        }
+        Ok(())
+    }
+
+    /// Puts the end of the stream, of `kind`, with the writer's count: records it sent that
+    /// never reached this input are a gap at the end of the stream on the other host too.
+    fn put_end(&mut self, kind: &'static [u8]) -> anyhow::Result<()> {
+        let count = self.input.next_seq().unwrap_or(0);
+        self.put(&count.to_le_bytes(), kind)?;
+        self.end = Some(PutEnd {
+            at: Instant::now(),
+            count,
+            kind,
+        });
+        Ok(())
+    }
+
+    /// Puts every batch held, keeping it for a replay.
+    fn flush(&mut self) -> anyhow::Result<()> {
+        let tag = batch_tag::<T>(self.run, false);
+        while let Some(batch) = self.pending.front() {
+            self.put(as_bytes(batch), tag.as_bytes())?;
+            self.sent += batch.len() as u64;
+            let batch = self.pending.pop_front().expect("the batch just put");
+            self.recent.keep(&batch);
         }
         Ok(())
     }
@@ -237,8 +310,8 @@ impl<T: Record> Export for ExportEdge<T> {
 
     fn forward(&mut self) -> anyhow::Result<bool> {
         self.serve_replays()?;
-        if let Some((at, _)) = self.ended_at {
-            return Ok(!self.matched()? || at.elapsed() > LINGER);
+        if let Some(end) = &self.end {
+            return Ok(!self.matched()? || end.at.elapsed() > LINGER);
         }
         if self.pending.len() < HOLD {
             let pending = &mut self.pending;
@@ -264,20 +337,25 @@ impl<T: Record> Export for ExportEdge<T> {
         if self.alone_since.take().is_some_and(|(_, said)| said) {
             tracing::info!(key = %self.key, "the other host subscribed");
         }
-        while let Some(batch) = self.pending.front() {
-            self.put(as_bytes(batch), record_tag::<T>().as_bytes())?;
-            self.sent += batch.len() as u64;
-            let batch = self.pending.pop_front().expect("the batch just put");
-            self.recent.keep(&batch);
-        }
+        self.flush()?;
         if self.input.ended() {
             // The writer's count: records it sent that never reached this input are a gap
             // at the end of the stream on the other host too.
-            let count = self.input.next_seq().unwrap_or(0);
-            self.put(&count.to_le_bytes(), END)?;
-            self.ended_at = Some((Instant::now(), count));
+            self.put_end(END)?;
         }
         Ok(false)
+    }
+
+    fn stop(&mut self) -> anyhow::Result<()> {
+        if self.end.is_some() || !self.matched()? {
+            return Ok(());
+        }
+        self.flush()?;
+        self.put_end(STOPPED)
+    }
+
+    fn matched(&self) -> anyhow::Result<bool> {
+        ExportEdge::matched(self)
     }
 
     fn next_seq(&self) -> Option<u64> {
@@ -292,7 +370,7 @@ impl<T: Record> Export for ExportEdge<T> {
     }
 
     fn link(&self) -> Link {
-        let state = if self.ended_at.is_some() {
+        let state = if self.end.is_some() {
             LinkState::Ended
         } else if self.alone_since.is_some() {
             LinkState::Waiting
@@ -313,6 +391,28 @@ impl<T: Record> Export for ExportEdge<T> {
 /// differ do not read each other's bytes.
 pub fn record_tag<T: Record>() -> String {
     format!("{}/{}", T::TYPE_NAME, std::mem::size_of::<T>())
+}
+
+/// The attachment of a batch an export puts: [`record_tag`], the id of the sending host's
+/// run, and ` again` when it is sent again in answer to a request.
+fn batch_tag<T: Record>(run: u32, again: bool) -> String {
+    format!(
+        "{} {run}{}",
+        record_tag::<T>(),
+        if again { " again" } else { "" }
+    )
+}
+
+/// The run and whether it is sent again, of a batch's attachment; none if it is no batch of
+/// `T`.
+fn parse_batch_tag<T: Record>(tag: &[u8]) -> Option<(u32, bool)> {
+    let tag = std::str::from_utf8(tag).ok()?;
+    let rest = tag.strip_prefix(&record_tag::<T>())?.strip_prefix(' ')?;
+    let (run, again) = match rest.strip_suffix(" again") {
+        Some(run) => (run, true),
+        None => (rest, false),
+    };
+    Some((run.parse().ok()?, again))
 }
 
 /// A stream offered to remote taps, of whatever record type.
@@ -400,61 +500,91 @@ struct ImportEdge<T: Record> {
     ),
     arrived: Sender<()>,
     ended: bool,
+    /// Restarted after its stream had ended: the end, to pass on again once the readers are
+    /// there.
+    resumed_end: Option<u64>,
     records: Vec<T>,
     /// The number after the last record published here.
     next_seq: u64,
     /// The last record published here.
     last: Option<T>,
+    /// The other host's run whose stream is published here.
+    run: Option<u32>,
     /// A restarted run on the other host, while it has not caught up.
     restart: Option<Restart>,
     catch_up: CatchUp<T>,
 }
 
+/// Where an import stands, for its restarted successor.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+struct ImportState {
+    next_seq: u64,
+    run: Option<u32>,
+    ended: bool,
+}
+
+/// The end of a stream as it came: the writer's count, and whether the other host's run was
+/// stopped ([`STOPPED`]) rather than its stream ended.
+#[derive(Debug, Clone, Copy)]
+struct EndOf {
+    count: u64,
+    stopped: bool,
+}
+
 /// An import's replay from the other host's export, which sends again what the import asks
 /// for: all it had missed when it (re)subscribes, the hole when records are lost on the way.
-/// While the answer has not come, what arrives live is held: the answer holds it too.
+/// While the answer has not come, what arrives live is held, and published after the answer
+/// (less what the answer brought).
 struct CatchUp<T: Record> {
     asked: Option<Asked>,
-    /// Between the answer's [`REPLAY`] and [`REPLAYED`]: records this host has are dropped
-    /// without a word (they are no restart of the other host).
-    replaying: bool,
-    /// The last number asked from: a hole the export could not fill is not asked for again.
-    last_asked: Option<u64>,
-    /// What arrived live while waiting, since when, and its end (the count it carried), if
-    /// it came.
-    held: Vec<T>,
+    /// What arrived live while asking, batch by batch with the run that sent it; how many
+    /// records, since when; and the end, if it came.
+    held: Vec<(u32, Vec<T>)>,
+    held_records: usize,
     held_since: Option<Instant>,
-    held_end: Option<u64>,
+    held_end: Option<EndOf>,
 }
 
 struct Asked {
     from: u64,
-    since: Instant,
-    /// When the request was last put (none yet: at the next look).
-    sent_at: Option<Instant>,
+    /// When the request was first put, and last (none yet: at the next look).
+    sent: Option<(Instant, Instant)>,
+    /// Its answer has begun (a [`REPLAY`] from no later than asked).
+    answered: bool,
 }
 
 impl<T: Record> CatchUp<T> {
-    fn new(from: u64) -> Self {
-        let mut catch_up = Self {
-            asked: None,
-            replaying: false,
-            last_asked: None,
+    fn asking(from: u64) -> Self {
+        Self {
+            asked: Some(Asked {
+                from,
+                sent: None,
+                answered: false,
+            }),
             held: Vec::new(),
+            held_records: 0,
             held_since: None,
             held_end: None,
-        };
-        catch_up.ask_from(from);
-        catch_up
+        }
     }
 
     fn ask_from(&mut self, from: u64) {
         self.asked = Some(Asked {
             from,
-            since: Instant::now(),
-            sent_at: None,
+            sent: None,
+            answered: false,
         });
-        self.last_asked = Some(from);
+    }
+
+    fn hold(&mut self, run: u32, records: Vec<T>) {
+        self.held_since.get_or_insert_with(Instant::now);
+        self.held_records += records.len();
+        self.held.push((run, records));
+    }
+
+    fn hold_end(&mut self, end: EndOf) {
+        self.held_since.get_or_insert_with(Instant::now);
+        self.held_end = Some(end);
     }
 
     /// Most records held while waiting: what the export keeps, no more.
@@ -464,49 +594,47 @@ impl<T: Record> CatchUp<T> {
 }
 
 impl<T: Record> ImportEdge<T> {
-    /// Asks the export for what this import wants, again every [`ASK_AGAIN`] while no answer
-    /// comes (a request put before the export's subscription reached this host is lost).
-    /// [`REPLAY_WAIT`] after it began to hold, or after it asked while nothing came, it goes
-    /// on with what it holds: the hole then reaches the readers here as a gap. What that
-    /// hands on, to publish, and the end that came meanwhile.
-    fn ask(&mut self) -> anyhow::Result<Option<(Vec<T>, Option<u64>)>> {
-        let Some(requests) = &self.requests else {
-            return Ok(None);
+    /// Puts the request, again every [`ASK_AGAIN`] while its answer has not begun (a request
+    /// put before the export's subscription reached this host is lost). [`REPLAY_WAIT`] after
+    /// it began to hold, or after its first request while nothing came, it goes on with what
+    /// it holds: a hole then reaches the readers here as a gap. Whether the stream ended.
+    fn ask(&mut self) -> anyhow::Result<bool> {
+        let (Some(requests), Some(asked)) = (&self.requests, &mut self.catch_up.asked) else {
+            return Ok(false);
         };
-        let catch_up = &mut self.catch_up;
-        let Some(asked) = &mut catch_up.asked else {
-            return Ok(None);
-        };
-        let waiting_since = catch_up.held_since.unwrap_or(asked.since);
-        if waiting_since.elapsed() > REPLAY_WAIT || catch_up.held.len() > CatchUp::<T>::hold_limit()
-        {
+        let waiting_since = self
+            .catch_up
+            .held_since
+            .or(asked.sent.map(|(first, _)| first));
+        let too_many = self.catch_up.held_records > CatchUp::<T>::hold_limit();
+        if too_many || waiting_since.is_some_and(|at| at.elapsed() > REPLAY_WAIT) {
             let from = asked.from;
-            if !catch_up.held.is_empty() || catch_up.held_end.is_some() {
+            if self.catch_up.held_records > 0 || self.catch_up.held_end.is_some() {
                 tracing::warn!(
                     key = %self.key,
                     "the other host did not send the stream again from seq {from}: what it had sent from there and did not arrive is lost (a gap)"
                 );
             }
-            catch_up.asked = None;
-            catch_up.held_since = None;
-            return Ok(Some((
-                std::mem::take(&mut catch_up.held),
-                catch_up.held_end.take(),
-            )));
+            return self.caught_up();
         }
-        if asked.sent_at.is_none_or(|at| at.elapsed() >= ASK_AGAIN) {
-            asked.sent_at = Some(Instant::now());
+        if !asked.answered
+            && asked
+                .sent
+                .is_none_or(|(_, last)| last.elapsed() >= ASK_AGAIN)
+        {
+            let now = Instant::now();
+            asked.sent = Some((asked.sent.map_or(now, |(first, _)| first), now));
             requests
                 .put(asked.from.to_le_bytes())
                 .wait()
                 .map_err(|e| anyhow::anyhow!("{}: cannot ask: {e}", self.replay_key))?;
         }
-        Ok(None)
+        Ok(false)
     }
 
     /// The export's [`REPLAY`]: the answer to this import's request if it sends from no
-    /// later than asked (an earlier one's answer may come first), which replaces what was
-    /// held. What it no longer had is a gap, said here.
+    /// later than asked (an earlier one's may come first, and is taken as it comes). What
+    /// the export no longer had is a gap, said here.
     fn replay_starts(&mut self, payload: &[u8]) {
         let number = |k: usize| {
             payload
@@ -517,94 +645,129 @@ impl<T: Record> ImportEdge<T> {
         let (Some(from), Some(first)) = (number(0), number(1)) else {
             return;
         };
-        let catch_up = &mut self.catch_up;
-        match &catch_up.asked {
-            Some(asked) if from <= asked.from => {
-                if first > asked.from {
-                    tracing::warn!(
-                        key = %self.key,
-                        "the other host no longer had the records from seq {} to {}: they are lost (a gap)",
-                        asked.from,
-                        first - 1
-                    );
-                } else if from > 0 {
-                    tracing::info!(key = %self.key, "the other host sends the stream again from seq {from}");
-                }
-                catch_up.asked = None;
-                catch_up.held.clear();
-                catch_up.held_since = None;
-                catch_up.held_end = None;
-                catch_up.replaying = true;
-            }
-            Some(_) => {}
-            None => catch_up.replaying = true,
-        }
-    }
-
-    /// A batch that came live: held while a replay is awaited; a hole before it,
-    /// not asked for yet, is asked for (and the batch held). Whether it is to be published
-    /// now.
-    fn admit_live(&mut self) -> bool {
-        let catch_up = &mut self.catch_up;
-        if catch_up.replaying {
-            return true;
-        }
-        let Some(first) = self.records.first().map(Record::seq) else {
-            return false;
+        let Some(asked) = self
+            .catch_up
+            .asked
+            .as_mut()
+            .filter(|a| !a.answered && from <= a.from)
+        else {
+            return;
         };
-        let waiting = catch_up.asked.is_some();
-        let hole = first > self.next_seq && self.restart.is_none();
-        if !waiting && hole && catch_up.last_asked != Some(self.next_seq) {
+        asked.answered = true;
+        if first > asked.from {
             tracing::warn!(
                 key = %self.key,
-                "records from seq {} to {} did not arrive: asking the other host for them again",
-                self.next_seq,
+                "the other host no longer had the records from seq {} to {}: they are lost (a gap)",
+                asked.from,
                 first - 1
             );
-            catch_up.ask_from(self.next_seq);
-        } else if !waiting {
-            return true;
+        } else if from > 0 {
+            tracing::info!(key = %self.key, "the other host sends the stream again from seq {from}");
         }
-        catch_up.held_since.get_or_insert_with(Instant::now);
-        catch_up.held.append(&mut self.records);
-        false
     }
 
-    /// Publishes a batch, less the records numbered below those already published: a run
-    /// restarted on the other host numbers its stream from 0 again, and the readers here
-    /// would take those as records they already had. The restart and what it cost are said.
-    /// When the restarted run catches up, its record numbered like the last one published
-    /// here tells whether it sends the same stream again (the simulator, from its seed) or
-    /// another (a live sensor): then the first new record is dropped too, so that the readers
-    /// here see a gap where the stream breaks, and no motion is integrated across it.
-    /// Records sent again in a replay that this host has are only dropped.
-    fn publish(&mut self) -> anyhow::Result<()> {
-        let Some(first) = self.records.first().map(Record::seq) else {
+    /// The request answered, or given up: publishes what was held (less what the answer
+    /// brought), then the end, if it came meanwhile. Whether the stream ended.
+    fn caught_up(&mut self) -> anyhow::Result<bool> {
+        let catch_up = &mut self.catch_up;
+        catch_up.asked = None;
+        catch_up.held_since = None;
+        catch_up.held_records = 0;
+        let held = std::mem::take(&mut catch_up.held);
+        let end = catch_up.held_end.take();
+        for (run, records) in held {
+            self.publish(run, records)?;
+        }
+        match end {
+            Some(end) => {
+                self.end(end);
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    /// A batch that came live: held while a replay is awaited; a hole before it in the
+    /// numbering of the run published here is asked for (and the batch held). Whether it is
+    /// to be published now (else it was held).
+    fn admit_live(&mut self, run: u32, records: Vec<T>) -> Option<Vec<T>> {
+        if self.catch_up.asked.is_some() {
+            self.catch_up.hold(run, records);
+            return None;
+        }
+        let first = records.first()?.seq();
+        let hole = self.run == Some(run) && self.restart.is_none() && first > self.next_seq;
+        if !hole {
+            return Some(records);
+        }
+        tracing::warn!(
+            key = %self.key,
+            "records from seq {} to {} did not arrive: asking the other host for them again",
+            self.next_seq,
+            first - 1
+        );
+        self.catch_up.ask_from(self.next_seq);
+        self.catch_up.hold(run, records);
+        None
+    }
+
+    /// An end that came: held while a replay is awaited, or when records before it did not
+    /// arrive (they are asked for first). Whether the stream ended.
+    fn admit_end(&mut self, end: EndOf) -> bool {
+        if self.catch_up.asked.is_none() && end.count > self.next_seq && self.restart.is_none() {
+            tracing::warn!(
+                key = %self.key,
+                "records from seq {} to {} did not arrive before the end: asking the other host for them again",
+                self.next_seq,
+                end.count - 1
+            );
+            self.catch_up.ask_from(self.next_seq);
+        }
+        if self.catch_up.asked.is_some() {
+            self.catch_up.hold_end(end);
+            return false;
+        }
+        self.end(end);
+        true
+    }
+
+    /// Publishes a batch of `run`, less the records numbered below those already published:
+    /// sent again in a replay, or by a restarted run on the other host, which numbers its
+    /// stream from 0 again (the readers here would take them for records they already had).
+    /// A batch of a run other than the one published here is such a restart, said with what
+    /// it cost. When the restarted run catches up, its record numbered like the last one
+    /// published here tells whether it sends the same stream again (the simulator, from its
+    /// seed) or another (a live sensor): then the first new record is dropped too, so that
+    /// the readers here see a gap where the stream breaks, and no motion is integrated across
+    /// it. A break in the numbering starts a batch of its own, so that readers see the gap.
+    fn publish(&mut self, run: u32, mut records: Vec<T>) -> anyhow::Result<()> {
+        let Some(first) = records.first().map(Record::seq) else {
             return Ok(());
         };
         let next = self.next_seq;
-        if self.catch_up.replaying {
-            self.records.retain(|r| r.seq() >= next);
-        } else if first < next && self.restart.is_none() {
-            tracing::warn!(
-                key = %self.key,
-                "the other host's stream started again at seq {first} (its run restarted): its records numbered below {next} are dropped, this host had records of those numbers"
-            );
-            self.restart = Some(Restart::default());
+        if self.run != Some(run) {
+            if self.run.is_some() && next > 0 {
+                tracing::warn!(
+                    key = %self.key,
+                    "the other host's stream started again at seq {first} (its run restarted): its records numbered below {next} are dropped, this host had records of those numbers"
+                );
+                self.restart = Some(Restart::default());
+            }
+            self.run = Some(run);
         }
         if let Some(restart) = &mut self.restart {
-            if let Some(again) = self.records.iter().find(|r| r.seq() + 1 == next) {
+            if let Some(again) = records.iter().find(|r| r.seq() + 1 == next) {
                 restart.same = self
                     .last
                     .is_some_and(|last| as_bytes(&[last]) == as_bytes(&[*again]));
             }
-            let before = self.records.len();
-            self.records.retain(|r| r.seq() >= next);
-            restart.dropped += (before - self.records.len()) as u64;
-            if !self.records.is_empty() {
+            let before = records.len();
+            records.retain(|r| r.seq() >= next);
+            restart.dropped += (before - records.len()) as u64;
+            if !records.is_empty() {
                 let restart = self.restart.take().expect("a restart is under way");
                 if !restart.same {
-                    self.records.remove(0);
+                    records.remove(0);
                 }
                 tracing::warn!(
                     key = %self.key,
@@ -613,23 +776,34 @@ impl<T: Record> ImportEdge<T> {
                     if restart.same { ", the same as this host had" } else { "; it is not the stream this host had, so it goes on after a gap" }
                 );
             }
+        } else {
+            records.retain(|r| r.seq() >= next);
         }
-        let Some(last) = self.records.last().copied() else {
+        let Some(last) = records.last().copied() else {
             return Ok(());
         };
         self.next_seq = last.seq() + 1;
         self.last = Some(last);
-        self.output.send_numbered(&self.records)?;
+        for batch in batches(&records) {
+            self.output.send_numbered(batch)?;
+        }
         Ok(())
     }
 
     /// The end of the stream, with the writer's count of records: what it sent and never came
     /// is a gap at the end here too. Letting go tells the other host's export that the end has
     /// arrived.
-    fn end(&mut self, count: u64) {
-        tracing::info!(key = %self.key, "the stream ended on the other host");
-        if count > self.next_seq {
-            self.output.resume_at(count);
+    fn end(&mut self, end: EndOf) {
+        if end.stopped {
+            tracing::warn!(
+                key = %self.key,
+                "the other host's run was stopped: the stream ends here, and the stages here finish with what they had"
+            );
+        } else {
+            tracing::info!(key = %self.key, "the stream ended on the other host");
+        }
+        if end.count > self.next_seq {
+            self.output.resume_at(end.count);
         }
         self.ended = true;
         self.output.end();
@@ -685,33 +859,45 @@ impl<T: Record> Import for ImportEdge<T> {
             if self.output.readers() < self.readers {
                 return Ok(false);
             }
-            self.subscribe(session)?;
-        }
-        if let Some((held, end)) = self.ask()? {
-            self.records = held;
-            self.publish()?;
-            if let Some(count) = end {
-                self.end(count);
+            if let Some(count) = self.resumed_end.take() {
+                self.end(EndOf {
+                    count,
+                    stopped: false,
+                });
                 return Ok(true);
             }
+            self.subscribe(session)?;
         }
         while let Ok(sample) = self.batches.1.try_recv() {
             let kind = sample.attachment().map(|a| a.to_bytes().into_owned());
             let payload = sample.payload().to_bytes();
-            match kind.as_deref() {
-                Some(END) if self.catch_up.asked.is_some() => {
-                    // Sent again after the replay asked for; kept in case none comes.
-                    let catch_up = &mut self.catch_up;
-                    catch_up.held_end = Some(end_count(&payload));
-                    catch_up.held_since.get_or_insert_with(Instant::now);
+            let kind = kind.as_deref().unwrap_or_default();
+            match kind {
+                END | STOPPED => {
+                    let end = EndOf {
+                        count: end_count(&payload),
+                        stopped: kind == STOPPED,
+                    };
+                    if self.admit_end(end) {
+                        return Ok(true);
+                    }
                 }
-                Some(END) => {
-                    self.end(end_count(&payload));
-                    return Ok(true);
+                REPLAY => self.replay_starts(&payload),
+                REPLAYED if self.catch_up.asked.as_ref().is_some_and(|a| a.answered) => {
+                    if self.caught_up()? {
+                        return Ok(true);
+                    }
                 }
-                Some(REPLAY) => self.replay_starts(&payload),
-                Some(REPLAYED) => self.catch_up.replaying = false,
-                Some(tag) if tag == record_tag::<T>().as_bytes() => {
+                REPLAYED => {}
+                tag => {
+                    let (run, again) = parse_batch_tag::<T>(tag).ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "{}: the other host sends `{}`, this host expects `{}` (do both hosts run the same calflow and the same pipeline file?)",
+                            self.key,
+                            String::from_utf8_lossy(tag),
+                            record_tag::<T>()
+                        )
+                    })?;
                     from_bytes(&payload, &mut self.records).map_err(|n| {
                         anyhow::anyhow!(
                             "{}: a batch of {n} bytes is no whole number of {} records",
@@ -719,23 +905,29 @@ impl<T: Record> Import for ImportEdge<T> {
                             T::TYPE_NAME
                         )
                     })?;
-                    if self.admit_live() {
-                        self.publish()?;
+                    let records = std::mem::take(&mut self.records);
+                    // What is sent again is published at once, in order; what it holds is
+                    // dropped as had.
+                    let admitted = match again {
+                        true => Some(records),
+                        false => self.admit_live(run, records),
+                    };
+                    if let Some(records) = admitted {
+                        self.publish(run, records)?;
                     }
                 }
-                other => anyhow::bail!(
-                    "{}: the other host sends `{}`, this host expects `{}` (do both hosts run the same calflow and the same pipeline file?)",
-                    self.key,
-                    String::from_utf8_lossy(other.unwrap_or_default()),
-                    record_tag::<T>()
-                ),
             }
         }
-        Ok(false)
+        // After what has arrived: an answer waiting there is no reason to give up.
+        self.ask()
     }
 
-    fn next_seq(&self) -> u64 {
-        self.next_seq
+    fn state(&self) -> ImportState {
+        ImportState {
+            next_seq: self.next_seq,
+            run: self.run,
+            ended: self.ended,
+        }
     }
 
     fn output(&self) -> &dyn OutputPort {
@@ -751,10 +943,10 @@ impl<T: Record> Import for ImportEdge<T> {
             LinkState::Ended
         } else if self.restart.is_some() {
             LinkState::Restarted
-        } else if self.catch_up.asked.is_some() || self.catch_up.replaying {
-            LinkState::Replaying
         } else if self.last.is_none() {
             LinkState::Waiting
+        } else if self.catch_up.asked.is_some() {
+            LinkState::Replaying
         } else {
             LinkState::Up
         };
@@ -793,8 +985,12 @@ pub fn from_bytes<T: Record>(bytes: &[u8], out: &mut Vec<T>) -> Result<(), usize
 /// Opens an export from where a restarted bridge left off.
 type OpenExport =
     fn(&StageContext, &zenoh::Session, &BridgeEdge, Option<u64>) -> anyhow::Result<Box<dyn Export>>;
-type OpenImport =
-    fn(&StageContext, &BridgeEdge, &Sender<()>, Option<u64>) -> anyhow::Result<Box<dyn Import>>;
+type OpenImport = fn(
+    &StageContext,
+    &BridgeEdge,
+    &Sender<()>,
+    Option<ImportState>,
+) -> anyhow::Result<Box<dyn Import>>;
 type OpenTap = fn(&StageContext, &zenoh::Session, &BridgeEdge) -> anyhow::Result<Box<dyn Tap>>;
 
 /// How an edge of each record type is opened: one table, as for the tools.
@@ -873,11 +1069,13 @@ fn open_export<T: Record>(
         publisher,
         pending: VecDeque::new(),
         alone_since: None,
-        ended_at: None,
+        end: None,
         sent: 0,
         recent: Recent::with_capacity(T::DELIVERY.replay.max(KEPT_LOW_RATE)),
         requests,
         _requests: requests_subscriber,
+        served: None,
+        run: std::os::unix::process::parent_id(),
     }))
 }
 
@@ -906,12 +1104,12 @@ fn open_import<T: Record>(
     ctx: &StageContext,
     edge: &BridgeEdge,
     arrived: &Sender<()>,
-    from: Option<u64>,
+    resumed: Option<ImportState>,
 ) -> anyhow::Result<Box<dyn Import>> {
     let pipeline = &ctx.spec().pipeline;
     let mut output = Output::<T>::open(ctx.node(), pipeline, &edge.stage, &edge.port)?;
-    let next_seq = from.unwrap_or(0);
-    output.resume_at(next_seq);
+    let resumed = resumed.unwrap_or_default();
+    output.resume_at(resumed.next_seq);
     Ok(Box::new(ImportEdge {
         key: edge.key(pipeline),
         replay_key: edge.replay_key(pipeline),
@@ -924,13 +1122,15 @@ fn open_import<T: Record>(
         batches: crossbeam_channel::bounded(IMPORT_QUEUE),
         arrived: arrived.clone(),
         ended: false,
+        resumed_end: resumed.ended.then_some(resumed.next_seq),
         records: Vec::new(),
-        next_seq,
+        next_seq: resumed.next_seq,
         last: None,
+        run: resumed.run,
         restart: None,
         // Whatever this host missed: all of the stream, or, restarted, the rest from where
         // its checkpoint left off.
-        catch_up: CatchUp::new(next_seq),
+        catch_up: CatchUp::asking(resumed.next_seq),
     }))
 }
 
@@ -941,7 +1141,7 @@ struct Checkpointed {
     exports_next: BTreeMap<String, u64>,
     // absent from the checkpoints of bridges that did not save it: all is asked for again
     #[serde(default)]
-    imports_next: BTreeMap<String, u64>,
+    imports: BTreeMap<String, ImportState>,
 }
 
 struct Bridging {
@@ -993,7 +1193,7 @@ impl Bridging {
             .imports
             .iter()
             .map(|edge| {
-                let from = resumed.imports_next.get(&edge.input_port()).copied();
+                let from = resumed.imports.get(&edge.input_port()).cloned();
                 Ok((
                     edge.input_port(),
                     (edge_kind_of(edge)?.import)(ctx, edge, &arrived.0, from)?,
@@ -1131,16 +1331,36 @@ impl Stage for Bridging {
         }
     }
 
+    /// Ctrl-C on this host: the other hosts' stages reading its streams are told that they
+    /// end here, as this host's stages are, instead of waiting for more.
+    fn interrupted(&mut self, _: &StageContext) -> anyhow::Result<()> {
+        for (_, export) in &mut self.exports {
+            export.stop()?;
+        }
+        let deadline = Instant::now() + STOP_LINGER;
+        while Instant::now() < deadline {
+            let mut taken = true;
+            for (_, export) in &self.exports {
+                taken &= !export.matched()?;
+            }
+            if taken {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        Ok(())
+    }
+
     fn state(&mut self) -> anyhow::Result<&Checkpointed> {
         self.state.exports_next = self
             .exports
             .iter()
             .filter_map(|(port, e)| Some((port.clone(), e.next_seq()?)))
             .collect();
-        self.state.imports_next = self
+        self.state.imports = self
             .imports
             .iter()
-            .map(|(port, i)| (port.clone(), i.next_seq()))
+            .map(|(port, i)| (port.clone(), i.state()))
             .collect();
         Ok(&self.state)
     }
@@ -1179,6 +1399,28 @@ mod tests {
         assert_eq!(
             from_bytes::<Sample>(&bytes[1..], &mut back),
             Err(bytes.len() - 1)
+        );
+    }
+
+    /// A batch's attachment names its record type, the sending run, and whether it is sent
+    /// again; another type's, or a tap's, is no batch of this one.
+    #[test]
+    fn a_batch_says_its_type_its_run_and_whether_it_is_sent_again() {
+        assert_eq!(
+            parse_batch_tag::<Sample>(batch_tag::<Sample>(42, false).as_bytes()),
+            Some((42, false))
+        );
+        assert_eq!(
+            parse_batch_tag::<Sample>(batch_tag::<Sample>(7, true).as_bytes()),
+            Some((7, true))
+        );
+        assert_eq!(
+            parse_batch_tag::<Sample>(batch_tag::<SegmentRecord>(7, false).as_bytes()),
+            None
+        );
+        assert_eq!(
+            parse_batch_tag::<Sample>(record_tag::<Sample>().as_bytes()),
+            None
         );
     }
 

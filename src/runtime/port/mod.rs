@@ -37,7 +37,7 @@ pub use names::{lossless_name, public_name};
 pub use open::Flavour;
 pub use output::{Output, OutputPort, SendError};
 pub use qos::Qos;
-pub use replay::Recent;
+pub use replay::{batches, Recent};
 
 /// Event ids on a port's event service.
 pub mod event {

@@ -281,7 +281,7 @@ impl<T: Record> Output<T> {
             records = records.len(),
             "a restarted reader asked for a replay"
         );
-        for chunk in records.chunks(Qos::MAX_BATCH) {
+        for chunk in super::replay::batches(&records) {
             self.lossless
                 .send_with(chunk.len(), &|i| chunk[i], |_| {})
                 .map_err(|e| send_error(&self.name, e))?;

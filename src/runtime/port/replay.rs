@@ -85,6 +85,17 @@ impl<T: Record> Recent<T> {
     }
 }
 
+/// `records` in batches that each start where the numbering breaks, at most
+/// [`Qos::MAX_BATCH`] long: a reader counts a gap only at the start of a batch, so a hole
+/// kept in a ring (a writer that went on after a gap) must start one when it is sent again.
+///
+/// [`Qos::MAX_BATCH`]: super::Qos::MAX_BATCH
+pub fn batches<T: Record>(records: &[T]) -> impl Iterator<Item = &[T]> {
+    records
+        .chunk_by(|a, b| b.seq() == a.seq() + 1)
+        .flat_map(|run| run.chunks(super::Qos::MAX_BATCH))
+}
+
 /// A writer's [`Recent`] records and the requests of the readers that want them again.
 pub(super) struct ReplayRing<T: Record> {
     requests: Subscriber<ipc::Service, u64, ()>,
@@ -186,5 +197,18 @@ mod tests {
         assert_eq!(seqs(&recent.since(0)), [9, 10, 11, 12, 13]);
         assert_eq!(seqs(&recent.since(12)), [12, 13]);
         assert!(recent.since(14).is_empty());
+    }
+
+    /// A hole in the numbering starts a batch, and no batch is longer than the largest.
+    #[test]
+    fn batches_start_where_the_numbering_breaks() {
+        let max = crate::runtime::port::Qos::MAX_BATCH as u64;
+        let mut records = numbered(0..3);
+        records.extend(numbered(5..7 + 2 * max));
+        let batches: Vec<Vec<u64>> = batches(&records).map(seqs).collect();
+        assert_eq!(batches[0], [0, 1, 2]);
+        assert_eq!(batches[1][0], 5);
+        assert!(batches.iter().all(|b| b.len() as u64 <= max));
+        assert_eq!(batches.concat(), seqs(&records));
     }
 }
