@@ -44,6 +44,17 @@ if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/
   fi
 fi
 
+# The TLS tests of tests/hosts.rs make their certificates with openssl.
+if ! command -v openssl >/dev/null 2>&1; then
+  echo "test.sh: installing openssl" >&2
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssl >/dev/null
+  else
+    echo "test.sh: WARNING: no openssl and cannot install it: the TLS tests will fail" >&2
+  fi
+fi
+
 # The terminal-view test runs `calflow run` in tmux and reads its screen.
 if ! command -v tmux >/dev/null 2>&1; then
   echo "test.sh: installing tmux" >&2

@@ -295,7 +295,7 @@ fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
     let desk_log = Split::ends_well(&mut desk, "desk", 60);
     Split::ends_well(&mut sensor, "sensor", 20);
     assert!(
-        desk_log.contains("the other host's stream started again at seq 0"),
+        desk_log.contains("the other host's stream started again (its run restarted"),
         "the desk says the sensor started again: {desk_log}"
     );
     // The simulator sends the same stream again: the desk carries on without a gap.
@@ -624,5 +624,176 @@ fn a_sensor_stopped_with_ctrl_c_ends_the_desks_stream_there() {
     // Written from part of the session (the simulated one lasts ~20 s at this speed).
     let calibration = split.calibration(&desk_log);
     assert!(calibration.t[0][0].is_finite(), "{desk_log}");
+    split.assert_clean();
+}
+
+/// `openssl` in `dir`: fails the test with its stderr.
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = std::process::Command::new("openssl")
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("openssl (scripts/test.sh installs it)");
+    assert!(
+        out.status.success(),
+        "openssl {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A certificate authority `ca` in `dir` (`ca.pem`, `ca-key.pem`), made once per name.
+fn certificate_authority(dir: &Path, ca: &str) {
+    if dir.join(format!("{ca}.pem")).exists() {
+        return;
+    }
+    openssl(
+        dir,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:P-256",
+            "-nodes",
+            "-keyout",
+            &format!("{ca}-key.pem"),
+            "-out",
+            &format!("{ca}.pem"),
+            "-days",
+            "2",
+            "-subj",
+            &format!("/CN={ca}"),
+        ],
+    );
+}
+
+/// A key and certificate for `host` (`HOST-key.pem`, `HOST-cert.pem`) signed by `ca`, for
+/// 127.0.0.1, and the Zenoh configuration (`HOST.json5`) of mutual TLS trusting `ca`.
+fn tls_host(dir: &Path, host: &str, ca: &str) {
+    certificate_authority(dir, ca);
+    let (key, cert) = (format!("{host}-key.pem"), format!("{host}-cert.pem"));
+    let request = format!("{host}.csr");
+    openssl(
+        dir,
+        &[
+            "req",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:P-256",
+            "-nodes",
+            "-keyout",
+            &key,
+            "-out",
+            &request,
+            "-subj",
+            &format!("/CN={host}"),
+        ],
+    );
+    let extensions = format!("{host}.ext");
+    std::fs::write(
+        dir.join(&extensions),
+        "subjectAltName=IP:127.0.0.1\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth,clientAuth\n",
+    )
+    .unwrap();
+    openssl(
+        dir,
+        &[
+            "x509",
+            "-req",
+            "-in",
+            &request,
+            "-CA",
+            &format!("{ca}.pem"),
+            "-CAkey",
+            &format!("{ca}-key.pem"),
+            "-CAcreateserial",
+            "-out",
+            &cert,
+            "-days",
+            "2",
+            "-extfile",
+            &extensions,
+        ],
+    );
+    let path = |name: &str| dir.join(name).display().to_string();
+    let config = format!(
+        "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: {:?}, listen_private_key: {:?}, listen_certificate: {:?}, connect_private_key: {:?}, connect_certificate: {:?}, enable_mtls: true }} }} }} }}\n",
+        path(&format!("{ca}.pem")),
+        path(&key),
+        path(&cert),
+        path(&key),
+        path(&cert),
+    );
+    std::fs::write(dir.join(format!("{host}.json5")), config).unwrap();
+}
+
+impl Split {
+    /// Both hosts meet over mutual TLS instead of TCP, the sensor's certificate signed by
+    /// the authority `sensor_ca` and the desk's by `desk_ca`, each trusting its own.
+    fn over_tls(&self, sensor_ca: &str, desk_ca: &str) {
+        tls_host(self.path(), "sensor", sensor_ca);
+        tls_host(self.path(), "desk", desk_ca);
+        let port = self.sensor_port();
+        let text = std::fs::read_to_string(&self.pipeline).unwrap();
+        let tcp = format!("\"tcp/127.0.0.1:{port}\"]");
+        assert_eq!(text.matches(&tcp).count(), 2, "{text}");
+        let text = text
+            .replacen(
+                &tcp,
+                &format!("\"tls/127.0.0.1:{port}\"]\nzenoh_config = \"sensor.json5\""),
+                1,
+            )
+            .replacen(
+                &tcp,
+                &format!("\"tls/127.0.0.1:{port}\"]\nzenoh_config = \"desk.json5\""),
+                1,
+            );
+        std::fs::write(&self.pipeline, text).unwrap();
+    }
+}
+
+/// The demo split over mutual TLS (docs/hosts.md's configuration, certificates made here):
+/// the one-host calibration.
+#[test]
+fn over_mutual_tls_the_split_calibrates_as_on_one_host() {
+    let split = Split::new("tls", 12, 0, None);
+    split.over_tls("ca", "ca");
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    let desk_log = Split::ends_well(&mut desk, "desk", 90);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
+    assert!(
+        difference <= 1e-6,
+        "over TLS vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
+    );
+    split.assert_clean();
+}
+
+/// A desk whose certificate an authority the sensor does not trust signed gets nothing: the
+/// sensor waits for a desk, and says so; Ctrl-C then stops both.
+#[test]
+fn over_tls_a_desk_the_sensor_does_not_trust_gets_nothing() {
+    let split = Split::new("tlsrogue", 13, 20, None);
+    split.over_tls("ca", "other-ca");
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    std::thread::sleep(Duration::from_secs(7));
+    sensor.signal(libc::SIGINT);
+    desk.signal(libc::SIGINT);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    let desk_log = Split::ends_well(&mut desk, "desk", 20);
+    assert!(
+        sensor_log.contains("waiting for the other host to subscribe"),
+        "the sensor waits: {sensor_log}\ndesk: {desk_log}"
+    );
+    assert!(
+        !desk_log.contains("the stream ended on the other host")
+            && !desk_log.contains("the other host's run was stopped"),
+        "nothing reached the desk: {desk_log}"
+    );
     split.assert_clean();
 }

@@ -22,7 +22,7 @@
 //! with the record's type name as its attachment, checked on arrival; the end of a stream is
 //! an empty payload with the attachment `end`.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::rc::Rc;
 use std::time::{Duration, Instant};
@@ -73,6 +73,15 @@ const REPLAY_WAIT: Duration = Duration::from_secs(5);
 /// How long an export takes a request for what it has just sent again as the same request
 /// asked again.
 const ANSWERED: Duration = Duration::from_secs(2);
+/// The request an import puts once it has taken the end of its stream: the export, which
+/// stays until then (or [`LINGER`]), may go.
+const END_TAKEN: u64 = u64::MAX;
+/// How far beyond its checkpoint a restarted import may have published before it crashed:
+/// the driver saves at least every this many records.
+const UNSAVED: u64 = super::checkpoint::RECORDS as u64 + super::port::Qos::MAX_BATCH as u64;
+/// How far back a restarted export reads again, of a sample stream, what it had put: what
+/// was in flight when it was killed, which its local writer still keeps.
+const IN_FLIGHT: u64 = 4096;
 /// How often a bridge that waits on its exports' inputs looks whether an import has received
 /// a batch or a tap someone reads has records: neither wakes that wait. A bridge with
 /// imports alone waits for their batches instead, and one with neither looks every [`LOOK`].
@@ -81,8 +90,6 @@ const POLL: Duration = Duration::from_millis(1);
 const LINGER: Duration = Duration::from_secs(10);
 /// How long a put blocked by a slow other host may wait before Zenoh closes the link.
 const BLOCKED_PUT_LIMIT: Duration = Duration::from_secs(60);
-/// Batches an export holds while the other host has not subscribed.
-const HOLD: usize = 64;
 /// Batches an import holds that the bridge has not taken yet (as Zenoh's FIFO handler).
 const IMPORT_QUEUE: usize = 256;
 /// How long an export waits for the other host before it says so.
@@ -150,10 +157,11 @@ trait Export {
     fn listener(&self) -> Rc<InputEvents>;
     /// Puts what its input holds on Zenoh; whether it is done (ended and let go of).
     fn forward(&mut self) -> anyhow::Result<bool>;
-    /// The run stops: puts what it holds and a [`STOPPED`] end, if the other host listens.
+    /// The run stops: puts what its input holds and a [`STOPPED`] end, if the other host
+    /// listens.
     fn stop(&mut self) -> anyhow::Result<()>;
-    /// Whether the other host's import still subscribes.
-    fn matched(&self) -> anyhow::Result<bool>;
+    /// Whether the other host's import has taken the end (or never listened).
+    fn taken(&mut self) -> anyhow::Result<bool>;
     fn next_seq(&self) -> Option<u64>;
     fn counters(&self) -> PortCounters;
     fn link(&self) -> Link;
@@ -165,6 +173,8 @@ trait Import {
     fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool>;
     /// Where it stands, for a restarted bridge to ask from.
     fn state(&self) -> ImportState;
+    /// Whether it ended since last asked (its state then is saved at once).
+    fn ended_unsaved(&mut self) -> bool;
     fn output(&self) -> &dyn OutputPort;
     fn counters(&self) -> PortCounters;
     fn link(&self) -> Link;
@@ -177,33 +187,36 @@ struct ExportEdge<T: Record> {
     peer: String,
     input: Input<T>,
     publisher: Publisher<'static>,
-    /// Batches read and not yet put: the input is read even while the other host has not
-    /// subscribed, since a writer gives up a reader that never reads; once this holds
-    /// [`HOLD`] batches it is not read, and the writer waits.
-    pending: VecDeque<Vec<T>>,
+    /// The first record read while the other host did not subscribe, and not sent since (it
+    /// is kept, and sent when the other host asks): where a restarted bridge resumes.
+    unsent_from: Option<u64>,
     /// Since when the other host has not subscribed, and whether that was said.
     alone_since: Option<(Instant, bool)>,
     /// The end, once put.
     end: Option<PutEnd>,
     /// Records put on Zenoh.
     sent: u64,
-    /// The last records put, for the other host to ask for again, and its requests (the
-    /// sequence number each asks from) with their subscriber.
+    /// The last records read, put or not, for the other host to ask for (again), and its
+    /// requests (the sequence number each asks from) with their subscriber.
     recent: Recent<T>,
     requests: Receiver<u64>,
     _requests: Subscriber<()>,
     /// The last request answered, and when.
     served: Option<(u64, Instant)>,
-    /// This host's run (its launcher's pid), in every batch: a restarted run on this host is
-    /// then told from this one by the other host, whatever its numbers.
-    run: u32,
+    /// This host's run, in every batch: a restarted run on this host is then told from this
+    /// one by the other host, whatever its numbers.
+    run: String,
 }
 
-/// An end an export has put: when, with which count, and which kind ([`END`] or [`STOPPED`]).
+/// An end an export has put: when, with which count, and which kind ([`END`] or [`STOPPED`]);
+/// whether the import took it, and whether it subscribed when last looked (one that comes
+/// back, after the link broke, is sent the end again).
 struct PutEnd {
     at: Instant,
     count: u64,
     kind: &'static [u8],
+    taken: bool,
+    matched: bool,
 }
 
 impl<T: Record> ExportEdge<T> {
@@ -213,7 +226,13 @@ impl<T: Record> ExportEdge<T> {
     /// request for what was just sent again is the same import asking again while the answer
     /// is on its way: not answered twice.
     fn serve_replays(&mut self) -> anyhow::Result<()> {
-        let Some(from) = self.requests.try_iter().min() else {
+        let requests: Vec<u64> = self.requests.try_iter().collect();
+        if requests.contains(&END_TAKEN) {
+            if let Some(end) = &mut self.end {
+                end.taken = true;
+            }
+        }
+        let Some(from) = requests.into_iter().filter(|&r| r != END_TAKEN).min() else {
             return Ok(());
         };
         if self
@@ -223,6 +242,9 @@ impl<T: Record> ExportEdge<T> {
             return Ok(());
         }
         self.served = Some((from, Instant::now()));
+        if self.unsent_from.is_some_and(|unsent| from <= unsent) {
+            self.unsent_from = None;
+        }
         let records = self.recent.since(from);
         // What is sent again starts where this export's keeping does, or, with nothing kept
         // from there, where its next record will.
@@ -247,7 +269,7 @@ impl<T: Record> ExportEdge<T> {
         }
         let marker = [from.to_le_bytes(), first.to_le_bytes()].concat();
         self.put(&marker, REPLAY)?;
-        let again = batch_tag::<T>(self.run, true);
+        let again = batch_tag::<T>(&self.run, true);
         for batch in batches(&records) {
             self.put(as_bytes(batch), again.as_bytes())?;
         }
@@ -269,20 +291,43 @@ impl<T: Record> ExportEdge<T> {
             at: Instant::now(),
             count,
             kind,
+            taken: false,
+            matched: true,
         });
         Ok(())
     }
 
-    /// Puts every batch held, keeping it for a replay.
-    fn flush(&mut self) -> anyhow::Result<()> {
-        let tag = batch_tag::<T>(self.run, false);
-        while let Some(batch) = self.pending.front() {
-            self.put(as_bytes(batch), tag.as_bytes())?;
-            self.sent += batch.len() as u64;
-            let batch = self.pending.pop_front().expect("the batch just put");
-            self.recent.keep(&batch);
-        }
-        Ok(())
+    /// Reads what the input holds: each batch is put if `put` (the other host subscribes),
+    /// and kept for a replay either way. The input is read even while the other host has not
+    /// subscribed, since a writer gives up a reader that never reads: the other host's import
+    /// asks for what it missed when it subscribes, as far as this keeps it.
+    fn take_input(&mut self, put: bool) -> anyhow::Result<()> {
+        let tag = batch_tag::<T>(&self.run, false);
+        let Self {
+            input,
+            publisher,
+            key,
+            recent,
+            sent,
+            unsent_from,
+            ..
+        } = self;
+        let mut failed = None;
+        input.drain(|batch, _lost| {
+            if failed.is_some() {
+                return;
+            }
+            if put {
+                match put_on(publisher, key, as_bytes(batch), tag.as_bytes()) {
+                    Ok(()) => *sent += batch.len() as u64,
+                    Err(e) => failed = Some(e),
+                }
+            } else if let Some(first) = batch.first() {
+                unsent_from.get_or_insert(first.seq());
+            }
+            recent.keep(batch);
+        })?;
+        failed.map_or(Ok(()), Err)
     }
 
     /// Whether the other host's import subscribes now.
@@ -295,12 +340,21 @@ impl<T: Record> ExportEdge<T> {
     }
 
     fn put(&self, payload: &[u8], attachment: &[u8]) -> anyhow::Result<()> {
-        self.publisher
-            .put(payload)
-            .attachment(attachment)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("{}: cannot send: {e}", self.key))
+        put_on(&self.publisher, &self.key, payload, attachment)
     }
+}
+
+fn put_on(
+    publisher: &Publisher<'static>,
+    key: &str,
+    payload: &[u8],
+    attachment: &[u8],
+) -> anyhow::Result<()> {
+    publisher
+        .put(payload)
+        .attachment(attachment)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{key}: cannot send: {e}"))
 }
 
 impl<T: Record> Export for ExportEdge<T> {
@@ -310,20 +364,25 @@ impl<T: Record> Export for ExportEdge<T> {
 
     fn forward(&mut self) -> anyhow::Result<bool> {
         self.serve_replays()?;
-        if let Some(end) = &self.end {
-            return Ok(!self.matched()? || end.at.elapsed() > LINGER);
+        if self.end.is_some() {
+            // Stays until the import says it took the end: one that lost it (the link broke,
+            // its bridge restarted) asks again, or is sent it again when it comes back.
+            let matched = self.matched()?;
+            let end = self.end.as_mut().expect("the end was put");
+            let back = matched && !end.matched;
+            end.matched = matched;
+            let (count, kind) = (end.count, end.kind);
+            let done = end.taken || end.at.elapsed() > LINGER;
+            if back && !done {
+                self.put(&count.to_le_bytes(), kind)?;
+            }
+            return Ok(done);
         }
-        if self.pending.len() < HOLD {
-            let pending = &mut self.pending;
-            self.input
-                .drain(|batch, _lost| pending.push_back(batch.to_vec()))?;
-        } else {
-            // Left in the input, so that the writer waits; their notifications are taken,
-            // or they would wake the bridge at once after every wait (a core spent waiting).
-            self.input.hold_notifications()?;
-        }
-        // Looked at before every send: what is put while nobody subscribes is lost.
-        if !self.matched()? {
+        // Looked at before every send: what is put while nobody subscribes is lost (and asked
+        // for again when the other host subscribes).
+        let matched = self.matched()?;
+        self.take_input(matched)?;
+        if !matched {
             let (since, said) = self.alone_since.get_or_insert((Instant::now(), false));
             if !*said && since.elapsed() > WAITING {
                 *said = true;
@@ -337,7 +396,6 @@ impl<T: Record> Export for ExportEdge<T> {
         if self.alone_since.take().is_some_and(|(_, said)| said) {
             tracing::info!(key = %self.key, "the other host subscribed");
         }
-        self.flush()?;
         if self.input.ended() {
             // The writer's count: records it sent that never reached this input are a gap
             // at the end of the stream on the other host too.
@@ -350,18 +408,27 @@ impl<T: Record> Export for ExportEdge<T> {
         if self.end.is_some() || !self.matched()? {
             return Ok(());
         }
-        self.flush()?;
+        self.serve_replays()?;
+        self.take_input(true)?;
         self.put_end(STOPPED)
     }
 
-    fn matched(&self) -> anyhow::Result<bool> {
-        ExportEdge::matched(self)
+    fn taken(&mut self) -> anyhow::Result<bool> {
+        self.serve_replays()?;
+        Ok(self.end.as_ref().is_none_or(|end| end.taken))
     }
 
     fn next_seq(&self) -> Option<u64> {
-        match self.pending.front().and_then(|b| b.first()) {
-            Some(first) => Some(first.seq()),
-            None => self.input.next_seq(),
+        // A sample stream resumes a little before what it read: what was put last may have
+        // been lost with the bridge, and the writer here still keeps it.
+        let back = match T::DELIVERY.replay {
+            0 => 0,
+            kept => IN_FLIGHT.min(kept as u64 / 2),
+        };
+        let read = self.input.next_seq().map(|next| next.saturating_sub(back));
+        match (self.unsent_from, read) {
+            (Some(unsent), Some(read)) => Some(unsent.min(read)),
+            (unsent, read) => unsent.or(read),
         }
     }
 
@@ -393,9 +460,24 @@ pub fn record_tag<T: Record>() -> String {
     format!("{}/{}", T::TYPE_NAME, std::mem::size_of::<T>())
 }
 
+/// The id of this host's run: its launcher's pid and start time (a pid alone repeats: a
+/// launcher in a container is pid 1 every time).
+fn run_id() -> String {
+    let launcher = std::os::unix::process::parent_id();
+    // The 22nd field of /proc/PID/stat, after the command's parenthesis.
+    let started = std::fs::read_to_string(format!("/proc/{launcher}/stat"))
+        .ok()
+        .and_then(|stat| {
+            let after = stat.rsplit_once(')')?.1.to_string();
+            after.split_whitespace().nth(19).map(str::to_string)
+        })
+        .unwrap_or_default();
+    format!("{launcher}.{started}")
+}
+
 /// The attachment of a batch an export puts: [`record_tag`], the id of the sending host's
 /// run, and ` again` when it is sent again in answer to a request.
-fn batch_tag<T: Record>(run: u32, again: bool) -> String {
+fn batch_tag<T: Record>(run: &str, again: bool) -> String {
     format!(
         "{} {run}{}",
         record_tag::<T>(),
@@ -405,14 +487,14 @@ fn batch_tag<T: Record>(run: u32, again: bool) -> String {
 
 /// The run and whether it is sent again, of a batch's attachment; none if it is no batch of
 /// `T`.
-fn parse_batch_tag<T: Record>(tag: &[u8]) -> Option<(u32, bool)> {
+fn parse_batch_tag<T: Record>(tag: &[u8]) -> Option<(String, bool)> {
     let tag = std::str::from_utf8(tag).ok()?;
     let rest = tag.strip_prefix(&record_tag::<T>())?.strip_prefix(' ')?;
     let (run, again) = match rest.strip_suffix(" again") {
         Some(run) => (run, true),
         None => (rest, false),
     };
-    Some((run.parse().ok()?, again))
+    (!run.is_empty() && !run.contains(' ')).then(|| (run.to_string(), again))
 }
 
 /// A stream offered to remote taps, of whatever record type.
@@ -509,7 +591,12 @@ struct ImportEdge<T: Record> {
     /// The last record published here.
     last: Option<T>,
     /// The other host's run whose stream is published here.
-    run: Option<u32>,
+    run: Option<String>,
+    /// Restarted, the number below which it may have published before it crashed (its
+    /// checkpoint lags): a stream that breaks there must break beyond it for the readers.
+    unsaved_until: u64,
+    /// An import ended since the last look: its checkpoint is saved now.
+    ended_unsaved: bool,
     /// A restarted run on the other host, while it has not caught up.
     restart: Option<Restart>,
     catch_up: CatchUp<T>,
@@ -519,8 +606,12 @@ struct ImportEdge<T: Record> {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 struct ImportState {
     next_seq: u64,
-    run: Option<u32>,
+    run: Option<String>,
     ended: bool,
+    /// The last record published, as its bytes: a restarted import can then tell the same
+    /// stream again from another.
+    #[serde(default)]
+    last: Option<Vec<u8>>,
 }
 
 /// The end of a stream as it came: the writer's count, and whether the other host's run was
@@ -539,7 +630,7 @@ struct CatchUp<T: Record> {
     asked: Option<Asked>,
     /// What arrived live while asking, batch by batch with the run that sent it; how many
     /// records, since when; and the end, if it came.
-    held: Vec<(u32, Vec<T>)>,
+    held: Vec<(String, Vec<T>)>,
     held_records: usize,
     held_since: Option<Instant>,
     held_end: Option<EndOf>,
@@ -549,8 +640,9 @@ struct Asked {
     from: u64,
     /// When the request was first put, and last (none yet: at the next look).
     sent: Option<(Instant, Instant)>,
-    /// Its answer has begun (a [`REPLAY`] from no later than asked).
-    answered: bool,
+    /// Its answer has begun (a [`REPLAY`] from no later than asked), and when the last of it
+    /// came: an answer that stops coming (the link broke) is asked for again.
+    answered: Option<Instant>,
 }
 
 impl<T: Record> CatchUp<T> {
@@ -559,7 +651,7 @@ impl<T: Record> CatchUp<T> {
             asked: Some(Asked {
                 from,
                 sent: None,
-                answered: false,
+                answered: None,
             }),
             held: Vec::new(),
             held_records: 0,
@@ -572,11 +664,11 @@ impl<T: Record> CatchUp<T> {
         self.asked = Some(Asked {
             from,
             sent: None,
-            answered: false,
+            answered: None,
         });
     }
 
-    fn hold(&mut self, run: u32, records: Vec<T>) {
+    fn hold(&mut self, run: String, records: Vec<T>) {
         self.held_since.get_or_insert_with(Instant::now);
         self.held_records += records.len();
         self.held.push((run, records));
@@ -594,20 +686,31 @@ impl<T: Record> CatchUp<T> {
 }
 
 impl<T: Record> ImportEdge<T> {
-    /// Puts the request, again every [`ASK_AGAIN`] while its answer has not begun (a request
-    /// put before the export's subscription reached this host is lost). [`REPLAY_WAIT`] after
-    /// it began to hold, or after its first request while nothing came, it goes on with what
-    /// it holds: a hole then reaches the readers here as a gap. Whether the stream ended.
+    /// Puts the request, again every [`ASK_AGAIN`] while no answer has begun (a request put
+    /// before the export's subscription reached this host is lost), and from where it stands
+    /// when an answer stops coming. It waits while the export is away (it may come back, or
+    /// its run start again); [`REPLAY_WAIT`] after the last sign of the answer, or once it
+    /// holds what the export would keep, it goes on with what it holds: a hole then reaches
+    /// the readers here as a gap. Whether the stream ended.
     fn ask(&mut self) -> anyhow::Result<bool> {
         let (Some(requests), Some(asked)) = (&self.requests, &mut self.catch_up.asked) else {
             return Ok(false);
         };
-        let waiting_since = self
-            .catch_up
-            .held_since
-            .or(asked.sent.map(|(first, _)| first));
+        let heard = requests
+            .matching_status()
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", self.replay_key))?
+            .matching();
+        let since = [
+            self.catch_up.held_since,
+            asked.sent.map(|(first, _)| first),
+            asked.answered,
+        ]
+        .into_iter()
+        .flatten()
+        .max();
         let too_many = self.catch_up.held_records > CatchUp::<T>::hold_limit();
-        if too_many || waiting_since.is_some_and(|at| at.elapsed() > REPLAY_WAIT) {
+        if too_many || (heard && since.is_some_and(|at| at.elapsed() > REPLAY_WAIT)) {
             let from = asked.from;
             if self.catch_up.held_records > 0 || self.catch_up.held_end.is_some() {
                 tracing::warn!(
@@ -617,7 +720,15 @@ impl<T: Record> ImportEdge<T> {
             }
             return self.caught_up();
         }
-        if !asked.answered
+        if asked.answered.is_some_and(|at| at.elapsed() >= ASK_AGAIN) {
+            // The answer stopped before its end: the rest is asked for.
+            *asked = Asked {
+                from: self.next_seq,
+                sent: None,
+                answered: None,
+            };
+        }
+        if asked.answered.is_none()
             && asked
                 .sent
                 .is_none_or(|(_, last)| last.elapsed() >= ASK_AGAIN)
@@ -649,11 +760,11 @@ impl<T: Record> ImportEdge<T> {
             .catch_up
             .asked
             .as_mut()
-            .filter(|a| !a.answered && from <= a.from)
+            .filter(|a| a.answered.is_none() && from <= a.from)
         else {
             return;
         };
-        asked.answered = true;
+        asked.answered = Some(Instant::now());
         if first > asked.from {
             tracing::warn!(
                 key = %self.key,
@@ -676,7 +787,7 @@ impl<T: Record> ImportEdge<T> {
         let held = std::mem::take(&mut catch_up.held);
         let end = catch_up.held_end.take();
         for (run, records) in held {
-            self.publish(run, records)?;
+            self.publish(&run, records)?;
         }
         match end {
             Some(end) => {
@@ -690,15 +801,27 @@ impl<T: Record> ImportEdge<T> {
     /// A batch that came live: held while a replay is awaited; a hole before it in the
     /// numbering of the run published here is asked for (and the batch held). Whether it is
     /// to be published now (else it was held).
-    fn admit_live(&mut self, run: u32, records: Vec<T>) -> Option<Vec<T>> {
+    fn admit_live(&mut self, run: String, records: Vec<T>) -> Option<(String, Vec<T>)> {
         if self.catch_up.asked.is_some() {
             self.catch_up.hold(run, records);
             return None;
         }
         let first = records.first()?.seq();
-        let hole = self.run == Some(run) && self.restart.is_none() && first > self.next_seq;
+        let new_run = self.run.as_ref().is_some_and(|r| *r != run)
+            && self.restart.as_ref().is_none_or(|r| r.run != run)
+            && self.next_seq > 0;
+        if new_run {
+            // What it sent before this batch may not have reached this host (its export
+            // keeps what it read before it saw this import): asked for from the record that
+            // tells whether it is the same stream again.
+            self.catch_up.ask_from(self.next_seq - 1);
+            self.catch_up.hold(run, records);
+            return None;
+        }
+        let hole =
+            self.run.as_ref() == Some(&run) && self.restart.is_none() && first > self.next_seq;
         if !hole {
-            return Some(records);
+            return Some((run, records));
         }
         tracing::warn!(
             key = %self.key,
@@ -740,44 +863,63 @@ impl<T: Record> ImportEdge<T> {
     /// seed) or another (a live sensor): then the first new record is dropped too, so that
     /// the readers here see a gap where the stream breaks, and no motion is integrated across
     /// it. A break in the numbering starts a batch of its own, so that readers see the gap.
-    fn publish(&mut self, run: u32, mut records: Vec<T>) -> anyhow::Result<()> {
+    fn publish(&mut self, run: &str, mut records: Vec<T>) -> anyhow::Result<()> {
         let Some(first) = records.first().map(Record::seq) else {
             return Ok(());
         };
         let next = self.next_seq;
-        if self.run != Some(run) {
+        let restarting = self.restart.as_ref().is_some_and(|r| r.run == run);
+        let published = self.run.as_deref() == Some(run);
+        if !restarting && !published {
             if self.run.is_some() && next > 0 {
                 tracing::warn!(
                     key = %self.key,
-                    "the other host's stream started again at seq {first} (its run restarted): its records numbered below {next} are dropped, this host had records of those numbers"
+                    "the other host's stream started again (its run restarted; its first batch here is seq {first}): its records numbered below {next} are dropped, this host had records of those numbers"
                 );
-                self.restart = Some(Restart::default());
+                self.restart = Some(Restart {
+                    run: run.to_string(),
+                    ..Restart::default()
+                });
+            } else {
+                self.run = Some(run.to_string());
             }
-            self.run = Some(run);
         }
-        if let Some(restart) = &mut self.restart {
-            if let Some(again) = records.iter().find(|r| r.seq() + 1 == next) {
-                restart.same = self
-                    .last
-                    .is_some_and(|last| as_bytes(&[last]) == as_bytes(&[*again]));
-            }
-            let before = records.len();
-            records.retain(|r| r.seq() >= next);
-            restart.dropped += (before - records.len()) as u64;
-            if !records.is_empty() {
-                let restart = self.restart.take().expect("a restart is under way");
-                if !restart.same {
-                    records.remove(0);
+        match &mut self.restart {
+            Some(restart) if restart.run == run => {
+                if let Some(again) = records.iter().find(|r| r.seq() + 1 == next) {
+                    restart.same = self
+                        .last
+                        .is_some_and(|last| as_bytes(&[last]) == as_bytes(&[*again]));
                 }
-                tracing::warn!(
-                    key = %self.key,
-                    "the other host's restarted stream caught up at seq {next}: {} of its records were dropped{}",
-                    restart.dropped + u64::from(!restart.same),
-                    if restart.same { ", the same as this host had" } else { "; it is not the stream this host had, so it goes on after a gap" }
-                );
+                let before = records.len();
+                records.retain(|r| r.seq() >= next);
+                restart.dropped += (before - records.len()) as u64;
+                if !records.is_empty() {
+                    let restart = self.restart.take().expect("a restart is under way");
+                    let mut dropped = restart.dropped;
+                    if !restart.same {
+                        // Beyond whatever may have reached the readers here before this
+                        // import was restarted, else they would take the rest as the old
+                        // stream's.
+                        let beyond = next.max(self.unsaved_until) + 1;
+                        let kept = records.len();
+                        records.retain(|r| r.seq() >= beyond);
+                        dropped += (kept - records.len()) as u64;
+                    }
+                    tracing::warn!(
+                        key = %self.key,
+                        "the other host's restarted stream caught up at seq {next}: {dropped} of its records were dropped{}",
+                        if restart.same { ", the same as this host had" } else { "; it is not the stream this host had, so it goes on after a gap" }
+                    );
+                    self.run = Some(restart.run);
+                    if records.is_empty() {
+                        // Dropped to the gap: the next batch of the run goes on from here.
+                        self.next_seq = next.max(self.unsaved_until) + 1;
+                        return Ok(());
+                    }
+                }
             }
-        } else {
-            records.retain(|r| r.seq() >= next);
+            _ => records.retain(|r| r.seq() >= next),
         }
         let Some(last) = records.last().copied() else {
             return Ok(());
@@ -791,8 +933,8 @@ impl<T: Record> ImportEdge<T> {
     }
 
     /// The end of the stream, with the writer's count of records: what it sent and never came
-    /// is a gap at the end here too. Letting go tells the other host's export that the end has
-    /// arrived.
+    /// is a gap at the end here too, and so is a restarted run that ends before it caught up
+    /// (the stream broke). Letting go tells the other host's export that the end has arrived.
     fn end(&mut self, end: EndOf) {
         if end.stopped {
             tracing::warn!(
@@ -802,13 +944,26 @@ impl<T: Record> ImportEdge<T> {
         } else {
             tracing::info!(key = %self.key, "the stream ended on the other host");
         }
-        if end.count > self.next_seq {
-            self.output.resume_at(end.count);
+        let mut count = end.count;
+        if self.restart.take().is_some() {
+            tracing::warn!(
+                key = %self.key,
+                "the other host's restarted stream ended before it caught up: the stream is cut there (a gap)"
+            );
+            count = count.max(self.next_seq + 1);
+        }
+        if count > self.next_seq {
+            self.output.resume_at(count);
+            self.next_seq = count;
         }
         self.ended = true;
+        self.ended_unsaved = true;
         self.output.end();
+        if let Some(requests) = self.requests.take() {
+            // Best effort: an export that does not hear it goes after a while.
+            let _ = requests.put(END_TAKEN.to_le_bytes()).wait();
+        }
         self.subscriber = None;
-        self.requests = None;
     }
 
     fn subscribe(&mut self, session: &zenoh::Session) -> anyhow::Result<()> {
@@ -837,6 +992,8 @@ impl<T: Record> ImportEdge<T> {
 /// A restarted run on the other host, until it has caught up.
 #[derive(Default)]
 struct Restart {
+    /// The restarted run.
+    run: String,
     /// Its records dropped so far.
     dropped: u64,
     /// Its record numbered like the last one published here was that record.
@@ -855,16 +1012,18 @@ impl<T: Record> Import for ImportEdge<T> {
         if self.ended {
             return Ok(true);
         }
+        if let Some(count) = self.resumed_end.take() {
+            // Its readers may have finished already: the end is passed on whether or not
+            // they are there.
+            self.end(EndOf {
+                count,
+                stopped: false,
+            });
+            return Ok(true);
+        }
         if self.subscriber.is_none() {
             if self.output.readers() < self.readers {
                 return Ok(false);
-            }
-            if let Some(count) = self.resumed_end.take() {
-                self.end(EndOf {
-                    count,
-                    stopped: false,
-                });
-                return Ok(true);
             }
             self.subscribe(session)?;
         }
@@ -883,7 +1042,13 @@ impl<T: Record> Import for ImportEdge<T> {
                     }
                 }
                 REPLAY => self.replay_starts(&payload),
-                REPLAYED if self.catch_up.asked.as_ref().is_some_and(|a| a.answered) => {
+                REPLAYED
+                    if self
+                        .catch_up
+                        .asked
+                        .as_ref()
+                        .is_some_and(|a| a.answered.is_some()) =>
+                {
                     if self.caught_up()? {
                         return Ok(true);
                     }
@@ -909,11 +1074,16 @@ impl<T: Record> Import for ImportEdge<T> {
                     // What is sent again is published at once, in order; what it holds is
                     // dropped as had.
                     let admitted = match again {
-                        true => Some(records),
+                        true => {
+                            if let Some(asked) = &mut self.catch_up.asked {
+                                asked.answered = asked.answered.map(|_| Instant::now());
+                            }
+                            Some((run, records))
+                        }
                         false => self.admit_live(run, records),
                     };
-                    if let Some(records) = admitted {
-                        self.publish(run, records)?;
+                    if let Some((run, records)) = admitted {
+                        self.publish(&run, records)?;
                     }
                 }
             }
@@ -925,9 +1095,14 @@ impl<T: Record> Import for ImportEdge<T> {
     fn state(&self) -> ImportState {
         ImportState {
             next_seq: self.next_seq,
-            run: self.run,
+            run: self.run.clone(),
             ended: self.ended,
+            last: self.last.map(|last| as_bytes(&[last]).to_vec()),
         }
+    }
+
+    fn ended_unsaved(&mut self) -> bool {
+        std::mem::take(&mut self.ended_unsaved)
     }
 
     fn output(&self) -> &dyn OutputPort {
@@ -1067,7 +1242,7 @@ fn open_export<T: Record>(
         peer: edge.peer.clone(),
         input,
         publisher,
-        pending: VecDeque::new(),
+        unsent_from: None,
         alone_since: None,
         end: None,
         sent: 0,
@@ -1075,7 +1250,7 @@ fn open_export<T: Record>(
         requests,
         _requests: requests_subscriber,
         served: None,
-        run: std::os::unix::process::parent_id(),
+        run: run_id(),
     }))
 }
 
@@ -1110,6 +1285,13 @@ fn open_import<T: Record>(
     let mut output = Output::<T>::open(ctx.node(), pipeline, &edge.stage, &edge.port)?;
     let resumed = resumed.unwrap_or_default();
     output.resume_at(resumed.next_seq);
+    let mut last = Vec::new();
+    let last = match &resumed.last {
+        Some(bytes) => from_bytes::<T>(bytes, &mut last)
+            .ok()
+            .and_then(|()| last.first().copied()),
+        None => None,
+    };
     Ok(Box::new(ImportEdge {
         key: edge.key(pipeline),
         replay_key: edge.replay_key(pipeline),
@@ -1125,7 +1307,13 @@ fn open_import<T: Record>(
         resumed_end: resumed.ended.then_some(resumed.next_seq),
         records: Vec::new(),
         next_seq: resumed.next_seq,
-        last: None,
+        last,
+        // What it published after its last checkpoint is not known: up to this.
+        unsaved_until: match resumed.next_seq {
+            0 => 0,
+            next => next + UNSAVED,
+        },
+        ended_unsaved: false,
         run: resumed.run,
         restart: None,
         // Whatever this host missed: all of the stream, or, restarted, the rest from where
@@ -1340,8 +1528,8 @@ impl Stage for Bridging {
         let deadline = Instant::now() + STOP_LINGER;
         while Instant::now() < deadline {
             let mut taken = true;
-            for (_, export) in &self.exports {
-                taken &= !export.matched()?;
+            for (_, export) in &mut self.exports {
+                taken &= export.taken()?;
             }
             if taken {
                 break;
@@ -1349,6 +1537,14 @@ impl Stage for Bridging {
             std::thread::sleep(Duration::from_millis(10));
         }
         Ok(())
+    }
+
+    fn save_now(&mut self) -> bool {
+        let mut ended = false;
+        for (_, import) in &mut self.imports {
+            ended |= import.ended_unsaved();
+        }
+        ended
     }
 
     fn state(&mut self) -> anyhow::Result<&Checkpointed> {
@@ -1407,15 +1603,15 @@ mod tests {
     #[test]
     fn a_batch_says_its_type_its_run_and_whether_it_is_sent_again() {
         assert_eq!(
-            parse_batch_tag::<Sample>(batch_tag::<Sample>(42, false).as_bytes()),
-            Some((42, false))
+            parse_batch_tag::<Sample>(batch_tag::<Sample>("42.7", false).as_bytes()),
+            Some(("42.7".to_string(), false))
         );
         assert_eq!(
-            parse_batch_tag::<Sample>(batch_tag::<Sample>(7, true).as_bytes()),
-            Some((7, true))
+            parse_batch_tag::<Sample>(batch_tag::<Sample>("7.1", true).as_bytes()),
+            Some(("7.1".to_string(), true))
         );
         assert_eq!(
-            parse_batch_tag::<Sample>(batch_tag::<SegmentRecord>(7, false).as_bytes()),
+            parse_batch_tag::<Sample>(batch_tag::<SegmentRecord>("7.1", false).as_bytes()),
             None
         );
         assert_eq!(

@@ -23,7 +23,7 @@ const PERIOD: Duration = Duration::from_millis(500);
 /// ...and after at most this many records, so that what a restart must have replayed stays
 /// within the writers' replay rings (75k samples) even at full speed. Each save is a file
 /// written and renamed: at millions of records a second, a few hundred a second.
-const RECORDS: usize = 32768;
+pub const RECORDS: usize = 32768;
 
 /// At most this many records are sent after the last checkpoint. A live source, which cannot
 /// send again what it sent before a crash, numbers on from its checkpoint plus this after a

@@ -125,6 +125,12 @@ pub trait Stage: Sized {
     /// file flushes it here).
     fn state(&mut self) -> anyhow::Result<&Self::State>;
 
+    /// Whether its state changed in a way a restart must not miss, though no record moved
+    /// (a bridge's import whose stream ended): then it is saved after this step.
+    fn save_now(&mut self) -> bool {
+        false
+    }
+
     /// The outputs, for the driver to serve, end and linger on.
     fn outputs(&self) -> Vec<&dyn OutputPort>;
 
@@ -292,7 +298,7 @@ pub fn drive<S: Stage>(
         };
         let stats = stage.stats();
         let total = stats.records_in + stats.records_out;
-        if checkpoint.due((total - processed) as usize) {
+        if checkpoint.due((total - processed) as usize) | stage.save_now() {
             checkpoint.save(stage.state()?)?;
         }
         processed = total;

@@ -62,8 +62,6 @@ pub struct Input<T: Record> {
     /// until the writer reads it.
     replay_request: RefCell<Option<Publisher<ipc::Service, u64, ()>>>,
     ended: Cell<bool>,
-    /// Markers of notifications taken by [`Input::hold_notifications`], for the next drain.
-    held: Cell<Markers>,
     /// A pipeline edge's reader (not a tap's).
     lossless: bool,
     _record: PhantomData<T>,
@@ -128,7 +126,6 @@ impl<T: Record> Input<T> {
             replay_request: RefCell::new(None),
             writer_gone: Cell::new(false),
             ended: Cell::new(false),
-            held: Cell::new(Markers::default()),
             lossless: flavour == Flavour::Lossless,
             _record: PhantomData,
         })
@@ -255,7 +252,7 @@ impl<T: Record> Input<T> {
         if self.events.quiet.get() && !self.writer_gone.get() {
             return Ok(Markers::default());
         }
-        let mut markers = self.held.take();
+        let mut markers = Markers::default();
         self.take_notifications(&mut markers)?;
         // Data sent before the end marker is already in our buffer, so draining after seeing
         // the marker loses nothing.
@@ -273,16 +270,6 @@ impl<T: Record> Input<T> {
             }
         }
         Ok(markers)
-    }
-
-    /// Takes the pending notifications without reading what they announce, their markers
-    /// kept for the next drain. A reader that holds back (a bridge while the other host is
-    /// away) would otherwise be woken by them at once after every wait.
-    pub fn hold_notifications(&self) -> Result<(), ReceiveError> {
-        let mut held = self.held.take();
-        let taken = self.take_notifications(&mut held);
-        self.held.set(held);
-        taken
     }
 
     fn take_notifications(&self, markers: &mut Markers) -> Result<(), ReceiveError> {
