@@ -797,3 +797,28 @@ fn over_tls_a_desk_the_sensor_does_not_trust_gets_nothing() {
     );
     split.assert_clean();
 }
+
+/// kill -9 of the sensor's bridge mid-run: its successor reads the samples again from a
+/// little before its checkpoint (what was in flight is sent again), and the desk ends with
+/// the one-host calibration.
+#[test]
+fn a_sensor_bridge_killed_mid_run_loses_nothing() {
+    let split = Split::new("sensorbridge", 14, 20, None);
+    let one_host = split.one_host();
+    let mut sensor = split.start("sensor");
+    let mut desk = split.start("desk");
+    std::thread::sleep(Duration::from_secs(2));
+    kill_stage(&sensor, BRIDGE);
+    let desk_log = Split::ends_well(&mut desk, "desk", 60);
+    let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
+    assert!(
+        sensor_log.contains("resuming from the checkpoint"),
+        "the sensor's bridge was restarted: {sensor_log}"
+    );
+    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
+    assert!(
+        difference <= 1e-6,
+        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
+    );
+    split.assert_clean();
+}
