@@ -166,6 +166,15 @@ impl Split {
         log
     }
 
+    /// The desk's calibration is `one_host`'s (largest difference ≤ 1e-6); `what` the run.
+    fn assert_one_host(&self, one_host: &CalibrationFile, what: &str, desk: &str, sensor: &str) {
+        let difference = largest_difference(&self.calibration(desk), one_host);
+        assert!(
+            difference <= 1e-6,
+            "{what} vs one host: {difference:e}\ndesk: {desk}\nsensor: {sensor}"
+        );
+    }
+
     /// Nothing left in either host's domain, nor in the default one.
     fn assert_clean(&self) {
         for host in ["sensor", "desk"] {
@@ -193,6 +202,20 @@ fn one_host(dir: &Path, seed: u32) -> CalibrationFile {
     CalibrationFile::load(&dir.join(format!("{single}-calibration.json"))).unwrap()
 }
 
+/// kill -9 of a host's launcher (`what`); returns once its stages have died with it.
+fn kill_launcher(run: &mut Running, what: &str) {
+    let stages = children_of(run.pid());
+    assert!(!stages.is_empty(), "the {what}'s stages run");
+    run.signal(libc::SIGKILL);
+    assert!(run.wait_timeout(Duration::from_secs(5)).is_some());
+    assert!(
+        eventually(Duration::from_secs(10), || stages
+            .iter()
+            .all(|&p| !alive(p))),
+        "the {what}'s stages die with their launcher"
+    );
+}
+
 fn largest_difference(a: &CalibrationFile, b: &CalibrationFile) -> f64 {
     let mut d: f64 = 0.0;
     for i in 0..3 {
@@ -213,11 +236,7 @@ fn the_demo_split_over_zenoh_calibrates_as_on_one_host() {
     let mut desk = split.start("desk");
     let desk_log = Split::ends_well(&mut desk, "desk", 90);
     let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(
-        difference <= 1e-6,
-        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
-    );
+    split.assert_one_host(&one_host, "split", &desk_log, &sensor_log);
     split.assert_clean();
 }
 
@@ -276,16 +295,7 @@ fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
     let mut desk = split.start("desk");
     // Mid-run: the session takes ~5 s at this speed.
     std::thread::sleep(Duration::from_secs(2));
-    let stages = children_of(sensor.pid());
-    assert!(!stages.is_empty(), "the sensor's stages run");
-    sensor.signal(libc::SIGKILL);
-    assert!(sensor.wait_timeout(Duration::from_secs(5)).is_some());
-    assert!(
-        eventually(Duration::from_secs(10), || stages
-            .iter()
-            .all(|&p| !alive(p))),
-        "the sensor's stages die with their launcher"
-    );
+    kill_launcher(&mut sensor, "sensor");
     assert!(
         desk.child.try_wait().unwrap().is_none(),
         "the desk keeps running"
@@ -303,11 +313,7 @@ fn a_sensor_killed_and_started_again_leaves_the_desk_running_to_the_end() {
         desk_log.contains("the same as this host had"),
         "the desk finds the restarted stream the same: {desk_log}"
     );
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(
-        difference <= 1e-6,
-        "split vs one host: {difference:e}\ndesk: {desk_log}"
-    );
+    split.assert_one_host(&one_host, "split", &desk_log, "");
     split.assert_clean();
 }
 
@@ -473,9 +479,9 @@ fn a_station_of_four_sensors_reports_to_one_desk() {
     assert_clean(&name);
 }
 
-/// The sensor's run started long before the desk's: its bridge holds what it has read while
-/// the desk is away, without spending a core on waiting, and once the desk comes the whole
-/// session reaches it: the one-host calibration.
+/// The sensor's run started long before the desk's: its bridge keeps what it reads while the
+/// desk is away, without spending a core on waiting, and once the desk comes and asks for it
+/// the whole session reaches it: the one-host calibration.
 #[test]
 fn a_sensor_waiting_for_its_desk_waits_idle_and_loses_nothing() {
     let split = Split::new("early", 6, 20, None);
@@ -490,8 +496,8 @@ fn a_sensor_waiting_for_its_desk_waits_idle_and_loses_nothing() {
         "the sensor's bridge runs"
     );
     let bridge = bridge.unwrap();
-    // Its hold fills in a fraction of a second and the simulator then waits on it, each
-    // batch up to 5 s before it goes on without the bridge: the desk comes well before.
+    // It keeps what it reads while the desk is away (4 MiB: the whole session), and the
+    // desk asks for it when it comes.
     std::thread::sleep(Duration::from_millis(500));
     let before = cpu_ticks(bridge);
     std::thread::sleep(Duration::from_millis(1500));
@@ -504,8 +510,7 @@ fn a_sensor_waiting_for_its_desk_waits_idle_and_loses_nothing() {
     let mut desk = split.start("desk");
     let desk_log = Split::ends_well(&mut desk, "desk", 90);
     Split::ends_well(&mut sensor, "sensor", 20);
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(difference <= 1e-6, "{difference:e}\ndesk: {desk_log}");
+    split.assert_one_host(&one_host, "a sensor before its desk", &desk_log, "");
     split.assert_clean();
 }
 
@@ -527,11 +532,7 @@ fn a_desk_bridge_killed_mid_run_asks_for_what_it_missed_and_the_run_goes_on() {
             && sensor_log.contains("the other host asked for the stream again from seq"),
         "the restarted bridge asks for the rest, the sensor sends it: {desk_log}\nsensor: {sensor_log}"
     );
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(
-        difference <= 1e-6,
-        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
-    );
+    split.assert_one_host(&one_host, "split", &desk_log, &sensor_log);
     split.assert_clean();
 }
 
@@ -546,16 +547,7 @@ fn a_desk_run_killed_and_started_again_gets_the_whole_stream_again() {
     let mut sensor = split.start("sensor");
     let mut desk = split.start("desk");
     std::thread::sleep(Duration::from_secs(2));
-    let stages = children_of(desk.pid());
-    assert!(!stages.is_empty(), "the desk's stages run");
-    desk.signal(libc::SIGKILL);
-    assert!(desk.wait_timeout(Duration::from_secs(5)).is_some());
-    assert!(
-        eventually(Duration::from_secs(10), || stages
-            .iter()
-            .all(|&p| !alive(p))),
-        "the desk's stages die with their launcher"
-    );
+    kill_launcher(&mut desk, "desk");
     let mut desk = split.start("desk");
     let desk_log = Split::ends_well(&mut desk, "desk", 60);
     let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
@@ -563,11 +555,7 @@ fn a_desk_run_killed_and_started_again_gets_the_whole_stream_again() {
         sensor_log.contains("the other host asked for the stream again from seq 0"),
         "the new desk asks for all of it: {sensor_log}"
     );
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(
-        difference <= 1e-6,
-        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
-    );
+    split.assert_one_host(&one_host, "split", &desk_log, &sensor_log);
     split.assert_clean();
 }
 
@@ -597,11 +585,7 @@ fn a_link_broken_mid_run_is_reconnected_and_nothing_is_lost() {
             && sensor_log.contains("the other host asked for the stream again from seq"),
         "the desk asks for what the cuts lost, the sensor sends it: {desk_log}\nsensor: {sensor_log}"
     );
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(
-        difference <= 1e-6,
-        "through a broken link vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
-    );
+    split.assert_one_host(&one_host, "through a broken link", &desk_log, &sensor_log);
     split.assert_clean();
 }
 
@@ -765,11 +749,7 @@ fn over_mutual_tls_the_split_calibrates_as_on_one_host() {
     let mut desk = split.start("desk");
     let desk_log = Split::ends_well(&mut desk, "desk", 90);
     let sensor_log = Split::ends_well(&mut sensor, "sensor", 20);
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(
-        difference <= 1e-6,
-        "over TLS vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
-    );
+    split.assert_one_host(&one_host, "over TLS", &desk_log, &sensor_log);
     split.assert_clean();
 }
 
@@ -815,10 +795,6 @@ fn a_sensor_bridge_killed_mid_run_loses_nothing() {
         sensor_log.contains("resuming from the checkpoint"),
         "the sensor's bridge was restarted: {sensor_log}"
     );
-    let difference = largest_difference(&split.calibration(&desk_log), &one_host);
-    assert!(
-        difference <= 1e-6,
-        "split vs one host: {difference:e}\ndesk: {desk_log}\nsensor: {sensor_log}"
-    );
+    split.assert_one_host(&one_host, "split", &desk_log, &sensor_log);
     split.assert_clean();
 }
