@@ -364,23 +364,25 @@ impl<T: Record> Export for ExportEdge<T> {
 
     fn forward(&mut self) -> anyhow::Result<bool> {
         self.serve_replays()?;
-        if self.end.is_some() {
-            // Stays until the import says it took the end: one that lost it (the link broke,
-            // its bridge restarted) asks again, or is sent it again when it comes back.
-            let matched = self.matched()?;
-            let end = self.end.as_mut().expect("the end was put");
-            let back = matched && !end.matched;
-            end.matched = matched;
-            let (count, kind) = (end.count, end.kind);
-            let done = end.taken || end.at.elapsed() > LINGER;
-            if back && !done {
-                self.put(&count.to_le_bytes(), kind)?;
-            }
-            return Ok(done);
-        }
         // Looked at before every send: what is put while nobody subscribes is lost (and asked
         // for again when the other host subscribes).
         let matched = self.matched()?;
+        if let Some(end) = &mut self.end {
+            // Stays until the import says it took the end: one that lost it (the link broke,
+            // its bridge restarted) asks again, or is sent it again when it comes back.
+            let back = matched && !end.matched;
+            end.matched = matched;
+            let done = end.taken || end.at.elapsed() > LINGER;
+            if back && !done {
+                put_on(
+                    &self.publisher,
+                    &self.key,
+                    &end.count.to_le_bytes(),
+                    end.kind,
+                )?;
+            }
+            return Ok(done);
+        }
         self.take_input(matched)?;
         if !matched {
             let (since, said) = self.alone_since.get_or_insert((Instant::now(), false));
