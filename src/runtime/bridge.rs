@@ -203,9 +203,9 @@ struct ExportEdge<T: Record> {
     _requests: Subscriber<()>,
     /// The last request answered, and when.
     served: Option<(u64, Instant)>,
-    /// This host's run, in every batch: a restarted run on this host is then told from this
-    /// one by the other host, whatever its numbers.
-    run: String,
+    /// The attachments of its batches, live and sent again (see [`batch_tag`]), made once.
+    live_tag: String,
+    again_tag: String,
 }
 
 /// An end an export has put: when, with which count, and which kind ([`END`] or [`STOPPED`]);
@@ -226,13 +226,15 @@ impl<T: Record> ExportEdge<T> {
     /// request for what was just sent again is the same import asking again while the answer
     /// is on its way: not answered twice.
     fn serve_replays(&mut self) -> anyhow::Result<()> {
-        let requests: Vec<u64> = self.requests.try_iter().collect();
-        if requests.contains(&END_TAKEN) {
-            if let Some(end) = &mut self.end {
-                end.taken = true;
+        let mut from: Option<u64> = None;
+        for request in self.requests.try_iter() {
+            match (request, &mut self.end) {
+                (END_TAKEN, Some(end)) => end.taken = true,
+                (END_TAKEN, None) => {}
+                (request, _) => from = Some(from.map_or(request, |f| f.min(request))),
             }
         }
-        let Some(from) = requests.into_iter().filter(|&r| r != END_TAKEN).min() else {
+        let Some(from) = from else {
             return Ok(());
         };
         if self
@@ -269,7 +271,7 @@ impl<T: Record> ExportEdge<T> {
         }
         let marker = [from.to_le_bytes(), first.to_le_bytes()].concat();
         self.put(&marker, REPLAY)?;
-        let again = batch_tag::<T>(&self.run, true);
+        let again = self.again_tag.clone();
         for batch in batches(&records) {
             self.put(as_bytes(batch), again.as_bytes())?;
         }
@@ -302,8 +304,8 @@ impl<T: Record> ExportEdge<T> {
     /// subscribed, since a writer gives up a reader that never reads: the other host's import
     /// asks for what it missed when it subscribes, as far as this keeps it.
     fn take_input(&mut self, put: bool) -> anyhow::Result<()> {
-        let tag = batch_tag::<T>(&self.run, false);
         let Self {
+            live_tag: tag,
             input,
             publisher,
             key,
@@ -488,15 +490,15 @@ fn batch_tag<T: Record>(run: &str, again: bool) -> String {
 }
 
 /// The run and whether it is sent again, of a batch's attachment; none if it is no batch of
-/// `T`.
-fn parse_batch_tag<T: Record>(tag: &[u8]) -> Option<(String, bool)> {
+/// the record whose [`record_tag`] is given.
+fn parse_batch_tag<'a>(record_tag: &str, tag: &'a [u8]) -> Option<(&'a str, bool)> {
     let tag = std::str::from_utf8(tag).ok()?;
-    let rest = tag.strip_prefix(&record_tag::<T>())?.strip_prefix(' ')?;
+    let rest = tag.strip_prefix(record_tag)?.strip_prefix(' ')?;
     let (run, again) = match rest.strip_suffix(" again") {
         Some(run) => (run, true),
         None => (rest, false),
     };
-    (!run.is_empty() && !run.contains(' ')).then(|| (run.to_string(), again))
+    (!run.is_empty() && !run.contains(' ')).then_some((run, again))
 }
 
 /// A stream offered to remote taps, of whatever record type.
@@ -567,6 +569,8 @@ impl<T: Record> Tap for TapEdge<T> {
 struct ImportEdge<T: Record> {
     key: String,
     replay_key: String,
+    /// [`record_tag`], made once: every batch's attachment starts with it.
+    record_tag: String,
     /// `stage/port`, and the host of that stage.
     stream: String,
     peer: String,
@@ -649,17 +653,15 @@ struct Asked {
 
 impl<T: Record> CatchUp<T> {
     fn asking(from: u64) -> Self {
-        Self {
-            asked: Some(Asked {
-                from,
-                sent: None,
-                answered: None,
-            }),
+        let mut catch_up = Self {
+            asked: None,
             held: Vec::new(),
             held_records: 0,
             held_since: None,
             held_end: None,
-        }
+        };
+        catch_up.ask_from(from);
+        catch_up
     }
 
     fn ask_from(&mut self, from: u64) {
@@ -670,10 +672,10 @@ impl<T: Record> CatchUp<T> {
         });
     }
 
-    fn hold(&mut self, run: String, records: Vec<T>) {
+    fn hold(&mut self, run: &str, records: Vec<T>) {
         self.held_since.get_or_insert_with(Instant::now);
         self.held_records += records.len();
-        self.held.push((run, records));
+        self.held.push((run.to_string(), records));
     }
 
     fn hold_end(&mut self, end: EndOf) {
@@ -803,13 +805,13 @@ impl<T: Record> ImportEdge<T> {
     /// A batch that came live: held while a replay is awaited; a hole before it in the
     /// numbering of the run published here is asked for (and the batch held). Whether it is
     /// to be published now (else it was held).
-    fn admit_live(&mut self, run: String, records: Vec<T>) -> Option<(String, Vec<T>)> {
+    fn admit_live(&mut self, run: &str, records: Vec<T>) -> Option<Vec<T>> {
         if self.catch_up.asked.is_some() {
             self.catch_up.hold(run, records);
             return None;
         }
         let first = records.first()?.seq();
-        let new_run = self.run.as_ref().is_some_and(|r| *r != run)
+        let new_run = self.run.as_deref().is_some_and(|r| r != run)
             && self.restart.as_ref().is_none_or(|r| r.run != run)
             && self.next_seq > 0;
         if new_run {
@@ -821,9 +823,9 @@ impl<T: Record> ImportEdge<T> {
             return None;
         }
         let hole =
-            self.run.as_ref() == Some(&run) && self.restart.is_none() && first > self.next_seq;
+            self.run.as_deref() == Some(run) && self.restart.is_none() && first > self.next_seq;
         if !hole {
-            return Some((run, records));
+            return Some(records);
         }
         tracing::warn!(
             key = %self.key,
@@ -1057,12 +1059,12 @@ impl<T: Record> Import for ImportEdge<T> {
                 }
                 REPLAYED => {}
                 tag => {
-                    let (run, again) = parse_batch_tag::<T>(tag).ok_or_else(|| {
+                    let (run, again) = parse_batch_tag(&self.record_tag, tag).ok_or_else(|| {
                         anyhow::anyhow!(
                             "{}: the other host sends `{}`, this host expects `{}` (do both hosts run the same calflow and the same pipeline file?)",
                             self.key,
                             String::from_utf8_lossy(tag),
-                            record_tag::<T>()
+                            self.record_tag
                         )
                     })?;
                     from_bytes(&payload, &mut self.records).map_err(|n| {
@@ -1080,12 +1082,12 @@ impl<T: Record> Import for ImportEdge<T> {
                             if let Some(asked) = &mut self.catch_up.asked {
                                 asked.answered = asked.answered.map(|_| Instant::now());
                             }
-                            Some((run, records))
+                            Some(records)
                         }
                         false => self.admit_live(run, records),
                     };
-                    if let Some((run, records)) = admitted {
-                        self.publish(&run, records)?;
+                    if let Some(records) = admitted {
+                        self.publish(run, records)?;
                     }
                 }
             }
@@ -1225,6 +1227,9 @@ fn open_export<T: Record>(
         .congestion_control(CongestionControl::Block)
         .wait()
         .map_err(|e| anyhow::anyhow!("{key}: cannot publish: {e}"))?;
+    // A restarted run on this host is told from this one by the other host, whatever its
+    // numbers.
+    let run = run_id();
     let (ask, requests) = crossbeam_channel::bounded(16);
     let replay_key = edge.replay_key(&ctx.spec().pipeline);
     let requests_subscriber = session
@@ -1252,7 +1257,8 @@ fn open_export<T: Record>(
         requests,
         _requests: requests_subscriber,
         served: None,
-        run: run_id(),
+        live_tag: batch_tag::<T>(&run, false),
+        again_tag: batch_tag::<T>(&run, true),
     }))
 }
 
@@ -1297,6 +1303,7 @@ fn open_import<T: Record>(
     Ok(Box::new(ImportEdge {
         key: edge.key(pipeline),
         replay_key: edge.replay_key(pipeline),
+        record_tag: record_tag::<T>(),
         stream: format!("{}/{}", edge.stage, edge.port),
         peer: edge.peer.clone(),
         output,
@@ -1604,22 +1611,23 @@ mod tests {
     /// again; another type's, or a tap's, is no batch of this one.
     #[test]
     fn a_batch_says_its_type_its_run_and_whether_it_is_sent_again() {
+        let samples = record_tag::<Sample>();
         assert_eq!(
-            parse_batch_tag::<Sample>(batch_tag::<Sample>("42.7", false).as_bytes()),
-            Some(("42.7".to_string(), false))
+            parse_batch_tag(&samples, batch_tag::<Sample>("42.7", false).as_bytes()),
+            Some(("42.7", false))
         );
         assert_eq!(
-            parse_batch_tag::<Sample>(batch_tag::<Sample>("7.1", true).as_bytes()),
-            Some(("7.1".to_string(), true))
+            parse_batch_tag(&samples, batch_tag::<Sample>("7.1", true).as_bytes()),
+            Some(("7.1", true))
         );
         assert_eq!(
-            parse_batch_tag::<Sample>(batch_tag::<SegmentRecord>("7.1", false).as_bytes()),
+            parse_batch_tag(
+                &samples,
+                batch_tag::<SegmentRecord>("7.1", false).as_bytes()
+            ),
             None
         );
-        assert_eq!(
-            parse_batch_tag::<Sample>(record_tag::<Sample>().as_bytes()),
-            None
-        );
+        assert_eq!(parse_batch_tag(&samples, samples.as_bytes()), None);
     }
 
     /// Every record type a stage writes can cross.
