@@ -135,7 +135,7 @@ fn inject(run: &Running, dir: &Path, stage: &str, fault: Fault, phase: Phase) {
     let launcher = run.pid();
     let checkpoint: PathBuf = std::env::temp_dir()
         .join(format!("calflow-{}-{launcher}", run.name))
-        .join(format!("{stage}.checkpoint.json"));
+        .join(format!("{stage}.checkpoint"));
     let rows = || {
         std::fs::read_to_string(recording_so_far(&dir.join("corrected.csv")))
             .map(|t| t.lines().count().saturating_sub(1))

@@ -45,7 +45,7 @@ fn write_demo(dir: &Path) -> std::path::PathBuf {
 fn kill_and_await_resume(run: &Running, name: &str, stage: &str) {
     let checkpoint = std::env::temp_dir()
         .join(format!("calflow-{name}-{}", run.pid()))
-        .join(format!("{stage}.checkpoint.json"));
+        .join(format!("{stage}.checkpoint"));
     let modified = || {
         std::fs::metadata(&checkpoint)
             .and_then(|m| m.modified())

@@ -41,7 +41,8 @@ pub mod nan_as_null {
 
     pub fn serialize<S: Serializer>(value: &f64, serializer: S) -> Result<S::Ok, S::Error> {
         match value.is_finite() {
-            true => serializer.serialize_f64(*value),
+            // As an Option throughout: a binary form (the checkpoints') tags it.
+            true => serializer.serialize_some(value),
             false => serializer.serialize_none(),
         }
     }

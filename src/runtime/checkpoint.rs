@@ -36,13 +36,18 @@ pub enum CheckpointError {
     #[error("{0}: cannot read the checkpoint: {1}")]
     Read(PathBuf, std::io::Error),
     #[error("{0}: not a checkpoint of this stage: {1}")]
-    Parse(PathBuf, serde_json::Error),
+    Parse(PathBuf, postcard::Error),
     #[error("{0}: cannot write the checkpoint: {1}")]
     Write(PathBuf, std::io::Error),
 }
 
-/// The checkpoint file of one stage. Without a run directory (a stage started by hand) it
-/// keeps nothing.
+/// The checkpoint file of one stage, `<stage>.checkpoint` in the run directory. Without a run
+/// directory (a stage started by hand) it keeps nothing.
+///
+/// The state is kept in postcard's binary form: a stage holding a motion's samples saves
+/// hundreds of kilobytes twice a second, which as JSON text took a fifth of the detector's
+/// and two fifths of the integrator's CPU at 10 kHz; binary, a float is its eight bytes (a NaN
+/// too, which JSON cannot hold). The file is private to the run and never read by a person.
 pub struct Checkpoint<S> {
     path: Option<PathBuf>,
     saved_at: Instant,
@@ -53,7 +58,7 @@ pub struct Checkpoint<S> {
 impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
     pub(crate) fn new(run_dir: Option<&Path>, stage: &str) -> Self {
         Self {
-            path: run_dir.map(|dir| dir.join(format!("{stage}.checkpoint.json"))),
+            path: run_dir.map(|dir| dir.join(format!("{stage}.checkpoint"))),
             saved_at: Instant::now(),
             records_since: 0,
             _state: PhantomData,
@@ -66,9 +71,12 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
             return Ok(None);
         };
         let text = std::fs::read(path).map_err(|e| CheckpointError::Read(path.clone(), e))?;
-        let state =
-            serde_json::from_slice(&text).map_err(|e| CheckpointError::Parse(path.clone(), e))?;
-        Ok(Some(state))
+        let parse = |e| CheckpointError::Parse(path.clone(), e);
+        match postcard::take_from_bytes(&text).map_err(parse)? {
+            (state, []) => Ok(Some(state)),
+            // Another stage's state, or a file cut short and padded: not this one's.
+            _ => Err(parse(postcard::Error::DeserializeBadEncoding)),
+        }
     }
 
     /// Counts `records` more as read; whether a checkpoint is due. Save after the output for
@@ -87,10 +95,12 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         let Some(path) = &self.path else {
             return Ok(());
         };
-        // Streamed into the file: a state holding a motion's samples is hundreds of kilobytes
-        // of text, which as one buffer would be allocated afresh twice a second.
+        // Streamed into the file: a state holding a motion's samples is hundreds of kilobytes,
+        // which as one buffer would be allocated afresh twice a second.
         crate::io::atomic::write_unsynced_with(path, |w| {
-            serde_json::to_writer(w, state).map_err(std::io::Error::from)
+            postcard::to_io(state, w)
+                .map(|_| ())
+                .map_err(std::io::Error::other)
         })
         .map_err(|e| CheckpointError::Write(path.clone(), e))
     }
@@ -217,10 +227,28 @@ mod tests {
         assert!(checkpoint.due(RECORDS));
         checkpoint.save(&vec![1, 2]).unwrap();
         assert_eq!(checkpoint.load().unwrap(), Some(vec![1, 2]));
-        std::fs::write(dir.join("stage.checkpoint.json"), "{").unwrap();
+        std::fs::write(dir.join("stage.checkpoint"), "{").unwrap();
         let error = checkpoint.load().unwrap_err().to_string();
-        assert!(error.contains("stage.checkpoint.json"), "{error}");
+        assert!(error.contains("stage.checkpoint"), "{error}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A float comes back bit for bit, NaN included; a file with more than the state (another
+    /// stage's, or a longer one cut) is refused rather than read in part.
+    #[test]
+    fn keeps_floats_exactly_and_refuses_what_is_not_a_whole_state() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut checkpoint = Checkpoint::<(f64, f64, u64)>::new(Some(dir.path()), "stage");
+        let state = (0.1 + 0.2, f64::NAN, 7);
+        checkpoint.save(&state).unwrap();
+        let (a, nan, n) = checkpoint.load().unwrap().unwrap();
+        assert_eq!((a.to_bits(), nan.is_nan(), n), (state.0.to_bits(), true, 7));
+        let path = dir.path().join("stage.checkpoint");
+        let mut longer = std::fs::read(&path).unwrap();
+        longer.push(0);
+        std::fs::write(&path, longer).unwrap();
+        let error = checkpoint.load().unwrap_err().to_string();
+        assert!(error.contains("not a checkpoint of this stage"), "{error}");
     }
 
     #[test]

@@ -43,7 +43,9 @@ pub trait Filter {
 pub struct FilterState {
     input_next: u64,
     output_next: u64,
-    filter: serde_json::Value,
+    /// The filter's own state, as the JSON text of its [`Filter::save`]: the checkpoint's
+    /// binary form cannot hold a JSON value (which names its type as it goes).
+    filter: String,
 }
 
 /// A [`Filter`] between the input `samples` and the output `samples`.
@@ -68,7 +70,7 @@ impl<F: Filter> FilterStage<F> {
         input.resume(ctx.node(), resumed.as_ref().map(|s| s.input_next))?;
         if let Some(saved) = resumed {
             output.resume_at(saved.output_next);
-            filter.restore(saved.filter)?;
+            filter.restore(serde_json::from_str(&saved.filter)?)?;
         }
         Ok(Self {
             filter,
@@ -78,7 +80,7 @@ impl<F: Filter> FilterStage<F> {
             state: FilterState {
                 input_next: 0,
                 output_next: 0,
-                filter: serde_json::Value::Null,
+                filter: String::new(),
             },
         })
     }
@@ -130,7 +132,7 @@ impl<F: Filter> Stage for FilterStage<F> {
         self.state = FilterState {
             input_next: self.input.next_seq().unwrap_or(0),
             output_next: self.output.next_seq(),
-            filter: self.filter.save(),
+            filter: self.filter.save().to_string(),
         };
         Ok(&self.state)
     }
