@@ -76,7 +76,7 @@ fn role_relay_pub(args: &[String]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `sample` corrected by `model`: the arithmetic of `stages::correct::corrected`
+/// `sample` corrected by `model`: the arithmetic of `stages::correct::Correction::apply`
 /// (`T·e + S·(e∘e) + b`, flag CORRECTED), written here so that it is compiled into the relay's
 /// loop as `correct`'s is into its own; calling the library's across the crate boundary costs
 /// a call per sample that `correct` does not pay.

@@ -111,12 +111,14 @@ impl Model {
 
     /// The specific force for reading `e`: `T·e + S·(e∘e) + b`, at `T_ref` for a thermal
     /// model.
+    #[inline]
     pub fn apply(&self, e: &Vector3<f64>) -> Vector3<f64> {
         self.t * e + self.s * e.component_mul(e) + self.b
     }
 
     /// The model at temperature `temp`, °C, without drift: itself when it has none.
     /// A thermal model at an unknown temperature (NaN) gives NaN everywhere.
+    #[inline]
     pub fn at(&self, temp: f64) -> Model {
         let Some(drift) = self.thermal else {
             return *self;

@@ -237,10 +237,12 @@ impl Sample {
         sample
     }
 
+    #[inline]
     pub fn a(&self) -> [f64; 3] {
         [self.ax, self.ay, self.az]
     }
 
+    #[inline]
     pub fn set_a(&mut self, a: [f64; 3]) {
         [self.ax, self.ay, self.az] = a;
     }
@@ -270,6 +272,7 @@ impl Sample {
 
     /// The one GAP rule: the first sample after a hole in a stream (records lost upstream, a
     /// restarted stage) carries the flag.
+    #[inline]
     pub fn flag_gap(samples: &mut [Sample], gap: bool) {
         if let (true, Some(first)) = (gap, samples.first_mut()) {
             first.flags |= flags::GAP;

@@ -61,25 +61,15 @@ impl Keys for Config {
     }
 }
 
-/// `sample` corrected by `model`, flagged CORRECTED unless `model` is the identity (which
-/// changes nothing). A thermal model is taken at the sample's own temperature.
-pub fn corrected(model: &Model, sample: &Sample) -> Sample {
-    if *model == Model::identity() {
-        return *sample;
-    }
-    let a = model.apply_at(&nalgebra::Vector3::from(sample.a()), sample.temp);
-    let mut out = *sample;
-    out.set_a([a.x, a.y, a.z]);
-    out.flags |= flags::CORRECTED;
-    out
-}
-
 /// A calibration to apply to samples: its model and, for a thermal one, the temperatures its
 /// data covered.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Correction {
     pub model: Model,
     pub range: Option<[f64; 2]>,
+    /// Whether `model` is the identity, which changes nothing and flags nothing: known once,
+    /// not compared for every sample.
+    identity: bool,
 }
 
 /// A thermal calibration met a sample without a temperature.
@@ -92,32 +82,47 @@ pub struct NoTemperature {
 }
 
 impl Correction {
-    pub fn of_file(file: &CalibrationFile) -> Self {
+    fn new(model: Model, range: Option<[f64; 2]>) -> Self {
         Self {
-            model: file.model(),
-            range: file.thermal.as_ref().and_then(|t| t.range),
+            identity: model == Model::identity(),
+            model,
+            range,
         }
+    }
+
+    pub fn of_file(file: &CalibrationFile) -> Self {
+        Self::new(file.model(), file.thermal.as_ref().and_then(|t| t.range))
     }
 
     /// An estimator's record: its model, thermal terms included, and the temperatures its
     /// rests covered so far.
     pub fn of_record(record: &CalibrationRecord) -> Self {
-        Self {
-            model: record.model(),
-            range: record.temperature_range(),
-        }
+        Self::new(record.model(), record.temperature_range())
     }
 
-    /// `sample` (the `index`-th, from 1) corrected, see [`corrected`]; flagged
-    /// OUTSIDE_TEMPERATURE_RANGE when its temperature lies outside the calibration's range.
+    /// `sample` (the `index`-th, from 1) corrected, flagged CORRECTED unless the model is the
+    /// identity. A thermal model is taken at the sample's own temperature, and flags
+    /// OUTSIDE_TEMPERATURE_RANGE when that lies outside the calibration's range.
+    // Always inlined, the thermal part apart: called for every sample of a stream, a call
+    // returning the sample through the stack cost a quarter of `correct`'s CPU at full rate
+    // (the caller's wide loads waited for the callee's narrow stores).
+    #[inline(always)]
     pub fn apply(&self, sample: &Sample, index: u64) -> Result<Sample, NoTemperature> {
-        if self.model.thermal.is_none() {
-            return Ok(corrected(&self.model, sample));
+        if self.identity {
+            return Ok(*sample);
         }
+        if self.model.thermal.is_some() {
+            return self.apply_thermal(sample, index);
+        }
+        Ok(with_a(sample, self.model.apply(&sample.a().into())))
+    }
+
+    #[inline(never)]
+    fn apply_thermal(&self, sample: &Sample, index: u64) -> Result<Sample, NoTemperature> {
         if !sample.temp.is_finite() {
             return Err(NoTemperature { index, t: sample.t });
         }
-        let mut out = corrected(&self.model, sample);
+        let mut out = with_a(sample, self.model.at(sample.temp).apply(&sample.a().into()));
         if self.outside(sample) {
             out.flags |= flags::OUTSIDE_TEMPERATURE_RANGE;
         }
@@ -132,6 +137,18 @@ impl Correction {
             && !self
                 .range
                 .is_some_and(|[low, high]| (low..=high).contains(&sample.temp))
+    }
+}
+
+/// `sample` with the corrected reading `a`, flagged CORRECTED.
+#[inline(always)]
+fn with_a(sample: &Sample, a: nalgebra::Vector3<f64>) -> Sample {
+    Sample {
+        ax: a.x,
+        ay: a.y,
+        az: a.z,
+        flags: sample.flags | flags::CORRECTED,
+        ..*sample
     }
 }
 
