@@ -3,11 +3,14 @@
 //! keeps a replay ring for readers that restart.
 
 use std::cell::Cell;
+use std::mem::MaybeUninit;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
+use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use super::names::{lossless_name, public_name};
@@ -17,6 +20,21 @@ use super::replay::ReplayRing;
 use super::sequence::end_number;
 use super::{event, PortCounters, PortError, Qos};
 use crate::runtime::records::{PublicCopy, Record};
+
+/// A batch loaned in shared memory, to be written...
+type Loan<T> = SampleMutUninit<ipc::Service, [MaybeUninit<T>], ()>;
+/// ...and once written, to be sent.
+type Written<T> = SampleMut<ipc::Service, [T], ()>;
+
+/// Writes a batch made record by record (`make(i)` for the `i`-th).
+fn made<T: Record>(make: &impl Fn(usize) -> T) -> impl Fn(Loan<T>) -> Written<T> + '_ {
+    move |loan| loan.write_from_fn(make)
+}
+
+/// Writes a copy of `records`: one memcpy, not a call per record.
+fn copied<T: Record>(records: &[T]) -> impl Fn(Loan<T>) -> Written<T> + '_ {
+    move |loan| loan.write_from_slice(records)
+}
 
 /// One half of a stream (the lossless or the public one): publisher plus notifier.
 struct Writer<T: Record> {
@@ -56,22 +74,22 @@ impl<T: Record> Writer<T> {
         self.service.dynamic_config().number_of_subscribers() > 0
     }
 
-    /// Sends `len` records made by `make(i)`, written straight into the loaned shared memory,
-    /// and hands them once to `sent`.
+    /// Sends `len` records, written by `write` straight into the loaned shared memory (see
+    /// [`made`] and [`copied`]), and hands them once to `sent`.
     fn send_with(
         &self,
         len: usize,
-        make: &impl Fn(usize) -> T,
+        write: &impl Fn(Loan<T>) -> Written<T>,
         mut sent: impl FnMut(&[T]),
     ) -> Result<(), WriteError> {
         let deadline = Instant::now() + UNDELIVERED_TIMEOUT;
         let mut first = true;
         loop {
-            let sample = self
-                .publisher
-                .loan_slice_uninit(len)
-                .map_err(|e| WriteError::Failed(format!("{e:?}")))?
-                .write_from_fn(make);
+            let sample = write(
+                self.publisher
+                    .loan_slice_uninit(len)
+                    .map_err(|e| WriteError::Failed(format!("{e:?}")))?,
+            );
             if std::mem::take(&mut first) {
                 sent(sample.payload());
             }
@@ -244,11 +262,11 @@ impl<T: Record> Output<T> {
                     ring.keep(sent);
                 }
                 if public {
-                    public_sent = tap.send_with(sent.len(), &|i| sent[i], |_| {});
+                    public_sent = tap.send_with(sent.len(), &copied(sent), |_| {});
                 }
             };
             if lossless {
-                edge.send_with(chunk.len(), &item, pass_on)
+                edge.send_with(chunk.len(), &made(&item), pass_on)
                     .map_err(failed)?;
             } else if public || kept {
                 let made: Vec<T> = (0..chunk.len()).map(item).collect();
@@ -283,7 +301,7 @@ impl<T: Record> Output<T> {
         );
         for chunk in super::replay::batches(&records) {
             self.lossless
-                .send_with(chunk.len(), &|i| chunk[i], |_| {})
+                .send_with(chunk.len(), &copied(chunk), |_| {})
                 .map_err(|e| send_error(&self.name, e))?;
         }
         // Even an empty replay is answered: the reader then knows that everything sent before
@@ -328,7 +346,8 @@ impl<T: Record> Output<T> {
         let mut end = T::default();
         end.set_seq(end_number(self.next_seq));
         // Best effort, as the marker: without it a reader that missed the tail cannot tell.
-        if let Err(WriteError::Failed(detail)) = self.lossless.send_with(1, &|_| end, |_| {}) {
+        if let Err(WriteError::Failed(detail)) = self.lossless.send_with(1, &copied(&[end]), |_| {})
+        {
             tracing::warn!(port = %self.name, "cannot send the end record: {detail}");
         }
         self.lossless.end();

@@ -70,7 +70,9 @@ impl<T: Record> Recent<T> {
         let sent = &sent[sent.len().saturating_sub(self.capacity)..];
         let overflow = (records.len() + sent.len()).saturating_sub(self.capacity);
         records.drain(..overflow);
-        records.extend(sent.iter().copied());
+        // By reference, not `.copied()`: a slice of `Copy` records is then one memcpy (at
+        // most two, where the ring wraps), not a write per record.
+        records.extend(sent);
     }
 
     pub fn is_empty(&self) -> bool {
