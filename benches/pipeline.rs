@@ -76,25 +76,22 @@ fn role_relay_pub(args: &[String]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `sample` corrected by `model`: the arithmetic of `stages::correct::Correction::apply`
-/// (`T·e + S·(e∘e) + b`, flag CORRECTED), written here so that it is compiled into the relay's
-/// loop as `correct`'s is into its own; calling the library's across the crate boundary costs
-/// a call per sample that `correct` does not pay.
+/// `sample` corrected by `model` in place: the arithmetic of
+/// `stages::correct::Correction::correct` (`T·e + S·(e∘e) + b`, flag CORRECTED), written here
+/// so that it is compiled into the relay's loop as `correct`'s is into its own.
 #[inline(always)]
-fn corrected(model: &Model, sample: &Sample) -> Sample {
+fn correct(model: &Model, sample: &mut Sample) {
     let e = nalgebra::Vector3::new(sample.ax, sample.ay, sample.az);
     let a = model.t * e + model.s * e.component_mul(&e) + model.b;
-    let mut out = *sample;
-    (out.ax, out.ay, out.az) = (a.x, a.y, a.z);
-    out.flags |= flags::CORRECTED;
-    out
+    (sample.ax, sample.ay, sample.az) = (a.x, a.y, a.z);
+    sample.flags |= flags::CORRECTED;
 }
 
 /// `--role relay-stage --input NAME --output NAME --calibration FILE`: one relay of the raw
 /// chain, what a `correct` stage is without calflow's runtime: it blocks on a WaitSet with
 /// its input's listener attached, and sends each batch it receives corrected as `correct`
-/// does (a 3×3 matrix and a bias, and the quadratic term, zero here) straight into a loan on
-/// its output. It subscribes only once its own reader has, so that a source that waits for its
+/// does (a 3×3 matrix and a bias, and the quadratic term, zero here): copied into a loan on its
+/// output and corrected there. It subscribes only once its own reader has, so that a source that waits for its
 /// reader starts when the whole chain is connected; at the end of stream it passes the end
 /// on and stays until its reader has left.
 fn role_relay_stage(args: &[String]) -> anyhow::Result<()> {
@@ -117,8 +114,7 @@ fn role_relay_stage(args: &[String]) -> anyhow::Result<()> {
             if !id.has_event_from(&guard) {
                 return CallbackProgression::Continue;
             }
-            outcome = reader
-                .drain(|batch| writer.send_with(batch.len(), |i| corrected(&model, &batch[i])));
+            outcome = reader.drain(|batch| writer.send_updated(batch, |s| correct(&model, s)));
             match outcome {
                 Ok(false) => CallbackProgression::Continue,
                 _ => CallbackProgression::Stop,

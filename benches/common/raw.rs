@@ -12,6 +12,10 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
+type Loan =
+    iceoryx2::sample_mut_uninit::SampleMutUninit<ipc::Service, [std::mem::MaybeUninit<Sample>], ()>;
+type Written = iceoryx2::sample_mut::SampleMut<ipc::Service, [Sample], ()>;
+
 /// The raw relay's services, with the settings of calflow's lossless edge.
 pub struct RelayServices {
     pub data:
@@ -96,23 +100,43 @@ impl RawWriter {
         Ok(())
     }
 
-    /// One loan, the records written straight into it, send, notify: one batch. Sent again
-    /// while it reached fewer readers than there are, as calflow's `Writer::send_with` does:
-    /// iceoryx2 skips a reader that has not yet attached to the connection when its buffer is
-    /// full, and without this the chain loses batches at the start of a burst (seen here).
-    /// Readers drop the copies by sequence number ([`RawReader::drain`]).
+    /// One loan, the records made by `make(i)` straight into it, send, notify: one batch.
+    /// See [`RawWriter::send_written`].
     pub fn send_with(
         &self,
         len: usize,
         mut make: impl FnMut(usize) -> Sample,
     ) -> anyhow::Result<()> {
+        self.send_written(len, |loan| loan.write_from_fn(&mut make))
+    }
+
+    /// One batch of `records` copied into the loan and changed there by `update`, as
+    /// calflow's `Output::send_updated` does for `correct`.
+    pub fn send_updated(
+        &self,
+        records: &[Sample],
+        mut update: impl FnMut(&mut Sample),
+    ) -> anyhow::Result<()> {
+        self.send_written(records.len(), |loan| {
+            let mut written = loan.write_from_slice(records);
+            written.payload_mut().iter_mut().for_each(&mut update);
+            written
+        })
+    }
+
+    /// One loan of `len` records written by `write`, send, notify: one batch. Sent again
+    /// while it reached fewer readers than there are, as calflow's `Writer::send_with` does:
+    /// iceoryx2 skips a reader that has not yet attached to the connection when its buffer is
+    /// full, and without this the chain loses batches at the start of a burst (seen here).
+    /// Readers drop the copies by sequence number ([`RawReader::drain`]).
+    fn send_written(
+        &self,
+        len: usize,
+        mut write: impl FnMut(Loan) -> Written,
+    ) -> anyhow::Result<()> {
         let deadline = Instant::now() + Duration::from_secs(5);
         loop {
-            let delivered = self
-                .publisher
-                .loan_slice_uninit(len)
-                .map_err(iox)?
-                .write_from_fn(&mut make)
+            let delivered = write(self.publisher.loan_slice_uninit(len).map_err(iox)?)
                 .send()
                 .map_err(iox)?;
             self.notifier

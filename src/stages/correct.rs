@@ -100,33 +100,45 @@ impl Correction {
         Self::new(record.model(), record.temperature_range())
     }
 
-    /// `sample` (the `index`-th, from 1) corrected, flagged CORRECTED unless the model is the
-    /// identity. A thermal model is taken at the sample's own temperature, and flags
-    /// OUTSIDE_TEMPERATURE_RANGE when that lies outside the calibration's range.
-    // Always inlined, the thermal part apart: called for every sample of a stream, a call
-    // returning the sample through the stack cost a quarter of `correct`'s CPU at full rate
-    // (the caller's wide loads waited for the callee's narrow stores).
-    #[inline(always)]
+    /// `sample` (the `index`-th, from 1) corrected, see [`Correction::correct`].
     pub fn apply(&self, sample: &Sample, index: u64) -> Result<Sample, NoTemperature> {
+        let mut out = *sample;
+        self.correct(&mut out, index)?;
+        Ok(out)
+    }
+
+    /// Corrects `sample` (the `index`-th, from 1) in place, and flags it CORRECTED unless the
+    /// model is the identity. A thermal model is taken at the sample's own temperature, and
+    /// flags OUTSIDE_TEMPERATURE_RANGE when that lies outside the calibration's range.
+    // In place and always inlined, the thermal part apart: called for every sample of a
+    // stream, a call returning a whole sample through the stack was a quarter of `correct`'s
+    // CPU at full rate (the caller's wide loads waited for the narrow stores before them).
+    #[inline(always)]
+    pub fn correct(&self, sample: &mut Sample, index: u64) -> Result<(), NoTemperature> {
         if self.identity {
-            return Ok(*sample);
+            return Ok(());
         }
         if self.model.thermal.is_some() {
-            return self.apply_thermal(sample, index);
+            return self.correct_thermal(sample, index);
         }
-        Ok(with_a(sample, self.model.apply(&sample.a().into())))
+        let a = self.model.apply(&sample.a().into());
+        sample.set_a([a.x, a.y, a.z]);
+        sample.flags |= flags::CORRECTED;
+        Ok(())
     }
 
     #[inline(never)]
-    fn apply_thermal(&self, sample: &Sample, index: u64) -> Result<Sample, NoTemperature> {
+    fn correct_thermal(&self, sample: &mut Sample, index: u64) -> Result<(), NoTemperature> {
         if !sample.temp.is_finite() {
             return Err(NoTemperature { index, t: sample.t });
         }
-        let mut out = with_a(sample, self.model.at(sample.temp).apply(&sample.a().into()));
         if self.outside(sample) {
-            out.flags |= flags::OUTSIDE_TEMPERATURE_RANGE;
+            sample.flags |= flags::OUTSIDE_TEMPERATURE_RANGE;
         }
-        Ok(out)
+        let a = self.model.at(sample.temp).apply(&sample.a().into());
+        sample.set_a([a.x, a.y, a.z]);
+        sample.flags |= flags::CORRECTED;
+        Ok(())
     }
 
     /// Whether a thermal calibration corrects `sample` by extrapolation: its temperature lies
@@ -137,18 +149,6 @@ impl Correction {
             && !self
                 .range
                 .is_some_and(|[low, high]| (low..=high).contains(&sample.temp))
-    }
-}
-
-/// `sample` with the corrected reading `a`, flagged CORRECTED.
-#[inline(always)]
-fn with_a(sample: &Sample, a: nalgebra::Vector3<f64>) -> Sample {
-    Sample {
-        ax: a.x,
-        ay: a.y,
-        az: a.z,
-        flags: sample.flags | flags::CORRECTED,
-        ..*sample
     }
 }
 
@@ -255,13 +255,13 @@ impl Stage for Correct {
                     return;
                 }
             }
-            let sent = output.send_map(batch, |i, s| {
-                let mut out = match &model {
-                    Some(correction) => correction.apply(s, 0).expect("temperatures checked above"),
-                    None => *s,
-                };
-                Sample::flag_gap(std::slice::from_mut(&mut out), i == 0 && lost > 0);
-                out
+            let sent = output.send_updated(batch, |i, out| {
+                if let Some(correction) = &model {
+                    correction
+                        .correct(out, 0)
+                        .expect("temperatures checked above");
+                }
+                Sample::flag_gap(std::slice::from_mut(out), i == 0 && lost > 0);
             });
             *corrected += batch.len() as u64;
             if let Some(correction) = model.as_ref() {

@@ -4,6 +4,7 @@
 
 use std::cell::Cell;
 use std::mem::MaybeUninit;
+use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::notifier::Notifier;
@@ -25,11 +26,6 @@ use crate::runtime::records::{PublicCopy, Record};
 type Loan<T> = SampleMutUninit<ipc::Service, [MaybeUninit<T>], ()>;
 /// ...and once written, to be sent.
 type Written<T> = SampleMut<ipc::Service, [T], ()>;
-
-/// Writes a batch made record by record (`make(i)` for the `i`-th).
-fn made<T: Record>(make: &impl Fn(usize) -> T) -> impl Fn(Loan<T>) -> Written<T> + '_ {
-    move |loan| loan.write_from_fn(make)
-}
 
 /// Writes a copy of `records`: one memcpy, not a call per record.
 fn copied<T: Record>(records: &[T]) -> impl Fn(Loan<T>) -> Written<T> + '_ {
@@ -74,8 +70,21 @@ impl<T: Record> Writer<T> {
         self.service.dynamic_config().number_of_subscribers() > 0
     }
 
-    /// Sends `len` records, written by `write` straight into the loaned shared memory (see
-    /// [`made`] and [`copied`]), and hands them once to `sent`.
+    /// A batch of `len` records written by `write` into a loan of shared memory, not sent.
+    fn loan(
+        &self,
+        len: usize,
+        write: &impl Fn(Loan<T>) -> Written<T>,
+    ) -> Result<Written<T>, WriteError> {
+        let loan = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| WriteError::Failed(format!("{e:?}")))?;
+        Ok(write(loan))
+    }
+
+    /// Sends `len` records, written by `write` straight into the loaned shared memory, and
+    /// hands them once to `sent`.
     fn send_with(
         &self,
         len: usize,
@@ -85,11 +94,7 @@ impl<T: Record> Writer<T> {
         let deadline = Instant::now() + UNDELIVERED_TIMEOUT;
         let mut first = true;
         loop {
-            let sample = write(
-                self.publisher
-                    .loan_slice_uninit(len)
-                    .map_err(|e| WriteError::Failed(format!("{e:?}")))?,
-            );
+            let sample = self.loan(len, write)?;
             if std::mem::take(&mut first) {
                 sent(sample.payload());
             }
@@ -228,7 +233,7 @@ impl<T: Record> Output<T> {
     /// for each it receives keeps its input's numbering, so that after it restarts its stream
     /// goes on from where the input is and its readers see the hole as a gap.
     pub fn send_numbered(&mut self, records: &[T]) -> Result<(), SendError> {
-        self.send_map(records, |_, record| *record)
+        self.send_updated(records, |_, _| {})
     }
 
     /// Sends one record for each of `input`, made by `make(index, input)` straight into
@@ -238,6 +243,46 @@ impl<T: Record> Output<T> {
         input: &[S],
         make: impl Fn(usize, &S) -> T,
     ) -> Result<(), SendError> {
+        self.send_written(input.len(), |range, loan| {
+            let chunk = &input[range.clone()];
+            loan.write_from_fn(|i| make(range.start + i, &chunk[i]))
+        })?;
+        if let Some(last) = input.last() {
+            self.next_seq = make(input.len() - 1, last).seq() + 1;
+        }
+        Ok(())
+    }
+
+    /// Sends `records` with the sequence numbers they carry, each changed by
+    /// `update(index, record)` in place once copied into shared memory: for a stage that
+    /// passes on every record it receives, changed. Made whole and returned instead, every
+    /// record went through the stack, which at full rate cost `correct` more than the change.
+    pub fn send_updated(
+        &mut self,
+        records: &[T],
+        update: impl Fn(usize, &mut T),
+    ) -> Result<(), SendError> {
+        self.send_written(records.len(), |range, loan| {
+            let start = range.start;
+            let mut written = loan.write_from_slice(&records[range]);
+            for (i, record) in written.payload_mut().iter_mut().enumerate() {
+                update(start + i, record);
+            }
+            written
+        })?;
+        if let Some(last) = records.last() {
+            self.next_seq = last.seq() + 1;
+        }
+        Ok(())
+    }
+
+    /// Sends `len` records in batches of at most [`Qos::MAX_BATCH`], each written into its
+    /// loan by `write(range, loan)`, `range` the batch's records among the `len`.
+    fn send_written(
+        &mut self,
+        len: usize,
+        write: impl Fn(Range<usize>, Loan<T>) -> Written<T>,
+    ) -> Result<(), SendError> {
         self.serve_replays()?;
         let port = &self.name;
         let failed = |e| send_error(port, e);
@@ -246,8 +291,10 @@ impl<T: Record> Output<T> {
         // A stream without history that no pipeline stage reads (yet, or any more: a reader
         // restarting asks for a replay, which the ring serves) is only kept.
         let lossless = T::DELIVERY.history > 0 || self.lossless.has_readers();
-        for (n, chunk) in input.chunks(Qos::MAX_BATCH).enumerate() {
-            let item = |i: usize| make(n * Qos::MAX_BATCH + i, &chunk[i]);
+        for start in (0..len).step_by(Qos::MAX_BATCH) {
+            let range = start..len.min(start + Qos::MAX_BATCH);
+            let batch = range.len();
+            let write = |loan| write(range.clone(), loan);
             let Self {
                 lossless: edge,
                 public: tap,
@@ -255,7 +302,7 @@ impl<T: Record> Output<T> {
                 ..
             } = self;
             let kept = replay.is_some();
-            // What was made for one half is copied to the other, not made again.
+            // What was written for one half is copied to the other, not written again.
             let mut public_sent = Ok(());
             let mut pass_on = |sent: &[T]| {
                 if let Some(ring) = replay.as_mut() {
@@ -266,18 +313,14 @@ impl<T: Record> Output<T> {
                 }
             };
             if lossless {
-                edge.send_with(chunk.len(), &made(&item), pass_on)
-                    .map_err(failed)?;
+                edge.send_with(batch, &write, pass_on).map_err(failed)?;
             } else if public || kept {
-                let made: Vec<T> = (0..chunk.len()).map(item).collect();
-                pass_on(&made);
+                // Written into a loan that is not sent, to be kept and copied.
+                pass_on(edge.loan(batch, &write).map_err(failed)?.payload());
             }
             public_sent.map_err(failed)?;
-            self.counters.records += chunk.len() as u64;
+            self.counters.records += batch as u64;
             self.counters.batches += 1;
-        }
-        if let Some(last) = input.last() {
-            self.next_seq = make(input.len() - 1, last).seq() + 1;
         }
         Ok(())
     }
