@@ -39,6 +39,10 @@ pub enum CheckpointError {
     Parse(PathBuf, postcard::Error),
     #[error("{0}: cannot write the checkpoint: {1}")]
     Write(PathBuf, std::io::Error),
+    /// Found at the first save, before the stage is ready: a state that would be saved but
+    /// never loaded would end the run at the stage's first restart instead.
+    #[error("stage `{0}`: its state does not come back from a checkpoint ({1}); a checkpoint holds serde's plain forms: no serde_json::Value, untagged or flattened enums, or skip_serializing_if")]
+    Unfit(String, postcard::Error),
 }
 
 /// The checkpoint file of one stage, `<stage>.checkpoint` in the run directory. Without a run
@@ -49,18 +53,26 @@ pub enum CheckpointError {
 /// and two fifths of the integrator's CPU at 10 kHz; binary, a float is its eight bytes (a NaN
 /// too, which JSON cannot hold). The file is private to the run and never read by a person.
 pub struct Checkpoint<S> {
+    stage: String,
     path: Option<PathBuf>,
     saved_at: Instant,
     records_since: usize,
+    /// Whether a saved state was read back once (see [`CheckpointError::Unfit`]).
+    round_tripped: bool,
+    /// The last state saved, encoded: one buffer for every save.
+    encoded: Vec<u8>,
     _state: PhantomData<S>,
 }
 
 impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
     pub(crate) fn new(run_dir: Option<&Path>, stage: &str) -> Self {
         Self {
+            stage: stage.to_string(),
             path: run_dir.map(|dir| dir.join(format!("{stage}.checkpoint"))),
             saved_at: Instant::now(),
             records_since: 0,
+            round_tripped: false,
+            encoded: Vec::new(),
             _state: PhantomData,
         }
     }
@@ -70,13 +82,10 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         let Some(path) = self.path.as_ref().filter(|p| p.exists()) else {
             return Ok(None);
         };
-        let text = std::fs::read(path).map_err(|e| CheckpointError::Read(path.clone(), e))?;
-        let parse = |e| CheckpointError::Parse(path.clone(), e);
-        match postcard::take_from_bytes(&text).map_err(parse)? {
-            (state, []) => Ok(Some(state)),
-            // Another stage's state, or a file cut short and padded: not this one's.
-            _ => Err(parse(postcard::Error::DeserializeBadEncoding)),
-        }
+        let bytes = std::fs::read(path).map_err(|e| CheckpointError::Read(path.clone(), e))?;
+        decode(&bytes)
+            .map(Some)
+            .map_err(|e| CheckpointError::Parse(path.clone(), e))
     }
 
     /// Counts `records` more as read; whether a checkpoint is due. Save after the output for
@@ -88,21 +97,36 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
             && (self.records_since >= RECORDS || self.saved_at.elapsed() >= PERIOD)
     }
 
-    /// Saves `state` now, atomically: a crash leaves the previous checkpoint whole.
+    /// Saves `state` now, atomically: a crash leaves the previous checkpoint whole. The
+    /// first save reads the state back (with or without a run directory, so that a stage's
+    /// own tests see it too), see [`CheckpointError::Unfit`].
     pub fn save(&mut self, state: &S) -> Result<(), CheckpointError> {
         self.saved_at = Instant::now();
         self.records_since = 0;
+        // Encoded into the kept buffer, then written: an error of the disk then says what it
+        // was (postcard's writer says only that its buffer is full).
+        let mut encoded = std::mem::take(&mut self.encoded);
+        encoded.clear();
+        let unfit = |stage: &str, e| CheckpointError::Unfit(stage.to_string(), e);
+        self.encoded = postcard::to_extend(state, encoded).map_err(|e| unfit(&self.stage, e))?;
+        if !self.round_tripped {
+            decode::<S>(&self.encoded).map_err(|e| unfit(&self.stage, e))?;
+            self.round_tripped = true;
+        }
         let Some(path) = &self.path else {
             return Ok(());
         };
-        // Streamed into the file: a state holding a motion's samples is hundreds of kilobytes,
-        // which as one buffer would be allocated afresh twice a second.
-        crate::io::atomic::write_unsynced_with(path, |w| {
-            postcard::to_io(state, w)
-                .map(|_| ())
-                .map_err(std::io::Error::other)
-        })
-        .map_err(|e| CheckpointError::Write(path.clone(), e))
+        crate::io::atomic::write_unsynced_with(path, |w| w.write_all(&self.encoded))
+            .map_err(|e| CheckpointError::Write(path.clone(), e))
+    }
+}
+
+/// The state in `bytes`, all of them: more bytes than a state is another stage's state, or a
+/// longer one cut and padded, not this one's.
+fn decode<S: DeserializeOwned>(bytes: &[u8]) -> Result<S, postcard::Error> {
+    match postcard::take_from_bytes(bytes)? {
+        (state, []) => Ok(state),
+        _ => Err(postcard::Error::DeserializeBadEncoding),
     }
 }
 
@@ -249,6 +273,27 @@ mod tests {
         std::fs::write(&path, longer).unwrap();
         let error = checkpoint.load().unwrap_err().to_string();
         assert!(error.contains("not a checkpoint of this stage"), "{error}");
+    }
+
+    /// A state that serde can save but not read back in a binary form is refused at the first
+    /// save, naming the stage: not at its first restart, mid-run.
+    #[test]
+    fn a_state_that_does_not_come_back_is_refused_at_the_first_save() {
+        #[derive(Serialize, serde::Deserialize)]
+        struct Skipping {
+            #[serde(skip_serializing_if = "Option::is_none")]
+            a: Option<u32>,
+            b: u32,
+        }
+        let mut checkpoint = Checkpoint::<Skipping>::new(None, "mine");
+        let error = checkpoint.save(&Skipping { a: None, b: 0 }).unwrap_err();
+        assert!(matches!(error, CheckpointError::Unfit(..)), "{error}");
+        assert!(error
+            .to_string()
+            .starts_with("stage `mine`: its state does not come back"));
+        let mut checkpoint = Checkpoint::<serde_json::Value>::new(None, "json");
+        let error = checkpoint.save(&serde_json::json!({"a": 1})).unwrap_err();
+        assert!(matches!(error, CheckpointError::Unfit(..)), "{error}");
     }
 
     #[test]

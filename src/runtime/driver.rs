@@ -25,6 +25,7 @@ use iceoryx2::prelude::*;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
+use super::checkpoint::CheckpointError;
 use super::port::{InputEvents, OutputPort, PortCounters, SendError};
 use super::stage::{StageContext, StageError};
 use super::status::StageStats;
@@ -89,7 +90,10 @@ impl Step {
 /// and ends the run. Ports live in the stage; the driver only shares their listeners.
 pub trait Stage: Sized {
     /// What a restarted process needs to carry on where this one stopped; `()` for a stage
-    /// that needs nothing. Saved by the driver in the run directory.
+    /// that needs nothing. Saved by the driver in the run directory, in serde's binary form
+    /// (postcard): plain structs, enums, options, vectors, maps and nalgebra types, not
+    /// `serde_json::Value`, untagged or flattened enums or `skip_serializing_if`, which the
+    /// first save finds (see [`super::checkpoint::CheckpointError::Unfit`]).
     type State: Serialize + DeserializeOwned;
 
     /// How often [`Stage::tick`] runs and new readers of the outputs are connected.
@@ -228,8 +232,12 @@ pub fn drive<S: Stage>(
     }
     let mut stage = open(ctx, resumed)?;
     // A crash before the first periodic checkpoint then resumes from the start, asking the
-    // writers for everything (a fresh process would count it as lost).
-    checkpoint.save(stage.state()?)?;
+    // writers for everything (a fresh process would count it as lost). A state that does not
+    // come back from its checkpoint would not after a restart either.
+    checkpoint.save(stage.state()?).map_err(|e| match e {
+        CheckpointError::Unfit(..) => Fatal(e.into()).into(),
+        e => anyhow::Error::from(e),
+    })?;
     let listeners = stage.listeners();
     let waitset = waitset(ctx, &listeners)?;
     let attached = match &waitset {

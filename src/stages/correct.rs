@@ -65,10 +65,10 @@ impl Keys for Config {
 /// data covered.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Correction {
-    pub model: Model,
-    pub range: Option<[f64; 2]>,
+    model: Model,
+    range: Option<[f64; 2]>,
     /// Whether `model` is the identity, which changes nothing and flags nothing: known once,
-    /// not compared for every sample.
+    /// not compared for every sample (so the fields are not changed after it is made).
     identity: bool,
 }
 
@@ -98,6 +98,11 @@ impl Correction {
     /// rests covered so far.
     pub fn of_record(record: &CalibrationRecord) -> Self {
         Self::new(record.model(), record.temperature_range())
+    }
+
+    /// Whether the model moves with temperature (samples then need one).
+    pub fn is_thermal(&self) -> bool {
+        self.model.thermal.is_some()
     }
 
     /// `sample` (the `index`-th, from 1) corrected, see [`Correction::correct`].
@@ -247,7 +252,7 @@ impl Stage for Correct {
         let mut failure = None;
         let mut missing = None;
         samples.drain(|batch, lost| {
-            if let Some(correction) = model.as_ref().filter(|c| c.model.thermal.is_some()) {
+            if let Some(correction) = model.as_ref().filter(|c| c.is_thermal()) {
                 // Checked before anything is sent: a thermal calibration cannot correct a
                 // sample without a temperature, and must not pass it on as if it had.
                 if let Some(k) = batch.iter().position(|s| !s.temp.is_finite()) {
