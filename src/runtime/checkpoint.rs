@@ -105,14 +105,15 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         self.records_since = 0;
         // Encoded into the kept buffer, then written: an error of the disk then says what it
         // was (postcard's writer says only that its buffer is full).
-        let mut encoded = std::mem::take(&mut self.encoded);
-        encoded.clear();
-        let unfit = |stage: &str, e| CheckpointError::Unfit(stage.to_string(), e);
-        self.encoded = postcard::to_extend(state, encoded).map_err(|e| unfit(&self.stage, e))?;
-        if !self.round_tripped {
-            decode::<S>(&self.encoded).map_err(|e| unfit(&self.stage, e))?;
-            self.round_tripped = true;
-        }
+        let mut buffer = std::mem::take(&mut self.encoded);
+        buffer.clear();
+        let checked =
+            postcard::to_extend(state, buffer).and_then(|encoded| match self.round_tripped {
+                true => Ok(encoded),
+                false => decode::<S>(&encoded).map(|_| encoded),
+            });
+        self.encoded = checked.map_err(|e| CheckpointError::Unfit(self.stage.clone(), e))?;
+        self.round_tripped = true;
         let Some(path) = &self.path else {
             return Ok(());
         };

@@ -123,34 +123,37 @@ impl Correction {
         if self.identity {
             return Ok(());
         }
-        if self.model.thermal.is_some() {
-            return self.correct_thermal(sample, index);
-        }
-        let a = self.model.apply(&sample.a().into());
+        let a = match self.is_thermal() {
+            false => self.model.apply(&sample.a().into()),
+            true => self.thermal_reading(sample, index)?,
+        };
         sample.set_a([a.x, a.y, a.z]);
         sample.flags |= flags::CORRECTED;
         Ok(())
     }
 
+    /// The reading of `sample` corrected at its temperature, which it must have; flags it
+    /// OUTSIDE_TEMPERATURE_RANGE as [`Correction::outside`] says.
     #[inline(never)]
-    fn correct_thermal(&self, sample: &mut Sample, index: u64) -> Result<(), NoTemperature> {
+    fn thermal_reading(
+        &self,
+        sample: &mut Sample,
+        index: u64,
+    ) -> Result<nalgebra::Vector3<f64>, NoTemperature> {
         if !sample.temp.is_finite() {
             return Err(NoTemperature { index, t: sample.t });
         }
         if self.outside(sample) {
             sample.flags |= flags::OUTSIDE_TEMPERATURE_RANGE;
         }
-        let a = self.model.at(sample.temp).apply(&sample.a().into());
-        sample.set_a([a.x, a.y, a.z]);
-        sample.flags |= flags::CORRECTED;
-        Ok(())
+        Ok(self.model.apply_at(&sample.a().into(), sample.temp))
     }
 
     /// Whether a thermal calibration corrects `sample` by extrapolation: its temperature lies
     /// outside the range the calibration's data covered (every temperature does when no
     /// range is known: no rest with a temperature has informed the thermal terms).
     pub fn outside(&self, sample: &Sample) -> bool {
-        self.model.thermal.is_some()
+        self.is_thermal()
             && !self
                 .range
                 .is_some_and(|[low, high]| (low..=high).contains(&sample.temp))
