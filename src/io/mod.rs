@@ -11,6 +11,7 @@ pub mod line;
 pub mod paths;
 pub mod references;
 pub mod serial;
+pub mod slot_file;
 pub mod streamed;
 pub mod text;
 pub mod toml_error;

@@ -76,9 +76,6 @@ const ANSWERED: Duration = Duration::from_secs(2);
 /// The request an import puts once it has taken the end of its stream: the export, which
 /// stays until then (or [`LINGER`]), may go.
 const END_TAKEN: u64 = u64::MAX;
-/// How far beyond its checkpoint a restarted import may have published before it crashed:
-/// the driver saves at least every this many records.
-const UNSAVED: u64 = super::checkpoint::RECORDS as u64 + super::port::Qos::MAX_BATCH as u64;
 /// How far back a restarted export reads again, of a sample stream, what it had put: what
 /// was in flight when it was killed, which its local writer still keeps.
 const IN_FLIGHT: u64 = 4096;
@@ -1320,7 +1317,7 @@ fn open_import<T: Record>(
         // What it published after its last checkpoint is not known: up to this.
         unsaved_until: match resumed.next_seq {
             0 => 0,
-            next => next + UNSAVED,
+            next => next + super::checkpoint::MAX_UNSAVED,
         },
         ended_unsaved: false,
         run: resumed.run,

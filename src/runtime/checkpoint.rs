@@ -15,26 +15,31 @@ use std::time::{Duration, Instant};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
+use crate::io::slot_file::{read_newest, SlotFile, SlotReadError};
+
 /// Environment variable naming the run's private directory.
 pub const RUN_DIR_ENV: &str = "CALFLOW_RUN_DIR";
 
 /// A checkpoint is saved at least this often while records flow...
 const PERIOD: Duration = Duration::from_millis(500);
 /// ...and after at most this many records, so that what a restart must have replayed stays
-/// within the writers' replay rings (75k samples) even at full speed. Each save is a file
-/// written and renamed: at millions of records a second, a few hundred a second.
-pub const RECORDS: usize = 32768;
+/// within the writers' replay rings (75k samples) even at full speed: at millions of records
+/// a second, some hundreds of saves a second, each one write in place (see [`SlotFile`]).
+/// A restart may find the save before the last (the last cut short by the crash), so twice
+/// this many records, 32k, is what a replay may have to cover.
+pub const RECORDS: usize = 16384;
 
-/// At most this many records are sent after the last checkpoint. A live source, which cannot
-/// send again what it sent before a crash, numbers on from its checkpoint plus this after a
-/// restart, so that its readers take nothing new for something they already had.
-pub const MAX_UNSAVED: u64 = (RECORDS + super::port::Qos::MAX_BATCH) as u64;
+/// At most this many records are sent after the checkpoint a restart finds (the one before
+/// the last, if the crash cut the last short). A live source, which cannot send again what
+/// it sent before a crash, numbers on from its checkpoint plus this after a restart, so that
+/// its readers take nothing new for something they already had.
+pub const MAX_UNSAVED: u64 = 2 * (RECORDS + super::port::Qos::MAX_BATCH) as u64;
 
 /// Why a checkpoint could not be read or written. The message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     #[error("{0}: cannot read the checkpoint: {1}")]
-    Read(PathBuf, std::io::Error),
+    Read(PathBuf, SlotReadError),
     #[error("{0}: not a checkpoint of this stage: {1}")]
     Parse(PathBuf, postcard::Error),
     #[error("{0}: cannot write the checkpoint: {1}")]
@@ -45,8 +50,9 @@ pub enum CheckpointError {
     Unfit(String, postcard::Error),
 }
 
-/// The checkpoint file of one stage, `<stage>.checkpoint` in the run directory. Without a run
-/// directory (a stage started by hand) it keeps nothing.
+/// The checkpoint file of one stage, `<stage>.checkpoint` in the run directory, written in
+/// place in one of its two copies (a [`SlotFile`]). Without a run directory (a stage started
+/// by hand) it keeps nothing.
 ///
 /// The state is kept in postcard's binary form: a stage holding a motion's samples saves
 /// hundreds of kilobytes twice a second, which as JSON text took a fifth of the detector's
@@ -59,6 +65,8 @@ pub struct Checkpoint<S> {
     records_since: usize,
     /// Whether a saved state was read back once (see [`CheckpointError::Unfit`]).
     round_tripped: bool,
+    /// The file, once this process saved to it.
+    file: Option<SlotFile>,
     /// The last state saved, encoded: one buffer for every save.
     encoded: Vec<u8>,
     _state: PhantomData<S>,
@@ -72,6 +80,7 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
             saved_at: Instant::now(),
             records_since: 0,
             round_tripped: false,
+            file: None,
             encoded: Vec::new(),
             _state: PhantomData,
         }
@@ -82,7 +91,7 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         let Some(path) = self.path.as_ref().filter(|p| p.exists()) else {
             return Ok(None);
         };
-        let bytes = std::fs::read(path).map_err(|e| CheckpointError::Read(path.clone(), e))?;
+        let bytes = read_newest(path).map_err(|e| CheckpointError::Read(path.clone(), e))?;
         decode(&bytes)
             .map(Some)
             .map_err(|e| CheckpointError::Parse(path.clone(), e))
@@ -97,7 +106,7 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
             && (self.records_since >= RECORDS || self.saved_at.elapsed() >= PERIOD)
     }
 
-    /// Saves `state` now, atomically: a crash leaves the previous checkpoint whole. The
+    /// Saves `state` now: a crash leaves the previous checkpoint whole. The
     /// first save reads the state back (with or without a run directory, so that a stage's
     /// own tests see it too), see [`CheckpointError::Unfit`].
     pub fn save(&mut self, state: &S) -> Result<(), CheckpointError> {
@@ -117,8 +126,13 @@ impl<S: Serialize + DeserializeOwned> Checkpoint<S> {
         let Some(path) = &self.path else {
             return Ok(());
         };
-        crate::io::atomic::write_unsynced_with(path, |w| w.write_all(&self.encoded))
-            .map_err(|e| CheckpointError::Write(path.clone(), e))
+        // This process's first save makes the file anew: what a crashed predecessor left in it
+        // is read already, and its layout is not this process's to know.
+        let written = match &mut self.file {
+            Some(file) => file.write(&self.encoded),
+            None => SlotFile::create(path, &self.encoded).map(|file| self.file = Some(file)),
+        };
+        written.map_err(|e| CheckpointError::Write(path.clone(), e))
     }
 }
 
@@ -255,11 +269,15 @@ mod tests {
         std::fs::write(dir.join("stage.checkpoint"), "{").unwrap();
         let error = checkpoint.load().unwrap_err().to_string();
         assert!(error.contains("stage.checkpoint"), "{error}");
+        assert!(
+            error.contains("neither of its two copies is whole"),
+            "{error}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
-    /// A float comes back bit for bit, NaN included; a file with more than the state (another
-    /// stage's, or a longer one cut) is refused rather than read in part.
+    /// A float comes back bit for bit, NaN included; a checkpoint holding more than the state
+    /// (another stage's, a longer one) is refused rather than read in part.
     #[test]
     fn keeps_floats_exactly_and_refuses_what_is_not_a_whole_state() {
         let dir = tempfile::tempdir().unwrap();
@@ -268,12 +286,28 @@ mod tests {
         checkpoint.save(&state).unwrap();
         let (a, nan, n) = checkpoint.load().unwrap().unwrap();
         assert_eq!((a.to_bits(), nan.is_nan(), n), (state.0.to_bits(), true, 7));
-        let path = dir.path().join("stage.checkpoint");
-        let mut longer = std::fs::read(&path).unwrap();
-        longer.push(0);
-        std::fs::write(&path, longer).unwrap();
+        let mut longer = Checkpoint::<(f64, f64, u64, u64)>::new(Some(dir.path()), "stage");
+        longer.save(&(1.0, 2.0, 3, 4)).unwrap();
         let error = checkpoint.load().unwrap_err().to_string();
         assert!(error.contains("not a checkpoint of this stage"), "{error}");
+    }
+
+    /// Saves go in place, alternately into the file's two copies: every save is read back,
+    /// through a state outgrowing the file, and a restarted process's first save starts the
+    /// file anew.
+    #[test]
+    fn every_save_in_place_is_the_one_loaded() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut checkpoint = Checkpoint::<Vec<u64>>::new(Some(dir.path()), "stage");
+        for n in [1, 2, 3, 2000, 5, 6] {
+            let state: Vec<u64> = (0..n).collect();
+            checkpoint.save(&state).unwrap();
+            assert_eq!(checkpoint.load().unwrap(), Some(state));
+        }
+        let mut restarted = Checkpoint::<Vec<u64>>::new(Some(dir.path()), "stage");
+        assert_eq!(restarted.load().unwrap(), Some((0..6).collect()));
+        restarted.save(&vec![9]).unwrap();
+        assert_eq!(restarted.load().unwrap(), Some(vec![9]));
     }
 
     /// A state that serde can save but not read back in a binary form is refused at the first
