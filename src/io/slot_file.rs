@@ -9,17 +9,21 @@
 //!
 //! Layout: the file is two slots of `stride` bytes each, so its length is twice the stride. A
 //! slot is a header ([`MAGIC`], the save's generation, the length of the bytes, a CRC-32 of
-//! those three and the bytes) followed by the bytes. A save that no longer fits its slot
+//! the generation, the length and the bytes) followed by the bytes. A save that no longer fits its slot
 //! writes a new file with a larger stride, replaced atomically by a rename.
 
 use std::fs::File;
-use std::io;
+use std::io::{self, Write};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 /// What a slot starts with; a slot without it was never written.
 const MAGIC: [u8; 8] = *b"cflwslt1";
-/// Magic, generation (u64), length (u64), CRC-32 (u32), four bytes unused.
+/// Where in the header the generation (u64), the length (u64) and the CRC-32 (u32) are; four
+/// bytes unused after them.
+const GENERATION_AT: usize = 8;
+const LENGTH_AT: usize = 16;
+const CRC_AT: usize = 24;
 const HEADER: usize = 32;
 /// The smallest stride: a small state saved often is one page written in place.
 const MIN_STRIDE: usize = 4096;
@@ -50,23 +54,15 @@ pub struct SlotFile {
 impl SlotFile {
     /// Makes `path` anew (replacing what it held, atomically) holding `bytes`.
     pub fn create(path: &Path, bytes: &[u8]) -> io::Result<Self> {
-        let mut buffer = Vec::new();
-        let (file, stride) = write_new(path, bytes, &mut buffer)?;
-        Ok(Self {
-            path: path.to_path_buf(),
-            file,
-            stride,
-            newest: 0,
-            generation: 1,
-            buffer,
-        })
+        Self::write_new(path.to_path_buf(), bytes, Vec::new())
     }
 
-    /// Saves `bytes` as the newest, into the slot that does not hold the newest save.
+    /// Saves `bytes` as the newest, into the slot that does not hold the newest save: a
+    /// crash in the middle of it leaves the newest whole.
     pub fn write(&mut self, bytes: &[u8]) -> io::Result<()> {
         if HEADER + bytes.len() > self.stride {
-            (self.file, self.stride) = write_new(&self.path, bytes, &mut self.buffer)?;
-            (self.newest, self.generation) = (0, 1);
+            let path = std::mem::take(&mut self.path);
+            *self = Self::write_new(path, bytes, std::mem::take(&mut self.buffer))?;
             return Ok(());
         }
         let slot = 1 - self.newest;
@@ -77,19 +73,29 @@ impl SlotFile {
         self.generation += 1;
         Ok(())
     }
-}
 
-/// Writes a new file at `path` whose first slot holds `bytes` (generation 1), with a stride
-/// that leaves room to grow, renamed over what `path` held; the file opened to write in
-/// place, and its stride.
-fn write_new(path: &Path, bytes: &[u8], buffer: &mut Vec<u8>) -> io::Result<(File, usize)> {
-    let stride = (2 * (HEADER + bytes.len()))
-        .next_power_of_two()
-        .max(MIN_STRIDE);
-    fill(buffer, 1, bytes);
-    buffer.resize(2 * stride, 0);
-    crate::io::atomic::write_unsynced_with(path, |w| w.write_all(buffer))?;
-    Ok((File::options().write(true).open(path)?, stride))
+    /// Writes a new file at `path` whose first slot holds `bytes` (generation 1) and whose
+    /// second is empty, with a stride that leaves room to grow, renamed over what `path` held,
+    /// and opens it to write in place.
+    fn write_new(path: PathBuf, bytes: &[u8], mut buffer: Vec<u8>) -> io::Result<Self> {
+        let stride = (2 * (HEADER + bytes.len()))
+            .next_power_of_two()
+            .max(MIN_STRIDE);
+        fill(&mut buffer, 1, bytes);
+        buffer.resize(2 * stride, 0);
+        crate::io::atomic::write_unsynced_with(&path, |w| w.write_all(&buffer))?;
+        // A save writes at most a slot.
+        buffer.clear();
+        buffer.shrink_to(stride);
+        Ok(Self {
+            file: File::options().write(true).open(&path)?,
+            path,
+            stride,
+            newest: 0,
+            generation: 1,
+            buffer,
+        })
+    }
 }
 
 /// `buffer` made the slot of save `generation` holding `bytes`.
@@ -122,11 +128,11 @@ pub fn read_newest(path: &Path) -> Result<Vec<u8>, SlotReadError> {
 fn intact(slot: &[u8]) -> Option<(u64, &[u8])> {
     let header = slot.get(..HEADER)?;
     let word = |at: usize| u64::from_le_bytes(header[at..at + 8].try_into().expect("8 bytes"));
-    if header[..8] != MAGIC {
+    if header[..MAGIC.len()] != MAGIC {
         return None;
     }
-    let (generation, len) = (word(8), word(16));
-    let crc = u32::from_le_bytes(header[24..28].try_into().expect("4 bytes"));
+    let (generation, len) = (word(GENERATION_AT), word(LENGTH_AT));
+    let crc = u32::from_le_bytes(header[CRC_AT..CRC_AT + 4].try_into().expect("4 bytes"));
     let bytes = slot[HEADER..].get(..usize::try_from(len).ok()?)?;
     (checksum(generation, bytes) == crc).then_some((generation, bytes))
 }
@@ -148,12 +154,23 @@ mod tests {
     fn reads_the_newest_save_and_grows_when_a_save_does_not_fit() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("state");
+        // What each slot holds: a save never goes over the newest one.
+        let slots = || {
+            let file = std::fs::read(&path).unwrap();
+            let (first, second) = file.split_at(file.len() / 2);
+            [first, second].map(|slot| intact(slot).map(|(g, bytes)| (g, bytes.to_vec())))
+        };
         let mut file = SlotFile::create(&path, b"first").unwrap();
         assert_eq!(read_newest(&path).unwrap(), b"first");
+        assert_eq!(slots(), [Some((1, b"first".to_vec())), None]);
         file.write(b"second").unwrap();
         assert_eq!(read_newest(&path).unwrap(), b"second");
         file.write(b"third").unwrap();
         assert_eq!(read_newest(&path).unwrap(), b"third");
+        assert_eq!(
+            slots(),
+            [Some((3, b"third".to_vec())), Some((2, b"second".to_vec()))]
+        );
         let large = vec![7u8; 3 * MIN_STRIDE];
         file.write(&large).unwrap();
         assert_eq!(read_newest(&path).unwrap(), large);
@@ -170,13 +187,16 @@ mod tests {
         let path = dir.path().join("state");
         let mut file = SlotFile::create(&path, &[1; 100]).unwrap();
         file.write(&[2; 100]).unwrap();
-        // The second save went to the second slot: half of a third one written over it.
-        let stride = std::fs::metadata(&path).unwrap().len() / 2;
+        // The third save goes to the first slot. As a crash leaves it: its header whole, its
+        // bytes cut short, the first save's after them.
         let raw = File::options().write(true).open(&path).unwrap();
+        let mut torn = Vec::new();
+        fill(&mut torn, 3, &[3; 100]);
+        raw.write_all_at(&torn[..HEADER + 50], 0).unwrap();
+        assert_eq!(read_newest(&path).unwrap(), vec![2; 100]);
+        // The second cut too (a file changed by something else): nothing to resume from.
+        let stride = std::fs::metadata(&path).unwrap().len() / 2;
         raw.write_all_at(&[3; 50], stride + HEADER as u64).unwrap();
-        assert_eq!(read_newest(&path).unwrap(), vec![1; 100]);
-        // Both cut: nothing to resume from.
-        raw.write_all_at(&[3; 50], HEADER as u64).unwrap();
         assert!(matches!(
             read_newest(&path),
             Err(SlotReadError::NoIntactCopy)

@@ -24,16 +24,14 @@ pub const RUN_DIR_ENV: &str = "CALFLOW_RUN_DIR";
 const PERIOD: Duration = Duration::from_millis(500);
 /// ...and after at most this many records, so that what a restart must have replayed stays
 /// within the writers' replay rings (75k samples) even at full speed: at millions of records
-/// a second, some hundreds of saves a second, each one write in place (see [`SlotFile`]).
-/// A restart may find the save before the last (the last cut short by the crash), so twice
-/// this many records, 32k, is what a replay may have to cover.
-pub const RECORDS: usize = 16384;
+/// a second, some hundreds of saves a second, each one write in place (see [`SlotFile`]; a
+/// save cut short by a crash leaves the one before it, the last whole one, as a rename did).
+pub const RECORDS: usize = 32768;
 
-/// At most this many records are sent after the checkpoint a restart finds (the one before
-/// the last, if the crash cut the last short). A live source, which cannot send again what
-/// it sent before a crash, numbers on from its checkpoint plus this after a restart, so that
-/// its readers take nothing new for something they already had.
-pub const MAX_UNSAVED: u64 = 2 * (RECORDS + super::port::Qos::MAX_BATCH) as u64;
+/// At most this many records are sent after the last checkpoint. A live source, which cannot
+/// send again what it sent before a crash, numbers on from its checkpoint plus this after a
+/// restart, so that its readers take nothing new for something they already had.
+pub const MAX_UNSAVED: u64 = (RECORDS + super::port::Qos::MAX_BATCH) as u64;
 
 /// Why a checkpoint could not be read or written. The message names the file.
 #[derive(Debug, thiserror::Error)]
