@@ -272,7 +272,8 @@ impl Stage for Correct {
                 Sample::flag_gap(std::slice::from_mut(out), i == 0 && lost > 0);
             });
             *corrected += batch.len() as u64;
-            if let Some(correction) = model.as_ref() {
+            // Only a thermal calibration extrapolates: no second pass over the batch otherwise.
+            if let Some(correction) = model.as_ref().filter(|c| c.is_thermal()) {
                 *extrapolated += batch.iter().filter(|s| correction.outside(s)).count() as u64;
             }
             if let Err(e) = sent {

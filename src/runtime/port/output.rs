@@ -302,23 +302,29 @@ impl<T: Record> Output<T> {
                 ..
             } = self;
             let kept = replay.is_some();
-            // What was written for one half is copied to the other, not written again.
-            let mut public_sent = Ok(());
-            let mut pass_on = |sent: &[T]| {
+            let mut keep = |sent: &[T]| {
                 if let Some(ring) = replay.as_mut() {
                     ring.keep(sent);
                 }
-                if public {
-                    public_sent = tap.send_with(sent.len(), &copied(sent), |_| {});
-                }
             };
             if lossless {
+                // What was written for the edge is copied to the taps, not written again.
+                let mut public_sent = Ok(());
+                let pass_on = |sent: &[T]| {
+                    keep(sent);
+                    if public {
+                        public_sent = tap.send_with(sent.len(), &copied(sent), |_| {});
+                    }
+                };
                 edge.send_with(batch, &write, pass_on).map_err(failed)?;
-            } else if public || kept {
-                // Written into a loan that is not sent, to be kept and copied.
-                pass_on(edge.loan(batch, &write).map_err(failed)?.payload());
+                public_sent.map_err(failed)?;
+            } else if public {
+                // Only taps read it: written into their loan, and kept from there.
+                tap.send_with(batch, &write, keep).map_err(failed)?;
+            } else if kept {
+                // Written into a loan that is not sent, only to be kept.
+                keep(edge.loan(batch, &write).map_err(failed)?.payload());
             }
-            public_sent.map_err(failed)?;
             self.counters.records += batch as u64;
             self.counters.batches += 1;
         }
