@@ -13,7 +13,7 @@
 //! writes a new file with a larger stride, replaced atomically by a rename.
 
 use std::fs::File;
-use std::io::{self, Write};
+use std::io;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
