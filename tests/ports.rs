@@ -5,7 +5,7 @@ mod common;
 
 use std::time::Duration;
 
-use calflow::runtime::port::{lossless_name, Flavour, Input, Output};
+use calflow::runtime::port::{lossless_name, public_name, Flavour, Input, Output};
 use calflow::runtime::records::Sample;
 use common::*;
 use iceoryx2::prelude::*;
@@ -152,4 +152,39 @@ fn a_quiet_input_whose_writer_finished_takes_what_it_left() {
     let received = input.drain(|_, _| {}).unwrap();
     assert_eq!(received, 5, "records left behind");
     assert!(input.ended());
+}
+
+/// A stream only taps read is written straight into the taps' loan, and still kept: a
+/// pipeline reader that comes (or comes back) and asks for a replay gets all of it.
+#[test]
+fn what_only_taps_read_is_kept_for_a_replay() {
+    let (node, pipeline, tap) = {
+        let pipeline = unique_name("ports_tapped");
+        let node = node(&format!("calflow/{pipeline}/test"));
+        let service = public_name(&pipeline, "writer", "samples");
+        let tap = Input::<Sample>::open(&node, &service, Flavour::Public).unwrap();
+        (node, pipeline, tap)
+    };
+    let mut writer = Output::<Sample>::open(&node, &pipeline, "writer", "samples").unwrap();
+    writer.send(&mut samples(10)).unwrap();
+    let mut tapped = 0;
+    assert!(eventually(Duration::from_secs(5), || {
+        tapped += tap.drain(|_, _| {}).unwrap();
+        tapped == 10
+    }));
+    let service = lossless_name(&pipeline, "writer", "samples");
+    let reader = Input::<Sample>::open(&node, &service, Flavour::Lossless).unwrap();
+    reader.resume(&node, Some(0)).unwrap();
+    let mut replayed = 0;
+    assert!(
+        eventually(Duration::from_secs(5), || {
+            writer.serve_replays().unwrap();
+            replayed += reader.drain(|_, _| {}).unwrap();
+            !reader.replaying()
+        }),
+        "the replay never came"
+    );
+    assert_eq!(replayed, 10, "every record the taps had, sent again");
+    let counters = reader.counters();
+    assert_eq!((counters.gaps, counters.lost), (0, 0));
 }

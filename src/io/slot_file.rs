@@ -1,16 +1,16 @@
 //! A file that holds the newest of a series of byte strings, written in place.
 //!
 //! For state saved hundreds of times a second (a stage's checkpoint at full rate), where
-//! replacing a file by a rename for every save cost a sixth of the stage's CPU (ext4's
-//! rename). The file has two slots and each save goes into the one not holding the newest,
+//! replacing a file by a rename for every save cost about a sixth of the stage's CPU, most of
+//! it in ext4's rename. The file has two slots and each save goes into the one not holding the newest,
 //! with one positioned write: a writer killed in the middle of a save leaves the slot before
 //! it whole, and a reader takes the newest slot that is intact. Nothing is synced: it is for
 //! state that need not outlive the machine's uptime.
 //!
 //! Layout: the file is two slots of `stride` bytes each, so its length is twice the stride. A
 //! slot is a header ([`MAGIC`], the save's generation, the length of the bytes, a CRC-32 of
-//! the generation, the length and the bytes) followed by the bytes. A save that no longer fits its slot
-//! writes a new file with a larger stride, replaced atomically by a rename.
+//! the generation, the length and the bytes) followed by the bytes. A save that no longer fits
+//! its slot writes a new file with a larger stride, replaced atomically by a rename.
 
 use std::fs::File;
 use std::io;
@@ -61,8 +61,8 @@ impl SlotFile {
     /// crash in the middle of it leaves the newest whole.
     pub fn write(&mut self, bytes: &[u8]) -> io::Result<()> {
         if HEADER + bytes.len() > self.stride {
-            let path = std::mem::take(&mut self.path);
-            *self = Self::write_new(path, bytes, std::mem::take(&mut self.buffer))?;
+            // On an error the file and its layout stay as they were, for the next save.
+            *self = Self::write_new(self.path.clone(), bytes, std::mem::take(&mut self.buffer))?;
             return Ok(());
         }
         let slot = 1 - self.newest;
