@@ -35,7 +35,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::query::{Query, Queryable};
 use zenoh::Wait;
 
-use super::checkpoint::RUN_DIR_ENV;
+use super::checkpoint::{MAX_UNSAVED, RUN_DIR_ENV};
 use super::driver::{drive, stats, Ending, LauncherView, Stage, Step};
 use super::links::{self, Direction, HostReport, Link, LinkState};
 use super::port::{
@@ -168,10 +168,13 @@ trait Export {
 trait Import {
     /// Publishes what Zenoh has received; whether its stream has ended.
     fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool>;
-    /// Where it stands, for a restarted bridge to ask from.
-    fn state(&self) -> ImportState;
-    /// Whether it ended since last asked (its state then is saved at once).
-    fn ended_unsaved(&mut self) -> bool;
+    /// Where it stands, for a restarted bridge to ask from; called to save it.
+    fn state(&mut self) -> ImportState;
+    /// Whether its state is to be saved at once: it ended since last asked, or it waits for
+    /// a save before it publishes more (see [`ImportEdge::published_below`]).
+    fn save_now(&mut self) -> bool;
+    /// Whether it waits for a save before it goes on.
+    fn waits_for_save(&self) -> bool;
     fn output(&self) -> &dyn OutputPort;
     fn counters(&self) -> PortCounters;
     fn link(&self) -> Link;
@@ -598,6 +601,16 @@ struct ImportEdge<T: Record> {
     /// Restarted, the number below which it may have published before it crashed (its
     /// checkpoint lags): a stream that breaks there must break beyond it for the readers.
     unsaved_until: u64,
+    /// The number below which every record it publishes lies, as its last checkpoint says:
+    /// what its successor takes for `unsaved_until`. A live stream cannot be asked for again
+    /// once the other host's run restarted, so this is written ahead: a record numbered at or
+    /// beyond it waits, unhandled, until a save has moved it (a catch-up publishes tens of
+    /// thousands of records at once, and a stream may jump ahead at a gap).
+    published_below: u64,
+    /// A save is due before what waits can be published: the bound it needs.
+    wanted_bound: Option<u64>,
+    /// A batch that waits for that save, taken first in the next receive.
+    waiting: Option<zenoh::sample::Sample>,
     /// An import ended since the last look: its checkpoint is saved now.
     ended_unsaved: bool,
     /// A restarted run on the other host, while it has not caught up.
@@ -615,6 +628,10 @@ struct ImportState {
     /// stream again from another.
     #[serde(default)]
     last: Option<Vec<u8>>,
+    /// Every record published until the next save is numbered below this (see
+    /// [`ImportEdge::published_below`]); absent from older checkpoints.
+    #[serde(default)]
+    published_below: Option<u64>,
 }
 
 /// The end of a stream as it came: the writer's count, and whether the other host's run was
@@ -680,6 +697,15 @@ impl<T: Record> CatchUp<T> {
         self.held_end = Some(end);
     }
 
+    /// The highest number among the records held.
+    fn held_last(&self) -> Option<u64> {
+        let last = |records: &[T]| records.iter().map(Record::seq).max();
+        self.held
+            .iter()
+            .filter_map(|(_, records)| last(records))
+            .max()
+    }
+
     /// Most records held while waiting: what the export keeps, no more.
     fn hold_limit() -> usize {
         T::DELIVERY.replay.max(KEPT_LOW_RATE)
@@ -687,6 +713,18 @@ impl<T: Record> CatchUp<T> {
 }
 
 impl<T: Record> ImportEdge<T> {
+    /// Whether records numbered up to `last` may be published before the next save (see
+    /// [`ImportEdge::published_below`]); if not, that save is asked for.
+    fn may_publish(&mut self, last: Option<u64>) -> bool {
+        match last {
+            Some(last) if last >= self.published_below => {
+                self.wanted_bound = Some(last + 1);
+                false
+            }
+            _ => true,
+        }
+    }
+
     /// Puts the request, again every [`ASK_AGAIN`] while no answer has begun (a request put
     /// before the export's subscription reached this host is lost), and from where it stands
     /// when an answer stops coming. It waits while the export is away (it may come back, or
@@ -713,6 +751,9 @@ impl<T: Record> ImportEdge<T> {
         let too_many = self.catch_up.held_records > CatchUp::<T>::hold_limit();
         if too_many || (heard && since.is_some_and(|at| at.elapsed() > REPLAY_WAIT)) {
             let from = asked.from;
+            if !self.may_publish(self.catch_up.held_last()) {
+                return Ok(false);
+            }
             if self.catch_up.held_records > 0 || self.catch_up.held_end.is_some() {
                 tracing::warn!(
                     key = %self.key,
@@ -1028,7 +1069,11 @@ impl<T: Record> Import for ImportEdge<T> {
             }
             self.subscribe(session)?;
         }
-        while let Ok(sample) = self.batches.1.try_recv() {
+        while let Some(sample) = self
+            .waiting
+            .take()
+            .or_else(|| self.batches.1.try_recv().ok())
+        {
             let kind = sample.attachment().map(|a| a.to_bytes().into_owned());
             let payload = sample.payload().to_bytes();
             let kind = kind.as_deref().unwrap_or_default();
@@ -1050,6 +1095,10 @@ impl<T: Record> Import for ImportEdge<T> {
                         .as_ref()
                         .is_some_and(|a| a.answered.is_some()) =>
                 {
+                    if !self.may_publish(self.catch_up.held_last()) {
+                        self.waiting = Some(sample);
+                        return Ok(false);
+                    }
                     if self.caught_up()? {
                         return Ok(true);
                     }
@@ -1071,6 +1120,10 @@ impl<T: Record> Import for ImportEdge<T> {
                             T::TYPE_NAME
                         )
                     })?;
+                    if !self.may_publish(self.records.iter().map(Record::seq).max()) {
+                        self.waiting = Some(sample);
+                        return Ok(false);
+                    }
                     let records = std::mem::take(&mut self.records);
                     // What is sent again is published at once, in order; what it holds is
                     // dropped as had.
@@ -1093,17 +1146,26 @@ impl<T: Record> Import for ImportEdge<T> {
         self.ask()
     }
 
-    fn state(&self) -> ImportState {
+    fn state(&mut self) -> ImportState {
+        // Being saved: up to here may be published before the next save, and what waits for
+        // this save then can be.
+        let wanted = self.wanted_bound.take().unwrap_or(0);
+        self.published_below = (self.next_seq + MAX_UNSAVED).max(wanted);
         ImportState {
             next_seq: self.next_seq,
             run: self.run.clone(),
             ended: self.ended,
             last: self.last.map(|last| as_bytes(&[last]).to_vec()),
+            published_below: Some(self.published_below),
         }
     }
 
-    fn ended_unsaved(&mut self) -> bool {
-        std::mem::take(&mut self.ended_unsaved)
+    fn save_now(&mut self) -> bool {
+        std::mem::take(&mut self.ended_unsaved) || self.waits_for_save()
+    }
+
+    fn waits_for_save(&self) -> bool {
+        self.wanted_bound.is_some()
     }
 
     fn output(&self) -> &dyn OutputPort {
@@ -1287,45 +1349,65 @@ fn open_import<T: Record>(
     resumed: Option<ImportState>,
 ) -> anyhow::Result<Box<dyn Import>> {
     let pipeline = &ctx.spec().pipeline;
-    let mut output = Output::<T>::open(ctx.node(), pipeline, &edge.stage, &edge.port)?;
-    let resumed = resumed.unwrap_or_default();
-    output.resume_at(resumed.next_seq);
-    let mut last = Vec::new();
-    let last = match &resumed.last {
-        Some(bytes) => from_bytes::<T>(bytes, &mut last)
-            .ok()
-            .and_then(|()| last.first().copied()),
-        None => None,
-    };
-    Ok(Box::new(ImportEdge {
-        key: edge.key(pipeline),
-        replay_key: edge.replay_key(pipeline),
-        record_tag: record_tag::<T>(),
-        stream: format!("{}/{}", edge.stage, edge.port),
-        peer: edge.peer.clone(),
-        output,
-        readers: edge.readers,
-        subscriber: None,
-        requests: None,
-        batches: crossbeam_channel::bounded(IMPORT_QUEUE),
-        arrived: arrived.clone(),
-        ended: false,
-        resumed_end: resumed.ended.then_some(resumed.next_seq),
-        records: Vec::new(),
-        next_seq: resumed.next_seq,
-        last,
-        // What it published after its last checkpoint is not known: up to this.
-        unsaved_until: match resumed.next_seq {
-            0 => 0,
-            next => next + super::checkpoint::MAX_UNSAVED,
-        },
-        ended_unsaved: false,
-        run: resumed.run,
-        restart: None,
-        // Whatever this host missed: all of the stream, or, restarted, the rest from where
-        // its checkpoint left off.
-        catch_up: CatchUp::asking(resumed.next_seq),
-    }))
+    let output = Output::<T>::open(ctx.node(), pipeline, &edge.stage, &edge.port)?;
+    Ok(Box::new(ImportEdge::new(
+        output, edge, pipeline, arrived, resumed,
+    )))
+}
+
+impl<T: Record> ImportEdge<T> {
+    /// The import of `edge` into `output`, from where its checkpoint `resumed` left off.
+    fn new(
+        mut output: Output<T>,
+        edge: &BridgeEdge,
+        pipeline: &str,
+        arrived: &Sender<()>,
+        resumed: Option<ImportState>,
+    ) -> Self {
+        // What it published after its last checkpoint is not known: below this (a checkpoint
+        // of an older calflow has no bound: it published at most MAX_UNSAVED past it).
+        let unsaved_until = resumed
+            .as_ref()
+            .map_or(0, |r| r.published_below.unwrap_or(r.next_seq + MAX_UNSAVED));
+        let resumed = resumed.unwrap_or_default();
+        output.resume_at(resumed.next_seq);
+        let mut last = Vec::new();
+        let last = match &resumed.last {
+            Some(bytes) => from_bytes::<T>(bytes, &mut last)
+                .ok()
+                .and_then(|()| last.first().copied()),
+            None => None,
+        };
+        ImportEdge {
+            key: edge.key(pipeline),
+            replay_key: edge.replay_key(pipeline),
+            record_tag: record_tag::<T>(),
+            stream: format!("{}/{}", edge.stage, edge.port),
+            peer: edge.peer.clone(),
+            output,
+            readers: edge.readers,
+            subscriber: None,
+            requests: None,
+            batches: crossbeam_channel::bounded(IMPORT_QUEUE),
+            arrived: arrived.clone(),
+            ended: false,
+            resumed_end: resumed.ended.then_some(resumed.next_seq),
+            records: Vec::new(),
+            next_seq: resumed.next_seq,
+            last,
+            unsaved_until,
+            // Nothing is published before the first save but what the last one allowed.
+            published_below: resumed.published_below.unwrap_or(0),
+            wanted_bound: None,
+            waiting: None,
+            ended_unsaved: false,
+            run: resumed.run,
+            restart: None,
+            // Whatever this host missed: all of the stream, or, restarted, the rest from where
+            // its checkpoint left off.
+            catch_up: CatchUp::asking(resumed.next_seq),
+        }
+    }
 }
 
 /// Where each stream stands, for a restarted bridge to ask for the rest: an exported one of
@@ -1513,7 +1595,10 @@ impl Stage for Bridging {
             self.tell(ctx, false);
         }
         let tapped = self.taps.iter().any(|t| t.busy());
-        if receiving && self.exports.is_empty() && !tapped {
+        if self.imports.iter().any(|(_, i)| i.waits_for_save()) {
+            // Saved as this step ends; then what waits for it goes on at once.
+            Ok(Step::Within(Duration::ZERO))
+        } else if receiving && self.exports.is_empty() && !tapped {
             // Nothing else to wake for (no export's input): waits here for a batch, which
             // then is taken at once, not at the next look.
             let _ = self.arrived.recv_timeout(LOOK);
@@ -1546,11 +1631,11 @@ impl Stage for Bridging {
     }
 
     fn save_now(&mut self) -> bool {
-        let mut ended = false;
+        let mut now = false;
         for (_, import) in &mut self.imports {
-            ended |= import.ended_unsaved();
+            now |= import.save_now();
         }
-        ended
+        now
     }
 
     fn state(&mut self) -> anyhow::Result<&Checkpointed> {
@@ -1561,7 +1646,7 @@ impl Stage for Bridging {
             .collect();
         self.state.imports = self
             .imports
-            .iter()
+            .iter_mut()
             .map(|(port, i)| (port.clone(), i.state()))
             .collect();
         Ok(&self.state)
@@ -1625,6 +1710,107 @@ mod tests {
             None
         );
         assert_eq!(parse_batch_tag(&samples, samples.as_bytes()), None);
+    }
+
+    /// An import publishes no record numbered at or beyond what its last save lets a successor
+    /// assume it published (`unsaved_until` after a restart): not as the other host's answer
+    /// comes, not when it publishes at once what it held meanwhile, and not where the stream
+    /// jumps ahead at a gap the other host no longer had. Each time it waits for a save, and
+    /// after the save goes on; in the end every record has been published.
+    #[test]
+    fn an_import_publishes_nothing_beyond_what_its_last_save_allows() {
+        use std::ops::Range;
+
+        use iceoryx2::prelude::*;
+        use zenoh::sample::SampleBuilder;
+
+        let pipeline = format!("bridge_bound_{}", std::process::id());
+        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+        let edge = BridgeEdge {
+            stage: "sensor".into(),
+            port: "samples".into(),
+            record: Sample::TYPE_NAME.into(),
+            readers: 0,
+            peer: "sensor".into(),
+        };
+        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
+        let (arrived, _woken) = crossbeam_channel::bounded(1);
+        let mut import = ImportEdge::new(output, &edge, &pipeline, &arrived, None);
+        let mut config = zenoh::Config::default();
+        config
+            .insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        config.insert_json5("listen/endpoints", "[]").unwrap();
+        let session = zenoh::open(config).wait().unwrap();
+
+        let key = zenoh::key_expr::KeyExpr::try_from(edge.key(&pipeline)).unwrap();
+        let put = |payload: Vec<u8>, tag: &[u8]| -> zenoh::sample::Sample {
+            SampleBuilder::put(key.clone(), payload)
+                .attachment(tag.to_vec())
+                .into()
+        };
+        let batch = |seqs: Range<u64>, again: bool| {
+            let records: Vec<Sample> = seqs
+                .map(|seq| {
+                    let mut s = Sample::default();
+                    s.set_seq(seq);
+                    s
+                })
+                .collect();
+            put(
+                as_bytes(&records).to_vec(),
+                batch_tag::<Sample>("7.1", again).as_bytes(),
+            )
+        };
+        let replay =
+            |from: u64, first: u64| put([from.to_le_bytes(), first.to_le_bytes()].concat(), REPLAY);
+        let batches = |from: u64, count: u64, again: bool| {
+            (0..count)
+                .map(move |k| from + k * 1024..from + (k + 1) * 1024)
+                .map(move |seqs| batch(seqs, again))
+        };
+        let sent = import.batches.0.clone();
+        let send = |samples: &mut dyn Iterator<Item = zenoh::sample::Sample>| {
+            samples.for_each(|s| sent.send(s).unwrap())
+        };
+        // The answer to its first request (all from 0), 60 batches, with 40 live ones held
+        // meanwhile: almost twice MAX_UNSAVED at once when the answer ends.
+        send(&mut std::iter::once(replay(0, 0)));
+        send(&mut batches(0, 60, true));
+        send(&mut batches(60 * 1024, 40, false));
+        send(&mut std::iter::once(put(Vec::new(), REPLAYED)));
+        // Then a hole, which the other host no longer has: the stream goes on ten million on.
+        let far = 10_000_000;
+        send(&mut batches(far, 1, false));
+        send(&mut std::iter::once(replay(100 * 1024, far)));
+        send(&mut std::iter::once(put(Vec::new(), REPLAYED)));
+
+        let mut saved: Option<ImportState> = None;
+        let mut saves = 0;
+        for _ in 0..1000 {
+            import.receive(&session).unwrap();
+            let allowed = saved.as_ref().map_or(0, |s| s.published_below.unwrap());
+            assert!(
+                import.output.next_seq() <= allowed,
+                "published up to seq {} while the last save allows below {allowed}",
+                import.output.next_seq() - 1
+            );
+            if import.save_now() {
+                saved = Some(import.state());
+                saves += 1;
+            }
+            if import.output.next_seq() == far + 1024 {
+                break;
+            }
+        }
+        assert_eq!(import.output.next_seq(), far + 1024);
+        assert_eq!(import.output.counters().records, 101 * 1024);
+        assert!(saves >= 3, "{saves} saves");
+        // Its successor takes all of that for what the readers here may have had.
+        drop(import);
+        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
+        let successor = ImportEdge::new(output, &edge, &pipeline, &arrived, saved);
+        assert!(successor.unsaved_until >= far + 1024);
     }
 
     /// Every record type a stage writes can cross.
