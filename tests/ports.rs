@@ -188,3 +188,44 @@ fn what_only_taps_read_is_kept_for_a_replay() {
     let counters = reader.counters();
     assert_eq!((counters.gaps, counters.lost), (0, 0));
 }
+
+/// A writer that no stage of its pipeline reads (`Output::open_keeping` with `keep` false,
+/// as a stage with no readers in its spec opens its outputs) keeps nothing for a replay: its
+/// taps get every record, a reader that asks for a replay gets none, and it does not linger
+/// for one. A keeping writer, beside it, does both.
+#[test]
+fn a_writer_no_stage_reads_keeps_nothing_for_a_replay() {
+    for keep in [false, true] {
+        let pipeline = unique_name(if keep {
+            "ports_keeping"
+        } else {
+            "ports_unread"
+        });
+        let node = node(&format!("calflow/{pipeline}/test"));
+        let tap = Input::<Sample>::open(
+            &node,
+            &public_name(&pipeline, "writer", "samples"),
+            Flavour::Public,
+        )
+        .unwrap();
+        let mut writer =
+            Output::<Sample>::open_keeping(&node, &pipeline, "writer", "samples", keep).unwrap();
+        writer.send(&mut samples(10)).unwrap();
+        let mut tapped = 0;
+        assert!(eventually(Duration::from_secs(5), || {
+            tapped += tap.drain(|_, _| {}).unwrap();
+            tapped == 10
+        }));
+        assert_eq!(writer.linger_grace() > Duration::ZERO, keep);
+        let service = lossless_name(&pipeline, "writer", "samples");
+        let reader = Input::<Sample>::open(&node, &service, Flavour::Lossless).unwrap();
+        reader.resume(&node, Some(0)).unwrap();
+        let mut replayed = 0;
+        eventually(Duration::from_secs(1), || {
+            writer.serve_replays().unwrap();
+            replayed += reader.drain(|_, _| {}).unwrap();
+            replayed == 10
+        });
+        assert_eq!(replayed, if keep { 10 } else { 0 }, "keep = {keep}");
+    }
+}

@@ -175,18 +175,37 @@ pub struct Output<T: Record> {
 }
 
 impl<T: Record> Output<T> {
+    /// The output `port` of `stage`, keeping a replay ring for readers that restart (as
+    /// the record type's delivery says).
     pub fn open(
         node: &Node<ipc::Service>,
         pipeline: &str,
         stage: &str,
         port: &str,
     ) -> Result<Self, PortError> {
+        Self::open_keeping(node, pipeline, stage, port, true)
+    }
+
+    /// Like [`Output::open`]; with `keep` false, no replay ring: for a stage no other stage
+    /// of its pipeline reads (the last of a chain, read by taps if at all), which no
+    /// restarted reader will ask for a replay. Every batch is then one copy less, and a
+    /// stream nobody taps is not written at all.
+    pub fn open_keeping(
+        node: &Node<ipc::Service>,
+        pipeline: &str,
+        stage: &str,
+        port: &str,
+        keep: bool,
+    ) -> Result<Self, PortError> {
         let lossless = lossless_name(pipeline, stage, port);
         Ok(Self {
             name: format!("{stage}/{port}"),
             lossless: Writer::open(node, &lossless, Flavour::Lossless)?,
             public: Writer::open(node, &public_name(pipeline, stage, port), Flavour::Public)?,
-            replay: ReplayRing::open(node, &lossless)?,
+            replay: match keep {
+                true => ReplayRing::open(node, &lossless)?,
+                false => None,
+            },
             ended: Cell::new(false),
             next_seq: 0,
             counters: PortCounters::default(),
