@@ -629,9 +629,8 @@ struct ImportState {
     #[serde(default)]
     last: Option<Vec<u8>>,
     /// Every record published until the next save is numbered below this (see
-    /// [`ImportEdge::published_below`]); absent from older checkpoints.
-    #[serde(default)]
-    published_below: Option<u64>,
+    /// [`ImportEdge::published_below`]).
+    published_below: u64,
 }
 
 /// The end of a stream as it came: the writer's count, and whether the other host's run was
@@ -1120,10 +1119,6 @@ impl<T: Record> Import for ImportEdge<T> {
                             T::TYPE_NAME
                         )
                     })?;
-                    if !self.may_publish(self.records.iter().map(Record::seq).max()) {
-                        self.waiting = Some(sample);
-                        return Ok(false);
-                    }
                     let records = std::mem::take(&mut self.records);
                     // What is sent again is published at once, in order; what it holds is
                     // dropped as had.
@@ -1137,6 +1132,12 @@ impl<T: Record> Import for ImportEdge<T> {
                         false => self.admit_live(run, records),
                     };
                     if let Some(records) = admitted {
+                        if !self.may_publish(records.iter().map(Record::seq).max()) {
+                            // Taken again after the save; admitting it changed nothing
+                            // (what is held waits for its own check when published).
+                            self.waiting = Some(sample);
+                            return Ok(false);
+                        }
                         self.publish(run, records)?;
                     }
                 }
@@ -1150,13 +1151,15 @@ impl<T: Record> Import for ImportEdge<T> {
         // Being saved: up to here may be published before the next save, and what waits for
         // this save then can be.
         let wanted = self.wanted_bound.take().unwrap_or(0);
-        self.published_below = (self.next_seq + MAX_UNSAVED).max(wanted);
+        // Never lowered: a predecessor may have published up to the bound it saved.
+        self.published_below = (self.published_below.max(self.unsaved_until))
+            .max(self.next_seq.max(wanted) + MAX_UNSAVED);
         ImportState {
             next_seq: self.next_seq,
             run: self.run.clone(),
             ended: self.ended,
             last: self.last.map(|last| as_bytes(&[last]).to_vec()),
-            published_below: Some(self.published_below),
+            published_below: self.published_below,
         }
     }
 
@@ -1364,11 +1367,8 @@ impl<T: Record> ImportEdge<T> {
         arrived: &Sender<()>,
         resumed: Option<ImportState>,
     ) -> Self {
-        // What it published after its last checkpoint is not known: below this (a checkpoint
-        // of an older calflow has no bound: it published at most MAX_UNSAVED past it).
-        let unsaved_until = resumed
-            .as_ref()
-            .map_or(0, |r| r.published_below.unwrap_or(r.next_seq + MAX_UNSAVED));
+        // What it published after its last checkpoint is not known: below this.
+        let unsaved_until = resumed.as_ref().map_or(0, |r| r.published_below);
         let resumed = resumed.unwrap_or_default();
         output.resume_at(resumed.next_seq);
         let mut last = Vec::new();
@@ -1397,7 +1397,7 @@ impl<T: Record> ImportEdge<T> {
             last,
             unsaved_until,
             // Nothing is published before the first save but what the last one allowed.
-            published_below: resumed.published_below.unwrap_or(0),
+            published_below: resumed.published_below,
             wanted_bound: None,
             waiting: None,
             ended_unsaved: false,
@@ -1786,18 +1786,25 @@ mod tests {
         send(&mut std::iter::once(put(Vec::new(), REPLAYED)));
 
         let mut saved: Option<ImportState> = None;
-        let mut saves = 0;
-        for _ in 0..1000 {
+        let mut forced = 0;
+        // The save asked for last: what a crash right after the records it let through leaves.
+        let mut last_asked: Option<ImportState> = None;
+        for round in 0..1000 {
             import.receive(&session).unwrap();
-            let allowed = saved.as_ref().map_or(0, |s| s.published_below.unwrap());
+            let allowed = saved.as_ref().map_or(0, |s| s.published_below);
             assert!(
                 import.output.next_seq() <= allowed,
                 "published up to seq {} while the last save allows below {allowed}",
                 import.output.next_seq() - 1
             );
-            if import.save_now() {
+            // Asked for, and now and then as the driver's periodic saves come.
+            let asked = import.save_now();
+            forced += usize::from(asked);
+            if asked | (round % 5 == 4) {
                 saved = Some(import.state());
-                saves += 1;
+            }
+            if asked {
+                last_asked = saved.clone();
             }
             if import.output.next_seq() == far + 1024 {
                 break;
@@ -1805,12 +1812,18 @@ mod tests {
         }
         assert_eq!(import.output.next_seq(), far + 1024);
         assert_eq!(import.output.counters().records, 101 * 1024);
-        assert!(saves >= 3, "{saves} saves");
-        // Its successor takes all of that for what the readers here may have had.
+        // At least the held records and the jump needed a save of their own.
+        assert!(forced >= 2, "{forced} saves asked for");
+        // Killed right after the jump, its successor resumes from the save that let the jump
+        // through, far behind it, and takes all of it for what the readers here may have had;
+        // its own first save keeps that bound for the next one.
         drop(import);
         let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
-        let successor = ImportEdge::new(output, &edge, &pipeline, &arrived, saved);
+        let resumed = last_asked.expect("saves were asked for");
+        assert!(resumed.next_seq < far);
+        let mut successor = ImportEdge::new(output, &edge, &pipeline, &arrived, Some(resumed));
         assert!(successor.unsaved_until >= far + 1024);
+        assert!(successor.state().published_below >= far + 1024);
     }
 
     /// Every record type a stage writes can cross.
