@@ -1152,7 +1152,8 @@ impl<T: Record> Import for ImportEdge<T> {
         // this save then can be.
         let wanted = self.wanted_bound.take().unwrap_or(0);
         // Never lowered: a predecessor may have published up to the bound it saved.
-        self.published_below = (self.published_below.max(self.unsaved_until))
+        self.published_below = self
+            .published_below
             .max(self.next_seq.max(wanted) + MAX_UNSAVED);
         ImportState {
             next_seq: self.next_seq,

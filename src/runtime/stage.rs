@@ -174,8 +174,8 @@ impl StageContext {
         Checkpoint::new(run_dir.as_deref(), &self.spec.name)
     }
 
-    /// Creates this stage's output `port`. It keeps a replay ring only if another stage of the pipeline reads
-    /// this one (see [`Output::open_keeping`]).
+    /// Creates this stage's output `port`. It keeps a replay ring only if another stage of
+    /// the pipeline reads this one (see [`Output::open_keeping`]).
     pub fn output<T: Record>(&self, port: &str) -> Result<Output<T>, StageError> {
         Ok(Output::open_keeping(
             &self.node,
