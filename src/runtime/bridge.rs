@@ -609,6 +609,12 @@ struct ImportEdge<T: Record> {
     published_below: u64,
     /// A save is due before what waits can be published: the bound it needs.
     wanted_bound: Option<u64>,
+    /// The run the last save named. Before its first record of any run is published, a save
+    /// names that run (written ahead, as the bound): a successor then knows whose records its
+    /// readers may have, and takes another run's stream for a restarted one.
+    named_run: Option<String>,
+    /// A save is due that names this run, before its first records can be published.
+    wanted_run: Option<String>,
     /// A batch that waits for that save, taken first in the next receive.
     waiting: Option<zenoh::sample::Sample>,
     /// An import ended since the last look: its checkpoint is saved now.
@@ -712,16 +718,28 @@ impl<T: Record> CatchUp<T> {
 }
 
 impl<T: Record> ImportEdge<T> {
-    /// Whether records numbered up to `last` may be published before the next save (see
-    /// [`ImportEdge::published_below`]); if not, that save is asked for.
-    fn may_publish(&mut self, last: Option<u64>) -> bool {
+    /// Whether records of `run` numbered up to `last` may be published before the next save
+    /// (see [`ImportEdge::published_below`] and [`ImportEdge::named_run`]); if not, that
+    /// save is asked for.
+    fn may_publish(&mut self, run: Option<&str>, last: Option<u64>) -> bool {
+        let unnamed = self.run.is_none() && run.is_some() && self.named_run.as_deref() != run;
+        if unnamed {
+            self.wanted_run = run.map(str::to_string);
+        }
         match last {
             Some(last) if last >= self.published_below => {
                 self.wanted_bound = Some(last + 1);
                 false
             }
-            _ => true,
+            _ => !unnamed,
         }
+    }
+
+    /// [`ImportEdge::may_publish`] for what the catch-up holds.
+    fn may_publish_held(&mut self) -> bool {
+        let run = self.catch_up.held.first().map(|(run, _)| run.clone());
+        let last = self.catch_up.held_last();
+        self.may_publish(run.as_deref(), last)
     }
 
     /// Puts the request, again every [`ASK_AGAIN`] while no answer has begun (a request put
@@ -750,7 +768,7 @@ impl<T: Record> ImportEdge<T> {
         let too_many = self.catch_up.held_records > CatchUp::<T>::hold_limit();
         if too_many || (heard && since.is_some_and(|at| at.elapsed() > REPLAY_WAIT)) {
             let from = asked.from;
-            if !self.may_publish(self.catch_up.held_last()) {
+            if !self.may_publish_held() {
                 return Ok(false);
             }
             if self.catch_up.held_records > 0 || self.catch_up.held_end.is_some() {
@@ -912,10 +930,17 @@ impl<T: Record> ImportEdge<T> {
         let restarting = self.restart.as_ref().is_some_and(|r| r.run == run);
         let published = self.run.as_deref() == Some(run);
         if !restarting && !published {
-            if self.run.is_some() && next > 0 {
+            // A successor whose predecessor's last save named a run but no record yet may
+            // have published that run's first records.
+            let had = match next {
+                0 => self.unsaved_until,
+                _ => next,
+            };
+            if self.run.is_some() && had > 0 {
                 tracing::warn!(
                     key = %self.key,
-                    "the other host's stream started again (its run restarted; its first batch here is seq {first}): its records numbered below {next} are dropped, this host had records of those numbers"
+                    "the other host's stream started again (its run restarted; its first batch here is seq {first}): its records numbered below {had} are dropped, this host had {}records of those numbers",
+                    if next == 0 { "(or may have had) " } else { "" }
                 );
                 self.restart = Some(Restart {
                     run: run.to_string(),
@@ -1094,7 +1119,7 @@ impl<T: Record> Import for ImportEdge<T> {
                         .as_ref()
                         .is_some_and(|a| a.answered.is_some()) =>
                 {
-                    if !self.may_publish(self.catch_up.held_last()) {
+                    if !self.may_publish_held() {
                         self.waiting = Some(sample);
                         return Ok(false);
                     }
@@ -1132,7 +1157,7 @@ impl<T: Record> Import for ImportEdge<T> {
                         false => self.admit_live(run, records),
                     };
                     if let Some(records) = admitted {
-                        if !self.may_publish(records.iter().map(Record::seq).max()) {
+                        if !self.may_publish(Some(run), records.iter().map(Record::seq).max()) {
                             // Taken again after the save; admitting it changed nothing
                             // (what is held waits for its own check when published).
                             self.waiting = Some(sample);
@@ -1155,9 +1180,11 @@ impl<T: Record> Import for ImportEdge<T> {
         self.published_below = self
             .published_below
             .max(self.next_seq.max(wanted) + MAX_UNSAVED);
+        // Not yet publishing any run: the one about to be published, if any.
+        self.named_run = self.run.clone().or(self.wanted_run.take());
         ImportState {
             next_seq: self.next_seq,
-            run: self.run.clone(),
+            run: self.named_run.clone(),
             ended: self.ended,
             last: self.last.map(|last| as_bytes(&[last]).to_vec()),
             published_below: self.published_below,
@@ -1169,7 +1196,7 @@ impl<T: Record> Import for ImportEdge<T> {
     }
 
     fn waits_for_save(&self) -> bool {
-        self.wanted_bound.is_some()
+        self.wanted_bound.is_some() || self.wanted_run.is_some()
     }
 
     fn output(&self) -> &dyn OutputPort {
@@ -1400,6 +1427,8 @@ impl<T: Record> ImportEdge<T> {
             // Nothing is published before the first save but what the last one allowed.
             published_below: resumed.published_below,
             wanted_bound: None,
+            named_run: resumed.run.clone(),
+            wanted_run: None,
             waiting: None,
             ended_unsaved: false,
             run: resumed.run,
@@ -1825,6 +1854,105 @@ mod tests {
         let mut successor = ImportEdge::new(output, &edge, &pipeline, &arrived, Some(resumed));
         assert!(successor.unsaved_until >= far + 1024);
         assert!(successor.state().published_below >= far + 1024);
+    }
+
+    /// A bridge killed after it published the first records of the other host's run, with
+    /// no save since its start-up one, leaves its successor knowing whose records its readers
+    /// may have: the run is saved before its first record is published. When the other host
+    /// restarted too, with another stream numbered from 0 again, the successor takes it for
+    /// a restart and goes on beyond what the readers may have had (a gap), rather than
+    /// publishing it as the numbers they had and drop.
+    #[test]
+    fn an_import_saves_the_run_it_publishes_before_its_first_record() {
+        use iceoryx2::prelude::*;
+        use zenoh::sample::SampleBuilder;
+
+        let pipeline = format!("bridge_run_{}", std::process::id());
+        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+        let edge = BridgeEdge {
+            stage: "sensor".into(),
+            port: "samples".into(),
+            record: Sample::TYPE_NAME.into(),
+            readers: 0,
+            peer: "sensor".into(),
+        };
+        let mut config = zenoh::Config::default();
+        config
+            .insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        config.insert_json5("listen/endpoints", "[]").unwrap();
+        let session = zenoh::open(config).wait().unwrap();
+        let key = zenoh::key_expr::KeyExpr::try_from(edge.key(&pipeline)).unwrap();
+        let put = |payload: Vec<u8>, tag: &[u8]| -> zenoh::sample::Sample {
+            SampleBuilder::put(key.clone(), payload)
+                .attachment(tag.to_vec())
+                .into()
+        };
+        // 1024 records of `run` from seq 0, their time telling the two streams apart.
+        let stream = |run: &str, t: f64| {
+            let records: Vec<Sample> = (0..1024)
+                .map(|seq| {
+                    let mut s = Sample::default();
+                    s.set_seq(seq);
+                    s.t = t;
+                    s
+                })
+                .collect();
+            [
+                // The answer to the request every import puts when it subscribes: nothing.
+                put([0u64.to_le_bytes(), 0u64.to_le_bytes()].concat(), REPLAY),
+                put(Vec::new(), REPLAYED),
+                put(
+                    as_bytes(&records).to_vec(),
+                    batch_tag::<Sample>(run, false).as_bytes(),
+                ),
+            ]
+        };
+        // Receives until `import` has published `records`, saving as the driver does: once at
+        // start-up, then whenever asked (the periodic save 0.5 s on never comes). The last
+        // save before it published them: what a kill right after leaves.
+        let run_until = |import: &mut ImportEdge<Sample>, records: u64| {
+            let mut saved = import.state();
+            for _ in 0..10 {
+                import.receive(&session).unwrap();
+                if import.output.counters().records == records {
+                    break;
+                }
+                if import.save_now() {
+                    saved = import.state();
+                }
+            }
+            saved
+        };
+        let (arrived, _woken) = crossbeam_channel::bounded(1);
+        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
+        let mut import = ImportEdge::new(output, &edge, &pipeline, &arrived, None);
+        stream("7.1", 1.0)
+            .into_iter()
+            .for_each(|s| import.batches.0.send(s).unwrap());
+        let saved = run_until(&mut import, 1024);
+        assert_eq!(
+            import.output.next_seq(),
+            1024,
+            "the first run was published"
+        );
+        assert_eq!(saved.run.as_deref(), Some("7.1"), "{saved:?}");
+        assert!(saved.published_below >= 1024);
+
+        // Killed there; the other host's run restarted meanwhile, with another stream.
+        drop(import);
+        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
+        let mut successor = ImportEdge::new(output, &edge, &pipeline, &arrived, Some(saved));
+        stream("8.2", 2.0)
+            .into_iter()
+            .for_each(|s| successor.batches.0.send(s).unwrap());
+        run_until(&mut successor, 1024);
+        assert_eq!(
+            successor.output.counters().records,
+            0,
+            "the new stream's records numbered like those the readers had were published"
+        );
+        assert!(successor.next_seq >= 1024, "{}", successor.next_seq);
     }
 
     /// Every record type a stage writes can cross.
