@@ -72,9 +72,10 @@ impl Delivery {
     }
 
     /// A sample stream at up to kHz. A history would be stale and large, so its writer keeps
-    /// 4 MiB of `R` for a replay instead: 75 s at 1 kHz and more than a dead reader's full
-    /// buffer of the largest batches, which is what a reader can have missed since its last
-    /// checkpoint (see `stages::checkpoint`). The public copy only while tapped.
+    /// 4 MiB of `R` for a replay instead (52,428 samples, 52 s at 1 kHz): what a reader can
+    /// have missed since its last checkpoint (see `runtime::checkpoint`), unless it was down
+    /// for longer, or a dead reader's full buffer of the largest batches (65,536) held more.
+    /// The public copy only while tapped.
     pub const fn samples<R>() -> Self {
         Self {
             replay: (4 << 20) / std::mem::size_of::<R>(),
