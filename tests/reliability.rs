@@ -724,3 +724,100 @@ fn try_removing_dead_nodes_of(pids: &[u32]) -> usize {
     });
     unremovable
 }
+
+/// Fills the tmpfs at `dir` until `room` bytes are left, with a file `filler`.
+fn fill_leaving(dir: &Path, room: u64) {
+    use std::io::Write;
+    let path = dir.join("filler");
+    let mut filler = std::fs::File::create(&path).unwrap();
+    let block = [0u8; 1024];
+    while filler.write_all(&block).is_ok() {}
+    let len = filler.metadata().unwrap().len();
+    filler.set_len(len.saturating_sub(room)).unwrap();
+}
+
+fn names_in(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+/// A checkpoint on a disk that has filled up: a save in place goes on (it needs no room), a
+/// save that outgrows its copy fails with the disk's error and leaves the last save whole
+/// and nothing beside it, and the next save that fits goes on in place.
+#[test]
+fn a_full_disk_keeps_the_last_checkpoint_whole() {
+    use calflow::io::slot_file::{read_newest, SlotFile};
+    let dir = tempfile::tempdir().unwrap();
+    let disk = FullDisk::at(&dir.path().join("disk"));
+    let FullDisk::Tmpfs(root) = &disk else {
+        eprintln!("skipped: a checkpoint cannot live on /dev/full, and no tmpfs could be mounted");
+        return;
+    };
+    let path = root.join("stage.checkpoint");
+    let mut file = SlotFile::create(&path, b"first").unwrap();
+    fill_leaving(root, 0);
+    file.write(b"second").unwrap();
+    assert_eq!(read_newest(&path).unwrap(), b"second");
+    let err = file
+        .write(&[7; 5000])
+        .expect_err("a larger file on a full disk");
+    assert_eq!(err.raw_os_error(), Some(libc::ENOSPC), "{err}");
+    assert_eq!(read_newest(&path).unwrap(), b"second");
+    assert_eq!(names_in(root), ["filler", "stage.checkpoint"]);
+    file.write(b"third").unwrap();
+    assert_eq!(read_newest(&path).unwrap(), b"third");
+}
+
+/// A disk that fills under the run directory, where every stage saves its checkpoint: the
+/// run ends at once with one line naming the checkpoint file and the disk's error (no
+/// restarts: a full disk is no crash), leaves nothing there, and the previous calibration
+/// stays as it was.
+#[test]
+fn a_full_disk_under_the_checkpoints_fails_the_run_and_keeps_the_previous_calibration() {
+    let dir = tempfile::tempdir().unwrap();
+    let disk = FullDisk::at(&dir.path().join("disk"));
+    let FullDisk::Tmpfs(root) = &disk else {
+        eprintln!(
+            "skipped: a run directory cannot live on /dev/full, and no tmpfs could be mounted"
+        );
+        return;
+    };
+    // Room for one stage's checkpoint (two copies of 4 KiB), not for the others'.
+    fill_leaving(root, 12 * 1024);
+    let previous = "{\"a calibration\": \"made earlier\"}\n";
+    std::fs::write(dir.path().join("calibration.json"), previous).unwrap();
+    let pipeline = dir.path().join("pipeline.toml");
+    Demo::sim("scenario = \"rail\"\nseed = 3\nspeed = 0\nreferences = \"references.toml\"")
+        .rls("references = \"references.toml\"\noutput = \"calibration.json\"")
+        .write(&pipeline);
+    let name = unique_name("fullrundir");
+    let mut run = Running::start_with(dir.path(), &pipeline, &name, &[], |command| {
+        command.env("TMPDIR", root);
+    });
+    let status = run
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the run ends");
+    let log = run.stderr();
+    assert!(!status.success(), "{log}");
+    let errors: Vec<&str> = log.lines().filter(|l| l.starts_with("error:")).collect();
+    assert_eq!(errors.len(), 1, "{log}");
+    assert!(
+        errors[0].contains(".checkpoint: cannot write the checkpoint: No space left on device"),
+        "{log}"
+    );
+    assert!(
+        !log.contains("restarting"),
+        "a full disk is no crash: {log}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("calibration.json")).unwrap(),
+        previous
+    );
+    assert_eq!(names_in(root), ["filler"], "the run directory is removed");
+    assert_clean(&name);
+}
