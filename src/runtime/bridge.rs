@@ -931,16 +931,20 @@ impl<T: Record> ImportEdge<T> {
         let published = self.run.as_deref() == Some(run);
         if !restarting && !published {
             // A successor whose predecessor's last save named a run but no record yet may
-            // have published that run's first records.
+            // have published that run's first records, up to its bound: with no record to
+            // compare, the new stream cannot be told for the same, and goes on beyond it.
             let had = match next {
                 0 => self.unsaved_until,
                 _ => next,
             };
             if self.run.is_some() && had > 0 {
+                let dropped = match next {
+                    0 => format!("its records numbered up to {had} are dropped, this host may have had records of those numbers"),
+                    _ => format!("its records numbered below {next} are dropped, this host had records of those numbers"),
+                };
                 tracing::warn!(
                     key = %self.key,
-                    "the other host's stream started again (its run restarted; its first batch here is seq {first}): its records numbered below {had} are dropped, this host had {}records of those numbers",
-                    if next == 0 { "(or may have had) " } else { "" }
+                    "the other host's stream started again (its run restarted; its first batch here is seq {first}): {dropped}"
                 );
                 self.restart = Some(Restart {
                     run: run.to_string(),
@@ -1742,6 +1746,57 @@ mod tests {
         assert_eq!(parse_batch_tag(&samples, samples.as_bytes()), None);
     }
 
+    /// An import of host `sensor`'s sample stream, fed by hand: a real iceoryx2 output, and
+    /// a Zenoh session that reaches no one (to build what the other host would send).
+    struct Fixture {
+        pipeline: String,
+        node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+        edge: BridgeEdge,
+        session: zenoh::Session,
+        arrived: (Sender<()>, crossbeam_channel::Receiver<()>),
+    }
+
+    impl Fixture {
+        fn new(tag: &str) -> Self {
+            use iceoryx2::prelude::*;
+            let mut config = zenoh::Config::default();
+            config
+                .insert_json5("scouting/multicast/enabled", "false")
+                .unwrap();
+            config.insert_json5("listen/endpoints", "[]").unwrap();
+            Self {
+                pipeline: format!("bridge_{tag}_{}", std::process::id()),
+                node: NodeBuilder::new().create::<ipc::Service>().unwrap(),
+                edge: BridgeEdge {
+                    stage: "sensor".into(),
+                    port: "samples".into(),
+                    record: Sample::TYPE_NAME.into(),
+                    readers: 0,
+                    peer: "sensor".into(),
+                },
+                session: zenoh::open(config).wait().unwrap(),
+                arrived: crossbeam_channel::bounded(1),
+            }
+        }
+
+        /// The import, from `resumed` as a restarted bridge's would be.
+        fn import(&self, resumed: Option<ImportState>) -> ImportEdge<Sample> {
+            let edge = &self.edge;
+            let output =
+                Output::<Sample>::open(&self.node, &self.pipeline, &edge.stage, &edge.port)
+                    .unwrap();
+            ImportEdge::new(output, edge, &self.pipeline, &self.arrived.0, resumed)
+        }
+
+        /// A put of the other host's export, with its attachment `tag`.
+        fn put(&self, payload: Vec<u8>, tag: &[u8]) -> zenoh::sample::Sample {
+            let key = zenoh::key_expr::KeyExpr::try_from(self.edge.key(&self.pipeline)).unwrap();
+            zenoh::sample::SampleBuilder::put(key, payload)
+                .attachment(tag.to_vec())
+                .into()
+        }
+    }
+
     /// An import publishes no record numbered at or beyond what its last save lets a successor
     /// assume it published (`unsaved_until` after a restart): not as the other host's answer
     /// comes, not when it publishes at once what it held meanwhile, and not where the stream
@@ -1751,34 +1806,9 @@ mod tests {
     fn an_import_publishes_nothing_beyond_what_its_last_save_allows() {
         use std::ops::Range;
 
-        use iceoryx2::prelude::*;
-        use zenoh::sample::SampleBuilder;
-
-        let pipeline = format!("bridge_bound_{}", std::process::id());
-        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
-        let edge = BridgeEdge {
-            stage: "sensor".into(),
-            port: "samples".into(),
-            record: Sample::TYPE_NAME.into(),
-            readers: 0,
-            peer: "sensor".into(),
-        };
-        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
-        let (arrived, _woken) = crossbeam_channel::bounded(1);
-        let mut import = ImportEdge::new(output, &edge, &pipeline, &arrived, None);
-        let mut config = zenoh::Config::default();
-        config
-            .insert_json5("scouting/multicast/enabled", "false")
-            .unwrap();
-        config.insert_json5("listen/endpoints", "[]").unwrap();
-        let session = zenoh::open(config).wait().unwrap();
-
-        let key = zenoh::key_expr::KeyExpr::try_from(edge.key(&pipeline)).unwrap();
-        let put = |payload: Vec<u8>, tag: &[u8]| -> zenoh::sample::Sample {
-            SampleBuilder::put(key.clone(), payload)
-                .attachment(tag.to_vec())
-                .into()
-        };
+        let fixture = Fixture::new("bound");
+        let mut import = fixture.import(None);
+        let put = |payload, tag: &[u8]| fixture.put(payload, tag);
         let batch = |seqs: Range<u64>, again: bool| {
             let records: Vec<Sample> = seqs
                 .map(|seq| {
@@ -1820,7 +1850,7 @@ mod tests {
         // The save asked for last: what a crash right after the records it let through leaves.
         let mut last_asked: Option<ImportState> = None;
         for round in 0..1000 {
-            import.receive(&session).unwrap();
+            import.receive(&fixture.session).unwrap();
             let allowed = saved.as_ref().map_or(0, |s| s.published_below);
             assert!(
                 import.output.next_seq() <= allowed,
@@ -1848,10 +1878,9 @@ mod tests {
         // through, far behind it, and takes all of it for what the readers here may have had;
         // its own first save keeps that bound for the next one.
         drop(import);
-        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
         let resumed = last_asked.expect("saves were asked for");
         assert!(resumed.next_seq < far);
-        let mut successor = ImportEdge::new(output, &edge, &pipeline, &arrived, Some(resumed));
+        let mut successor = fixture.import(Some(resumed));
         assert!(successor.unsaved_until >= far + 1024);
         assert!(successor.state().published_below >= far + 1024);
     }
@@ -1864,95 +1893,80 @@ mod tests {
     /// publishing it as the numbers they had and drop.
     #[test]
     fn an_import_saves_the_run_it_publishes_before_its_first_record() {
-        use iceoryx2::prelude::*;
-        use zenoh::sample::SampleBuilder;
-
-        let pipeline = format!("bridge_run_{}", std::process::id());
-        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
-        let edge = BridgeEdge {
-            stage: "sensor".into(),
-            port: "samples".into(),
-            record: Sample::TYPE_NAME.into(),
-            readers: 0,
-            peer: "sensor".into(),
-        };
-        let mut config = zenoh::Config::default();
-        config
-            .insert_json5("scouting/multicast/enabled", "false")
-            .unwrap();
-        config.insert_json5("listen/endpoints", "[]").unwrap();
-        let session = zenoh::open(config).wait().unwrap();
-        let key = zenoh::key_expr::KeyExpr::try_from(edge.key(&pipeline)).unwrap();
-        let put = |payload: Vec<u8>, tag: &[u8]| -> zenoh::sample::Sample {
-            SampleBuilder::put(key.clone(), payload)
-                .attachment(tag.to_vec())
-                .into()
-        };
-        // 1024 records of `run` from seq 0, their time telling the two streams apart.
-        let stream = |run: &str, t: f64| {
-            let records: Vec<Sample> = (0..1024)
-                .map(|seq| {
-                    let mut s = Sample::default();
-                    s.set_seq(seq);
-                    s.t = t;
-                    s
-                })
-                .collect();
-            [
-                // The answer to the request every import puts when it subscribes: nothing.
-                put([0u64.to_le_bytes(), 0u64.to_le_bytes()].concat(), REPLAY),
-                put(Vec::new(), REPLAYED),
-                put(
+        // The first records come live after the (empty) answer to the request every import
+        // puts when it subscribes, or while it awaited the answer: held, then published with it.
+        for held in [false, true] {
+            let fixture = Fixture::new(if held { "run_held" } else { "run_live" });
+            let put = |payload, tag: &[u8]| fixture.put(payload, tag);
+            // 1024 records of `run` from seq 0, their time telling two streams apart.
+            let stream = |run: &str, t: f64| {
+                let records: Vec<Sample> = (0..1024)
+                    .map(|seq| {
+                        let mut s = Sample::default();
+                        s.set_seq(seq);
+                        s.t = t;
+                        s
+                    })
+                    .collect();
+                let answer = put([0u64.to_le_bytes(), 0u64.to_le_bytes()].concat(), REPLAY);
+                let answered = put(Vec::new(), REPLAYED);
+                let batch = put(
                     as_bytes(&records).to_vec(),
                     batch_tag::<Sample>(run, false).as_bytes(),
-                ),
-            ]
-        };
-        // Receives until `import` has published `records`, saving as the driver does: once at
-        // start-up, then whenever asked (the periodic save 0.5 s on never comes). The last
-        // save before it published them: what a kill right after leaves.
-        let run_until = |import: &mut ImportEdge<Sample>, records: u64| {
-            let mut saved = import.state();
-            for _ in 0..10 {
-                import.receive(&session).unwrap();
-                if import.output.counters().records == records {
-                    break;
+                );
+                match held {
+                    false => [answer, answered, batch],
+                    true => [answer, batch, answered],
                 }
-                if import.save_now() {
-                    saved = import.state();
+            };
+            // Receives until `import` has published `records`, saving as the driver does:
+            // once at start-up, then whenever asked (the periodic save 0.5 s on never comes).
+            // The last save before it published them: what a kill right after leaves.
+            let run_until = |import: &mut ImportEdge<Sample>, records: u64| {
+                let mut saved = import.state();
+                for _ in 0..10 {
+                    import.receive(&fixture.session).unwrap();
+                    if import.output.counters().records == records {
+                        break;
+                    }
+                    if import.save_now() {
+                        saved = import.state();
+                    }
                 }
-            }
-            saved
-        };
-        let (arrived, _woken) = crossbeam_channel::bounded(1);
-        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
-        let mut import = ImportEdge::new(output, &edge, &pipeline, &arrived, None);
-        stream("7.1", 1.0)
-            .into_iter()
-            .for_each(|s| import.batches.0.send(s).unwrap());
-        let saved = run_until(&mut import, 1024);
-        assert_eq!(
-            import.output.next_seq(),
-            1024,
-            "the first run was published"
-        );
-        assert_eq!(saved.run.as_deref(), Some("7.1"), "{saved:?}");
-        assert!(saved.published_below >= 1024);
+                saved
+            };
+            let feed = |import: &ImportEdge<Sample>, run: &str, t: f64| {
+                stream(run, t)
+                    .into_iter()
+                    .for_each(|s| import.batches.0.send(s).unwrap())
+            };
+            let mut import = fixture.import(None);
+            feed(&import, "7.1", 1.0);
+            let saved = run_until(&mut import, 1024);
+            assert_eq!(import.output.next_seq(), 1024, "held {held}: not published");
+            assert_eq!(saved.run.as_deref(), Some("7.1"), "held {held}: {saved:?}");
+            assert!(saved.published_below >= 1024);
+            drop(import);
 
-        // Killed there; the other host's run restarted meanwhile, with another stream.
-        drop(import);
-        let output = Output::<Sample>::open(&node, &pipeline, &edge.stage, &edge.port).unwrap();
-        let mut successor = ImportEdge::new(output, &edge, &pipeline, &arrived, Some(saved));
-        stream("8.2", 2.0)
-            .into_iter()
-            .for_each(|s| successor.batches.0.send(s).unwrap());
-        run_until(&mut successor, 1024);
-        assert_eq!(
-            successor.output.counters().records,
-            0,
-            "the new stream's records numbered like those the readers had were published"
-        );
-        assert!(successor.next_seq >= 1024, "{}", successor.next_seq);
+            // Killed there; the other host's run restarted meanwhile, with another stream.
+            let mut successor = fixture.import(Some(saved.clone()));
+            feed(&successor, "8.2", 2.0);
+            run_until(&mut successor, 1024);
+            assert_eq!(
+                successor.output.counters().records,
+                0,
+                "held {held}: the new stream's records numbered like those the readers had were published"
+            );
+            assert!(successor.next_seq >= 1024, "{}", successor.next_seq);
+            drop(successor);
+
+            // Or the other host's run went on: its stream is published again from 0 (the
+            // readers drop what they had), not taken for another.
+            let mut successor = fixture.import(Some(saved));
+            feed(&successor, "7.1", 1.0);
+            run_until(&mut successor, 1024);
+            assert_eq!(successor.output.next_seq(), 1024, "held {held}");
+        }
     }
 
     /// Every record type a stage writes can cross.
