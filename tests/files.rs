@@ -688,15 +688,9 @@ fn a_full_disk_under_a_record_stage_fails_the_run_and_keeps_the_previous_recordi
     .unwrap();
     let name = unique_name("fulldisk");
     let mut run = Running::start(dir.path(), &pipeline, &name, &[]);
-    let status = run
-        .wait_timeout(Duration::from_secs(60))
-        .expect("the run ends");
-    let log = run.stderr();
-    assert!(!status.success(), "{log}");
     // The run's error names the stage, the stage's own line says why, once.
-    let errors: Vec<&str> = log.lines().filter(|l| l.starts_with("error:")).collect();
-    assert_eq!(errors.len(), 1, "{log}");
-    assert!(errors[0].contains("`sink`"), "{log}");
+    let (log, error) = run.fails_with_one_error(Duration::from_secs(60));
+    assert!(error.contains("`sink`"), "{log}");
     let why: Vec<&str> = log
         .lines()
         .filter(|l| l.contains("No space left on device"))

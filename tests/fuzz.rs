@@ -9,6 +9,8 @@ use std::path::Path;
 
 use proptest::prelude::*;
 
+use common::files_in;
+
 use calflow::io::calibration_file::CalibrationFile;
 use calflow::io::references;
 use calflow::nn::file as network_file;
@@ -81,17 +83,6 @@ proptest! {
             assert_one_line(e.to_string());
         }
     }
-}
-
-/// Files in `dir`, hidden temporaries included.
-fn files_in(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    names.sort();
-    names
 }
 
 /// Each command that writes a file, made to fail on bad input: exit 1, one line naming the

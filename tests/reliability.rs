@@ -736,16 +736,6 @@ fn fill_leaving(dir: &Path, room: u64) {
     filler.set_len(len.saturating_sub(room)).unwrap();
 }
 
-fn names_in(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    names.sort();
-    names
-}
-
 /// A checkpoint on a disk that has filled up: a save in place goes on (it needs no room), a
 /// save that outgrows its copy fails with the disk's error and leaves the last save whole
 /// and nothing beside it, and the next save that fits goes on in place.
@@ -768,7 +758,7 @@ fn a_full_disk_keeps_the_last_checkpoint_whole() {
         .expect_err("a larger file on a full disk");
     assert_eq!(err.raw_os_error(), Some(libc::ENOSPC), "{err}");
     assert_eq!(read_newest(&path).unwrap(), b"second");
-    assert_eq!(names_in(root), ["filler", "stage.checkpoint"]);
+    assert_eq!(files_in(root), ["filler", "stage.checkpoint"]);
     file.write(b"third").unwrap();
     assert_eq!(read_newest(&path).unwrap(), b"third");
 }
@@ -799,15 +789,9 @@ fn a_full_disk_under_the_checkpoints_fails_the_run_and_keeps_the_previous_calibr
     let mut run = Running::start_with(dir.path(), &pipeline, &name, &[], |command| {
         command.env("TMPDIR", root);
     });
-    let status = run
-        .wait_timeout(Duration::from_secs(60))
-        .expect("the run ends");
-    let log = run.stderr();
-    assert!(!status.success(), "{log}");
-    let errors: Vec<&str> = log.lines().filter(|l| l.starts_with("error:")).collect();
-    assert_eq!(errors.len(), 1, "{log}");
+    let (log, error) = run.fails_with_one_error(Duration::from_secs(60));
     assert!(
-        errors[0].contains(".checkpoint: cannot write the checkpoint: No space left on device"),
+        error.contains(".checkpoint: cannot write the checkpoint: No space left on device"),
         "{log}"
     );
     assert!(
@@ -818,6 +802,6 @@ fn a_full_disk_under_the_checkpoints_fails_the_run_and_keeps_the_previous_calibr
         std::fs::read_to_string(dir.path().join("calibration.json")).unwrap(),
         previous
     );
-    assert_eq!(names_in(root), ["filler"], "the run directory is removed");
+    assert_eq!(files_in(root), ["filler"], "the run directory is removed");
     assert_clean(&name);
 }

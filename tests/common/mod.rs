@@ -130,6 +130,18 @@ impl Running {
         }
         text
     }
+
+    /// Waits up to `timeout` for a run that must fail: its stderr, and the one `error:` line
+    /// among it.
+    pub fn fails_with_one_error(&mut self, timeout: Duration) -> (String, String) {
+        let status = self.wait_timeout(timeout).expect("the run ends");
+        let log = self.stderr();
+        assert!(!status.success(), "{log}");
+        let errors: Vec<&str> = log.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(errors.len(), 1, "{log}");
+        let error = errors[0].to_string();
+        (log, error)
+    }
 }
 
 impl Drop for Running {
@@ -520,6 +532,17 @@ pub fn equations(path: &Path) -> serde_json::Value {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     json["equations"].clone()
+}
+
+/// The names of the files in `dir`, sorted, hidden temporaries included.
+pub fn files_in(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
 }
 
 /// Where a test fills the disk: a 64 KiB tmpfs mounted in a directory of its own (as root),
