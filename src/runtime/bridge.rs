@@ -66,6 +66,12 @@ const REPLAYED: &[u8] = b"replayed";
 /// Records of a low-rate stream (segments, regressors, calibrations) an export keeps for a
 /// replay: its local writers keep a history instead, in batches.
 const KEPT_LOW_RATE: usize = 4096;
+/// How far ahead of its position a low-rate stream's import writes its bound (see
+/// [`ImportEdge::published_below`]): a few minutes of a session, one save each. A successor
+/// that must go on beyond the bound (the other host's run restarted with another stream)
+/// then drops that many records at most, not the whole stream; a sample stream's bound is
+/// [`MAX_UNSAVED`] ahead, what a checkpoint leaves unsaved anyway.
+const LOW_RATE_HEADROOM: u64 = 64;
 /// How often an import asks again while no answer has come (its request may have gone
 /// before the other host's export was there), and how long it waits for one.
 const ASK_AGAIN: Duration = Duration::from_secs(1);
@@ -735,6 +741,14 @@ impl<T: Record> ImportEdge<T> {
         }
     }
 
+    /// How far ahead of its position the bound is saved: one save for that many records.
+    fn headroom() -> u64 {
+        match T::DELIVERY.replay as u64 >= MAX_UNSAVED {
+            true => MAX_UNSAVED,
+            false => LOW_RATE_HEADROOM,
+        }
+    }
+
     /// [`ImportEdge::may_publish`] for what the catch-up holds.
     fn may_publish_held(&mut self) -> bool {
         let run = self.catch_up.held.first().map(|(run, _)| run.clone());
@@ -1183,7 +1197,7 @@ impl<T: Record> Import for ImportEdge<T> {
         // Never lowered: a predecessor may have published up to the bound it saved.
         self.published_below = self
             .published_below
-            .max(self.next_seq.max(wanted) + MAX_UNSAVED);
+            .max(self.next_seq.max(wanted) + Self::headroom());
         // Not yet publishing any run: the one about to be published, if any.
         self.named_run = self.run.clone().or(self.wanted_run.take());
         ImportState {
@@ -1780,11 +1794,10 @@ mod tests {
         }
 
         /// The import, from `resumed` as a restarted bridge's would be.
-        fn import(&self, resumed: Option<ImportState>) -> ImportEdge<Sample> {
+        fn import<T: Record>(&self, resumed: Option<ImportState>) -> ImportEdge<T> {
             let edge = &self.edge;
             let output =
-                Output::<Sample>::open(&self.node, &self.pipeline, &edge.stage, &edge.port)
-                    .unwrap();
+                Output::<T>::open(&self.node, &self.pipeline, &edge.stage, &edge.port).unwrap();
             ImportEdge::new(output, edge, &self.pipeline, &self.arrived.0, resumed)
         }
 
@@ -1807,7 +1820,7 @@ mod tests {
         use std::ops::Range;
 
         let fixture = Fixture::new("bound");
-        let mut import = fixture.import(None);
+        let mut import = fixture.import::<Sample>(None);
         let put = |payload, tag: &[u8]| fixture.put(payload, tag);
         let batch = |seqs: Range<u64>, again: bool| {
             let records: Vec<Sample> = seqs
@@ -1880,7 +1893,7 @@ mod tests {
         drop(import);
         let resumed = last_asked.expect("saves were asked for");
         assert!(resumed.next_seq < far);
-        let mut successor = fixture.import(Some(resumed));
+        let mut successor = fixture.import::<Sample>(Some(resumed));
         assert!(successor.unsaved_until >= far + 1024);
         assert!(successor.state().published_below >= far + 1024);
     }
@@ -1940,7 +1953,7 @@ mod tests {
                     .into_iter()
                     .for_each(|s| import.batches.0.send(s).unwrap())
             };
-            let mut import = fixture.import(None);
+            let mut import = fixture.import::<Sample>(None);
             feed(&import, "7.1", 1.0);
             let saved = run_until(&mut import, 1024);
             assert_eq!(import.output.next_seq(), 1024, "held {held}: not published");
@@ -1949,7 +1962,7 @@ mod tests {
             drop(import);
 
             // Killed there; the other host's run restarted meanwhile, with another stream.
-            let mut successor = fixture.import(Some(saved.clone()));
+            let mut successor = fixture.import::<Sample>(Some(saved.clone()));
             feed(&successor, "8.2", 2.0);
             run_until(&mut successor, 1024);
             assert_eq!(
@@ -1962,11 +1975,23 @@ mod tests {
 
             // Or the other host's run went on: its stream is published again from 0 (the
             // readers drop what they had), not taken for another.
-            let mut successor = fixture.import(Some(saved));
+            let mut successor = fixture.import::<Sample>(Some(saved));
             feed(&successor, "7.1", 1.0);
             run_until(&mut successor, 1024);
             assert_eq!(successor.output.next_seq(), 1024, "held {held}");
         }
+    }
+
+    /// A low-rate stream's bound lies a few records ahead of its position, a sample stream's
+    /// a checkpoint's worth: a successor that must go on beyond it (the other host's run
+    /// restarted with another stream) drops a few segments, not all of them.
+    #[test]
+    fn a_low_rate_import_saves_its_bound_a_few_records_ahead() {
+        let segments = Fixture::new("low_rate").import::<SegmentRecord>(None);
+        let samples = Fixture::new("full_rate").import::<Sample>(None);
+        let ahead = |mut import: Box<dyn Import>| import.state().published_below;
+        assert_eq!(ahead(Box::new(segments)), LOW_RATE_HEADROOM);
+        assert_eq!(ahead(Box::new(samples)), MAX_UNSAVED);
     }
 
     /// Every record type a stage writes can cross.

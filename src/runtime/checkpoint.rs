@@ -23,7 +23,7 @@ pub const RUN_DIR_ENV: &str = "CALFLOW_RUN_DIR";
 /// A checkpoint is saved at least this often while records flow...
 const PERIOD: Duration = Duration::from_millis(500);
 /// ...and after at most this many records, so that what a restart must have replayed stays
-/// within the writers' replay rings (75k samples) even at full speed: at millions of records
+/// within the writers' replay rings (52,428 samples) even at full speed: at millions of records
 /// a second, some hundreds of saves a second, each one write in place (see [`SlotFile`]; a
 /// save cut short by a crash leaves the one before it, the last whole one, as a rename did).
 pub const RECORDS: usize = 32768;
