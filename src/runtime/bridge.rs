@@ -66,11 +66,12 @@ const REPLAYED: &[u8] = b"replayed";
 /// Records of a low-rate stream (segments, regressors, calibrations) an export keeps for a
 /// replay: its local writers keep a history instead, in batches.
 const KEPT_LOW_RATE: usize = 4096;
-/// How far ahead of its position a low-rate stream's import writes its bound (see
-/// [`ImportEdge::published_below`]): a few minutes of a session, one save each. A successor
-/// that must go on beyond the bound (the other host's run restarted with another stream)
-/// then drops that many records at most, not the whole stream; a sample stream's bound is
-/// [`MAX_UNSAVED`] ahead, what a checkpoint leaves unsaved anyway.
+/// How far ahead of its position, or of a batch that waits for the save, a low-rate stream's
+/// import writes its bound (see [`ImportEdge::published_below`]): a few minutes of a
+/// session, one save each. A successor that must go on beyond the bound (the other host's
+/// run restarted with another stream) then drops a few records past what may have been
+/// published, not the whole stream; a sample stream's bound is [`MAX_UNSAVED`] ahead, what
+/// a checkpoint leaves unsaved anyway.
 const LOW_RATE_HEADROOM: u64 = 64;
 /// How often an import asks again while no answer has come (its request may have gone
 /// before the other host's export was there), and how long it waits for one.
