@@ -620,13 +620,8 @@ struct ImportEdge<T: Record> {
     /// names that run (written ahead, as the bound): a successor then knows whose records its
     /// readers may have, and takes another run's stream for a restarted one.
     named_run: Option<String>,
-    /// A save is due that names this run, before its first records can be published...
+    /// A save is due that names this run, before its first records can be published.
     wanted_run: Option<String>,
-    /// ...and this record, the first it would publish.
-    wanted_first: Option<T>,
-    /// The first record of the named run, saved with it while none is published: a successor
-    /// compares a restarted stream with it, as with `last` once records are published.
-    named_first: Option<T>,
     /// A batch that waits for that save, taken first in the next receive.
     waiting: Option<zenoh::sample::Sample>,
     /// An import ended since the last look: its checkpoint is saved now.
@@ -649,9 +644,6 @@ struct ImportState {
     /// Every record published until the next save is numbered below this (see
     /// [`ImportEdge::published_below`]).
     published_below: u64,
-    /// With `run` named and nothing yet published: the first record it would publish, as its
-    /// bytes (see [`ImportEdge::wanted_first`]).
-    first: Option<Vec<u8>>,
 }
 
 /// The end of a stream as it came: the writer's count, and whether the other host's run was
@@ -736,11 +728,10 @@ impl<T: Record> ImportEdge<T> {
     /// Whether records of `run` numbered up to `last` may be published before the next save
     /// (see [`ImportEdge::published_below`] and [`ImportEdge::named_run`]); if not, that
     /// save is asked for.
-    fn may_publish(&mut self, run: Option<&str>, first: Option<T>, last: Option<u64>) -> bool {
+    fn may_publish(&mut self, run: Option<&str>, last: Option<u64>) -> bool {
         let unnamed = self.run.is_none() && run.is_some() && self.named_run.as_deref() != run;
         if unnamed {
             self.wanted_run = run.map(str::to_string);
-            self.wanted_first = first;
         }
         match last {
             Some(last) if last >= self.published_below => {
@@ -761,11 +752,9 @@ impl<T: Record> ImportEdge<T> {
 
     /// [`ImportEdge::may_publish`] for what the catch-up holds.
     fn may_publish_held(&mut self) -> bool {
-        let held = self.catch_up.held.first();
-        let run = held.map(|(run, _)| run.clone());
-        let first = held.and_then(|(_, records)| records.first().copied());
+        let run = self.catch_up.held.first().map(|(run, _)| run.clone());
         let last = self.catch_up.held_last();
-        self.may_publish(run.as_deref(), first, last)
+        self.may_publish(run.as_deref(), last)
     }
 
     /// Puts the request, again every [`ASK_AGAIN`] while no answer has begun (a request put
@@ -956,16 +945,16 @@ impl<T: Record> ImportEdge<T> {
         let restarting = self.restart.as_ref().is_some_and(|r| r.run == run);
         let published = self.run.as_deref() == Some(run);
         if !restarting && !published {
-            // A successor whose predecessor's last save named a run but no position yet may
-            // have published that run's first records, up to its bound: the new stream goes
-            // on beyond it unless its record numbered like the first one saved is that one.
+            // A successor whose predecessor's last save named a run but no record yet may
+            // have published that run's first records, up to its bound: with no record to
+            // compare, the new stream cannot be told for the same, and goes on beyond it.
             let had = match next {
                 0 => self.unsaved_until,
                 _ => next,
             };
             if self.run.is_some() && had > 0 {
                 let dropped = match next {
-                    0 => format!("this host may have had records numbered up to {had}, which it drops unless they are the same stream again"),
+                    0 => format!("its records numbered up to {had} are dropped, this host may have had records of those numbers"),
                     _ => format!("its records numbered below {next} are dropped, this host had records of those numbers"),
                 };
                 tracing::warn!(
@@ -982,16 +971,10 @@ impl<T: Record> ImportEdge<T> {
         }
         match &mut self.restart {
             Some(restart) if restart.run == run => {
-                // The record to compare: the last published here, or with none yet, the first
-                // a predecessor's save let through.
-                let compared = match next {
-                    0 => self.named_first,
-                    _ => self.last,
-                };
-                if let Some(known) = compared {
-                    if let Some(again) = records.iter().find(|r| r.seq() == known.seq()) {
-                        restart.same = as_bytes(&[known]) == as_bytes(&[*again]);
-                    }
+                if let Some(again) = records.iter().find(|r| r.seq() + 1 == next) {
+                    restart.same = self
+                        .last
+                        .is_some_and(|last| as_bytes(&[last]) == as_bytes(&[*again]));
                 }
                 let before = records.len();
                 records.retain(|r| r.seq() >= next);
@@ -1098,8 +1081,7 @@ struct Restart {
     run: String,
     /// Its records dropped so far.
     dropped: u64,
-    /// Its record numbered like the last one published here (with none yet, like the first
-    /// one a predecessor's save let through) was that record.
+    /// Its record numbered like the last one published here was that record.
     same: bool,
 }
 
@@ -1194,11 +1176,7 @@ impl<T: Record> Import for ImportEdge<T> {
                         false => self.admit_live(run, records),
                     };
                     if let Some(records) = admitted {
-                        let (first, last) = (
-                            records.first().copied(),
-                            records.iter().map(Record::seq).max(),
-                        );
-                        if !self.may_publish(Some(run), first, last) {
+                        if !self.may_publish(Some(run), records.iter().map(Record::seq).max()) {
                             // Taken again after the save; admitting it changed nothing
                             // (what is held waits for its own check when published).
                             self.waiting = Some(sample);
@@ -1223,19 +1201,12 @@ impl<T: Record> Import for ImportEdge<T> {
             .max(self.next_seq.max(wanted) + Self::headroom());
         // Not yet publishing any run: the one about to be published, if any.
         self.named_run = self.run.clone().or(self.wanted_run.take());
-        if let Some(first) = self.wanted_first.take() {
-            self.named_first = Some(first);
-        }
         ImportState {
             next_seq: self.next_seq,
             run: self.named_run.clone(),
             ended: self.ended,
             last: self.last.map(|last| as_bytes(&[last]).to_vec()),
             published_below: self.published_below,
-            first: match self.last {
-                None => self.named_first.map(|first| as_bytes(&[first]).to_vec()),
-                Some(_) => None,
-            },
         }
     }
 
@@ -1447,13 +1418,13 @@ impl<T: Record> ImportEdge<T> {
         let unsaved_until = resumed.as_ref().map_or(0, |r| r.published_below);
         let resumed = resumed.unwrap_or_default();
         output.resume_at(resumed.next_seq);
-        let record = |bytes: &Option<Vec<u8>>| {
-            let mut records = Vec::new();
-            let bytes = bytes.as_deref()?;
-            from_bytes::<T>(bytes, &mut records).ok()?;
-            records.first().copied()
+        let mut last = Vec::new();
+        let last = match &resumed.last {
+            Some(bytes) => from_bytes::<T>(bytes, &mut last)
+                .ok()
+                .and_then(|()| last.first().copied()),
+            None => None,
         };
-        let (last, named_first) = (record(&resumed.last), record(&resumed.first));
         ImportEdge {
             key: edge.key(pipeline),
             replay_key: edge.replay_key(pipeline),
@@ -1477,8 +1448,6 @@ impl<T: Record> ImportEdge<T> {
             wanted_bound: None,
             named_run: resumed.run.clone(),
             wanted_run: None,
-            wanted_first: None,
-            named_first,
             waiting: None,
             ended_unsaved: false,
             run: resumed.run,
@@ -2005,15 +1974,12 @@ mod tests {
             assert!(successor.next_seq >= 1024, "{}", successor.next_seq);
             drop(successor);
 
-            // Or the other host's run went on, or restarted with the same stream (the
-            // simulator, from its seed): published again from 0 (the readers drop what they
-            // had), not taken for another.
-            for run in ["7.1", "9.3"] {
-                let mut successor = fixture.import::<Sample>(Some(saved.clone()));
-                feed(&successor, run, 1.0);
-                run_until(&mut successor, 1024);
-                assert_eq!(successor.output.next_seq(), 1024, "held {held}, run {run}");
-            }
+            // Or the other host's run went on: its stream is published again from 0 (the
+            // readers drop what they had), not taken for another.
+            let mut successor = fixture.import::<Sample>(Some(saved));
+            feed(&successor, "7.1", 1.0);
+            run_until(&mut successor, 1024);
+            assert_eq!(successor.output.next_seq(), 1024, "held {held}");
         }
     }
 
