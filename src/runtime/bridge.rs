@@ -971,10 +971,16 @@ impl<T: Record> ImportEdge<T> {
         }
         match &mut self.restart {
             Some(restart) if restart.run == run => {
+                // Told for the same stream again only by what this host knows it published:
+                // below its bound a predecessor may have published another run after its last
+                // save (a run switch is not written ahead), after which the old stream would
+                // follow without a gap.
+                let known = next > self.unsaved_until;
                 if let Some(again) = records.iter().find(|r| r.seq() + 1 == next) {
-                    restart.same = self
-                        .last
-                        .is_some_and(|last| as_bytes(&[last]) == as_bytes(&[*again]));
+                    restart.same = known
+                        && self
+                            .last
+                            .is_some_and(|last| as_bytes(&[last]) == as_bytes(&[*again]));
                 }
                 let before = records.len();
                 records.retain(|r| r.seq() >= next);
@@ -1981,6 +1987,77 @@ mod tests {
             run_until(&mut successor, 1024);
             assert_eq!(successor.output.next_seq(), 1024, "held {held}");
         }
+    }
+
+    /// A successor does not take the other host's restarted stream for the one it was
+    /// publishing, however alike, while it stands below its predecessor's bound: the
+    /// predecessor may have published another run's records there after its last save, and
+    /// the old stream would then follow them with no gap. It goes on beyond the bound.
+    #[test]
+    fn a_successor_below_its_bound_takes_no_restarted_stream_for_the_same() {
+        let fixture = Fixture::new("same_unsaved");
+        let put = |payload, tag: &[u8]| fixture.put(payload, tag);
+        let batch = |run: &str, from: u64| {
+            let records: Vec<Sample> = (from..from + 1024)
+                .map(|seq| {
+                    let mut s = Sample::default();
+                    s.set_seq(seq);
+                    s.t = seq as f64;
+                    s
+                })
+                .collect();
+            put(
+                as_bytes(&records).to_vec(),
+                batch_tag::<Sample>(run, false).as_bytes(),
+            )
+        };
+        let answer = |from: u64| {
+            [
+                put([from.to_le_bytes(), from.to_le_bytes()].concat(), REPLAY),
+                put(Vec::new(), REPLAYED),
+            ]
+        };
+        let run_for = |import: &mut ImportEdge<Sample>, samples: Vec<zenoh::sample::Sample>| {
+            samples
+                .into_iter()
+                .for_each(|s| import.batches.0.send(s).unwrap());
+            for _ in 0..10 {
+                import.receive(&fixture.session).unwrap();
+                if import.save_now() {
+                    import.state();
+                }
+            }
+        };
+        let mut import = fixture.import(None);
+        let [asked, answered] = answer(0);
+        run_for(&mut import, vec![asked, answered, batch("7.1", 0)]);
+        assert_eq!(import.output.next_seq(), 1024);
+        let saved = import.state();
+        drop(import);
+
+        // The other host's run restarted with the very same stream (the simulator, from its
+        // seed): its record 1023 is the one the checkpoint ends with.
+        let mut successor = fixture.import(Some(saved.clone()));
+        let [asked, answered] = answer(1024);
+        let [asked_again, answered_again] = answer(1023);
+        run_for(
+            &mut successor,
+            vec![
+                asked,
+                answered,
+                batch("9.3", 0),
+                asked_again,
+                answered_again,
+                batch("9.3", 1024),
+            ],
+        );
+        assert_eq!(
+            successor.output.counters().records,
+            0,
+            "published again at {} as the same stream",
+            saved.next_seq
+        );
+        assert!(successor.next_seq > saved.published_below);
     }
 
     /// A low-rate stream's bound lies a few records ahead of its position, a sample stream's
