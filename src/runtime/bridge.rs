@@ -177,8 +177,9 @@ trait Import {
     fn receive(&mut self, session: &zenoh::Session) -> anyhow::Result<bool>;
     /// Where it stands, for a restarted bridge to ask from; called to save it.
     fn state(&mut self) -> ImportState;
-    /// Whether its state is to be saved at once: it ended since last asked, or it waits for
-    /// a save before it publishes more (see [`ImportEdge::published_below`]).
+    /// Whether its state is to be saved at once: it ended or published its first records
+    /// since last asked, or it waits for a save before it publishes more (see
+    /// [`ImportEdge::published_below`]).
     fn save_now(&mut self) -> bool;
     /// Whether it waits for a save before it goes on.
     fn waits_for_save(&self) -> bool;
@@ -624,8 +625,9 @@ struct ImportEdge<T: Record> {
     wanted_run: Option<String>,
     /// A batch that waits for that save, taken first in the next receive.
     waiting: Option<zenoh::sample::Sample>,
-    /// An import ended since the last look: its checkpoint is saved now.
-    ended_unsaved: bool,
+    /// Its checkpoint is saved at the next look: the import ended, or published its first
+    /// records (a successor then asks for the stream from there, not from the start).
+    save_soon: bool,
     /// A restarted run on the other host, while it has not caught up.
     restart: Option<Restart>,
     catch_up: CatchUp<T>,
@@ -967,6 +969,7 @@ impl<T: Record> ImportEdge<T> {
                 });
             } else {
                 self.run = Some(run.to_string());
+                self.save_soon = true;
             }
         }
         match &mut self.restart {
@@ -1048,7 +1051,7 @@ impl<T: Record> ImportEdge<T> {
             self.next_seq = count;
         }
         self.ended = true;
-        self.ended_unsaved = true;
+        self.save_soon = true;
         self.output.end();
         if let Some(requests) = self.requests.take() {
             // Best effort: an export that does not hear it goes after a while.
@@ -1217,7 +1220,7 @@ impl<T: Record> Import for ImportEdge<T> {
     }
 
     fn save_now(&mut self) -> bool {
-        std::mem::take(&mut self.ended_unsaved) || self.waits_for_save()
+        std::mem::take(&mut self.save_soon) || self.waits_for_save()
     }
 
     fn waits_for_save(&self) -> bool {
@@ -1455,7 +1458,7 @@ impl<T: Record> ImportEdge<T> {
             named_run: resumed.run.clone(),
             wanted_run: None,
             waiting: None,
-            ended_unsaved: false,
+            save_soon: false,
             run: resumed.run,
             restart: None,
             // Whatever this host missed: all of the stream, or, restarted, the rest from where
@@ -1966,6 +1969,12 @@ mod tests {
             assert_eq!(import.output.next_seq(), 1024, "held {held}: not published");
             assert_eq!(saved.run.as_deref(), Some("7.1"), "held {held}: {saved:?}");
             assert!(saved.published_below >= 1024);
+            // Saved again at once, so that a successor asks from there, not from the start.
+            assert!(
+                import.save_now(),
+                "held {held}: no save after the first records"
+            );
+            assert_eq!(import.state().next_seq, 1024);
             drop(import);
 
             // Killed there; the other host's run restarted meanwhile, with another stream.
