@@ -1880,9 +1880,10 @@ mod tests {
                 "published up to seq {} while the last save allows below {allowed}",
                 import.output.next_seq() - 1
             );
-            // Asked for, and now and then as the driver's periodic saves come.
+            // Asked for, and now and then as the driver's periodic saves come. Counted: the
+            // saves asked for by the bound (not those naming the run or after its first records).
+            forced += usize::from(import.wanted_bound.is_some());
             let asked = import.save_now();
-            forced += usize::from(asked);
             if asked | (round % 5 == 4) {
                 saved = Some(import.state());
             }
